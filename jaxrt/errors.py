@@ -1,0 +1,38 @@
+"""The exceptions jaxrt raises for bad input.
+
+Every problem with user input (a malformed file, an unknown scene name, non-finite
+coordinates, a bad option) raises a subclass of :class:`JaxrtError`, so callers and the command
+line can catch one type. :class:`SceneFileError` carries the file and line number.
+"""
+
+from __future__ import annotations
+
+__all__ = ["JaxrtError", "SceneError", "SceneFileError"]
+
+
+class JaxrtError(Exception):
+    """Base class of every error jaxrt raises for bad input."""
+
+
+class SceneError(JaxrtError, ValueError):
+    """A scene, option or argument that cannot be used (NaN coordinates, negative size, ...)."""
+
+
+class SceneFileError(SceneError):
+    """A scene file that cannot be read.
+
+    Arguments:
+        path: the file.
+        line: the 1-based line number where the problem was found, or None if it concerns
+            the whole file (missing, unreadable, unknown format).
+        message: what was expected or what went wrong.
+
+    ``str(error)`` is ``"path:line: message"``, the form compilers use.
+    """
+
+    def __init__(self, path, line: int | None, message: str):
+        self.path = str(path)
+        self.line = line
+        self.message = message
+        where = f"{self.path}:{line}" if line is not None else self.path
+        super().__init__(f"{where}: {message}")

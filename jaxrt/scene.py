@@ -1,0 +1,343 @@
+"""The scene as plain data: geometry, materials, lights and camera as NumPy arrays.
+
+Everything is stored structure-of-arrays: a coordinate axis is a leading dimension, never a
+trailing one, so that the jitted code reads contiguous x, y and z rows (a ``(..., 3)`` layout
+costs ~70x on XLA-CPU; see the spec's part C).
+
+Primitive ids are global: triangles first, ``0 .. num_triangles-1``, then spheres,
+``num_triangles .. num_triangles+num_spheres-1``. Trees and intersection results use them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+from jaxtyping import Bool, Float, Int
+
+from .errors import SceneError
+
+__all__ = ["Camera", "Materials", "Scene", "default_light_intensity"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """A pinhole camera, as NFF's ``v`` block describes it.
+
+    Arguments:
+        eye: the eye position (NFF ``from``), shape (3,).
+        at: the point seen at the image centre, shape (3,).
+        up: the up vector; need not be unit nor perpendicular, shape (3,).
+        fov: the full field of view in degrees, measured between the centres of the first and
+            last pixel rows (NFF ``angle``). It applies to the larger image dimension.
+        width, height: the resolution in pixels.
+        hither: the near-plane distance, kept for NFF round trips only.
+    """
+
+    eye: Float[np.ndarray, "3"]
+    at: Float[np.ndarray, "3"]
+    up: Float[np.ndarray, "3"]
+    fov: float = 45.0
+    width: int = 512
+    height: int = 512
+    hither: float = 1e-3
+
+    def __post_init__(self):
+        for name in ("eye", "at", "up"):
+            value = np.asarray(getattr(self, name), dtype=np.float64).reshape(3)
+            object.__setattr__(self, name, value)
+        _check_finite("camera", eye=self.eye, at=self.at, up=self.up, fov=self.fov)
+        if not (0.0 < self.fov < 180.0):
+            raise SceneError(f"camera field of view must lie in (0, 180) degrees, got {self.fov}")
+        if int(self.width) <= 0 or int(self.height) <= 0:
+            raise SceneError(f"camera resolution must be positive, got {self.width}x{self.height}")
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "height", int(self.height))
+        forward = self.at - self.eye
+        if np.linalg.norm(forward) == 0.0:
+            raise SceneError("camera 'from' and 'at' coincide")
+        if np.linalg.norm(np.cross(forward, self.up)) == 0.0:
+            raise SceneError("camera 'up' is parallel to the viewing direction")
+
+    def with_resolution(self, width: int, height: int) -> "Camera":
+        """Return a copy of this camera with another resolution (same field of view)."""
+        return dataclasses.replace(self, width=int(width), height=int(height))
+
+
+@dataclasses.dataclass(frozen=True)
+class Materials:
+    """NFF ``f`` materials, one column per material.
+
+    Arguments:
+        color: base colour, shape (3, M), rows r, g, b.
+        kd: diffuse weight, (M,).
+        ks: specular weight; it weights both the Phong highlight and the reflected ray, (M,).
+        shine: Phong exponent, (M,).
+        transmittance: NFF ``T``, kept for round trips (refraction is not rendered), (M,).
+        ior: index of refraction, kept for round trips, (M,).
+    """
+
+    color: Float[np.ndarray, "3 M"]
+    kd: Float[np.ndarray, " M"]
+    ks: Float[np.ndarray, " M"]
+    shine: Float[np.ndarray, " M"]
+    transmittance: Float[np.ndarray, " M"]
+    ior: Float[np.ndarray, " M"]
+
+    def __post_init__(self):
+        object.__setattr__(self, "color", np.asarray(self.color, np.float64).reshape(3, -1))
+        for name in ("kd", "ks", "shine", "transmittance", "ior"):
+            object.__setattr__(self, name, np.asarray(getattr(self, name), np.float64).reshape(-1))
+        _check_finite("material", color=self.color, kd=self.kd, ks=self.ks, shine=self.shine)
+
+    @property
+    def count(self) -> int:
+        return self.kd.shape[0]
+
+    @staticmethod
+    def single(color=(1.0, 1.0, 1.0), kd=1.0, ks=0.0, shine=1.0, transmittance=0.0, ior=1.0):
+        """One material, with NFF's field order as keywords."""
+        return Materials(np.reshape(color, (3, 1)), [kd], [ks], [shine], [transmittance], [ior])
+
+    @staticmethod
+    def concat(parts: list["Materials"]) -> "Materials":
+        return Materials(
+            np.concatenate([m.color for m in parts], axis=1),
+            *(np.concatenate([getattr(m, f) for m in parts])
+              for f in ("kd", "ks", "shine", "transmittance", "ior")),
+        )
+
+
+def default_light_intensity(num_lights: int) -> float:
+    """SPD's suggested intensity for a light with no colour: sqrt(L) / (2 L) for L lights."""
+    return math.sqrt(num_lights) / (2.0 * num_lights) if num_lights else 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """A scene: triangles, spheres, materials, point lights, background and camera.
+
+    Arguments:
+        tri_vertices: triangle corners, shape (3, 3, T): [corner, axis, triangle].
+        tri_normals: per-corner shading normals, (3, 3, T), unit length. Flat triangles carry
+            their geometric normal at every corner, so shading always interpolates.
+        tri_smooth: whether a triangle came with vertex normals (NFF ``pp``), (T,).
+        tri_material: material index per triangle, (T,).
+        sph_center: sphere centres, (3, S).
+        sph_radius: sphere radii, (S,), positive.
+        sph_material: material index per sphere, (S,).
+        materials: the material table.
+        light_position: point-light positions, (3, L).
+        light_color: light intensities per channel, (3, L). NFF lights without a colour get
+            :func:`default_light_intensity` on every channel.
+        background: colour of rays that hit nothing, (3,).
+        camera: the view.
+        name: a label for messages and file names.
+    """
+
+    tri_vertices: Float[np.ndarray, "3 3 T"]
+    tri_normals: Float[np.ndarray, "3 3 T"]
+    tri_smooth: Bool[np.ndarray, " T"]
+    tri_material: Int[np.ndarray, " T"]
+    sph_center: Float[np.ndarray, "3 S"]
+    sph_radius: Float[np.ndarray, " S"]
+    sph_material: Int[np.ndarray, " S"]
+    materials: Materials
+    light_position: Float[np.ndarray, "3 L"]
+    light_color: Float[np.ndarray, "3 L"]
+    background: Float[np.ndarray, "3"]
+    camera: Camera
+    name: str = "scene"
+
+    def __post_init__(self):
+        conv = {
+            "tri_vertices": (np.float64, (3, 3, -1)),
+            "tri_normals": (np.float64, (3, 3, -1)),
+            "tri_smooth": (np.bool_, (-1,)),
+            "tri_material": (np.int32, (-1,)),
+            "sph_center": (np.float64, (3, -1)),
+            "sph_radius": (np.float64, (-1,)),
+            "sph_material": (np.int32, (-1,)),
+            "light_position": (np.float64, (3, -1)),
+            "light_color": (np.float64, (3, -1)),
+            "background": (np.float64, (3,)),
+        }
+        for name, (dtype, shape) in conv.items():
+            object.__setattr__(self, name, np.asarray(getattr(self, name), dtype).reshape(shape))
+        _check_finite(
+            f"scene {self.name!r}",
+            triangle_vertices=self.tri_vertices, triangle_normals=self.tri_normals,
+            sphere_centers=self.sph_center, sphere_radii=self.sph_radius,
+            light_positions=self.light_position, light_colors=self.light_color,
+            background=self.background,
+        )
+        t, s = self.num_triangles, self.num_spheres
+        if self.tri_normals.shape[2] != t or self.tri_smooth.shape[0] != t or self.tri_material.shape[0] != t:
+            raise SceneError("triangle arrays disagree in length")
+        if self.sph_radius.shape[0] != s or self.sph_material.shape[0] != s:
+            raise SceneError("sphere arrays disagree in length")
+        if self.light_color.shape[1] != self.num_lights:
+            raise SceneError("light arrays disagree in length")
+        if s and np.any(self.sph_radius <= 0):
+            raise SceneError("sphere radii must be positive")
+        m = self.materials.count
+        for kind, ids in (("triangle", self.tri_material), ("sphere", self.sph_material)):
+            if ids.size and (ids.min() < 0 or ids.max() >= m):
+                raise SceneError(f"{kind} material index out of range (have {m} materials)")
+
+    # Counts ------------------------------------------------------------------------------
+    @property
+    def num_triangles(self) -> int:
+        return self.tri_vertices.shape[2]
+
+    @property
+    def num_spheres(self) -> int:
+        return self.sph_radius.shape[0]
+
+    @property
+    def num_lights(self) -> int:
+        return self.light_position.shape[1]
+
+    @property
+    def num_primitives(self) -> int:
+        return self.num_triangles + self.num_spheres
+
+    # Geometry queries ---------------------------------------------------------------------
+    def primitive_bounds(self) -> tuple[Float[np.ndarray, "3 N"], Float[np.ndarray, "3 N"]]:
+        """Axis-aligned bounds of every primitive in id order: (lo, hi), each (3, N)."""
+        tri_lo = self.tri_vertices.min(axis=0)
+        tri_hi = self.tri_vertices.max(axis=0)
+        sph_lo = self.sph_center - self.sph_radius
+        sph_hi = self.sph_center + self.sph_radius
+        return np.concatenate([tri_lo, sph_lo], axis=1), np.concatenate([tri_hi, sph_hi], axis=1)
+
+    def bounds(self) -> tuple[Float[np.ndarray, "3"], Float[np.ndarray, "3"]]:
+        """The scene box (lo, hi), each (3,). An empty scene gives a unit box at the origin."""
+        if self.num_primitives == 0:
+            return np.full(3, -0.5), np.full(3, 0.5)
+        lo, hi = self.primitive_bounds()
+        return lo.min(axis=1), hi.max(axis=1)
+
+    def replace(self, **changes) -> "Scene":
+        """A copy with some fields changed (``dataclasses.replace``)."""
+        return dataclasses.replace(self, **changes)
+
+    def __repr__(self) -> str:
+        return (f"Scene({self.name!r}: {self.num_triangles} triangles, {self.num_spheres} spheres, "
+                f"{self.num_lights} lights, {self.materials.count} materials, "
+                f"{self.camera.width}x{self.camera.height})")
+
+    # Construction -------------------------------------------------------------------------
+    @staticmethod
+    def build(
+        *,
+        triangles=None,
+        triangle_normals=None,
+        triangle_material=None,
+        spheres=None,
+        sphere_material=None,
+        materials: Materials | None = None,
+        lights=None,
+        light_colors=None,
+        background=(0.0, 0.0, 0.0),
+        camera: Camera | None = None,
+        name: str = "scene",
+    ) -> "Scene":
+        """Make a scene from the natural array-of-structures shapes users have at hand.
+
+        Arguments:
+            triangles: (T, 3, 3) corners [triangle, corner, axis], or None.
+            triangle_normals: (T, 3, 3) per-corner normals, or None for flat shading.
+            triangle_material, sphere_material: material index per primitive (default 0).
+            spheres: (S, 4) rows (cx, cy, cz, r), or None.
+            materials: the material table (default: one white Lambertian material).
+            lights: (L, 3) positions; light_colors: (L, 3), default SPD's intensity.
+            background: rgb; camera: the view (default: one that frames the scene).
+
+        Returns:
+            The :class:`Scene`, in structure-of-arrays layout.
+
+        Example:
+            >>> s = Scene.build(spheres=[[0, 0, 0, 1]], lights=[[5, 5, 5]])
+            >>> s.num_spheres, s.num_lights
+            (1, 1)
+        """
+        tris = np.zeros((0, 3, 3)) if triangles is None else np.asarray(triangles, np.float64).reshape(-1, 3, 3)
+        sph = np.zeros((0, 4)) if spheres is None else np.asarray(spheres, np.float64).reshape(-1, 4)
+        lights = np.zeros((0, 3)) if lights is None else np.asarray(lights, np.float64).reshape(-1, 3)
+        tri_v = np.ascontiguousarray(tris.transpose(1, 2, 0))
+        if triangle_normals is None:
+            n = face_normals(tri_v)
+            tri_n = np.broadcast_to(n[None], (3, 3, tris.shape[0])).copy()
+            smooth = np.zeros(tris.shape[0], bool)
+        else:
+            tri_n = normalize_rows(np.asarray(triangle_normals, np.float64).reshape(-1, 3, 3).transpose(1, 2, 0))
+            smooth = np.ones(tris.shape[0], bool)
+        if light_colors is None:
+            light_colors = np.full((lights.shape[0], 3), default_light_intensity(lights.shape[0]))
+        scene = Scene(
+            tri_vertices=tri_v,
+            tri_normals=tri_n,
+            tri_smooth=smooth,
+            tri_material=np.zeros(tris.shape[0], np.int32) if triangle_material is None else triangle_material,
+            sph_center=np.ascontiguousarray(sph[:, :3].T),
+            sph_radius=sph[:, 3],
+            sph_material=np.zeros(sph.shape[0], np.int32) if sphere_material is None else sphere_material,
+            materials=materials or Materials.single(),
+            light_position=np.ascontiguousarray(lights.T),
+            light_color=np.ascontiguousarray(np.asarray(light_colors, np.float64).reshape(-1, 3).T),
+            background=background,
+            camera=camera or Camera(eye=[0, 0, 1], at=[0, 0, 0], up=[0, 1, 0]),
+            name=name,
+        )
+        if camera is None:
+            scene = scene.replace(camera=framing_camera(scene))
+        return scene
+
+
+def face_normals(tri_v: Float[np.ndarray, "3 3 T"]) -> Float[np.ndarray, "3 T"]:
+    """Unit geometric normals (v1-v0) x (v2-v0) of triangles in (corner, axis, T) layout.
+
+    Degenerate triangles get the normal (0, 0, 1).
+    """
+    n = np.cross((tri_v[1] - tri_v[0]).T, (tri_v[2] - tri_v[0]).T).T
+    length = np.sqrt((n * n).sum(axis=0))
+    bad = length == 0
+    n[:, bad] = np.array([[0.0], [0.0], [1.0]])
+    length[bad] = 1.0
+    return n / length
+
+
+def normalize_rows(v: np.ndarray) -> np.ndarray:
+    """Normalise per-corner vectors in (corner, axis, T) layout to unit length along the axis."""
+    length = np.sqrt((v * v).sum(axis=1, keepdims=True))
+    return v / np.where(length == 0, 1.0, length)
+
+
+def framing_camera(scene: "Scene", fov: float = 45.0, width: int = 512, height: int = 512) -> Camera:
+    """A camera that looks at the scene box from the +x, -y, +z octant and frames all of it."""
+    lo, hi = scene.bounds()
+    centre = (lo + hi) / 2
+    radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-6)
+    direction = np.array([1.0, -1.5, 0.8])
+    direction /= np.linalg.norm(direction)
+    distance = radius / math.sin(math.radians(fov) / 2) * 1.05
+    # Z is up in SPD scenes; fall back to +Y if the view is too steep (never with this direction).
+    return Camera(eye=centre + direction * distance, at=centre, up=[0, 0, 1], fov=fov,
+                  width=width, height=height, hither=radius * 1e-3)
+
+
+def default_light_for(scene: "Scene") -> np.ndarray:
+    """One light above and behind the camera of a scene, shape (1, 3), for meshes without lights."""
+    lo, hi = scene.bounds()
+    cam = scene.camera
+    size = float(np.linalg.norm(hi - lo))
+    up = cam.up / np.linalg.norm(cam.up)
+    return (cam.eye + up * size * 0.5)[None, :]
+
+
+def _check_finite(what: str, **arrays) -> None:
+    for name, value in arrays.items():
+        if not np.all(np.isfinite(np.asarray(value, dtype=np.float64))):
+            raise SceneError(f"{what}: {name.replace('_', ' ')} contain NaN or infinite values")

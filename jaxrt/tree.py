@@ -1,0 +1,133 @@
+"""Trees as flat arrays: what the NumPy builders produce and what the jitted traversal reads.
+
+A tree is a binary space partition of the scene box. Node 0 is the root. Every node is one
+entry of four parallel arrays:
+
+* ``axis``:  0, 1, 2 for an interior node split across x, y or z; 3 (:data:`LEAF`) for a leaf.
+* ``split``: the split plane's coordinate along ``axis`` (interior nodes; 0 for leaves).
+* ``child``: interior: index of the left child (coordinates <= split); the right child is
+  ``child + 1``. Leaf: offset of its first primitive in ``leaf_prims``.
+* ``count``: leaf: number of primitives it lists; interior: 0.
+
+``leaf_prims`` lists global primitive ids (triangles first, then spheres; see
+:mod:`jaxrt.scene`). The brute-force "tree" (``accel="none"``) is a single leaf listing every
+primitive.
+
+:func:`freeze` pads the arrays to size buckets (powers of two) so that scenes of similar size
+reuse one compiled traversal, and returns a :class:`FrozenTree`, a JAX pytree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+__all__ = ["LEAF", "TreeArrays", "TreeStats", "FrozenTree", "freeze", "bucket_size"]
+
+LEAF = 3
+
+
+@dataclasses.dataclass
+class TreeStats:
+    """Figures of a built tree (the paper's and Havran's usual ones).
+
+    ``sah_cost`` is the expected cost of a random ray that hits the scene box under the SAH
+    cost model with the builder's C_T and C_I: C_T * sum_interior SA(n)/SA(root) +
+    C_I * sum_leaves |l| * SA(l)/SA(root).
+    """
+
+    kind: str
+    nodes: int
+    leaves: int
+    empty_leaves: int
+    depth: int
+    references: int
+    primitives: int
+    sah_cost: float
+    build_seconds: float = 0.0
+    params: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def references_per_primitive(self) -> float:
+        return self.references / max(self.primitives, 1)
+
+    def as_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["references_per_primitive"] = self.references_per_primitive
+        return d
+
+
+@dataclasses.dataclass
+class TreeArrays:
+    """A built tree in NumPy (unpadded), as the builders in :mod:`jaxrt.build` return it."""
+
+    axis: Int[np.ndarray, " N"]
+    split: Float[np.ndarray, " N"]
+    child: Int[np.ndarray, " N"]
+    count: Int[np.ndarray, " N"]
+    leaf_prims: Int[np.ndarray, " R"]
+    lo: Float[np.ndarray, "3"]
+    hi: Float[np.ndarray, "3"]
+    stats: TreeStats
+
+    @property
+    def num_nodes(self) -> int:
+        return self.axis.shape[0]
+
+
+class FrozenTree(NamedTuple):
+    """A tree padded to bucket sizes, as device arrays (a pytree; pass it to jitted code).
+
+    Padding nodes are empty leaves; padding in ``leaf_prims`` is never referenced.
+    """
+
+    axis: Int[Array, " N"]
+    split: Float[Array, " N"]
+    child: Int[Array, " N"]
+    count: Int[Array, " N"]
+    leaf_prims: Int[Array, " R"]
+    lo: Float[Array, "3"]
+    hi: Float[Array, "3"]
+
+
+def bucket_size(n: int, minimum: int = 16) -> int:
+    """The padded size for ``n`` entries: the next power of two, at least ``minimum``."""
+    return max(minimum, 1 << max(int(n) - 1, 0).bit_length())
+
+
+def freeze(tree: TreeArrays) -> FrozenTree:
+    """Pad a NumPy tree to bucket sizes and move it to the device."""
+    n, r = tree.num_nodes, tree.leaf_prims.shape[0]
+    nb, rb = bucket_size(n), bucket_size(r)
+
+    def pad(a, size, value, dtype):
+        out = np.full(size, value, dtype)
+        out[: a.shape[0]] = a
+        return jnp.asarray(out)
+
+    return FrozenTree(
+        axis=pad(tree.axis, nb, LEAF, np.int32),
+        split=pad(tree.split, nb, 0.0, np.float32),
+        child=pad(tree.child, nb, 0, np.int32),
+        count=pad(tree.count, nb, 0, np.int32),
+        leaf_prims=pad(tree.leaf_prims, rb, 0, np.int32),
+        lo=jnp.asarray(np.asarray(tree.lo, np.float32)),
+        hi=jnp.asarray(np.asarray(tree.hi, np.float32)),
+    )
+
+
+def single_leaf(num_primitives: int, lo, hi) -> TreeArrays:
+    """The trivial tree: one leaf listing every primitive (brute force through the tree path)."""
+    return TreeArrays(
+        axis=np.array([LEAF], np.int32), split=np.zeros(1, np.float32),
+        child=np.zeros(1, np.int32), count=np.array([num_primitives], np.int32),
+        leaf_prims=np.arange(num_primitives, dtype=np.int32),
+        lo=np.asarray(lo, np.float64), hi=np.asarray(hi, np.float64),
+        stats=TreeStats("single-leaf", 1, 1, int(num_primitives == 0), 0, num_primitives,
+                        num_primitives, 0.0),
+    )
