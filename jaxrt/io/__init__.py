@@ -1,0 +1,59 @@
+"""Scene and image files: NFF (read and write), triangle meshes via trimesh, EXR and PNG."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import SceneError, SceneFileError
+from ..scene import Scene
+from .image import read_image, write_image
+from .mesh import load_mesh
+from .nff import format_nff, load_nff, parse_nff, save_nff
+
+__all__ = ["load", "save", "load_nff", "save_nff", "parse_nff", "format_nff", "load_mesh",
+           "write_image", "read_image", "mesh_extensions"]
+
+
+def mesh_extensions() -> set[str]:
+    """The file extensions (lower case, without the dot) trimesh can load as meshes."""
+    import trimesh
+
+    return {e.lower() for e in trimesh.available_formats()}
+
+
+def load(path, *, cone_segments: int = 12) -> Scene:
+    """Load a scene file, chosen by extension: ``.nff`` or any mesh format trimesh reads.
+
+    Arguments:
+        path: the file (``.nff``, ``.obj``, ``.ply``, ``.stl``, ``.glb``, ``.gltf``, ``.off``...).
+        cone_segments: tessellation of NFF cones (see :func:`load_nff`).
+
+    Raises:
+        SceneFileError: the file is missing, its extension is unknown, or it is malformed.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise SceneFileError(path, None, "no such file")
+    if path.is_dir():
+        raise SceneFileError(path, None, "is a directory, not a scene file")
+    ext = path.suffix.lower().lstrip(".")
+    if ext == "nff":
+        return load_nff(path, cone_segments=cone_segments)
+    if ext and ext in mesh_extensions():
+        return load_mesh(path)
+    known = ", ".join(sorted({"nff"} | mesh_extensions()))
+    raise SceneFileError(path, None, f"unknown scene format {'.' + ext if ext else '(no extension)'!r}; "
+                                     f"known: {known}")
+
+
+def save(scene: Scene, path) -> None:
+    """Save a scene; only NFF (``.nff``) is written.
+
+    Raises:
+        SceneError: another extension, or the file cannot be written.
+    """
+    path = Path(path)
+    if path.suffix.lower() != ".nff":
+        raise SceneError(f"cannot save a scene as {path.suffix or '(no extension)'!r}: "
+                         f"only .nff is supported")
+    save_nff(scene, path)
