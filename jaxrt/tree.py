@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-__all__ = ["LEAF", "TreeArrays", "TreeStats", "FrozenTree", "freeze", "bucket_size"]
+__all__ = ["LEAF", "TreeArrays", "TreeStats", "FrozenTree", "freeze", "bucket_size", "stack_depth", "node_boxes", "single_leaf"]
 
 LEAF = 3
 
@@ -93,6 +93,12 @@ class FrozenTree(NamedTuple):
     leaf_prims: Int[Array, " R"]
     lo: Float[Array, "3"]
     hi: Float[Array, "3"]
+    box: Float[Array, "N 6"]
+
+
+def stack_depth(tree: TreeArrays) -> int:
+    """Traversal stack entries needed by a tree, bucketed so similar trees share a compile."""
+    return bucket_size(tree.stats.depth + 2, 16)
 
 
 def bucket_size(n: int, minimum: int = 16) -> int:
@@ -110,6 +116,13 @@ def freeze(tree: TreeArrays) -> FrozenTree:
         out[: a.shape[0]] = a
         return jnp.asarray(out)
 
+    boxes = np.zeros((nb, 6), np.float64)
+    boxes[:n] = node_boxes(tree)
+    # Grow every box a little so that rays grazing a cell still enter it after rounding.
+    extent = float(np.max(np.asarray(tree.hi) - np.asarray(tree.lo))) if n else 1.0
+    slack = 1e-6 * max(extent, 1e-30) + 1e-6 * np.abs(boxes).max(initial=0.0)
+    boxes[:n, :3] -= slack
+    boxes[:n, 3:] += slack
     return FrozenTree(
         axis=pad(tree.axis, nb, LEAF, np.int32),
         split=pad(tree.split, nb, 0.0, np.float32),
@@ -118,7 +131,30 @@ def freeze(tree: TreeArrays) -> FrozenTree:
         leaf_prims=pad(tree.leaf_prims, rb, 0, np.int32),
         lo=jnp.asarray(np.asarray(tree.lo, np.float32)),
         hi=jnp.asarray(np.asarray(tree.hi, np.float32)),
+        box=jnp.asarray(boxes.astype(np.float32)),
     )
+
+
+def node_boxes(tree: TreeArrays) -> Float[np.ndarray, "N 6"]:
+    """The box of every node, (N, 6) rows (lo x, y, z, hi x, y, z), walking level by level."""
+    n = tree.num_nodes
+    boxes = np.zeros((n, 6), np.float64)
+    boxes[0, :3], boxes[0, 3:] = tree.lo, tree.hi
+    frontier = np.array([0], np.int64)
+    while frontier.size:
+        inner = frontier[tree.axis[frontier] != LEAF]
+        if not inner.size:
+            break
+        ax = tree.axis[inner].astype(np.int64)
+        split = tree.split[inner].astype(np.float64)
+        left = tree.child[inner].astype(np.int64)
+        right = left + 1
+        boxes[left] = boxes[inner]
+        boxes[right] = boxes[inner]
+        boxes[left, 3 + ax] = np.minimum(boxes[left, 3 + ax], split)
+        boxes[right, ax] = np.maximum(boxes[right, ax], split)
+        frontier = np.concatenate([left, right])
+    return boxes
 
 
 def single_leaf(num_primitives: int, lo, hi) -> TreeArrays:

@@ -1,0 +1,168 @@
+"""Ray-primitive intersection (jitted), and the packed primitive table it reads.
+
+Every primitive is one row of a float32 table of :data:`ROW` columns, gathered as a whole:
+
+* triangle: ``v0 (3), e1 = v1 - v0 (3), e2 = v2 - v0 (3), 0, 0, kind = 0``
+* sphere:   ``centre (3), radius, radius^2, 0, 0, 0, 0, 0, 0, kind = 1``
+* padding:  ``kind = 2``, never hit.
+
+The tests take their operands as separate x, y, z arrays that broadcast against each other
+(rays on one axis, primitives on another), never as ``(..., 3)`` arrays: on XLA-CPU reductions
+over a minor axis of size 3 cost ~70x.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .tree import bucket_size
+
+__all__ = ["ROW", "PrimTable", "pack_primitives", "hit_row", "surface_at"]
+
+ROW = 12
+KIND_TRIANGLE, KIND_SPHERE, KIND_PAD = 0.0, 1.0, 2.0
+
+# Barycentric slack: a ray through a shared edge or vertex must hit at least one of the
+# triangles that meet there, whatever the rounding (rays through edges are hit twice, which
+# is harmless for the closest hit).
+BARY_EPS = 1e-6
+
+
+class PrimTable(NamedTuple):
+    """The scene's primitives on the device, padded to a bucket size.
+
+    Arguments:
+        rows: (P, ROW) float32 rows, layout above.
+        normals: (3 corners, 3 axes, P) float32 per-corner shading normals (triangles).
+        material: (P,) int32 material index.
+    """
+
+    rows: Float[Array, "P 12"]
+    normals: Float[Array, "3 3 P"]
+    material: Array
+
+
+def pack_primitives(scene) -> PrimTable:
+    """Pack a :class:`~jaxrt.scene.Scene`'s triangles and spheres into a :class:`PrimTable`."""
+    t, s = scene.num_triangles, scene.num_spheres
+    n = bucket_size(t + s)
+    rows = np.zeros((n, ROW), np.float64)
+    rows[:, 11] = KIND_PAD
+    v = scene.tri_vertices
+    rows[:t, 0:3] = v[0].T
+    rows[:t, 3:6] = (v[1] - v[0]).T
+    rows[:t, 6:9] = (v[2] - v[0]).T
+    rows[:t, 11] = KIND_TRIANGLE
+    rows[t:t + s, 0:3] = scene.sph_center.T
+    rows[t:t + s, 3] = scene.sph_radius
+    rows[t:t + s, 4] = scene.sph_radius ** 2
+    rows[t:t + s, 11] = KIND_SPHERE
+    normals = np.zeros((3, 3, n), np.float32)
+    normals[:, :, :t] = scene.tri_normals
+    material = np.zeros(n, np.int32)
+    material[:t] = scene.tri_material
+    material[t:t + s] = scene.sph_material
+    return PrimTable(jnp.asarray(rows.astype(np.float32)), jnp.asarray(normals), jnp.asarray(material))
+
+
+def _cross(ax, ay, az, bx, by, bz):
+    return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+
+
+def hit_row(row, ox, oy, oz, dx, dy, dz, tmin, tmax):
+    """Intersect rays with primitives given as row columns; everything broadcasts.
+
+    Arguments:
+        row: a sequence of ROW arrays (the columns of gathered rows), each broadcastable.
+        ox..dz: ray origins and directions (directions need not be unit length).
+        tmin, tmax: the accepted parametric range; a hit needs tmin < t < tmax.
+
+    Returns:
+        (t, u, v): t of the nearest hit inside the range, or +inf; for triangles the
+        barycentric coordinates of v1 and v2 at the hit (0 for spheres).
+    """
+    kind = row[11]
+    # Triangle (Moller-Trumbore with precomputed edges).
+    e1x, e1y, e1z, e2x, e2y, e2z = row[3], row[4], row[5], row[6], row[7], row[8]
+    px, py, pz = _cross(dx, dy, dz, e2x, e2y, e2z)
+    det = e1x * px + e1y * py + e1z * pz
+    inv = 1.0 / jnp.where(det == 0.0, 1.0, det)
+    sx, sy, sz = ox - row[0], oy - row[1], oz - row[2]
+    u = (sx * px + sy * py + sz * pz) * inv
+    qx, qy, qz = _cross(sx, sy, sz, e1x, e1y, e1z)
+    v = (dx * qx + dy * qy + dz * qz) * inv
+    t_tri = (e2x * qx + e2y * qy + e2z * qz) * inv
+    ok_tri = ((det != 0.0) & (u >= -BARY_EPS) & (v >= -BARY_EPS) & (u + v <= 1.0 + BARY_EPS)
+              & (t_tri > tmin) & (t_tri < tmax))
+    # Sphere, in the form that keeps precision for small spheres far from the origin:
+    # the discriminant from the perpendicular offset of the centre to the ray's line.
+    a = dx * dx + dy * dy + dz * dz
+    inv_a = 1.0 / a
+    b = -(sx * dx + sy * dy + sz * dz) * inv_a      # t of the closest approach
+    lx, ly, lz = sx + b * dx, sy + b * dy, sz + b * dz
+    h = row[4] - (lx * lx + ly * ly + lz * lz)
+    half = jnp.sqrt(jnp.maximum(h, 0.0) * inv_a)
+    t0, t1 = b - half, b + half
+    t_sph = jnp.where(t0 > tmin, t0, t1)
+    ok_sph = (h >= 0.0) & (t_sph > tmin) & (t_sph < tmax)
+    is_tri = kind == KIND_TRIANGLE
+    is_sph = kind == KIND_SPHERE
+    t = jnp.where(is_tri & ok_tri, t_tri, jnp.where(is_sph & ok_sph, t_sph, jnp.inf))
+    return t, jnp.where(is_tri, u, 0.0), jnp.where(is_tri, v, 0.0)
+
+
+def surface_at(prims: PrimTable, prim, ox, oy, oz, dx, dy, dz, t):
+    """Hit point and normals of rays at their hits (one primitive per ray).
+
+    Arguments:
+        prims: the primitive table; prim: (N,) primitive id (-1 for a miss, any value works).
+        ox..dz, t: the rays and their hit distances, (N,).
+
+    Returns:
+        dict of (N,) arrays: ``px, py, pz`` the hit point (reprojected onto the sphere for
+        spheres), ``gx, gy, gz`` the unit geometric normal and ``nx, ny, nz`` the unit shading
+        normal, both turned to face the incoming ray; ``material``; ``u, v`` barycentrics.
+    """
+    pid = jnp.clip(prim, 0, prims.rows.shape[0] - 1)
+    row = prims.rows[pid]
+    cols = [row[:, k] for k in range(ROW)]
+    is_sph = cols[11] == KIND_SPHERE
+    _, u, v = hit_row(cols, ox, oy, oz, dx, dy, dz, -jnp.inf, jnp.inf)
+    tt = jnp.where(jnp.isfinite(t), t, 0.0)
+    hx, hy, hz = ox + tt * dx, oy + tt * dy, oz + tt * dz
+    # Geometric normal.
+    tgx, tgy, tgz = _cross(cols[3], cols[4], cols[5], cols[6], cols[7], cols[8])
+    cx, cy, cz = hx - cols[0], hy - cols[1], hz - cols[2]
+    gx = jnp.where(is_sph, cx, tgx)
+    gy = jnp.where(is_sph, cy, tgy)
+    gz = jnp.where(is_sph, cz, tgz)
+    gl = jnp.sqrt(gx * gx + gy * gy + gz * gz)
+    gl = jnp.where(gl > 0, gl, 1.0)
+    gx, gy, gz = gx / gl, gy / gl, gz / gl
+    # Sphere hits are reprojected onto the surface: centre + r * n.
+    r = cols[3]
+    px = jnp.where(is_sph, cols[0] + r * gx, hx)
+    py = jnp.where(is_sph, cols[1] + r * gy, hy)
+    pz = jnp.where(is_sph, cols[2] + r * gz, hz)
+    # Shading normal: interpolated corner normals for triangles.
+    w0 = 1.0 - u - v
+    nrm = prims.normals[:, :, pid]  # (3 corners, 3 axes, N)
+    sn = [w0 * nrm[0, k] + u * nrm[1, k] + v * nrm[2, k] for k in range(3)]
+    sx_ = jnp.where(is_sph, gx, sn[0])
+    sy_ = jnp.where(is_sph, gy, sn[1])
+    sz_ = jnp.where(is_sph, gz, sn[2])
+    sl = jnp.sqrt(sx_ * sx_ + sy_ * sy_ + sz_ * sz_)
+    bad = ~(sl > 0)
+    sx_, sy_, sz_ = (jnp.where(bad, gx, sx_ / sl), jnp.where(bad, gy, sy_ / sl),
+                     jnp.where(bad, gz, sz_ / sl))
+    # Face both normals towards the incoming ray (triangles are two-sided).
+    gflip = jnp.where(gx * dx + gy * dy + gz * dz > 0, -1.0, 1.0)
+    gx, gy, gz = gx * gflip, gy * gflip, gz * gflip
+    sflip = jnp.where(sx_ * gx + sy_ * gy + sz_ * gz < 0, -1.0, 1.0)
+    return dict(px=px, py=py, pz=pz, gx=gx, gy=gy, gz=gz,
+                nx=sx_ * sflip, ny=sy_ * sflip, nz=sz_ * sflip,
+                material=prims.material[pid], u=u, v=v)
