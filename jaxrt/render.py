@@ -1,0 +1,296 @@
+"""``render(scene)``: a Whitted ray tracer over ray packets, one jitted function per chunk.
+
+Per pixel (see the README for the exact model):
+
+1. a primary ray through the pixel centre; at its nearest hit,
+2. one shadow ray per light that faces the surface, traced *from the light* to the hit point
+   (any hit; packets of shadow rays share the light as their origin);
+3. Lambert ``Kd * colour * I * max(0, N.L)`` plus Phong ``Ks * I * max(0, R.V)^shine`` for each
+   light that reaches the point (``I``: the light's intensity);
+4. where ``Ks > 0``, a reflected ray whose colour is added weighted by ``Ks``; a ray that hits
+   nothing returns the background colour.
+
+``max_depth`` counts reflected rays after the primary hit: 3 (the paper's "third level") means
+the primary ray and up to three bounces, each with its shadow rays. The recursion is unrolled
+inside jit. The image is traced in chunks of tiles (one tile of 8x8 pixels is one packet), so
+memory stays bounded for any image size, and every chunk reuses one compiled function.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from .accel import ACCELS, Accel, build
+from .camera import TILE, camera_basis, primary_rays, tile_order
+from .errors import SceneError
+from .intersect import surface_at
+from .scene import Scene
+from .shade import local_light, offset_scale, reflect
+from .traverse import Rays, brute_force, trace
+from .tree import bucket_size
+
+__all__ = ["RenderResult", "render", "RAY_KINDS"]
+
+STATS = ("interior", "leaves", "tests", "iterations")
+
+
+def RAY_KINDS(max_depth: int) -> list[str]:
+    """Names of the ray kinds a render with this depth reports statistics for."""
+    return ["primary"] + [f"reflection{k}" for k in range(1, max_depth + 1)] + ["shadow"]
+
+
+@dataclasses.dataclass
+class RenderResult:
+    """What :func:`render` returns.
+
+    Attributes:
+        image: linear RGB, float32, shape (H, W, 3).
+        timings: seconds: ``build`` (tree), ``compile`` (jit lowering and compilation, 0 when the
+            compiled function was cached), ``execute`` (tracing and shading), ``total``.
+        stats: per ray kind ("primary", "reflection1".., "shadow"): a dict of (H, W) int arrays
+            ``interior``, ``leaves``, ``tests``, ``iterations`` (shadow: summed over lights and
+            levels) and ``rays`` (rays of that kind cast at the pixel); plus ``"totals"``: per kind
+            the summed counters and ray counts, and ``"rays"`` (all rays).
+        tree_stats: the acceleration structure's :class:`~jaxrt.tree.TreeStats`.
+    """
+
+    image: np.ndarray
+    timings: dict
+    stats: dict
+    tree_stats: object
+
+
+def _cast(tree, rows, stack, rays: Rays, any_hit, width, slots):
+    """Trace (P, 64)-laid rays; ``width`` 64 keeps the tiles as packets, 1 traces per ray."""
+    shape = rays.ox.shape
+    if tree is None:
+        flat = [jnp.ravel(c) for c in rays]
+        t, prim = brute_force(rows, *flat, any_hit=any_hit)
+        live = (flat[6] < flat[7]).astype(jnp.int32)
+        zero = jnp.zeros_like(live)
+        n_rows = rows.shape[0]
+        stats = dict(interior=zero, leaves=zero, tests=live * n_rows,
+                     iterations=live * max(n_rows // 128, 1))
+        return t.reshape(shape), prim.reshape(shape), {k: v.reshape(shape) for k, v in stats.items()}
+    total = shape[0] * shape[1]
+    packed = Rays(*(c.reshape(total // width, width) for c in rays))
+    r = trace(tree, rows, packed, any_hit=any_hit, slots=slots, stack=stack)
+    stats = {k: getattr(r, k).reshape(shape) for k in STATS}
+    return r.t.reshape(shape), r.prim.reshape(shape), stats
+
+
+@functools.partial(jax.jit, static_argnames=("stack", "depth", "shadows", "refl_width", "slots"))
+def _render_chunk(tree, prims, mats, lights, background, basis, tiles, size, ambient, *,
+                  stack, depth, shadows, refl_width, slots):
+    rows = prims.rows
+    width, height = size[0], size[1]
+    ox, oy, oz, dx, dy, dz, valid, _, _ = primary_rays(basis, tiles, width, height)
+    shape = ox.shape
+    inf = jnp.full(shape, jnp.inf, jnp.float32)
+    rays = Rays(ox, oy, oz, dx, dy, dz, jnp.where(valid, 0.0, jnp.inf), inf)
+    t, prim, st = _cast(tree, rows, stack, rays, False, TILE * TILE, slots)
+    kinds = {"primary": dict(st, rays=valid.astype(jnp.int32))}
+    shadow_stats = {k: jnp.zeros(shape, jnp.int32) for k in (*STATS, "rays")}
+    color = [jnp.zeros(shape, jnp.float32) for _ in range(3)]
+    weight = jnp.where(valid, 1.0, 0.0).astype(jnp.float32)
+    active = valid
+    num_lights = lights.shape[1]
+    for level in range(depth + 1):
+        hit = active & (prim >= 0)
+        flat = lambda a: a.reshape(-1)
+        surf = surface_at(prims, flat(prim), *(flat(c) for c in (ox, oy, oz, dx, dy, dz)), flat(t))
+        surf = {k: v.reshape(shape) for k, v in surf.items()}
+        m = surf["material"]
+        mat = dict(r=mats[0][m], g=mats[1][m], b=mats[2][m], kd=mats[3][m], ks=mats[4][m],
+                   shine=mats[5][m])
+        eps = offset_scale(surf["px"], surf["py"], surf["pz"], t)
+        surf["origin"] = (surf["px"] + eps * surf["gx"], surf["py"] + eps * surf["gy"],
+                          surf["pz"] + eps * surf["gz"])
+        surf["hit"] = hit
+        view = (-dx, -dy, -dz)
+
+        def light_step(i, carry):
+            rgb, sstats = carry
+            lp, lc = lights[:3, i], lights[3:, i]
+
+            def visible(facing, d):
+                if not shadows:
+                    return facing
+                lo = jnp.where(facing, 0.0, jnp.inf)
+                srays = Rays(jnp.broadcast_to(lp[0], shape), jnp.broadcast_to(lp[1], shape),
+                             jnp.broadcast_to(lp[2], shape), d[0], d[1], d[2], lo,
+                             jnp.full(shape, 1.0 - 1e-6, jnp.float32))
+                _, occ, s = _cast(tree, rows, stack, srays, True, TILE * TILE, slots)
+                for k in STATS:
+                    sstats[k] = sstats[k] + s[k]
+                sstats["rays"] = sstats["rays"] + facing.astype(jnp.int32)
+                return facing & (occ < 0)
+
+            sstats = dict(sstats)
+            contrib, _, _ = local_light(surf, view, mat, lp, lc, visible)
+            return tuple(a + b for a, b in zip(rgb, contrib)), sstats
+
+        zero3 = tuple(jnp.zeros(shape, jnp.float32) for _ in range(3))
+        direct, shadow_stats = lax.fori_loop(0, num_lights, light_step, (zero3, shadow_stats))
+        for k, c in enumerate("rgb"):
+            local = direct[k] + ambient * mat["kd"] * mat[c]
+            value = jnp.where(hit, local, background[k])
+            color[k] = color[k] + jnp.where(active, weight * value, 0.0)
+        if level == depth:
+            break
+        # Reflected rays where the surface is specular.
+        active = hit & (mat["ks"] > 0.0)
+        weight = weight * jnp.where(active, mat["ks"], 0.0)
+        ox, oy, oz = surf["origin"]
+        dx, dy, dz = reflect(dx, dy, dz, surf["nx"], surf["ny"], surf["nz"])
+        rays = Rays(ox, oy, oz, dx, dy, dz, jnp.where(active, 0.0, jnp.inf), inf)
+        refl_slots = slots * (TILE * TILE) // refl_width
+        t, prim, st = _cast(tree, rows, stack, rays, False, refl_width, refl_slots)
+        kinds[f"reflection{level + 1}"] = dict(st, rays=active.astype(jnp.int32))
+    kinds["shadow"] = shadow_stats
+    return jnp.stack(color), kinds
+
+
+_COMPILED: dict = {}
+
+
+def _scene_arrays(scene: Scene):
+    m = scene.materials
+    mats = np.concatenate([m.color, m.kd[None], m.ks[None], m.shine[None]]).astype(np.float32)
+    lights = np.concatenate([scene.light_position, scene.light_color]).astype(np.float32)
+    return jnp.asarray(mats), jnp.asarray(lights), jnp.asarray(scene.background.astype(np.float32))
+
+
+def render(scene: Scene, *, accel="kd", width: int | None = None, height: int | None = None,
+           max_depth: int = 3, shadows: bool = True, ambient: float = 0.0,
+           chunk_tiles: int = 1024, reflection_packets: bool = False, slots: int = 64,
+           progress: bool | None = None) -> RenderResult:
+    """Render a scene with Whitted ray tracing.
+
+    Arguments:
+        scene: the :class:`~jaxrt.scene.Scene`.
+        accel: "kd", "bsp", "none" (brute force), or a prebuilt :class:`~jaxrt.accel.Accel`.
+        width, height: image size; default the scene camera's resolution. Giving only one
+            keeps the camera's aspect ratio.
+        max_depth: reflected rays after the primary hit (0: no reflections).
+        shadows: trace shadow rays (False: every light facing a surface reaches it).
+        ambient: an ambient term ``ambient * Kd * colour`` (NFF has none; default 0).
+        chunk_tiles: 8x8 tiles traced per jitted call (bounds memory; larger is faster).
+        reflection_packets: trace reflected rays as 8x8 packets instead of one by one.
+        slots: packets in flight per traversal.
+        progress: show a progress bar over chunks; default: when stderr is a terminal.
+
+    Returns:
+        A :class:`RenderResult` with ``.image`` (H, W, 3) float32 linear RGB, ``.timings``,
+        ``.stats`` and ``.tree_stats``.
+
+    Example:
+        >>> import jaxrt
+        >>> scene = jaxrt.Scene.build(spheres=[[0, 0, 0, 1]], lights=[[5, 5, 5]])
+        >>> jaxrt.render(scene, width=16, height=16).image.shape
+        (16, 16, 3)
+    """
+    width, height = _resolve_size(scene, width, height)
+    if not isinstance(max_depth, (int, np.integer)) or max_depth < 0:
+        raise SceneError(f"max_depth must be a non-negative integer, got {max_depth!r}")
+    if not np.isfinite(ambient):
+        raise SceneError("ambient must be finite")
+    timings = {"build": 0.0}
+    if isinstance(accel, Accel):
+        tree = accel
+    elif isinstance(accel, str):
+        if accel not in ACCELS:
+            raise SceneError(f"unknown accel {accel!r}; choose one of {', '.join(ACCELS)}")
+        tree = build(scene, accel)
+        timings["build"] = tree.stats.build_seconds
+    else:
+        raise SceneError(f"accel must be a name or an Accel, got {type(accel).__name__}")
+
+    tiles = tile_order(width, height)
+    per_call = min(chunk_tiles, bucket_size(tiles.shape[0], 1))
+    n_chunks = -(-tiles.shape[0] // per_call)
+    padded = np.full((n_chunks * per_call, 2), -1, np.int32)
+    padded[: tiles.shape[0]] = tiles
+    mats, lights, background = _scene_arrays(scene)
+    basis = jnp.asarray(camera_basis(scene.camera, width, height))
+    size = jnp.asarray([width, height], jnp.int32)
+    statics = dict(stack=tree.stack, depth=int(max_depth), shadows=bool(shadows),
+                   refl_width=TILE * TILE if reflection_packets else 1, slots=int(slots))
+    args = (tree.tree, tree.prims, mats, lights, background, basis,
+            jnp.asarray(padded[:per_call]), size, jnp.float32(ambient))
+    key = (jax.tree_util.tree_structure(args),
+           tuple((a.shape, a.dtype) for a in jax.tree_util.tree_leaves(args)),
+           tuple(sorted(statics.items())))
+    start = time.perf_counter()
+    compiled = _COMPILED.get(key)
+    if compiled is None:
+        compiled = _render_chunk.lower(*args, **statics).compile()
+        _COMPILED[key] = compiled
+    timings["compile"] = time.perf_counter() - start
+
+    image = np.zeros((3, height, width), np.float32)
+    kinds = RAY_KINDS(max_depth)
+    stats = {k: {s: np.zeros((height, width), np.int64) for s in (*STATS, "rays")} for k in kinds}
+    show = sys.stderr.isatty() if progress is None else progress
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    bar = tqdm(total=n_chunks, unit="chunk", desc=f"render {accel if isinstance(accel, str) else tree.kind}",
+               disable=not show, leave=False)
+    pending = None
+    for c in range(n_chunks):
+        chunk = padded[c * per_call:(c + 1) * per_call]
+        out = compiled(tree.tree, tree.prims, mats, lights, background, basis, jnp.asarray(chunk),
+                       size, jnp.float32(ambient))
+        if pending is not None:
+            _scatter(image, stats, *pending, width, height)
+            bar.update(1)
+        pending = (chunk, out)
+    if pending is not None:
+        _scatter(image, stats, *pending, width, height)
+        bar.update(1)
+    bar.close()
+    timings["execute"] = time.perf_counter() - start
+    timings["total"] = timings["build"] + timings["compile"] + timings["execute"]
+    totals = {k: {s: int(v.sum()) for s, v in d.items()} for k, d in stats.items()}
+    stats["totals"] = totals
+    stats["rays"] = sum(d["rays"] for d in totals.values())
+    return RenderResult(np.ascontiguousarray(image.transpose(1, 2, 0)), timings, stats, tree.stats)
+
+
+def _scatter(image, stats, chunk, out, width, height):
+    """Copy a chunk's per-tile results into the image and the statistics arrays."""
+    color, kinds = out
+    color = np.asarray(color)
+    lane = np.arange(TILE * TILE)
+    px = chunk[:, :1] * TILE + lane[None] % TILE
+    py = chunk[:, 1:2] * TILE + lane[None] // TILE
+    ok = (chunk[:, :1] >= 0) & (px < width) & (py < height)
+    px, py = px[ok], py[ok]
+    for k in range(3):
+        image[k, py, px] = color[k][ok]
+    for kind, d in kinds.items():
+        for s, v in d.items():
+            stats[kind][s][py, px] = np.asarray(v)[ok]
+
+
+def _resolve_size(scene: Scene, width, height) -> tuple[int, int]:
+    cam = scene.camera
+    for name, v in (("width", width), ("height", height)):
+        if v is not None and (not isinstance(v, (int, np.integer)) or v <= 0):
+            raise SceneError(f"image {name} must be a positive integer, got {v!r}")
+    if width is None and height is None:
+        return cam.width, cam.height
+    if height is None:
+        return int(width), max(1, round(width * cam.height / cam.width))
+    if width is None:
+        return max(1, round(height * cam.width / cam.height)), int(height)
+    return int(width), int(height)
