@@ -1,0 +1,10 @@
+"""Tree builders: level-at-a-time NumPy builds of midpoint BSP trees and SAH kd-trees.
+
+Both return a :class:`jaxrt.tree.TreeArrays`; see :mod:`jaxrt.build.bsp` for the conventions
+they share (float32 split values, conservative classification, padded bounds).
+"""
+
+from .bsp import BSP_DEFAULTS, build_bsp
+from .kd import KD_DEFAULTS, build_kd
+
+__all__ = ["build_bsp", "build_kd", "BSP_DEFAULTS", "KD_DEFAULTS"]

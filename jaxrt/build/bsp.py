@@ -1,0 +1,384 @@
+"""Midpoint BSP trees, built one level at a time in NumPy (paper section 3.1).
+
+This module also holds the level-at-a-time machinery shared with :mod:`jaxrt.build.kd`: every
+depth of the tree is processed in one go. The references (primitive id, clipped bounds, local
+node index) of all nodes of the level live in flat arrays sorted by node; counts, splits,
+classification and the partition into the children are segmented NumPy operations keyed by the
+node index (``bincount``, ``cumsum``, stable sorts). Python loops once per level only.
+
+Conventions shared by both builders (see :mod:`jaxrt.tree` for the output format):
+
+* Split values are float32 values (rounded *before* primitives are classified), because the
+  traversal compares float32 coordinates with them. Node boxes are therefore float32 boxes too.
+* Classification is conservative: a reference goes left if its lower bound on the split axis is
+  ``<= split`` and right if its upper bound is ``>= split``. A primitive touching or lying in the
+  plane goes to both children.
+* Primitive bounds are padded by a tiny epsilon (about 1e-6 of the scene extent plus two float32
+  ulps of the coordinates' magnitude) so that float rounding in bounds, clipping and float32
+  traversal cannot lose a primitive; the root box is the padded scene box rounded outwards to
+  float32.
+* Breadth-first numbering: the children of the level's split nodes are allocated in order, the
+  left child at ``child`` and the right one at ``child + 1``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from ..tree import LEAF, TreeArrays, TreeStats
+
+__all__ = ["build_bsp", "BSP_DEFAULTS"]
+
+#: Defaults of :func:`build_bsp`.
+#:
+#: * ``min_prims=2``: a node with at most two references becomes a leaf (the paper's "minimum
+#:   number of objects").
+#: * ``max_depth=None`` means ``round(4 + log2 N)``, capped at 40. The midpoint tree does not
+#:   adapt to the geometry, so a deep limit only duplicates straddlers; the pbrt/Mitsuba limit
+#:   ``8 + 1.3 log2 N`` (33 on the sphereflake) exploded to 46 M nodes and 9 GB (spec G).
+#: * ``max_no_progress=1``: a split that does not reduce the larger child's count below the
+#:   node's count (everything straddles, e.g. coincident primitives or a cell smaller than its
+#:   primitives) is "no progress"; a node whose path holds more than this many such splits
+#:   becomes a leaf instead. This is what keeps memory bounded on the sphereflake, where the
+#:   small spheres straddle the midpoint planes of cells not much larger than themselves.
+#: * ``traversal_cost`` / ``intersection_cost``: only for the reported SAH cost (same constants
+#:   as the KD tree, so that the two compare).
+BSP_DEFAULTS = dict(
+    max_depth=None,
+    min_prims=2,
+    max_no_progress=1,
+    traversal_cost=15.0,
+    intersection_cost=20.0,
+)
+
+PAD_RELATIVE = 1e-6
+
+
+# ----------------------------------------------------------------------------------------------
+# Shared machinery
+# ----------------------------------------------------------------------------------------------
+def round_out_f32(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Round a box outwards to float32 values (returned as float64)."""
+    lo32 = np.asarray(lo, np.float64).astype(np.float32)
+    hi32 = np.asarray(hi, np.float64).astype(np.float32)
+    lo32 = np.where(lo32.astype(np.float64) > lo, np.nextafter(lo32, np.float32(-np.inf)), lo32)
+    hi32 = np.where(hi32.astype(np.float64) < hi, np.nextafter(hi32, np.float32(np.inf)), hi32)
+    return lo32.astype(np.float64), hi32.astype(np.float64)
+
+
+def to_f32(x: np.ndarray) -> np.ndarray:
+    """Round to the nearest float32 value, kept as float64."""
+    return np.asarray(x, np.float64).astype(np.float32).astype(np.float64)
+
+
+def surface_area(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Surface areas of boxes given as (3, M) arrays."""
+    e = np.maximum(hi - lo, 0.0)
+    return 2.0 * (e[0] * e[1] + e[1] * e[2] + e[2] * e[0])
+
+
+def default_depth(n: int) -> int:
+    """pbrt-v3's automatic depth, ``round(8 + 1.3 floor(log2 N))``, capped at 48 (Mitsuba)."""
+    return min(48, int(round(8 + 1.3 * math.floor(math.log2(max(n, 1))))))
+
+
+class Prepared:
+    """Padded primitive bounds and the float32 root box of a scene."""
+
+    def __init__(self, scene):
+        self.num_prims = n = int(scene.num_primitives)
+        self.num_triangles = int(scene.num_triangles)
+        self.tri_vertices = scene.tri_vertices
+        if n == 0:
+            lo, hi = scene.bounds()
+            self.lo, self.hi = round_out_f32(lo, hi)
+            self.prim_lo = np.zeros((3, 0))
+            self.prim_hi = np.zeros((3, 0))
+            self.eps = 0.0
+            return
+        plo, phi = scene.primitive_bounds()
+        slo, shi = plo.min(axis=1), phi.max(axis=1)
+        extent = float(np.max(shi - slo))
+        magnitude = float(max(np.max(np.abs(slo)), np.max(np.abs(shi))))
+        self.eps = eps = PAD_RELATIVE * extent + 2.0 ** -22 * magnitude + 1e-30
+        self.prim_lo = plo - eps
+        self.prim_hi = phi + eps
+        self.lo, self.hi = round_out_f32(slo - 2 * eps, shi + 2 * eps)
+
+
+def clip_triangles_to_plane(v, axis, s, eps):
+    """Bounds of the two parts of triangles cut by the planes ``x[axis] = s``.
+
+    ``v``: corners (3 corners, 3 axes, K); ``axis``: (K,); ``s``: (K,). Returns
+    ``(left_lo, left_hi, right_lo, right_hi)``, each (3, K), padded by ``eps``. A part that is
+    empty gets lo = +inf, hi = -inf.
+    """
+    k = v.shape[2]
+    cols = np.arange(k)
+    d = v[:, axis, cols] - s                                   # (3 corners, K)
+    inf = np.inf
+    # Candidate points: 3 corners and 3 edge/plane intersections.
+    i0 = np.array([0, 1, 2])
+    i1 = np.array([1, 2, 0])
+    da, db = d[i0], d[i1]                                      # (3 edges, K)
+    crosses = (da * db) < 0
+    denom = np.where(crosses, da - db, 1.0)
+    t = np.where(crosses, da / denom, 0.0)                     # (3 edges, K)
+    p = v[i0] + t[:, None, :] * (v[i1] - v[i0])                # (3 edges, 3 axes, K)
+    p[:, axis, cols] = s                                       # exactly on the plane
+    out = []
+    for keep in (d <= 0, d >= 0):
+        mask_c = keep[:, None, :]
+        mask_e = crosses[:, None, :]
+        lo = np.minimum(np.where(mask_c, v, inf).min(axis=0), np.where(mask_e, p, inf).min(axis=0))
+        hi = np.maximum(np.where(mask_c, v, -inf).max(axis=0), np.where(mask_e, p, -inf).max(axis=0))
+        out += [lo - eps, hi + eps]
+    return tuple(out)
+
+
+class LevelBuilder:
+    """Breadth-first builder state and output; a ``choose`` callback picks the splits."""
+
+    def __init__(self, prep: Prepared, *, max_depth: int, min_prims: int, clip_triangles: bool,
+                 max_no_progress: int | None, traversal_cost: float, intersection_cost: float):
+        self.prep = prep
+        self.max_depth = int(max_depth)
+        self.min_prims = int(min_prims)
+        self.clip_triangles = bool(clip_triangles)
+        self.max_no_progress = max_no_progress
+        self.ct = float(traversal_cost)
+        self.ci = float(intersection_cost)
+
+    def run(self, choose) -> TreeArrays:
+        prep = self.prep
+        n_prims = prep.num_prims
+        # Level state.
+        node_lo = prep.lo[:, None].copy()
+        node_hi = prep.hi[:, None].copy()
+        r_node = np.zeros(n_prims, np.int64)
+        r_prim = np.arange(n_prims, dtype=np.int64)
+        r_lo = np.maximum(prep.prim_lo, node_lo)
+        r_hi = np.minimum(prep.prim_hi, node_hi)
+        bad = np.zeros(1, np.int64)
+        root_sa = float(surface_area(node_lo, node_hi)[0])
+        inv_root_sa = 1.0 / root_sa if root_sa > 0 else 0.0
+
+        out_axis, out_split, out_child, out_count, out_leaf = [], [], [], [], []
+        base = 0          # global index of the level's first node
+        leaf_base = 0     # next free offset in leaf_prims
+        depth = 0
+        sah_interior = 0.0
+        sah_leaves = 0.0
+        leaves = empty_leaves = 0
+        while True:
+            m = node_lo.shape[1]
+            n = np.bincount(r_node, minlength=m)
+            sa = surface_area(node_lo, node_hi)
+            leaf = (n <= self.min_prims) | (n == 0) | (depth >= self.max_depth) | (sa <= 0)
+            axis = np.full(m, LEAF, np.int64)
+            split = np.zeros(m, np.float64)
+            cand = np.flatnonzero(~leaf)
+            if cand.size:
+                c_axis, c_split, c_ok = choose(self, cand, n, node_lo, node_hi, sa,
+                                               r_node, r_lo, r_hi)
+                axis[cand] = np.where(c_ok, c_axis, LEAF)
+                split[cand] = np.where(c_ok, c_split, 0.0)
+                leaf[cand[~c_ok]] = True
+            # Classify the references of split nodes.
+            r_axis = axis[r_node]
+            is_split_r = r_axis != LEAF
+            idx = np.flatnonzero(is_split_r)
+            ax_i = r_axis[idx]
+            s_i = split[r_node[idx]]
+            go_l = r_lo[ax_i, idx] <= s_i
+            go_r = r_hi[ax_i, idx] >= s_i
+            if self.max_no_progress is not None and idx.size:
+                nl = np.bincount(r_node[idx[go_l]], minlength=m)
+                nr = np.bincount(r_node[idx[go_r]], minlength=m)
+                no_prog = (np.maximum(nl, nr) >= n) & (axis != LEAF)
+                bad = bad + no_prog
+                stop = (bad > self.max_no_progress) & (axis != LEAF)
+                if stop.any():
+                    axis[stop] = LEAF
+                    split[stop] = 0.0
+                    leaf[stop] = True
+                    keep = ~stop[r_node[idx]]
+                    idx, ax_i, s_i, go_l, go_r = idx[keep], ax_i[keep], s_i[keep], go_l[keep], go_r[keep]
+            is_split = axis != LEAF
+            n_split = int(is_split.sum())
+            # Leaves of this level.
+            cnt_leaf = np.where(leaf, n, 0)
+            offs = leaf_base + np.cumsum(cnt_leaf) - cnt_leaf
+            leaf_refs = leaf[r_node]
+            out_leaf.append(r_prim[leaf_refs])
+            leaf_base += int(cnt_leaf.sum())
+            leaves += int(leaf.sum())
+            empty_leaves += int((leaf & (n == 0)).sum())
+            sah_leaves += float((cnt_leaf * sa)[leaf].sum())
+            sah_interior += float(sa[is_split].sum())
+            # Children.
+            rank = np.cumsum(is_split) - 1
+            child = np.where(is_split, base + m + 2 * rank, offs)
+            out_axis.append(axis.astype(np.int32))
+            out_split.append(split.astype(np.float32))
+            out_child.append(child.astype(np.int32))
+            out_count.append(np.where(leaf, n, 0).astype(np.int32))
+            if n_split == 0:
+                break
+            base += m
+            depth += 1
+            sp = np.flatnonzero(is_split)
+            s_sp = split[sp]
+            a_sp = axis[sp]
+            col = np.arange(n_split)
+            lo_l = node_lo[:, sp]
+            hi_l = node_hi[:, sp].copy()
+            hi_l[a_sp, col] = s_sp
+            lo_r = node_lo[:, sp].copy()
+            hi_r = node_hi[:, sp]
+            lo_r[a_sp, col] = s_sp
+            new_lo = np.empty((3, 2 * n_split))
+            new_hi = np.empty((3, 2 * n_split))
+            new_lo[:, 0::2], new_lo[:, 1::2] = lo_l, lo_r
+            new_hi[:, 0::2], new_hi[:, 1::2] = hi_l, hi_r
+            # Partition references into the children.
+            il, ir = idx[go_l], idx[go_r]
+            parent_rank_l = rank[r_node[il]]
+            parent_rank_r = rank[r_node[ir]]
+            lo_lv, hi_lv = r_lo[:, il], r_hi[:, il].copy()
+            lo_rv, hi_rv = r_lo[:, ir].copy(), r_hi[:, ir]
+            ax_l, ax_r = ax_i[go_l], ax_i[go_r]
+            s_l, s_r = s_i[go_l], s_i[go_r]
+            hi_lv[ax_l, np.arange(il.size)] = np.minimum(hi_lv[ax_l, np.arange(il.size)], s_l)
+            lo_rv[ax_r, np.arange(ir.size)] = np.maximum(lo_rv[ax_r, np.arange(ir.size)], s_r)
+            keep_l = keep_r = None
+            if self.clip_triangles and prep.num_triangles:
+                both = go_l & go_r & (r_prim[idx] < prep.num_triangles)
+                if both.any():
+                    keep_l, keep_r = self._clip(idx, both, go_l, go_r, ax_i, s_i, r_prim,
+                                                lo_lv, hi_lv, lo_rv, hi_rv)
+            pr_l, pr_r = r_prim[il], r_prim[ir]
+            if keep_l is not None:
+                lo_lv, hi_lv, pr_l, parent_rank_l = (lo_lv[:, keep_l], hi_lv[:, keep_l],
+                                                     pr_l[keep_l], parent_rank_l[keep_l])
+                lo_rv, hi_rv, pr_r, parent_rank_r = (lo_rv[:, keep_r], hi_rv[:, keep_r],
+                                                     pr_r[keep_r], parent_rank_r[keep_r])
+            nn = np.concatenate([2 * parent_rank_l, 2 * parent_rank_r + 1])
+            order = np.argsort(nn, kind="stable")
+            r_node = nn[order]
+            r_prim = np.concatenate([pr_l, pr_r])[order]
+            r_lo = np.concatenate([lo_lv, lo_rv], axis=1)[:, order]
+            r_hi = np.concatenate([hi_lv, hi_rv], axis=1)[:, order]
+            node_lo, node_hi = new_lo, new_hi
+            bad = np.repeat(bad[sp], 2)
+
+        axis_a = np.concatenate(out_axis)
+        leaf_prims = np.concatenate(out_leaf).astype(np.int32) if out_leaf else np.zeros(0, np.int32)
+        stats = TreeStats(
+            kind="", nodes=int(axis_a.shape[0]), leaves=leaves, empty_leaves=empty_leaves,
+            depth=depth, references=int(leaf_prims.shape[0]), primitives=n_prims,
+            sah_cost=(self.ct * sah_interior + self.ci * sah_leaves) * inv_root_sa,
+        )
+        return TreeArrays(
+            axis=axis_a, split=np.concatenate(out_split), child=np.concatenate(out_child),
+            count=np.concatenate(out_count), leaf_prims=leaf_prims,
+            lo=prep.lo.copy(), hi=prep.hi.copy(), stats=stats,
+        )
+
+    def _clip(self, idx, both, go_l, go_r, ax_i, s_i, r_prim, lo_lv, hi_lv, lo_rv, hi_rv):
+        """Tighten the child bounds of straddling triangles by clipping them to the plane.
+
+        Returns keep masks for the left and right reference lists (a triangle whose clipped part
+        misses the child's bounds is dropped: a "perfect split").
+        """
+        prep = self.prep
+        b = np.flatnonzero(both)
+        tri = r_prim[idx[b]]
+        v = prep.tri_vertices[:, :, tri]
+        llo, lhi, rlo, rhi = clip_triangles_to_plane(v, ax_i[b], s_i[b], prep.eps)
+        # Positions of these straddlers inside the left / right lists.
+        pos_l = (np.cumsum(go_l) - 1)[b]
+        pos_r = (np.cumsum(go_r) - 1)[b]
+        keep_l = np.ones(lo_lv.shape[1], bool)
+        keep_r = np.ones(lo_rv.shape[1], bool)
+        for pos, lo_v, hi_v, clo, chi, keep in ((pos_l, lo_lv, hi_lv, llo, lhi, keep_l),
+                                                (pos_r, lo_rv, hi_rv, rlo, rhi, keep_r)):
+            nlo = np.maximum(lo_v[:, pos], clo)
+            nhi = np.minimum(hi_v[:, pos], chi)
+            ok = np.all(nlo <= nhi, axis=0)
+            lo_v[:, pos] = np.where(ok, nlo, lo_v[:, pos])
+            hi_v[:, pos] = np.where(ok, nhi, hi_v[:, pos])
+            keep[pos[~ok]] = False
+        return keep_l, keep_r
+
+
+def check_kwargs(name: str, given: dict, defaults: dict) -> dict:
+    unknown = sorted(set(given) - set(defaults))
+    if unknown:
+        raise TypeError(f"{name}() got unexpected keyword argument(s): {', '.join(unknown)}")
+    params = dict(defaults)
+    params.update(given)
+    return params
+
+
+def empty_tree(prep: Prepared, kind: str, params: dict, t0: float) -> TreeArrays:
+    stats = TreeStats(kind=kind, nodes=1, leaves=1, empty_leaves=1, depth=0, references=0,
+                      primitives=0, sah_cost=0.0, build_seconds=time.perf_counter() - t0,
+                      params=params)
+    return TreeArrays(axis=np.array([LEAF], np.int32), split=np.zeros(1, np.float32),
+                      child=np.zeros(1, np.int32), count=np.zeros(1, np.int32),
+                      leaf_prims=np.zeros(0, np.int32), lo=prep.lo, hi=prep.hi, stats=stats)
+
+
+# ----------------------------------------------------------------------------------------------
+# The midpoint BSP
+# ----------------------------------------------------------------------------------------------
+def _choose_midpoint(b: LevelBuilder, cand, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
+    ext = node_hi[:, cand] - node_lo[:, cand]
+    axis = np.argmax(ext, axis=0)
+    col = np.arange(cand.size)
+    lo = node_lo[axis, cand]
+    hi = node_hi[axis, cand]
+    s = to_f32(0.5 * (lo + hi))
+    ok = (s > lo) & (s < hi)
+    return axis, s, ok
+
+
+def build_bsp(scene, **kwargs) -> TreeArrays:
+    """Build a midpoint BSP tree (paper 3.1) for ``scene``.
+
+    Keyword arguments (defaults in :data:`BSP_DEFAULTS`):
+        max_depth: deepest allowed leaf depth (root = 0); None means ``round(4 + log2 N)``
+            capped at 40.
+        min_prims: a node with at most this many references becomes a leaf.
+        max_no_progress: a node becomes a leaf when more than this many splits on its path
+            (its own included) left the larger child with all of the node's references; None
+            disables the rule.
+        traversal_cost, intersection_cost: constants for the reported SAH cost only.
+
+    Each node is split at the middle of its longest axis (rounded to float32); primitives whose
+    bounds touch or cross the plane go to both children, with their bounds clipped to the child.
+
+    Raises:
+        TypeError: for an unknown keyword.
+    """
+    t0 = time.perf_counter()
+    params = check_kwargs("build_bsp", kwargs, BSP_DEFAULTS)
+    prep = Prepared(scene)
+    n = prep.num_prims
+    if params["max_depth"] is None:
+        params["max_depth"] = min(40, int(round(4 + math.log2(max(n, 1)))))
+    if n == 0:
+        return empty_tree(prep, "bsp", params, t0)
+    builder = LevelBuilder(prep, max_depth=params["max_depth"], min_prims=params["min_prims"],
+                           clip_triangles=False, max_no_progress=params["max_no_progress"],
+                           traversal_cost=params["traversal_cost"],
+                           intersection_cost=params["intersection_cost"])
+    tree = builder.run(_choose_midpoint)
+    tree.stats.kind = "bsp"
+    tree.stats.params = params
+    tree.stats.build_seconds = time.perf_counter() - t0
+    return tree

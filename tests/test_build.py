@@ -1,0 +1,366 @@
+"""Tests of the NumPy tree builders (jaxrt.build): structure, overlap, completeness, stats."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from jaxrt import Scene
+from jaxrt.build import BSP_DEFAULTS, KD_DEFAULTS, build_bsp, build_kd
+from jaxrt.tree import LEAF
+
+BUILDERS = {"bsp": build_bsp, "kd": build_kd}
+
+
+# ----------------------------------------------------------------------------------------------
+# Scene generators
+# ----------------------------------------------------------------------------------------------
+def random_scene(seed: int, n_tri: int, n_sph: int, style: str) -> Scene:
+    rng = np.random.default_rng(seed)
+    tris = np.zeros((0, 3, 3))
+    sph = np.zeros((0, 4))
+    if n_tri:
+        if style == "grid":          # coordinates on a coarse float32-exact grid: coincident,
+            tris = rng.integers(0, 5, (n_tri, 3, 3)) / 4.0   # axis-aligned, degenerate ones
+        elif style == "flat":        # axis-aligned triangles lying in grid planes
+            tris = rng.random((n_tri, 3, 3))
+            ax = rng.integers(0, 3, n_tri)
+            tris[np.arange(n_tri), :, ax] = (rng.integers(0, 9, n_tri) / 8.0)[:, None]
+        elif style == "small":
+            c = rng.random((n_tri, 1, 3)) * 10
+            tris = c + rng.normal(size=(n_tri, 3, 3)) * 0.2
+        else:
+            tris = rng.random((n_tri, 3, 3))
+        if style in ("grid", "small") and n_tri > 2:
+            tris[1] = tris[0]        # coincident pair
+            tris[2] = tris[0][[0, 0, 1]]  # degenerate (segment)
+    if n_sph:
+        if style == "grid":
+            c = rng.integers(0, 5, (n_sph, 3)) / 4.0
+            r = np.full(n_sph, 0.25)
+        else:
+            scale = 10.0 if style == "small" else 1.0
+            c = rng.random((n_sph, 3)) * scale
+            r = rng.random(n_sph) * 0.1 * scale + 1e-3
+        sph = np.c_[c, r]
+    return Scene.build(triangles=tris, spheres=sph)
+
+
+def clustered_scene(seed: int = 0) -> Scene:
+    rng = np.random.default_rng(seed)
+    centres = rng.random((6, 3)) * 100
+    c = (centres[rng.integers(0, 6, 400)] + rng.normal(size=(400, 3))).clip(0, 100)
+    sph = np.c_[c, np.full(400, 0.2)]
+    t = centres[rng.integers(0, 6, 200)][:, None, :] + rng.normal(size=(200, 3, 3)) * 0.5
+    return Scene.build(triangles=t, spheres=sph)
+
+
+# ----------------------------------------------------------------------------------------------
+# Tree walking helpers (NumPy only)
+# ----------------------------------------------------------------------------------------------
+def walk(tree):
+    """Node boxes (3, nodes), depths and parent counts, by walking the tree from the root."""
+    nn = tree.num_nodes
+    lo = np.full((3, nn), np.nan)
+    hi = np.full((3, nn), np.nan)
+    depth = np.full(nn, -1)
+    refs = np.zeros(nn, int)
+    lo[:, 0], hi[:, 0], depth[0] = tree.lo, tree.hi, 0
+    stack = [0]
+    while stack:
+        i = stack.pop()
+        if tree.axis[i] == LEAF:
+            continue
+        a, s, c = int(tree.axis[i]), float(tree.split[i]), int(tree.child[i])
+        for j in (c, c + 1):
+            refs[j] += 1
+            lo[:, j], hi[:, j], depth[j] = lo[:, i], hi[:, i], depth[i] + 1
+            stack.append(j)
+        hi[a, c] = s
+        lo[a, c + 1] = s
+    return lo, hi, depth, refs
+
+
+def leaf_pairs(tree) -> np.ndarray:
+    """Encoded (leaf, prim) pairs: leaf * P + prim."""
+    leaves = np.flatnonzero(tree.axis == LEAF)
+    cnt = tree.count[leaves].astype(np.int64)
+    starts = tree.child[leaves].astype(np.int64)
+    ids = np.repeat(leaves, cnt)
+    pos = np.repeat(starts - np.cumsum(cnt) + cnt, cnt) + np.arange(cnt.sum())
+    return ids, tree.leaf_prims[pos].astype(np.int64)
+
+
+def descend(tree, points: np.ndarray):
+    """Leaves reached by points (3, K): < split left, > split right, == split both.
+
+    Returns (point index, leaf) pairs.
+    """
+    pidx = np.arange(points.shape[1])
+    node = np.zeros(points.shape[1], np.int64)
+    done_p, done_n = [], []
+    while pidx.size:
+        ax = tree.axis[node]
+        leaf = ax == LEAF
+        done_p.append(pidx[leaf])
+        done_n.append(node[leaf])
+        pidx, node, ax = pidx[~leaf], node[~leaf], ax[~leaf]
+        coord = points[ax, pidx]
+        s = tree.split[node].astype(np.float64)
+        c = tree.child[node].astype(np.int64)
+        go_l = coord <= s
+        go_r = coord >= s
+        pidx = np.concatenate([pidx[go_l], pidx[go_r]])
+        node = np.concatenate([c[go_l], c[go_r] + 1])
+    return np.concatenate(done_p), np.concatenate(done_n)
+
+
+def sample_points(scene: Scene, per_prim: int, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Random points on every primitive: (points (3, K), primitive id (K,))."""
+    pts, ids = [], []
+    t = scene.num_triangles
+    if t:
+        u = rng.random((2, t, per_prim))
+        flip = u.sum(axis=0) > 1
+        u[:, flip] = 1 - u[:, flip]
+        v = scene.tri_vertices
+        p = (v[0][:, :, None] + u[0] * (v[1] - v[0])[:, :, None] + u[1] * (v[2] - v[0])[:, :, None])
+        pts.append(p.reshape(3, -1))
+        ids.append(np.repeat(np.arange(t), per_prim))
+        # Corners too (extreme points).
+        pts.append(v.transpose(1, 0, 2).reshape(3, -1))
+        ids.append(np.tile(np.arange(t), 3))
+    s = scene.num_spheres
+    if s:
+        d = rng.normal(size=(3, s, per_prim))
+        d /= np.linalg.norm(d, axis=0)
+        p = scene.sph_center[:, :, None] + scene.sph_radius[None, :, None] * d
+        pts.append(p.reshape(3, -1))
+        ids.append(t + np.repeat(np.arange(s), per_prim))
+    if not pts:
+        return np.zeros((3, 0)), np.zeros(0, np.int64)
+    return np.concatenate(pts, axis=1), np.concatenate(ids)
+
+
+def plane_points(scene: Scene, tree, rng, max_pairs: int = 2000):
+    """Points of triangles lying exactly on split planes of interior nodes that they cross."""
+    t = scene.num_triangles
+    interior = np.flatnonzero(tree.axis != LEAF)
+    if not t or not interior.size:
+        return np.zeros((3, 0)), np.zeros(0, np.int64)
+    nodes = rng.choice(interior, max_pairs)
+    tris = rng.integers(0, t, max_pairs)
+    a = tree.axis[nodes].astype(np.int64)
+    s = tree.split[nodes].astype(np.float64)
+    v = scene.tri_vertices[:, :, tris]                          # (3, 3, K)
+    cols = np.arange(max_pairs)
+    d = v[:, a, cols] - s                                       # (3, K)
+    pts, ids = [], []
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        ok = d[i] * d[j] <= 0
+        ok &= d[i] != d[j]
+        tt = np.where(ok, d[i] / np.where(ok, d[i] - d[j], 1), 0)
+        p = v[i] + tt * (v[j] - v[i])
+        p[a, cols] = s
+        pts.append(p[:, ok])
+        ids.append(tris[ok])
+    return np.concatenate(pts, axis=1), np.concatenate(ids)
+
+
+def check_tree(scene: Scene, tree, kind: str, params: dict | None = None, seed: int = 0):
+    params = params or {}
+    n = scene.num_primitives
+    nn = tree.num_nodes
+    axis, child, count = tree.axis, tree.child.astype(np.int64), tree.count.astype(np.int64)
+    assert axis.shape == tree.split.shape == child.shape == count.shape == (nn,)
+    assert tree.split.dtype == np.float32
+    assert nn >= 1
+    assert set(np.unique(axis)) <= {0, 1, 2, LEAF}
+    interior = axis != LEAF
+    # Child indices in range, right = child + 1, each non-root node referenced exactly once.
+    assert np.all(child[interior] >= 1) and np.all(child[interior] + 1 < nn)
+    lo, hi, depth, refs = walk(tree)
+    assert refs[0] == 0 and np.all(refs[1:] == 1)
+    assert np.all(depth >= 0)
+    # Leaves: ranges inside leaf_prims, disjoint, covering it; valid primitive ids.
+    leaves = np.flatnonzero(~interior)
+    assert np.all(count[interior] == 0)
+    assert np.all(count[leaves] >= 0)
+    assert np.all(child[leaves] >= 0) and np.all(child[leaves] + count[leaves] <= tree.leaf_prims.size)
+    nonempty = leaves[count[leaves] > 0]
+    order = np.argsort(child[nonempty])
+    ends = (child[nonempty] + count[nonempty])[order]
+    assert np.all(ends[:-1] <= child[nonempty][order][1:])
+    assert count.sum() == tree.leaf_prims.size
+    assert tree.leaf_prims.size == 0 or (tree.leaf_prims.min() >= 0 and tree.leaf_prims.max() < n)
+    # Depth limit and stats.
+    st_ = tree.stats
+    assert st_.kind == kind
+    assert st_.depth == depth.max() <= st_.params["max_depth"]
+    assert st_.nodes == nn and st_.leaves == leaves.size
+    assert st_.nodes == int(interior.sum()) + st_.leaves
+    assert st_.empty_leaves == int((count[leaves] == 0).sum())
+    assert st_.references == tree.leaf_prims.size and st_.primitives == n
+    assert st_.build_seconds >= 0
+    for key, value in params.items():
+        assert st_.params[key] == value
+    # Node boxes nest and are non-degenerate-ordered.
+    assert np.all(lo <= hi)
+    assert np.all(tree.lo <= tree.hi)
+    if n == 0:
+        assert tree.leaf_prims.size == 0
+        return
+    plo, phi = scene.primitive_bounds()
+    assert np.all(tree.lo[:, None] <= plo) and np.all(phi <= tree.hi[:, None])
+    # SAH cost from the walked boxes.
+    sa = lambda l, h: 2 * ((h - l)[0] * (h - l)[1] + (h - l)[1] * (h - l)[2] + (h - l)[2] * (h - l)[0])
+    node_sa = sa(lo, hi)
+    ct, ci = st_.params["traversal_cost"], st_.params["intersection_cost"]
+    root = node_sa[0]
+    expect = (ct * node_sa[interior].sum() + ci * (count * node_sa)[leaves].sum()) / root if root > 0 else 0.0
+    assert st_.sah_cost == pytest.approx(expect, rel=1e-6, abs=1e-9)
+    # Every listed primitive overlaps its leaf (up to the builders' tiny padding).
+    leaf_id, prim = leaf_pairs(tree)
+    ext = float(np.max(tree.hi - tree.lo))
+    tol = 1e-5 * ext + 1e-6 * float(np.max(np.abs(np.r_[tree.lo, tree.hi])))
+    assert np.all(plo[:, prim] <= hi[:, leaf_id] + tol)
+    assert np.all(phi[:, prim] >= lo[:, leaf_id] - tol)
+    # Completeness: points on primitives reach a leaf listing them.
+    rng = np.random.default_rng(seed)
+    pts, ids = sample_points(scene, 8, rng)
+    p2, i2 = plane_points(scene, tree, rng)
+    pts, ids = np.concatenate([pts, p2], axis=1), np.concatenate([ids, i2])
+    p_idx, leaf_of = descend(tree, pts)
+    listed = np.isin(leaf_of * n + ids[p_idx], leaf_id * n + prim)
+    found = np.zeros(pts.shape[1], bool)
+    np.logical_or.at(found, p_idx, listed)
+    assert found.all(), f"{(~found).sum()} of {found.size} points not found"
+
+
+# ----------------------------------------------------------------------------------------------
+# Tests
+# ----------------------------------------------------------------------------------------------
+STYLES = ["random", "grid", "flat", "small"]
+
+
+@pytest.mark.parametrize("kind", ["bsp", "kd"])
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31), n_tri=st.integers(0, 40), n_sph=st.integers(0, 40),
+       style=st.sampled_from(STYLES))
+def test_random_scenes(kind, seed, n_tri, n_sph, style):
+    scene = random_scene(seed, n_tri, n_sph, style)
+    tree = BUILDERS[kind](scene)
+    check_tree(scene, tree, kind, seed=seed)
+
+
+@pytest.mark.parametrize("kind", ["bsp", "kd"])
+@pytest.mark.parametrize("style", STYLES)
+def test_larger_scenes(kind, style):
+    scene = random_scene(7, 600, 400, style)
+    tree = BUILDERS[kind](scene)
+    check_tree(scene, tree, kind)
+    assert tree.stats.nodes > 1
+
+
+@pytest.mark.parametrize("kind", ["bsp", "kd"])
+def test_empty_scene(kind):
+    scene = Scene.build(spheres=np.zeros((0, 4)))
+    tree = BUILDERS[kind](scene)
+    assert tree.num_nodes == 1 and tree.axis[0] == LEAF and tree.count[0] == 0
+    assert tree.stats.empty_leaves == 1 and tree.stats.references == 0
+    check_tree(scene, tree, kind)
+
+
+@pytest.mark.parametrize("kind", ["bsp", "kd"])
+@pytest.mark.parametrize("what", ["triangle", "sphere", "flat-triangle"])
+def test_single_primitive(kind, what):
+    if what == "sphere":
+        scene = Scene.build(spheres=[[1, 2, 3, 0.5]])
+    elif what == "triangle":
+        scene = Scene.build(triangles=[[[0, 0, 0], [1, 0, 0], [0, 1, 0.5]]])
+    else:
+        scene = Scene.build(triangles=[[[0, 0, 0], [1, 0, 0], [0, 1, 0]]])
+    tree = BUILDERS[kind](scene)
+    check_tree(scene, tree, kind)
+    assert set(tree.leaf_prims.tolist()) == {0}
+
+
+@pytest.mark.parametrize("kind", ["bsp", "kd"])
+def test_coincident_primitives(kind):
+    tri = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]]] * 20, float)
+    scene = Scene.build(triangles=tri, spheres=[[0.2, 0.2, 0.0, 0.1]] * 10)
+    tree = BUILDERS[kind](scene)
+    check_tree(scene, tree, kind)
+    assert tree.stats.depth <= tree.stats.params["max_depth"]
+
+
+def test_kd_cheaper_than_bsp_on_clustered_scene():
+    scene = clustered_scene()
+    bsp, kd = build_bsp(scene), build_kd(scene)
+    check_tree(scene, bsp, "bsp")
+    check_tree(scene, kd, "kd")
+    assert kd.stats.sah_cost < bsp.stats.sah_cost
+
+
+@pytest.mark.parametrize("kind", ["bsp", "kd"])
+def test_termination_parameters(kind):
+    scene = clustered_scene(1)
+    build = BUILDERS[kind]
+    n = scene.num_primitives
+    one = build(scene, min_prims=n)
+    assert one.num_nodes == 1 and one.count[0] == n
+    for depth in (0, 1, 3):
+        tree = build(scene, max_depth=depth)
+        check_tree(scene, tree, kind, {"max_depth": depth})
+        assert tree.stats.depth <= depth
+    tree = build(scene, min_prims=8)
+    check_tree(scene, tree, kind, {"min_prims": 8})
+    # Leaves with fewer than min_prims refs only arise from splitting a bigger node; a node of
+    # the walked tree with <= 8 listed primitives below it is never split further by the BSP.
+    defaults = BSP_DEFAULTS if kind == "bsp" else KD_DEFAULTS
+    with pytest.raises(TypeError):
+        build(scene, no_such_option=1)
+    assert set(defaults) <= set(tree.stats.params)
+
+
+def test_kd_parameters():
+    scene = clustered_scene(2)
+    for kw in ({"bins": 8}, {"exact_below": 0}, {"exact_below": 10**6}, {"clip_triangles": False},
+               {"empty_bonus": 1.0}, {"traversal_cost": 1.0, "intersection_cost": 80.0}):
+        tree = build_kd(scene, **kw)
+        check_tree(scene, tree, "kd", kw)
+
+
+def test_bsp_parameters():
+    scene = clustered_scene(3)
+    for kw in ({"max_no_progress": None, "max_depth": 12}, {"max_no_progress": 0}, {"min_prims": 0}):
+        tree = build_bsp(scene, **kw)
+        check_tree(scene, tree, "bsp", kw)
+
+
+def test_clipping_reduces_references():
+    rng = np.random.default_rng(5)
+    # Long thin diagonal triangles: box clipping keeps many false references.
+    a = rng.random((300, 3)) * 10
+    b = a + rng.normal(size=(300, 3)) * 3
+    tris = np.stack([a, b, b + rng.normal(size=(300, 3)) * 0.05], axis=1)
+    scene = Scene.build(triangles=tris)
+    clipped = build_kd(scene)
+    boxed = build_kd(scene, clip_triangles=False)
+    check_tree(scene, clipped, "kd")
+    assert clipped.stats.references_per_primitive < boxed.stats.references_per_primitive
+
+
+def test_split_values_are_float32_and_inside_boxes():
+    scene = random_scene(11, 300, 300, "random")
+    for kind, build in BUILDERS.items():
+        tree = build(scene)
+        lo, hi, _, _ = walk(tree)
+        inner = np.flatnonzero(tree.axis != LEAF)
+        a = tree.axis[inner]
+        s = tree.split[inner].astype(np.float64)
+        assert np.all(s >= lo[a, inner]) and np.all(s <= hi[a, inner])
+        assert np.all(tree.lo.astype(np.float32).astype(np.float64) == tree.lo)
+        assert np.all(tree.hi.astype(np.float32).astype(np.float64) == tree.hi)
