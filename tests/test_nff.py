@@ -468,3 +468,8 @@ def test_big_sphere_file_loads_fast(tmp_path):
     elapsed = time.perf_counter() - t
     assert s.num_spheres == n
     assert elapsed < 10.0, elapsed  # ~0.3 s on a laptop-class CPU
+
+
+def test_cone_segments_must_be_at_least_three():
+    with pytest.raises(SceneError):
+        parse_nff("c 0 0 0 1 0 0 1 1", cone_segments=2)

@@ -39,7 +39,8 @@ def load(path, *, cone_segments: int = 12) -> Scene:
     ext = path.suffix.lower().lstrip(".")
     if ext == "nff":
         return load_nff(path, cone_segments=cone_segments)
-    if ext and ext in mesh_extensions():
+    double = "".join(path.suffixes[-2:]).lower().lstrip(".")  # tar.gz, tar.bz2
+    if ext and (ext in mesh_extensions() or double in mesh_extensions()):
         return load_mesh(path)
     known = ", ".join(sorted({"nff"} | mesh_extensions()))
     raise SceneFileError(path, None, f"unknown scene format {'.' + ext if ext else '(no extension)'!r}; "

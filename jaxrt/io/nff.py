@@ -91,6 +91,8 @@ def parse_nff(text: str, path: str = "<string>", *, cone_segments: int = 12,
     Raises:
         SceneFileError: malformed input, with the 1-based line of the offending token.
     """
+    if int(cone_segments) < 3:
+        raise SceneError(f"cone_segments must be at least 3, got {cone_segments}")
     if name is None:
         name = Path(path).stem if path != "<string>" else "scene"
     return _Parser(text, str(path), cone_segments).parse(name)
@@ -109,7 +111,7 @@ class _Parser:
         self._line_ends = None
         # Accumulators.
         self.camera_args = None
-        self.view_line = None
+        self.view_token = None
         self.background = (0.0, 0.0, 0.0)
         self.lights: list[tuple[float, ...]] = []
         self.light_rgb: list[tuple[float, float, float] | None] = []
@@ -187,9 +189,10 @@ class _Parser:
 
     def view(self, i: int) -> int:
         if self.camera_args is not None:
-            raise self.error(i, f"second 'v' block (the first is on line {self.view_line})")
+            raise self.error(i, f"second 'v' block (the first is on line "
+                                f"{self.line_of(self.view_token)})")
         start = i
-        self.view_line = self.line_of(i)
+        self.view_token = i
         block = "view block"
         i += 1
         values = {}
