@@ -217,7 +217,7 @@ def ships() -> Scene:
         n = _ship(parts, length=8.5, beam=2.3, depth=0.9, draught=0.75, stations=8, points=9,
                   masts=2, position=pos, heading=hd, flag=FLAG_BLUE)
         assert n == 282, n
-    # Two mirror spheres side by side in the foreground, floating 40% submerged.
+    # Two mirror spheres side by side in the foreground, floating with their centres 0.6 r up.
     for cx, cy, rad in ((-7.5, -9.0, 2.4), (-2.4, -12.5, 1.6)):
         parts.sphere((cx, cy, 0.6 * rad), rad, CHROME)
     for cx, cy in ((7.0, -7.0), (10.5, -1.0), (-13.0, 1.0), (3.5, -14.0)):
