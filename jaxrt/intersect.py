@@ -49,7 +49,7 @@ class PrimTable(NamedTuple):
 def pack_primitives(scene) -> PrimTable:
     """Pack a :class:`~jaxrt.scene.Scene`'s triangles and spheres into a :class:`PrimTable`."""
     t, s = scene.num_triangles, scene.num_spheres
-    n = bucket_size(t + s)
+    n = bucket_size(t + s, 128)
     rows = np.zeros((n, ROW), np.float64)
     rows[:, 11] = KIND_PAD
     v = scene.tri_vertices

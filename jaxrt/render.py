@@ -163,9 +163,13 @@ _COMPILED: dict = {}
 
 
 def _scene_arrays(scene: Scene):
+    """Materials (6, M) and lights (6, L) padded to bucket sizes, so that scenes of similar size
+    share a compiled render; padding lights have zero intensity and cast no shadow rays."""
     m = scene.materials
-    mats = np.concatenate([m.color, m.kd[None], m.ks[None], m.shine[None]]).astype(np.float32)
-    lights = np.concatenate([scene.light_position, scene.light_color]).astype(np.float32)
+    mats = np.zeros((6, bucket_size(m.count, 8)), np.float32)
+    mats[:, : m.count] = np.concatenate([m.color, m.kd[None], m.ks[None], m.shine[None]])
+    lights = np.zeros((6, bucket_size(scene.num_lights, 1)), np.float32)
+    lights[:, : scene.num_lights] = np.concatenate([scene.light_position, scene.light_color])
     return jnp.asarray(mats), jnp.asarray(lights), jnp.asarray(scene.background.astype(np.float32))
 
 

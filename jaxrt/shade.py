@@ -51,7 +51,7 @@ def local_light(surf, view, mat, light_pos, light_rgb, visible_fn):
     # A light behind the surface (seen from the incoming side) cannot light it.
     facing = surf["hit"] & (surf["gx"] * lx + surf["gy"] * ly + surf["gz"] * lz > 0.0)
     ndotl = surf["nx"] * lx + surf["ny"] * ly + surf["nz"] * lz
-    facing = facing & (ndotl > 0.0)
+    facing = facing & (ndotl > 0.0) & (jnp.max(light_rgb) > 0.0)
     if visible_fn is None:
         visible = facing
     else:

@@ -109,7 +109,8 @@ def bucket_size(n: int, minimum: int = 16) -> int:
 def freeze(tree: TreeArrays) -> FrozenTree:
     """Pad a NumPy tree to bucket sizes and move it to the device."""
     n, r = tree.num_nodes, tree.leaf_prims.shape[0]
-    nb, rb = bucket_size(n), bucket_size(r)
+    # Small trees all pad to the same sizes, so they share one compiled traversal.
+    nb, rb = bucket_size(n, 1024), bucket_size(r, 1024)
 
     def pad(a, size, value, dtype):
         out = np.full(size, value, dtype)
