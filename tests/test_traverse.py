@@ -1,0 +1,139 @@
+"""Every tree returns the hits brute force returns (property-based, through jaxrt.intersect).
+
+Tolerance: t agrees to 1e-5 * (1 + t). Primitive ids may differ only where two primitives are
+hit at the same t (coincident primitives, shared edges and vertices).
+"""
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+import jaxrt
+
+N_RAYS = 512  # one ray count for every example: one compile per mode
+SETTINGS = settings(max_examples=20, deadline=None,
+                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+def t_close(a, b):
+    both_inf = np.isinf(a) & np.isinf(b)
+    with np.errstate(invalid="ignore"):
+        return both_inf | (np.abs(a - b) <= 1e-5 * (1 + np.minimum(np.abs(a), np.abs(b))))
+
+
+@st.composite
+def scenes(draw):
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    n_tri = draw(st.integers(0, 60))
+    n_sph = draw(st.integers(0 if n_tri else 1, 40))
+    centres = rng.uniform(-1, 1, (n_tri, 1, 3))
+    tris = centres + rng.normal(0, draw(st.sampled_from([0.05, 0.3, 1.0])), (n_tri, 3, 3))
+    if n_tri and draw(st.booleans()):  # axis-aligned triangles: one coordinate constant
+        axis = rng.integers(0, 3, n_tri)
+        tris[np.arange(n_tri), :, axis] = tris[np.arange(n_tri), :1, axis]
+    if n_tri >= 8 and draw(st.booleans()):  # a fan of triangles sharing vertices and edges
+        ring = rng.uniform(-1, 1, (9, 3))
+        k = min(8, n_tri)
+        tris[:k, 0] = ring[0]
+        tris[:k, 1] = ring[1:k + 1]
+        tris[:k, 2] = np.roll(ring[1:9], -1, axis=0)[:k]
+    sph = np.concatenate([rng.uniform(-1, 1, (n_sph, 3)), rng.uniform(0.02, 0.4, (n_sph, 1))], 1)
+    if draw(st.booleans()):  # coincident duplicates
+        if n_tri:
+            tris = np.concatenate([tris, tris[:3]])
+        if n_sph:
+            sph = np.concatenate([sph, sph[:2]])
+    # Snap some coordinates to a coarse grid so primitives share planes with the splits.
+    if draw(st.booleans()):
+        tris = np.round(tris * 4) / 4
+    return jaxrt.Scene.build(triangles=tris, spheres=sph, lights=[[0, 0, 5]])
+
+
+def make_rays(scene, tree, seed):
+    rng = np.random.default_rng(seed)
+    n = N_RAYS
+    o = rng.uniform(-1.6, 1.6, (n, 3))  # many start inside the scene box
+    d = rng.normal(size=(n, 3))
+    # Axis-parallel rays.
+    k = n // 8
+    d[:k] = 0
+    d[np.arange(k), rng.integers(0, 3, k)] = rng.choice([-1.0, 1.0], k)
+    # Rays aimed at triangle vertices and edge midpoints (shared ones in fans).
+    if scene.num_triangles:
+        v = scene.tri_vertices
+        idx = rng.integers(0, scene.num_triangles, k)
+        target = np.where(rng.random((k, 1)) < 0.5, v[0][:, idx].T, (v[0][:, idx].T + v[1][:, idx].T) / 2)
+        d[k:2 * k] = target - o[k:2 * k]
+    # Rays starting exactly on split planes.
+    if tree.arrays is not None:
+        inner = np.flatnonzero(tree.arrays.axis < 3)
+        if inner.size:
+            pick = rng.choice(inner, k)
+            o[2 * k:3 * k, tree.arrays.axis[pick]] = tree.arrays.split[pick]
+    bad = ~np.any(d != 0, axis=1)
+    d[bad] = [0, 0, 1]
+    return o, d
+
+
+@pytest.mark.parametrize("accel", ["kd", "bsp"])
+@pytest.mark.parametrize("width", [1, 64])
+@SETTINGS
+@given(scene=scenes(), seed=st.integers(0, 2**31))
+def test_closest_hit_matches_brute_force(accel, width, scene, seed):
+    tree = jaxrt.build(scene, accel)
+    oracle = jaxrt.build(scene, "none")
+    o, d = make_rays(scene, tree, seed)
+    got = jaxrt.intersect(tree, o, d, packet_width=width)
+    want = jaxrt.intersect(oracle, o, d)
+    assert np.all(t_close(got["t"], want["t"])), np.flatnonzero(~t_close(got["t"], want["t"]))[:5]
+    same_t = np.isfinite(want["t"])
+    assert np.all((got["prim"] >= 0) == same_t)
+    # Ids differ only at ties: the tree's primitive must be hit at the same t by itself.
+    differ = got["prim"] != want["prim"]
+    if differ.any():
+        alone = jaxrt.intersect(oracle, o[differ], d[differ])
+        assert np.all(t_close(alone["t"], got["t"][differ]))
+
+
+@pytest.mark.parametrize("accel", ["kd", "bsp"])
+@SETTINGS
+@given(scene=scenes(), seed=st.integers(0, 2**31), frac=st.floats(0.05, 1.5))
+def test_shadow_answers_match_brute_force(accel, scene, seed, frac):
+    tree = jaxrt.build(scene, accel)
+    oracle = jaxrt.build(scene, "none")
+    o, d = make_rays(scene, tree, seed)
+    t_max = np.full(N_RAYS, frac * 2.0)
+    closest = jaxrt.intersect(oracle, o, d)["t"]
+    # Skip rays whose nearest hit is at t_max within tolerance (either answer is right).
+    clear = ~t_close(closest, t_max)
+    assume(clear.sum() > N_RAYS // 2)
+    got = jaxrt.intersect(tree, o, d, any_hit=True, t_max=t_max, packet_width=64)
+    occluded = closest < t_max
+    assert np.array_equal((got["prim"] >= 0)[clear], occluded[clear])
+    # An any-hit answer is a real hit inside the range.
+    hit = got["prim"] >= 0
+    assert np.all(got["t"][hit] < t_max[hit])
+
+
+def test_intersect_under_the_public_api_returns_numpy_per_ray():
+    scene = jaxrt.Scene.build(spheres=[[0, 0, 0, 1], [0, 0, 3, 1]], lights=[[0, 0, 9]])
+    tree = jaxrt.build(scene, "kd")
+    out = jaxrt.intersect(tree, [[0, 0, -5], [5, 5, 5]], [[0, 0, 1], [1, 0, 0]])
+    assert set(out) >= {"t", "prim", "interior", "leaves", "tests", "iterations"}
+    assert out["t"].shape == (2,) and isinstance(out["t"], np.ndarray)
+    np.testing.assert_allclose(out["t"], [4.0, np.inf], rtol=1e-6)
+    assert list(out["prim"]) == [0, -1]
+    assert out["tests"][0] >= 1
+    # Any-hit with a range that stops before the first sphere sees nothing.
+    short = jaxrt.intersect(tree, [[0, 0, -5]], [[0, 0, 1]], any_hit=True, t_max=3.5)
+    assert short["prim"][0] == -1
+
+
+def test_renders_with_none_bsp_and_kd_agree():
+    scene = jaxrt.scenes.get("balls", size_factor=1).replace(
+        camera=jaxrt.scenes.get("balls", size_factor=1).camera.with_resolution(33, 33))
+    images = {a: jaxrt.render(scene, accel=a).image for a in ("none", "bsp", "kd")}
+    np.testing.assert_allclose(images["bsp"], images["none"], atol=1e-5)
+    np.testing.assert_allclose(images["kd"], images["none"], atol=1e-5)
+    assert images["kd"].std() > 0.01  # a real picture, not a blank
