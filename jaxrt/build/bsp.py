@@ -155,13 +155,22 @@ class LevelBuilder:
     def run(self, choose) -> TreeArrays:
         prep = self.prep
         n_prims = prep.num_prims
-        # Level state.
+        timer = self.timings = {}
+        clock = [time.perf_counter()]
+
+        def tick(phase):
+            now = time.perf_counter()
+            timer[phase] = timer.get(phase, 0.0) + now - clock[0]
+            clock[0] = now
+
+        # Level state. References: node (local index, sorted), primitive id and bounds as one
+        # float32 array (6, R): rows 0-2 lower, 3-5 upper bounds, rounded outwards.
         node_lo = prep.lo[:, None].copy()
         node_hi = prep.hi[:, None].copy()
         r_node = np.zeros(n_prims, np.int64)
         r_prim = np.arange(n_prims, dtype=np.int64)
-        r_lo = np.maximum(prep.prim_lo, node_lo)
-        r_hi = np.minimum(prep.prim_hi, node_hi)
+        plo, phi = round_out_f32(np.maximum(prep.prim_lo, node_lo), np.minimum(prep.prim_hi, node_hi))
+        box = np.concatenate([plo, phi]).astype(np.float32)
         bad = np.zeros(1, np.int64)
         root_sa = float(surface_area(node_lo, node_hi)[0])
         inv_root_sa = 1.0 / root_sa if root_sa > 0 else 0.0
@@ -175,6 +184,7 @@ class LevelBuilder:
         leaves = empty_leaves = 0
         while True:
             m = node_lo.shape[1]
+            r = r_node.size
             n = np.bincount(r_node, minlength=m)
             sa = surface_area(node_lo, node_hi)
             leaf = (n <= self.min_prims) | (n == 0) | (depth >= self.max_depth) | (sa <= 0)
@@ -183,22 +193,23 @@ class LevelBuilder:
             cand = np.flatnonzero(~leaf)
             if cand.size:
                 c_axis, c_split, c_ok = choose(self, cand, n, node_lo, node_hi, sa,
-                                               r_node, r_lo, r_hi)
+                                               r_node, box[:3], box[3:])
                 axis[cand] = np.where(c_ok, c_axis, LEAF)
                 split[cand] = np.where(c_ok, c_split, 0.0)
                 leaf[cand[~c_ok]] = True
+            tick("choose")
             # Classify the references of split nodes.
             r_axis = axis[r_node]
-            is_split_r = r_axis != LEAF
-            idx = np.flatnonzero(is_split_r)
+            idx = np.flatnonzero(r_axis != LEAF)
             ax_i = r_axis[idx]
             s_i = split[r_node[idx]]
-            go_l = r_lo[ax_i, idx] <= s_i
-            go_r = r_hi[ax_i, idx] >= s_i
+            flat = box.reshape(-1)
+            go_l = flat[ax_i * r + idx] <= s_i
+            go_r = flat[(ax_i + 3) * r + idx] >= s_i
             if self.max_no_progress is not None and idx.size:
                 nl = np.bincount(r_node[idx[go_l]], minlength=m)
                 nr = np.bincount(r_node[idx[go_r]], minlength=m)
-                no_prog = (np.maximum(nl, nr) >= n) & (axis != LEAF)
+                no_prog = (np.maximum(nl, nr) >= n) & (np.minimum(nl, nr) > 0) & (axis != LEAF)
                 bad = bad + no_prog
                 stop = (bad > self.max_no_progress) & (axis != LEAF)
                 if stop.any():
@@ -209,74 +220,80 @@ class LevelBuilder:
                     idx, ax_i, s_i, go_l, go_r = idx[keep], ax_i[keep], s_i[keep], go_l[keep], go_r[keep]
             is_split = axis != LEAF
             n_split = int(is_split.sum())
+            tick("classify")
             # Leaves of this level.
             cnt_leaf = np.where(leaf, n, 0)
             offs = leaf_base + np.cumsum(cnt_leaf) - cnt_leaf
-            leaf_refs = leaf[r_node]
-            out_leaf.append(r_prim[leaf_refs])
+            out_leaf.append(r_prim[leaf[r_node]])
             leaf_base += int(cnt_leaf.sum())
             leaves += int(leaf.sum())
             empty_leaves += int((leaf & (n == 0)).sum())
             sah_leaves += float((cnt_leaf * sa)[leaf].sum())
             sah_interior += float(sa[is_split].sum())
-            # Children.
             rank = np.cumsum(is_split) - 1
             child = np.where(is_split, base + m + 2 * rank, offs)
             out_axis.append(axis.astype(np.int32))
             out_split.append(split.astype(np.float32))
             out_child.append(child.astype(np.int32))
-            out_count.append(np.where(leaf, n, 0).astype(np.int32))
+            out_count.append(cnt_leaf.astype(np.int32))
             if n_split == 0:
                 break
             base += m
             depth += 1
+            # Children boxes, interleaved (left, right).
             sp = np.flatnonzero(is_split)
             s_sp = split[sp]
             a_sp = axis[sp]
             col = np.arange(n_split)
-            lo_l = node_lo[:, sp]
-            hi_l = node_hi[:, sp].copy()
-            hi_l[a_sp, col] = s_sp
-            lo_r = node_lo[:, sp].copy()
-            hi_r = node_hi[:, sp]
-            lo_r[a_sp, col] = s_sp
-            new_lo = np.empty((3, 2 * n_split))
-            new_hi = np.empty((3, 2 * n_split))
-            new_lo[:, 0::2], new_lo[:, 1::2] = lo_l, lo_r
-            new_hi[:, 0::2], new_hi[:, 1::2] = hi_l, hi_r
-            # Partition references into the children.
+            new_lo = np.repeat(node_lo[:, sp], 2, axis=1)
+            new_hi = np.repeat(node_hi[:, sp], 2, axis=1)
+            new_hi[a_sp, 2 * col] = s_sp
+            new_lo[a_sp, 2 * col + 1] = s_sp
+            # Scatter both sides into the children's blocks (left child 2k, right child 2k + 1):
+            # compute each reference's destination, invert it into a gather index, then gather
+            # the parent arrays row by row (1-D gathers are several times faster than 2-D ones).
             il, ir = idx[go_l], idx[go_r]
-            parent_rank_l = rank[r_node[il]]
-            parent_rank_r = rank[r_node[ir]]
-            lo_lv, hi_lv = r_lo[:, il], r_hi[:, il].copy()
-            lo_rv, hi_rv = r_lo[:, ir].copy(), r_hi[:, ir]
-            ax_l, ax_r = ax_i[go_l], ax_i[go_r]
-            s_l, s_r = s_i[go_l], s_i[go_r]
-            hi_lv[ax_l, np.arange(il.size)] = np.minimum(hi_lv[ax_l, np.arange(il.size)], s_l)
-            lo_rv[ax_r, np.arange(ir.size)] = np.maximum(lo_rv[ax_r, np.arange(ir.size)], s_r)
-            keep_l = keep_r = None
+            rank_l, rank_r = rank[r_node[il]], rank[r_node[ir]]
+            nl_k = np.bincount(rank_l, minlength=n_split)
+            nr_k = np.bincount(rank_r, minlength=n_split)
+            counts = np.empty(2 * n_split, np.int64)
+            counts[0::2], counts[1::2] = nl_k, nr_k
+            new_start = np.cumsum(counts) - counts
+            dest_l = np.arange(il.size) + (new_start[0::2] - (np.cumsum(nl_k) - nl_k))[rank_l]
+            dest_r = np.arange(ir.size) + (new_start[1::2] - (np.cumsum(nr_k) - nr_k))[rank_r]
+            total = il.size + ir.size
+            src = np.empty(total, np.int64)
+            src[dest_l] = il
+            src[dest_r] = ir
+            new_box = np.empty((6, total), np.float32)
+            for row in range(6):
+                np.take(box[row], src, out=new_box[row])
+            new_prim = r_prim[src]
+            new_node = np.repeat(np.arange(2 * n_split), counts)
+            # Clip the bounds to the child on the split axis.
+            nf = new_box.reshape(-1)
+            pos = (ax_i[go_l] + 3) * total + dest_l
+            nf[pos] = np.minimum(nf[pos], s_i[go_l].astype(np.float32))
+            pos = ax_i[go_r] * total + dest_r
+            nf[pos] = np.maximum(nf[pos], s_i[go_r].astype(np.float32))
+            tick("partition")
             if self.clip_triangles and prep.num_triangles:
                 both = go_l & go_r & (r_prim[idx] < prep.num_triangles)
                 if both.any():
-                    keep_l, keep_r = self._clip(idx, both, go_l, go_r, ax_i, s_i, r_prim,
-                                                lo_lv, hi_lv, lo_rv, hi_rv)
-            pr_l, pr_r = r_prim[il], r_prim[ir]
-            if keep_l is not None:
-                lo_lv, hi_lv, pr_l, parent_rank_l = (lo_lv[:, keep_l], hi_lv[:, keep_l],
-                                                     pr_l[keep_l], parent_rank_l[keep_l])
-                lo_rv, hi_rv, pr_r, parent_rank_r = (lo_rv[:, keep_r], hi_rv[:, keep_r],
-                                                     pr_r[keep_r], parent_rank_r[keep_r])
-            nn = np.concatenate([2 * parent_rank_l, 2 * parent_rank_r + 1])
-            order = np.argsort(nn, kind="stable")
-            r_node = nn[order]
-            r_prim = np.concatenate([pr_l, pr_r])[order]
-            r_lo = np.concatenate([lo_lv, lo_rv], axis=1)[:, order]
-            r_hi = np.concatenate([hi_lv, hi_rv], axis=1)[:, order]
+                    b = np.flatnonzero(both)
+                    d_l = dest_l[(np.cumsum(go_l) - 1)[b]]
+                    d_r = dest_r[(np.cumsum(go_r) - 1)[b]]
+                    valid = self._clip(r_prim[idx[b]], ax_i[b], s_i[b], d_l, d_r, new_box)
+                    if valid is not None:
+                        new_box, new_prim, new_node = new_box[:, valid], new_prim[valid], new_node[valid]
+            tick("clip")
+            r_node, r_prim, box = new_node, new_prim, new_box
             node_lo, node_hi = new_lo, new_hi
             bad = np.repeat(bad[sp], 2)
+            tick("partition")
 
         axis_a = np.concatenate(out_axis)
-        leaf_prims = np.concatenate(out_leaf).astype(np.int32) if out_leaf else np.zeros(0, np.int32)
+        leaf_prims = np.concatenate(out_leaf).astype(np.int32)
         stats = TreeStats(
             kind="", nodes=int(axis_a.shape[0]), leaves=leaves, empty_leaves=empty_leaves,
             depth=depth, references=int(leaf_prims.shape[0]), primitives=n_prims,
@@ -288,31 +305,30 @@ class LevelBuilder:
             lo=prep.lo.copy(), hi=prep.hi.copy(), stats=stats,
         )
 
-    def _clip(self, idx, both, go_l, go_r, ax_i, s_i, r_prim, lo_lv, hi_lv, lo_rv, hi_rv):
-        """Tighten the child bounds of straddling triangles by clipping them to the plane.
+    def _clip(self, tri, ax, s, d_l, d_r, new_box):
+        """Tighten the child bounds of triangles straddling their node's plane.
 
-        Returns keep masks for the left and right reference lists (a triangle whose clipped part
-        misses the child's bounds is dropped: a "perfect split").
+        ``tri``: triangle ids; ``ax``, ``s``: the planes; ``d_l``, ``d_r``: their columns in
+        ``new_box`` (6, R'), updated in place. Returns None, or a mask of the columns to keep
+        when some triangle's clipped part misses its child bounds (it is dropped there: a
+        "perfect split").
         """
         prep = self.prep
-        b = np.flatnonzero(both)
-        tri = r_prim[idx[b]]
         v = prep.tri_vertices[:, :, tri]
-        llo, lhi, rlo, rhi = clip_triangles_to_plane(v, ax_i[b], s_i[b], prep.eps)
-        # Positions of these straddlers inside the left / right lists.
-        pos_l = (np.cumsum(go_l) - 1)[b]
-        pos_r = (np.cumsum(go_r) - 1)[b]
-        keep_l = np.ones(lo_lv.shape[1], bool)
-        keep_r = np.ones(lo_rv.shape[1], bool)
-        for pos, lo_v, hi_v, clo, chi, keep in ((pos_l, lo_lv, hi_lv, llo, lhi, keep_l),
-                                                (pos_r, lo_rv, hi_rv, rlo, rhi, keep_r)):
-            nlo = np.maximum(lo_v[:, pos], clo)
-            nhi = np.minimum(hi_v[:, pos], chi)
+        llo, lhi, rlo, rhi = clip_triangles_to_plane(v, ax, s, prep.eps)
+        valid = None
+        for d, clo, chi in ((d_l, llo, lhi), (d_r, rlo, rhi)):
+            clo, chi = round_out_f32(np.maximum(clo, -3e38), np.minimum(chi, 3e38))
+            nlo = np.maximum(new_box[:3, d], clo)
+            nhi = np.minimum(new_box[3:, d], chi)
             ok = np.all(nlo <= nhi, axis=0)
-            lo_v[:, pos] = np.where(ok, nlo, lo_v[:, pos])
-            hi_v[:, pos] = np.where(ok, nhi, hi_v[:, pos])
-            keep[pos[~ok]] = False
-        return keep_l, keep_r
+            new_box[:3, d] = np.where(ok, nlo, new_box[:3, d])
+            new_box[3:, d] = np.where(ok, nhi, new_box[3:, d])
+            if not ok.all():
+                if valid is None:
+                    valid = np.ones(new_box.shape[1], bool)
+                valid[d[~ok]] = False
+        return valid
 
 
 def check_kwargs(name: str, given: dict, defaults: dict) -> dict:

@@ -74,10 +74,9 @@ def _sah_cost(b, a, planes, lo, hi, sa, nl, nr):
     return np.where(valid, cost, np.inf)
 
 
-def _choose_binned(b, nodes, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
+def _choose_binned(b, nodes, n, node_lo, node_hi, sa, r_node, r_lo, r_hi, nb):
     m = node_lo.shape[1]
     k = nodes.size
-    nb = b.bins
     local = np.full(m, -1, np.int64)
     local[nodes] = np.arange(k)
     ln_all = local[r_node]
@@ -132,34 +131,41 @@ def _choose_exact(b, nodes, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
     r = rsel.size
     costs = np.empty((r, 6))
     values = np.empty((r, 6))
-    ln2 = np.concatenate([ln, ln])
     key_base = 2.0 * ln
+    st = np.repeat(start, cnt)
+    n_r = np.repeat(cnt, cnt).astype(np.float64)
+    inv_sa = np.repeat(1.0 / sa[nodes], cnt)
     for a in range(3):
         ea = ext[a]
         inv = np.where(ea > 0, 1.0 / np.where(ea > 0, ea, 1.0), 0.0)
-        off = lo[a][ln]
-        iv = inv[ln]
-        vlo = r_lo[a, rsel]
-        vhi = r_hi[a, rsel]
-        sorted_lo = np.sort(key_base + np.clip((vlo - off) * iv, 0.0, 1.0))
-        sorted_hi = np.sort(key_base + np.clip((vhi - off) * iv, 0.0, 1.0))
-        c = to_f32(np.concatenate([vlo, vhi]))
-        off2 = np.concatenate([off, off])
-        ck = 2.0 * ln2 + np.clip((c - off2) * np.concatenate([iv, iv]), 0.0, 1.0)
-        st = start[ln2]
-        nl = np.searchsorted(sorted_lo, ck, "right") - st
-        nr = cnt[ln2] - (np.searchsorted(sorted_hi, ck, "left") - st)
-        cost = _sah_cost(b, a, c[:, None], lo[:, ln2], hi[:, ln2], sa[nodes][ln2],
-                         nl[:, None], nr[:, None])[:, 0]
-        costs[:, 2 * a] = cost[:r]
-        costs[:, 2 * a + 1] = cost[r:]
-        values[:, 2 * a] = c[:r]
-        values[:, 2 * a + 1] = c[r:]
+        off = np.repeat(lo[a], cnt)
+        top = np.repeat(hi[a], cnt)
+        e_r = np.repeat(ea, cnt)
+        iv = np.repeat(inv, cnt)
+        eb = ext[(a + 1) % 3]
+        ec = ext[(a + 2) % 3]
+        cross = np.repeat(eb * ec, cnt)
+        side = np.repeat(eb + ec, cnt)
+        # Sorted (node, position) keys of the lower and upper bounds. Sorting keeps each node's
+        # block in place, so row p of a sorted array still belongs to node ln[p].
+        sorted_lo = np.sort(key_base + np.clip((r_lo[a, rsel] - off) * iv, 0.0, 1.0))
+        sorted_hi = np.sort(key_base + np.clip((r_hi[a, rsel] - off) * iv, 0.0, 1.0))
+        for col, keys in ((2 * a, sorted_lo), (2 * a + 1, sorted_hi)):
+            # Candidate planes: the bounds (recovered from the keys), rounded to float32.
+            c = to_f32(off + (keys - key_base) * e_r)
+            nl = np.searchsorted(sorted_lo, keys, "right") - st
+            nr = n_r - (np.searchsorted(sorted_hi, keys, "left") - st)
+            sa_l = cross + (c - off) * side
+            sa_r = cross + (top - c) * side
+            cost = b.ct + b.ci * 2.0 * (sa_l * nl + sa_r * nr) * inv_sa
+            cost = np.where((nl == 0) | (nr == 0), cost * b.empty_bonus, cost)
+            costs[:, col] = np.where((c > off) & (c < top), cost, np.inf)
+            values[:, col] = c
     j = np.argmin(costs, axis=1)
     rows = np.arange(r)
     cmin = costs[rows, j]
     node_min = np.minimum.reduceat(cmin, start)
-    hit = np.flatnonzero(cmin == node_min[ln])
+    hit = np.flatnonzero(cmin == np.repeat(node_min, cnt))
     _, first = np.unique(ln[hit], return_index=True)
     pick = hit[first]
     return node_min, j[pick] // 2, values[pick, j[pick]]
@@ -170,10 +176,16 @@ def _choose_sah(b, cand, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
     best = np.full(cand.size, np.inf)
     axis = np.zeros(cand.size, np.int64)
     split = np.zeros(cand.size)
-    for is_exact, fn in ((nc <= b.exact_below, _choose_exact), (nc > b.exact_below, _choose_binned)):
-        pos = np.flatnonzero(is_exact)
+    # Exact sweep for small nodes; binning above, with bins = the power of two >= N (at least
+    # 4, at most ``bins``): the binned work scales with nodes x bins, not with references.
+    groups = [(nc <= b.exact_below, _choose_exact, ())]
+    nbins = np.minimum(b.bins, np.maximum(4, 1 << np.ceil(np.log2(np.maximum(nc, 1))).astype(np.int64)))
+    for nb in np.unique(nbins[nc > b.exact_below]):
+        groups.append(((nc > b.exact_below) & (nbins == nb), _choose_binned, (int(nb),)))
+    for mask, fn, extra in groups:
+        pos = np.flatnonzero(mask)
         if pos.size:
-            c, a, s = fn(b, cand[pos], n, node_lo, node_hi, sa, r_node, r_lo, r_hi)
+            c, a, s = fn(b, cand[pos], n, node_lo, node_hi, sa, r_node, r_lo, r_hi, *extra)
             best[pos], axis[pos], split[pos] = c, a, s
     ok = best < b.ci * nc
     return axis, split, ok
