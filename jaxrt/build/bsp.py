@@ -36,14 +36,18 @@ __all__ = ["build_bsp", "BSP_DEFAULTS"]
 #:
 #: * ``min_prims=2``: a node with at most two references becomes a leaf (the paper's "minimum
 #:   number of objects").
-#: * ``max_depth=None`` means ``round(4 + log2 N)``, capped at 40. The midpoint tree does not
+#: * ``max_depth=None`` means ``round(7 + log2 N)``, capped at 40 (26 on the sphereflake,
+#:   24 on the tree). The midpoint tree does not
 #:   adapt to the geometry, so a deep limit only duplicates straddlers; the pbrt/Mitsuba limit
 #:   ``8 + 1.3 log2 N`` (33 on the sphereflake) exploded to 46 M nodes and 9 GB (spec G).
 #: * ``max_no_progress=1``: a split that does not reduce the larger child's count below the
-#:   node's count (everything straddles, e.g. coincident primitives or a cell smaller than its
-#:   primitives) is "no progress"; a node whose path holds more than this many such splits
-#:   becomes a leaf instead. This is what keeps memory bounded on the sphereflake, where the
-#:   small spheres straddle the midpoint planes of cells not much larger than themselves.
+#:   node's count in *both* children (every reference straddles: coincident primitives, or a
+#:   cell inside one big primitive) is "no progress"; a node whose path holds more than this
+#:   many such splits becomes a leaf instead. (Counting splits whose larger child keeps every
+#:   reference would also count cutting off empty space next to a primitive that spans the
+#:   node, such as the sphereflake's floor: the tree then stopped at depth 3.) Memory stays
+#:   bounded through the depth limit: 26 levels give 71 k nodes and 1.34 references per
+#:   sphere on the sphereflake, while 33 levels and N <= 2 gave 46 M nodes (spec G).
 #: * ``traversal_cost`` / ``intersection_cost``: only for the reported SAH cost (same constants
 #:   as the KD tree, so that the two compare).
 BSP_DEFAULTS = dict(
@@ -151,6 +155,7 @@ class LevelBuilder:
         self.max_no_progress = max_no_progress
         self.ct = float(traversal_cost)
         self.ci = float(intersection_cost)
+        self.carry_bounds = True
 
     def run(self, choose) -> TreeArrays:
         prep = self.prep
@@ -171,6 +176,13 @@ class LevelBuilder:
         r_prim = np.arange(n_prims, dtype=np.int64)
         plo, phi = round_out_f32(np.maximum(prep.prim_lo, node_lo), np.minimum(prep.prim_hi, node_hi))
         box = np.concatenate([plo, phi]).astype(np.float32)
+        # Without clipping beyond the node box, a reference's clipped bounds classify exactly
+        # like its primitive's bounds (the split lies inside the node), so the bounds need not
+        # travel with the references: the midpoint BSP only moves primitive ids.
+        carry = self.carry_bounds
+        if not carry:
+            gbox = box.reshape(-1)
+            box = None
         bad = np.zeros(1, np.int64)
         root_sa = float(surface_area(node_lo, node_hi)[0])
         inv_root_sa = 1.0 / root_sa if root_sa > 0 else 0.0
@@ -192,8 +204,9 @@ class LevelBuilder:
             split = np.zeros(m, np.float64)
             cand = np.flatnonzero(~leaf)
             if cand.size:
-                c_axis, c_split, c_ok = choose(self, cand, n, node_lo, node_hi, sa,
-                                               r_node, box[:3], box[3:])
+                c_axis, c_split, c_ok = choose(self, cand, n, node_lo, node_hi, sa, r_node,
+                                               box[:3] if carry else None,
+                                               box[3:] if carry else None)
                 axis[cand] = np.where(c_ok, c_axis, LEAF)
                 split[cand] = np.where(c_ok, c_split, 0.0)
                 leaf[cand[~c_ok]] = True
@@ -203,13 +216,17 @@ class LevelBuilder:
             idx = np.flatnonzero(r_axis != LEAF)
             ax_i = r_axis[idx]
             s_i = split[r_node[idx]]
-            flat = box.reshape(-1)
-            go_l = flat[ax_i * r + idx] <= s_i
-            go_r = flat[(ax_i + 3) * r + idx] >= s_i
+            if carry:
+                flat, where_l, where_r = box.reshape(-1), ax_i * r + idx, (ax_i + 3) * r + idx
+            else:
+                p_i = r_prim[idx]
+                flat, where_l, where_r = gbox, ax_i * n_prims + p_i, (ax_i + 3) * n_prims + p_i
+            go_l = flat[where_l] <= s_i
+            go_r = flat[where_r] >= s_i
             if self.max_no_progress is not None and idx.size:
                 nl = np.bincount(r_node[idx[go_l]], minlength=m)
                 nr = np.bincount(r_node[idx[go_r]], minlength=m)
-                no_prog = (np.maximum(nl, nr) >= n) & (np.minimum(nl, nr) > 0) & (axis != LEAF)
+                no_prog = (np.minimum(nl, nr) >= n) & (axis != LEAF)
                 bad = bad + no_prog
                 stop = (bad > self.max_no_progress) & (axis != LEAF)
                 if stop.any():
@@ -265,28 +282,30 @@ class LevelBuilder:
             src = np.empty(total, np.int64)
             src[dest_l] = il
             src[dest_r] = ir
-            new_box = np.empty((6, total), np.float32)
-            for row in range(6):
-                np.take(box[row], src, out=new_box[row])
             new_prim = r_prim[src]
             new_node = np.repeat(np.arange(2 * n_split), counts)
-            # Clip the bounds to the child on the split axis.
-            nf = new_box.reshape(-1)
-            pos = (ax_i[go_l] + 3) * total + dest_l
-            nf[pos] = np.minimum(nf[pos], s_i[go_l].astype(np.float32))
-            pos = ax_i[go_r] * total + dest_r
-            nf[pos] = np.maximum(nf[pos], s_i[go_r].astype(np.float32))
-            tick("partition")
-            if self.clip_triangles and prep.num_triangles:
-                both = go_l & go_r & (r_prim[idx] < prep.num_triangles)
-                if both.any():
-                    b = np.flatnonzero(both)
-                    d_l = dest_l[(np.cumsum(go_l) - 1)[b]]
-                    d_r = dest_r[(np.cumsum(go_r) - 1)[b]]
-                    valid = self._clip(r_prim[idx[b]], ax_i[b], s_i[b], d_l, d_r, new_box)
-                    if valid is not None:
-                        new_box, new_prim, new_node = new_box[:, valid], new_prim[valid], new_node[valid]
-            tick("clip")
+            new_box = None
+            if carry:
+                new_box = np.empty((6, total), np.float32)
+                for row in range(6):
+                    np.take(box[row], src, out=new_box[row])
+                # Clip the bounds to the child on the split axis.
+                nf = new_box.reshape(-1)
+                pos = (ax_i[go_l] + 3) * total + dest_l
+                nf[pos] = np.minimum(nf[pos], s_i[go_l].astype(np.float32))
+                pos = ax_i[go_r] * total + dest_r
+                nf[pos] = np.maximum(nf[pos], s_i[go_r].astype(np.float32))
+                tick("partition")
+                if self.clip_triangles and prep.num_triangles:
+                    both = go_l & go_r & (r_prim[idx] < prep.num_triangles)
+                    if both.any():
+                        b = np.flatnonzero(both)
+                        d_l = dest_l[(np.cumsum(go_l) - 1)[b]]
+                        d_r = dest_r[(np.cumsum(go_r) - 1)[b]]
+                        valid = self._clip(r_prim[idx[b]], ax_i[b], s_i[b], d_l, d_r, new_box)
+                        if valid is not None:
+                            new_box, new_prim, new_node = new_box[:, valid], new_prim[valid], new_node[valid]
+                tick("clip")
             r_node, r_prim, box = new_node, new_prim, new_box
             node_lo, node_hi = new_lo, new_hi
             bad = np.repeat(bad[sp], 2)
@@ -367,11 +386,11 @@ def build_bsp(scene, **kwargs) -> TreeArrays:
     """Build a midpoint BSP tree (paper 3.1) for ``scene``.
 
     Keyword arguments (defaults in :data:`BSP_DEFAULTS`):
-        max_depth: deepest allowed leaf depth (root = 0); None means ``round(4 + log2 N)``
+        max_depth: deepest allowed leaf depth (root = 0); None means ``round(7 + log2 N)``
             capped at 40.
         min_prims: a node with at most this many references becomes a leaf.
         max_no_progress: a node becomes a leaf when more than this many splits on its path
-            (its own included) left the larger child with all of the node's references; None
+            (its own included) sent all of the node's references to both children; None
             disables the rule.
         traversal_cost, intersection_cost: constants for the reported SAH cost only.
 
@@ -386,13 +405,14 @@ def build_bsp(scene, **kwargs) -> TreeArrays:
     prep = Prepared(scene)
     n = prep.num_prims
     if params["max_depth"] is None:
-        params["max_depth"] = min(40, int(round(4 + math.log2(max(n, 1)))))
+        params["max_depth"] = min(40, int(round(7 + math.log2(max(n, 1)))))
     if n == 0:
         return empty_tree(prep, "bsp", params, t0)
     builder = LevelBuilder(prep, max_depth=params["max_depth"], min_prims=params["min_prims"],
                            clip_triangles=False, max_no_progress=params["max_no_progress"],
                            traversal_cost=params["traversal_cost"],
                            intersection_cost=params["intersection_cost"])
+    builder.carry_bounds = False
     tree = builder.run(_choose_midpoint)
     tree.stats.kind = "bsp"
     tree.stats.params = params
