@@ -10,9 +10,9 @@ Candidate planes, per node, on all three axes:
   bound that lies strictly inside the node, with exact counts (a segmented sweep: the bounds of
   all such nodes are sorted once per axis under a key ``node + position``, and counts come from
   ``searchsorted``);
-* larger nodes: min-max binning with ``bins`` equal bins per axis (a reference's lower bound is
-  counted in the bin holding it, its upper bound likewise; the bin boundaries are the
-  candidates).
+* larger nodes: min-max binning with ``clip(N // 2, 4, bins)`` equal bins per axis (a
+  reference's lower bound is counted in the bin holding it, its upper bound likewise; the bin
+  boundaries are the candidates). All binned nodes of a level share one ragged flat array.
 
 Candidate positions are rounded to float32 before they are costed, and a candidate that rounds
 onto the node's boundary is discarded. Classification is conservative (``lo <= split`` goes left,
@@ -37,12 +37,13 @@ __all__ = ["build_kd", "KD_DEFAULTS"]
 #:
 #: * ``traversal_cost=15, intersection_cost=20, empty_bonus=0.8``: Wald & Havran's constants.
 #: * ``max_depth=None``: ``round(8 + 1.3 floor(log2 N))`` capped at 48 (pbrt-v3 / Mitsuba).
-#: * ``min_prims=1``: nodes with at most one reference become leaves without costing splits
-#:   (the SAH would still cut empty space off single primitives; that costs many nodes for
-#:   little: see the report in the benchmarks).
-#: * ``bins=32``: min-max bins per axis for nodes above ``exact_below`` references.
-#: * ``exact_below=16``: exact sweep over the primitive bounds for nodes with at most this many
-#:   references.
+#: * ``min_prims=1``: nodes with at most one reference become leaves. (Left to the SAH, a single
+#:   primitive still gets empty space cut off it while that removes more than half the area.)
+#: * ``bins=32``: min-max bins per axis for large nodes; a node with N references gets
+#:   ``clip(N // 2, 4, bins)`` bins (the binned work scales with nodes x bins; full 32 bins
+#:   everywhere cost about 3x the time on the sphereflake for the same SAH cost).
+#: * ``exact_below=4``: exact sweep over the primitive bounds for nodes with at most this many
+#:   references (16 gave 3 % fewer nodes and the same SAH cost, at ~1.3x the build time).
 #: * ``clip_triangles=True``: perfect splits for triangles.
 KD_DEFAULTS = dict(
     traversal_cost=15.0,
@@ -51,7 +52,7 @@ KD_DEFAULTS = dict(
     max_depth=None,
     min_prims=1,
     bins=32,
-    exact_below=16,
+    exact_below=4,
     clip_triangles=True,
 )
 
@@ -74,45 +75,81 @@ def _sah_cost(b, a, planes, lo, hi, sa, nl, nr):
     return np.where(valid, cost, np.inf)
 
 
-def _choose_binned(b, nodes, n, node_lo, node_hi, sa, r_node, r_lo, r_hi, nb):
+def _first_per_segment(cost, seg_start, seg_len):
+    """Per segment of ``cost``: the minimum and the index of its first occurrence."""
+    seg_min = np.minimum.reduceat(cost, seg_start)
+    hit = np.flatnonzero(cost == np.repeat(seg_min, seg_len))
+    seg = np.repeat(np.arange(seg_start.size), seg_len)[hit]
+    first = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
+    return seg_min, hit[first]
+
+
+def _choose_binned(b, nodes, nbk, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
+    """Min-max binned SAH for ``nodes``, node i with ``nbk[i]`` bins per axis (a ragged layout:
+    the bins of all nodes lie in one flat array, so that every node is handled at once)."""
     m = node_lo.shape[1]
     k = nodes.size
+    f32 = np.float32
     local = np.full(m, -1, np.int64)
     local[nodes] = np.arange(k)
     ln_all = local[r_node]
     rsel = np.flatnonzero(ln_all >= 0)
     ln = ln_all[rsel]
+    bstart = np.cumsum(nbk) - nbk
+    total = int(nbk.sum())
+    bin_node = np.repeat(np.arange(k), nbk)
+    within = np.arange(total) - np.repeat(bstart, nbk)
+    frac = ((within + 1) / np.repeat(nbk, nbk)).astype(f32)    # boundary after each bin
+    not_last = within < np.repeat(nbk, nbk) - 1
     lo = node_lo[:, nodes]
     hi = node_hi[:, nodes]
     ext = hi - lo
-    cnt = n[nodes][:, None]
-    sa_k = sa[nodes]
-    frac = np.arange(1, nb) / nb
+    cnt = n[nodes]
+    n_b = np.repeat(cnt.astype(f32), nbk)
+    inv_sa_b = np.repeat((2.0 / sa[nodes]).astype(f32), nbk)
+    ref_base = bstart[ln]
+    nb_top = nbk[ln] - 1
     best = np.full(k, np.inf)
     best_axis = np.zeros(k, np.int64)
-    best_split = np.zeros(k)
-    rows = np.arange(k)
+    best_frac = np.zeros(k)
     for a in range(3):
         ea = ext[a]
-        scale = np.where(ea > 0, nb / np.where(ea > 0, ea, 1.0), 0.0)
-        base = ln * nb
-        off = lo[a][ln]
+        scale = np.where(ea > 0, nbk / np.where(ea > 0, ea, 1.0), 0.0).astype(f32)
+        off = lo[a].astype(f32)[ln]
         sc = scale[ln]
-        bl = np.clip(((r_lo[a, rsel] - off) * sc).astype(np.int64), 0, nb - 1)
-        bh = np.clip(((r_hi[a, rsel] - off) * sc).astype(np.int64), 0, nb - 1)
-        hl = np.bincount(base + bl, minlength=k * nb).reshape(k, nb)
-        hh = np.bincount(base + bh, minlength=k * nb).reshape(k, nb)
-        nl = np.cumsum(hl, axis=1)[:, :-1]
-        nr = cnt - np.cumsum(hh, axis=1)[:, :-1]
-        planes = to_f32(lo[a][:, None] + ea[:, None] * frac)
-        cost = _sah_cost(b, a, planes, lo, hi, sa_k, nl, nr)
-        j = np.argmin(cost, axis=1)
-        c = cost[rows, j]
-        better = c < best
-        best = np.where(better, c, best)
+        bl = ((r_lo[a, rsel] - off) * sc).astype(np.int64)
+        bh = ((r_hi[a, rsel] - off) * sc).astype(np.int64)
+        np.clip(bl, 0, nb_top, out=bl)
+        np.clip(bh, 0, nb_top, out=bh)
+        hl = np.bincount(ref_base + bl, minlength=total)
+        hh = np.bincount(ref_base + bh, minlength=total)
+        cl = np.cumsum(hl)
+        ch = np.cumsum(hh)
+        nl = (cl - np.repeat(cl[bstart] - hl[bstart], nbk)).astype(f32)
+        nr = n_b - (ch - np.repeat(ch[bstart] - hh[bstart], nbk)).astype(f32)
+        e_b = np.repeat(ea.astype(f32), nbk)
+        eb = ext[(a + 1) % 3]
+        ec = ext[(a + 2) % 3]
+        cross = np.repeat((eb * ec).astype(f32), nbk)
+        side = np.repeat((eb + ec).astype(f32), nbk)
+        w = frac * e_b
+        cost = (cross + w * side) * nl
+        cost += (cross + (e_b - w) * side) * nr
+        cost *= inv_sa_b * f32(b.ci)
+        cost += f32(b.ct)
+        cost[(nl == 0) | (nr == 0)] *= f32(b.empty_bonus)
+        cost[~not_last | (e_b <= 0)] = np.inf
+        c_min, at = _first_per_segment(cost, bstart, nbk)
+        better = c_min < best
+        best = np.where(better, c_min, best)
         best_axis = np.where(better, a, best_axis)
-        best_split = np.where(better, planes[rows, j], best_split)
-    return best, best_axis, best_split
+        best_frac = np.where(better, frac[at], best_frac)
+    rows = np.arange(k)
+    blo = lo[best_axis, rows]
+    bhi = hi[best_axis, rows]
+    split = to_f32(blo + (bhi - blo) * best_frac.astype(np.float64))
+    best = np.where((split > blo) & (split < bhi), best, np.inf)
+    return best, best_axis, split
 
 
 def _choose_exact(b, nodes, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
@@ -176,16 +213,15 @@ def _choose_sah(b, cand, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
     best = np.full(cand.size, np.inf)
     axis = np.zeros(cand.size, np.int64)
     split = np.zeros(cand.size)
-    # Exact sweep for small nodes; binning above, with bins = the power of two >= N (at least
-    # 4, at most ``bins``): the binned work scales with nodes x bins, not with references.
-    groups = [(nc <= b.exact_below, _choose_exact, ())]
-    nbins = np.minimum(b.bins, np.maximum(4, 1 << np.ceil(np.log2(np.maximum(nc, 1))).astype(np.int64)))
-    for nb in np.unique(nbins[nc > b.exact_below]):
-        groups.append(((nc > b.exact_below) & (nbins == nb), _choose_binned, (int(nb),)))
-    for mask, fn, extra in groups:
+    # Exact sweep for small nodes; binning above, with N / 2 bins (at least 4, at most
+    # ``bins``): the binned work scales with nodes x bins, so small nodes get few bins.
+    exact = nc <= b.exact_below
+    nbk = np.minimum(b.bins, np.maximum(4, nc // 2))
+    for mask, fn, extra in ((exact, _choose_exact, ()), (~exact, _choose_binned, None)):
         pos = np.flatnonzero(mask)
         if pos.size:
-            c, a, s = fn(b, cand[pos], n, node_lo, node_hi, sa, r_node, r_lo, r_hi, *extra)
+            args = () if extra is not None else (nbk[pos],)
+            c, a, s = fn(b, cand[pos], *args, n, node_lo, node_hi, sa, r_node, r_lo, r_hi)
             best[pos], axis[pos], split[pos] = c, a, s
     ok = best < b.ci * nc
     return axis, split, ok
@@ -200,7 +236,8 @@ def build_kd(scene, **kwargs):
         max_depth: deepest allowed leaf depth (root = 0); None means
             ``round(8 + 1.3 floor(log2 N))`` capped at 48.
         min_prims: nodes with at most this many references become leaves.
-        bins: min-max bins per axis for nodes with more than ``exact_below`` references.
+        bins: most min-max bins per axis for nodes with more than ``exact_below`` references
+            (a node with N references gets ``clip(N // 2, 4, bins)``).
         exact_below: nodes with at most this many references use an exact sweep.
         clip_triangles: clip straddling triangles to the split plane ("perfect splits").
 
