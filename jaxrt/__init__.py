@@ -5,6 +5,10 @@ The public API is re-exported here; the modules behind it are one concept each:
 (frozen arrays), ``intersect`` and ``traverse`` (jitted), ``shade``, ``render``, ``scenes``.
 """
 
+from . import devices as _devices
+
+_devices.configure()  # one CPU device per core; must precede any JAX operation
+
 from .errors import JaxrtError, SceneError, SceneFileError
 from .scene import Camera, Materials, Scene, default_light_intensity
 

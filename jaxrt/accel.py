@@ -44,6 +44,12 @@ class Accel:
     stats: TreeStats
     stack: int
     num_primitives: int
+    num_triangles: int = 0
+
+    @property
+    def kinds_present(self) -> tuple[bool, bool]:
+        """Whether the scene has (triangles, spheres): static flags for the traversal."""
+        return self.num_triangles > 0, self.num_primitives - self.num_triangles > 0
 
     def __repr__(self):
         s = self.stats
@@ -80,14 +86,15 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
         if params:
             raise TypeError(f"accel 'none' takes no parameters, got {sorted(params)}")
         stats = TreeStats("none", 1, 1, int(n == 0), 0, n, n, 20.0 * n)
-        return Accel("none", prims, None, None, stats, 0, n)
+        return Accel("none", prims, None, None, stats, 0, n, scene.num_triangles)
     from .build import build_bsp, build_kd
 
     start = time.perf_counter()
     arrays = (build_kd if accel == "kd" else build_bsp)(scene, **params)
     seconds = time.perf_counter() - start
     arrays.stats.build_seconds = seconds
-    return Accel(accel, prims, freeze(arrays), arrays, arrays.stats, stack_depth(arrays), n)
+    return Accel(accel, prims, freeze(arrays), arrays, arrays.stats, stack_depth(arrays), n,
+                 scene.num_triangles)
 
 
 def _as_rays(origins, directions, t_min, t_max, width):
@@ -157,7 +164,9 @@ def intersect(tree: Accel, origins, directions, *, any_hit: bool = False, t_min=
                     steps=np.zeros(0, np.int32), idle=0)
     if slots is None:
         slots = max(1, 4096 // packet_width)
-    r = trace(tree.tree, tree.prims.rows, rays, any_hit=any_hit, slots=slots, stack=tree.stack)
+    tri, sph = tree.kinds_present
+    r = trace(tree.tree, tree.prims.rows, rays, any_hit=any_hit, slots=slots, stack=tree.stack,
+              triangles=tri, spheres=sph)
     out = {k: np.asarray(getattr(r, k)).reshape(-1)[:n]
            for k in ("t", "prim", "interior", "leaves", "tests", "iterations")}
     out["steps"] = np.asarray(r.steps)[: -(-n // packet_width)]

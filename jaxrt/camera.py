@@ -64,8 +64,9 @@ def primary_rays(basis, tiles, width, height):
         padding. width, height: image size (scalars).
 
     Returns:
-        (ox, oy, oz, dx, dy, dz, valid, px, py): unit directions, lanes outside the image or
-        in padding tiles have ``valid`` False; px, py are the pixel coordinates.
+        (ox, oy, oz, dx, dy, dz, valid, px, py): origins (P, 1), shared by each packet; unit
+        directions (P, TILE*TILE); lanes outside the image or in padding tiles have ``valid``
+        False; px, py are the pixel coordinates.
     """
     lane = jnp.arange(TILE * TILE, dtype=jnp.int32)
     px = tiles[:, :1] * TILE + lane[None, :] % TILE
@@ -76,5 +77,5 @@ def primary_rays(basis, tiles, width, height):
     eye, fwd, right, down = basis[0], basis[1], basis[2], basis[3]
     d = [fwd[k] + fx * right[k] + fy * down[k] for k in range(3)]
     inv_len = 1.0 / jnp.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-    o = [jnp.broadcast_to(eye[k], px.shape) for k in range(3)]
+    o = [jnp.broadcast_to(eye[k], (px.shape[0], 1)) for k in range(3)]
     return (*o, d[0] * inv_len, d[1] * inv_len, d[2] * inv_len, valid, px, py)

@@ -73,13 +73,14 @@ def _cross(ax, ay, az, bx, by, bz):
     return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
 
 
-def hit_row(row, ox, oy, oz, dx, dy, dz, tmin, tmax):
+def hit_row(row, ox, oy, oz, dx, dy, dz, tmin, tmax, *, triangles=True, spheres=True):
     """Intersect rays with primitives given as row columns; everything broadcasts.
 
     Arguments:
         row: a sequence of ROW arrays (the columns of gathered rows), each broadcastable.
         ox..dz: ray origins and directions (directions need not be unit length).
         tmin, tmax: the accepted parametric range; a hit needs tmin < t < tmax.
+        triangles, spheres: False leaves that kind's test out (static).
 
     Returns:
         (t, u, v): t of the nearest hit inside the range, or +inf; for triangles the
@@ -111,7 +112,11 @@ def hit_row(row, ox, oy, oz, dx, dy, dz, tmin, tmax):
     ok_sph = (h >= 0.0) & (t_sph > tmin) & (t_sph < tmax)
     is_tri = kind == KIND_TRIANGLE
     is_sph = kind == KIND_SPHERE
-    t = jnp.where(is_tri & ok_tri, t_tri, jnp.where(is_sph & ok_sph, t_sph, jnp.inf))
+    t = jnp.inf
+    if spheres:
+        t = jnp.where(is_sph & ok_sph, t_sph, t)
+    if triangles:
+        t = jnp.where(is_tri & ok_tri, t_tri, t)
     return t, jnp.where(is_tri, u, 0.0), jnp.where(is_tri, v, 0.0)
 
 

@@ -28,6 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from jax.sharding import PartitionSpec as P
+
+from . import devices
 from .accel import ACCELS, Accel, build
 from .camera import TILE, camera_basis, primary_rays, tile_order
 from .errors import SceneError
@@ -68,9 +71,14 @@ class RenderResult:
     tree_stats: object
 
 
-def _cast(tree, rows, stack, rays: Rays, any_hit, width, slots):
-    """Trace (P, 64)-laid rays; ``width`` 64 keeps the tiles as packets, 1 traces per ray."""
-    shape = rays.ox.shape
+def _cast(tree, rows, stack, rays: Rays, any_hit, width, slots, kinds):
+    """Trace (P, 64)-laid rays; ``width`` 64 keeps the tiles as packets, 1 traces per ray.
+
+    Origins may be (P, 1) (shared per packet); they stay so when the packets are kept.
+    """
+    shape = rays.dx.shape
+    if tree is None or width != shape[1]:
+        rays = Rays(*(jnp.broadcast_to(c, shape) for c in rays))
     if tree is None:
         flat = [jnp.ravel(c) for c in rays]
         t, prim = brute_force(rows, *flat, any_hit=any_hit)
@@ -81,22 +89,23 @@ def _cast(tree, rows, stack, rays: Rays, any_hit, width, slots):
                      iterations=live * max(n_rows // 128, 1))
         return t.reshape(shape), prim.reshape(shape), {k: v.reshape(shape) for k, v in stats.items()}
     total = shape[0] * shape[1]
-    packed = Rays(*(c.reshape(total // width, width) for c in rays))
-    r = trace(tree, rows, packed, any_hit=any_hit, slots=slots, stack=stack)
+    packed = rays if width == shape[1] else Rays(*(c.reshape(total // width, width) for c in rays))
+    r = trace(tree, rows, packed, any_hit=any_hit, slots=slots, stack=stack,
+              triangles=kinds[0], spheres=kinds[1])
     stats = {k: getattr(r, k).reshape(shape) for k in STATS}
     return r.t.reshape(shape), r.prim.reshape(shape), stats
 
 
-@functools.partial(jax.jit, static_argnames=("stack", "depth", "shadows", "refl_width", "slots"))
 def _render_chunk(tree, prims, mats, lights, background, basis, tiles, size, ambient, *,
-                  stack, depth, shadows, refl_width, slots):
+                  stack, depth, shadows, refl_width, slots, kinds_present):
     rows = prims.rows
     width, height = size[0], size[1]
     ox, oy, oz, dx, dy, dz, valid, _, _ = primary_rays(basis, tiles, width, height)
-    shape = ox.shape
+    shape = dx.shape
     inf = jnp.full(shape, jnp.inf, jnp.float32)
     rays = Rays(ox, oy, oz, dx, dy, dz, jnp.where(valid, 0.0, jnp.inf), inf)
-    t, prim, st = _cast(tree, rows, stack, rays, False, TILE * TILE, slots)
+    t, prim, st = _cast(tree, rows, stack, rays, False, TILE * TILE, slots, kinds_present)
+    ox, oy, oz = (jnp.broadcast_to(c, shape) for c in (ox, oy, oz))
     kinds = {"primary": dict(st, rays=valid.astype(jnp.int32))}
     shadow_stats = {k: jnp.zeros(shape, jnp.int32) for k in (*STATS, "rays")}
     color = [jnp.zeros(shape, jnp.float32) for _ in range(3)]
@@ -125,10 +134,10 @@ def _render_chunk(tree, prims, mats, lights, background, basis, tiles, size, amb
                 if not shadows:
                     return facing
                 lo = jnp.where(facing, 0.0, jnp.inf)
-                srays = Rays(jnp.broadcast_to(lp[0], shape), jnp.broadcast_to(lp[1], shape),
-                             jnp.broadcast_to(lp[2], shape), d[0], d[1], d[2], lo,
+                at_light = [jnp.broadcast_to(lp[k], (shape[0], 1)) for k in range(3)]
+                srays = Rays(*at_light, d[0], d[1], d[2], lo,
                              jnp.full(shape, 1.0 - 1e-6, jnp.float32))
-                _, occ, s = _cast(tree, rows, stack, srays, True, TILE * TILE, slots)
+                _, occ, s = _cast(tree, rows, stack, srays, True, TILE * TILE, slots, kinds_present)
                 for k in STATS:
                     sstats[k] = sstats[k] + s[k]
                 sstats["rays"] = sstats["rays"] + facing.astype(jnp.int32)
@@ -153,10 +162,20 @@ def _render_chunk(tree, prims, mats, lights, background, basis, tiles, size, amb
         dx, dy, dz = reflect(dx, dy, dz, surf["nx"], surf["ny"], surf["nz"])
         rays = Rays(ox, oy, oz, dx, dy, dz, jnp.where(active, 0.0, jnp.inf), inf)
         refl_slots = slots * (TILE * TILE) // refl_width
-        t, prim, st = _cast(tree, rows, stack, rays, False, refl_width, refl_slots)
+        t, prim, st = _cast(tree, rows, stack, rays, False, refl_width, refl_slots, kinds_present)
         kinds[f"reflection{level + 1}"] = dict(st, rays=active.astype(jnp.int32))
     kinds["shadow"] = shadow_stats
     return jnp.stack(color), kinds
+
+
+@functools.lru_cache(maxsize=None)
+def _chunk_function(statics: tuple, n_devices: int):
+    """The jitted chunk renderer for these static settings, split over the devices: each
+    device traces its share of the chunk's tiles (dealt out in turn) on its own core."""
+    body = functools.partial(_render_chunk, **dict(statics))
+    rep, split = P(), P(devices.AXIS)
+    return jax.jit(jax.shard_map(body, mesh=devices.mesh(), in_specs=(rep,) * 6 + (split, rep, rep),
+                                 out_specs=(P(None, devices.AXIS), split), check_vma=False))
 
 
 _COMPILED: dict = {}
@@ -175,7 +194,7 @@ def _scene_arrays(scene: Scene):
 
 def render(scene: Scene, *, accel="kd", width: int | None = None, height: int | None = None,
            max_depth: int = 3, shadows: bool = True, ambient: float = 0.0,
-           chunk_tiles: int = 1024, reflection_packets: bool = False, slots: int = 64,
+           chunk_tiles: int = 16384, reflection_packets: bool = False, slots: int = 64,
            progress: bool | None = None) -> RenderResult:
     """Render a scene with Whitted ray tracing.
 
@@ -219,24 +238,30 @@ def render(scene: Scene, *, accel="kd", width: int | None = None, height: int | 
         raise SceneError(f"accel must be a name or an Accel, got {type(accel).__name__}")
 
     tiles = tile_order(width, height)
-    per_call = min(chunk_tiles, bucket_size(tiles.shape[0], 1))
+    n_dev = devices.count()
+    per_call = max(min(chunk_tiles, bucket_size(tiles.shape[0], 1)), n_dev)
+    per_call = -(-per_call // n_dev) * n_dev
     n_chunks = -(-tiles.shape[0] // per_call)
     padded = np.full((n_chunks * per_call, 2), -1, np.int32)
     padded[: tiles.shape[0]] = tiles
     mats, lights, background = _scene_arrays(scene)
     basis = jnp.asarray(camera_basis(scene.camera, width, height))
     size = jnp.asarray([width, height], jnp.int32)
-    statics = dict(stack=tree.stack, depth=int(max_depth), shadows=bool(shadows),
-                   refl_width=TILE * TILE if reflection_packets else 1, slots=int(slots))
-    args = (tree.tree, tree.prims, mats, lights, background, basis,
-            jnp.asarray(padded[:per_call]), size, jnp.float32(ambient))
+    statics = tuple(sorted(dict(
+        stack=tree.stack, depth=int(max_depth), shadows=bool(shadows),
+        refl_width=TILE * TILE if reflection_packets else 1, slots=int(slots),
+        kinds_present=tree.kinds_present).items()))
+    fixed = devices.replicate((tree.tree, tree.prims, mats, lights, background, basis))
+    extra = devices.replicate((size, jnp.float32(ambient)))
+    chunks = [devices.split(jnp.asarray(devices.interleave(padded[c * per_call:(c + 1) * per_call], n_dev)))
+              for c in range(n_chunks)]
+    args = (*fixed, chunks[0], *extra)
     key = (jax.tree_util.tree_structure(args),
-           tuple((a.shape, a.dtype) for a in jax.tree_util.tree_leaves(args)),
-           tuple(sorted(statics.items())))
+           tuple((a.shape, a.dtype) for a in jax.tree_util.tree_leaves(args)), statics, n_dev)
     start = time.perf_counter()
     compiled = _COMPILED.get(key)
     if compiled is None:
-        compiled = _render_chunk.lower(*args, **statics).compile()
+        compiled = _chunk_function(statics, n_dev).lower(*args).compile()
         _COMPILED[key] = compiled
     timings["compile"] = time.perf_counter() - start
 
@@ -251,9 +276,8 @@ def render(scene: Scene, *, accel="kd", width: int | None = None, height: int | 
                disable=not show, leave=False)
     pending = None
     for c in range(n_chunks):
-        chunk = padded[c * per_call:(c + 1) * per_call]
-        out = compiled(tree.tree, tree.prims, mats, lights, background, basis, jnp.asarray(chunk),
-                       size, jnp.float32(ambient))
+        chunk = devices.interleave(padded[c * per_call:(c + 1) * per_call], n_dev)
+        out = compiled(*fixed, chunks[c], *extra)
         if pending is not None:
             _scatter(image, stats, *pending, width, height)
             bar.update(1)

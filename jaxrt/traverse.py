@@ -47,7 +47,10 @@ _REL = 4e-6  # relative slack for interval and box decisions (about 32 float32 u
 class Rays(NamedTuple):
     """Rays in packets: every field is (P, W) float32 (P packets of W rays).
 
-    Lanes that carry no ray have ``tmin > tmax`` (e.g. tmin = +inf).
+    The origin fields may instead be (P, 1): a packet whose rays share one origin (camera
+    rays, shadow rays from a light), which saves per-ray work in the loop.
+
+    Lanes that carry no ray have ``tmin >= tmax`` (e.g. tmin = +inf).
     """
 
     ox: jax.Array
@@ -96,9 +99,11 @@ def _select_axis(ax, x, y, z):
     return jnp.where(ax == 0, x, jnp.where(ax == 1, y, z))
 
 
-@functools.partial(jax.jit, static_argnames=("any_hit", "slots", "stack", "refill"))
+@functools.partial(jax.jit, static_argnames=("any_hit", "slots", "stack", "refill", "triangles",
+                                             "spheres"))
 def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: int = 64,
-          stack: int = 32, refill: int = 8) -> TraceResult:
+          stack: int = 32, refill: int = 8, triangles: bool = True,
+          spheres: bool = True) -> TraceResult:
     """Trace packets of rays through a frozen tree.
 
     Arguments:
@@ -109,16 +114,22 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
             finding the closest one.
         slots: packets in flight at once. stack: stack entries per slot (> tree depth).
         refill: iterations between refills of finished slots.
+        triangles, spheres: whether the scene has primitives of that kind (static: the test
+            for an absent kind is left out of the loop).
 
     Returns:
         A :class:`TraceResult`: ``t`` (+inf on a miss) and ``prim`` (-1 on a miss) per ray,
         and the statistics.
     """
-    num_packets, width = rays.ox.shape
+    num_packets, width = rays.dx.shape
     S, W, D, P = slots, width, stack, num_packets
     f32, i32 = jnp.float32, jnp.int32
     lanes = (S, W)
     slot_ids = jnp.arange(S)
+    # The queue lists only packets with at least one ray: empty packets cost nothing.
+    has_rays = jnp.any(rays.tmin < rays.tmax, axis=1)
+    queue = jnp.nonzero(has_rays, size=P, fill_value=P)[0].astype(i32)
+    queued = jnp.sum(has_rays.astype(i32))
 
     def load(state):
         """Write finished slots' results, then give free slots the next packets."""
@@ -130,12 +141,12 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
         for k in ("interior", "leaves", "tests", "iterations"):
             outs[k] = outs[k].at[out_at].set(state["n_" + k], mode="drop")
         outs["steps"] = outs["steps"].at[out_at].set(state["steps"], mode="drop")
-        # Assign the next packets in slot order.
+        # Assign the next packets of the queue in slot order.
         rank = jnp.cumsum(free.astype(i32)) - 1
         new = state["next"] + rank
-        gets = free & (new < P)
-        pkt = jnp.where(free, jnp.where(gets, new, P), state["pkt"])
-        nxt = jnp.minimum(state["next"] + jnp.sum(free.astype(i32)), P)
+        gets = free & (new < queued)
+        pkt = jnp.where(free, jnp.where(gets, queue[jnp.clip(new, 0, P - 1)], P), state["pkt"])
+        nxt = jnp.minimum(state["next"] + jnp.sum(free.astype(i32)), queued)
         src = jnp.clip(pkt, 0, P - 1)
         g = gets[:, None]
         ray = {k: jnp.where(g, getattr(rays, k)[src], state["ray"][k]) for k in Rays._fields}
@@ -171,20 +182,10 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
         unhit = (prim < 0) if any_hit else True
         cap = best + _REL * jnp.abs(best)
         live = active[:, None] & (lo <= jnp.minimum(hi, cap)) & unhit
-        # Test one primitive of the current leaf against the packet.
-        in_leaf = active & (s["cur"] < s["end"])
-        pid = tree.leaf_prims[jnp.clip(s["cur"], 0, tree.leaf_prims.shape[0] - 1)]
-        row = rows[pid]
-        cols = [row[:, k:k + 1] for k in range(ROW)]
-        th, _, _ = hit_row(cols, *o, *d, ray["tmin"], best)
-        testing = in_leaf[:, None] & live
-        better = testing & (th < best)
-        best = jnp.where(better, th, best)
-        prim = jnp.where(better, pid[:, None], prim)
-        cur = jnp.where(in_leaf, s["cur"] + 1, s["cur"])
-        # Visit the current node: enter a leaf, or descend an interior node.
+        cur, end = s["cur"], s["end"]
+        # Visit the current node: descend an interior node, or enter a leaf.
         node = s["node"]
-        at_node = active & ~in_leaf & (node >= 0)
+        at_node = active & (cur >= end) & (node >= 0)
         n = jnp.clip(node, 0)
         ax, split, child, count = tree.axis[n], tree.split[n], tree.child[n], tree.count[n]
         is_leaf = ax == LEAF
@@ -200,7 +201,7 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
         ts_lo = jnp.where(da != 0.0, ts - slack, -jnp.inf)
         ts_hi = jnp.where(da != 0.0, ts + slack, jnp.inf)
         pos, neg = da > 0.0, da < 0.0
-        # Each ray's interval in the left (<= split) and right child.
+        # Each ray's interval in the left (<= split) and the right child.
         l_lo = jnp.where(neg, jnp.maximum(lo, ts_lo), lo)
         l_hi = jnp.where(pos, jnp.minimum(hi, ts_hi), jnp.where(neg | (oa <= sp_), hi, -jnp.inf))
         r_lo = jnp.where(pos, jnp.maximum(lo, ts_lo), lo)
@@ -222,15 +223,28 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
         lo = jnp.where(desc, jnp.where(tl, l_lo, r_lo), lo)
         hi = jnp.where(desc, jnp.where(tl, l_hi, r_hi), hi)
         node = jnp.where(interior, jnp.where(go_l | go_r, nxt, -1), node)
-        end = jnp.where(entering, child + count, s["end"])
+        end = jnp.where(entering, child + count, end)
         cur = jnp.where(entering, child, cur)
         node = jnp.where(entering, -1, node)
-        # Pop when this slot has nothing left here.
+        # Test one primitive of the current leaf (entered now or before) against the packet.
+        in_leaf = active & (cur < end)
+        pid = tree.leaf_prims[jnp.clip(cur, 0, tree.leaf_prims.shape[0] - 1)]
+        row = rows[pid]
+        cols = [row[:, k:k + 1] for k in range(ROW)]
+        th, _, _ = hit_row(cols, *o, *d, ray["tmin"], best, triangles=triangles, spheres=spheres)
+        testing = in_leaf[:, None] & live
+        better = testing & (th < best)
+        best = jnp.where(better, th, best)
+        prim = jnp.where(better, pid[:, None], prim)
+        cur = jnp.where(in_leaf, cur + 1, cur)
+        # Pop when this slot has nothing left here; finish when the stack is empty (or, for
+        # any-hit, when every ray of the packet has its answer).
         need_pop = active & (node < 0) & (cur >= end)
         if any_hit:
-            need_pop = need_pop | (active & ~jnp.any((prim < 0) & (ray["tmin"] <= ray["tmax"]), axis=1))
-        finished = need_pop & (sp == 0) if not any_hit else need_pop & ((sp == 0) | ~jnp.any(
-            (prim < 0) & (ray["tmin"] <= ray["tmax"]), axis=1))
+            settled = ~jnp.any((prim < 0) & (ray["tmin"] < ray["tmax"]), axis=1)
+            finished = active & (settled | (need_pop & (sp == 0)))
+        else:
+            finished = need_pop & (sp == 0)
         popping = need_pop & ~finished
         top = stk[slot_ids, jnp.clip(sp - 1, 0)]
         p_lo, p_hi = _clip_box(tree.box[top], o, d, inv, ray["tmin"], best)
@@ -239,8 +253,6 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
         hi = jnp.where(pp, p_hi, hi)
         node = jnp.where(popping, top, node)
         sp = jnp.where(popping, sp - 1, sp)
-        cur = jnp.where(need_pop, 0, cur)
-        end = jnp.where(need_pop, 0, end)
         # Statistics.
         i = lambda m: m.astype(i32)
         out = dict(s)
@@ -260,7 +272,8 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
     zi = jnp.zeros(lanes, i32)
     state = dict(
         pkt=jnp.full((S,), P, i32), next=jnp.asarray(0, i32), done=jnp.ones((S,), bool),
-        ray={k: zf for k in Rays._fields}, inv=(zf, zf, zf),
+        ray={k: jnp.zeros((S, getattr(rays, k).shape[1]), f32) for k in Rays._fields},
+        inv=(zf, zf, zf),
         node=jnp.zeros((S,), i32), cur=jnp.zeros((S,), i32), end=jnp.zeros((S,), i32),
         sp=jnp.zeros((S,), i32), stk=jnp.zeros((S, D), i32),
         lo=zf, hi=zf, best=zf, prim=zi - 1, steps=jnp.zeros((S,), i32),
@@ -275,7 +288,7 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
     )
 
     def cond(s):
-        return jnp.any(~s["done"]) | (s["next"] < P)
+        return jnp.any(~s["done"]) | (s["next"] < queued)
 
     def body(s):
         s = load(s)

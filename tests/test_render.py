@@ -137,7 +137,8 @@ def test_result_fields_and_statistics(shadow_scene):
         "primary", "reflection1", "reflection2", "shadow"]
     prim = r.stats["primary"]
     assert prim["rays"].shape == (SIZE, SIZE) and prim["rays"].sum() == SIZE * SIZE
-    assert prim["interior"].sum() > 0 and prim["tests"].sum() > 0
+    assert prim["leaves"].sum() >= SIZE * SIZE and prim["tests"].sum() > 0
+    assert np.all(prim["iterations"] >= prim["leaves"])
     # Matte scene: no reflected rays; every lit floor pixel casts shadow rays.
     assert r.stats["totals"]["reflection1"]["rays"] == 0
     assert r.stats["totals"]["shadow"]["rays"] > SIZE * SIZE

@@ -1,7 +1,11 @@
 """Every tree returns the hits brute force returns (property-based, through jaxrt.intersect).
 
-Tolerance: t agrees to 1e-5 * (1 + t). Primitive ids may differ only where two primitives are
-hit at the same t (coincident primitives, shared edges and vertices).
+Tolerance: t agrees to 1e-5 * (1 + t) / max(|cos i|, 0.01), where i is the angle between the
+ray and the surface normal at the hit: a float32 hit at grazing incidence is ill-conditioned
+(an error e in the hit point moves t by about e / |cos i|; seen: a ray at cos i = 0.007 gave
+t = 1.00004 by brute force and 1.00002 through the tree, for a true 1.0). Primitive ids may
+differ only where two primitives are hit at the same t (coincident primitives, shared edges
+and vertices).
 """
 
 import numpy as np
@@ -16,10 +20,31 @@ SETTINGS = settings(max_examples=20, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
-def t_close(a, b):
+def t_close(a, b, cos=1.0):
     both_inf = np.isinf(a) & np.isinf(b)
+    scale = 1e-5 / np.maximum(np.abs(cos), 0.01)
     with np.errstate(invalid="ignore"):
-        return both_inf | (np.abs(a - b) <= 1e-5 * (1 + np.minimum(np.abs(a), np.abs(b))))
+        return both_inf | (np.abs(a - b) <= scale * (1 + np.minimum(np.abs(a), np.abs(b))))
+
+
+def incidence(scene, prim, o, d, t):
+    """|cos| of the angle between each ray and the surface normal at its hit (1 on a miss)."""
+    out = np.ones(len(prim))
+    nt = scene.num_triangles
+    hit = np.flatnonzero(prim >= 0)
+    dn = d[hit] / np.linalg.norm(d[hit], axis=1, keepdims=True)
+    p = prim[hit]
+    normal = np.zeros((len(hit), 3))
+    tri = p < nt
+    if tri.any():
+        v = scene.tri_vertices[:, :, p[tri]]
+        normal[tri] = np.cross((v[1] - v[0]).T, (v[2] - v[0]).T)
+    if (~tri).any():
+        s = p[~tri] - nt
+        normal[~tri] = o[hit][~tri] + t[hit][~tri, None] * d[hit][~tri] - scene.sph_center[:, s].T
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    out[hit] = np.abs(np.sum(normal * dn, axis=1))
+    return out
 
 
 @st.composite
@@ -86,14 +111,16 @@ def test_closest_hit_matches_brute_force(accel, width, scene, seed):
     o, d = make_rays(scene, tree, seed)
     got = jaxrt.intersect(tree, o, d, packet_width=width)
     want = jaxrt.intersect(oracle, o, d)
-    assert np.all(t_close(got["t"], want["t"])), np.flatnonzero(~t_close(got["t"], want["t"]))[:5]
+    cos = incidence(scene, want["prim"], o, d, want["t"])
+    close = t_close(got["t"], want["t"], cos)
+    assert np.all(close), np.flatnonzero(~close)[:5]
     same_t = np.isfinite(want["t"])
     assert np.all((got["prim"] >= 0) == same_t)
     # Ids differ only at ties: the tree's primitive must be hit at the same t by itself.
     differ = got["prim"] != want["prim"]
     if differ.any():
         alone = jaxrt.intersect(oracle, o[differ], d[differ])
-        assert np.all(t_close(alone["t"], got["t"][differ]))
+        assert np.all(t_close(alone["t"], got["t"][differ], cos[differ]))
 
 
 @pytest.mark.parametrize("accel", ["kd", "bsp"])
@@ -104,9 +131,10 @@ def test_shadow_answers_match_brute_force(accel, scene, seed, frac):
     oracle = jaxrt.build(scene, "none")
     o, d = make_rays(scene, tree, seed)
     t_max = np.full(N_RAYS, frac * 2.0)
-    closest = jaxrt.intersect(oracle, o, d)["t"]
+    near = jaxrt.intersect(oracle, o, d)
+    closest = near["t"]
     # Skip rays whose nearest hit is at t_max within tolerance (either answer is right).
-    clear = ~t_close(closest, t_max)
+    clear = ~t_close(closest, t_max, incidence(scene, near["prim"], o, d, closest))
     assume(clear.sum() > N_RAYS // 2)
     got = jaxrt.intersect(tree, o, d, any_hit=True, t_max=t_max, packet_width=64)
     occluded = closest < t_max
@@ -133,7 +161,12 @@ def test_intersect_under_the_public_api_returns_numpy_per_ray():
 def test_renders_with_none_bsp_and_kd_agree():
     scene = jaxrt.scenes.get("balls", size_factor=1).replace(
         camera=jaxrt.scenes.get("balls", size_factor=1).camera.with_resolution(33, 33))
-    images = {a: jaxrt.render(scene, accel=a).image for a in ("none", "bsp", "kd")}
+    results = {a: jaxrt.render(scene, accel=a) for a in ("none", "bsp", "kd")}
+    images = {a: r.image for a, r in results.items()}
+    # Statistics tell the trees from brute force: nodes visited, and fewer tests per ray.
+    none, kd = results["none"].stats["totals"]["primary"], results["kd"].stats["totals"]["primary"]
+    assert none["interior"] == 0 and kd["interior"] > 0
+    assert kd["tests"] < none["tests"] and none["tests"] == none["rays"] * 128
     np.testing.assert_allclose(images["bsp"], images["none"], atol=1e-5)
     np.testing.assert_allclose(images["kd"], images["none"], atol=1e-5)
     assert images["kd"].std() > 0.01  # a real picture, not a blank

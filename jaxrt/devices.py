@@ -1,0 +1,74 @@
+"""CPU devices: one JAX host device per core, and running work split across them.
+
+On XLA-CPU a single device runs the small operations of a traversal loop on a thread pool
+that spans every core, and the hand-offs between threads at each loop iteration cost more
+than they gain (measured here: 0.32 Mrays/s on 2 cores vs 1.44 pinned to one). One device per
+core, with the work split between the devices, avoids that (2.2 Mrays/s on the same rays).
+
+:func:`configure` asks JAX for one CPU device per core in this process's affinity mask. It
+must run before JAX starts its backend, so ``import jaxrt`` calls it; if JAX is already running
+it leaves the device count as it is. ``JAXRT_CPU_DEVICES=N`` in the environment chooses N
+instead (1 turns the splitting off); an ``XLA_FLAGS`` device count given by the user wins.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import jax
+import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+__all__ = ["configure", "count", "mesh", "interleave", "replicate", "split"]
+
+AXIS = "packets"
+
+
+def configure() -> int | None:
+    """Request one CPU device per core; returns the number requested, or None if unchanged."""
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return None
+    wanted = os.environ.get("JAXRT_CPU_DEVICES")
+    try:
+        n = int(wanted) if wanted else len(os.sched_getaffinity(0))
+    except (ValueError, AttributeError):
+        n = os.cpu_count() or 1
+    n = max(1, n)
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # the backend is already running: keep its devices
+        return None
+    return n
+
+
+def count() -> int:
+    """The number of devices work is split across."""
+    return len(jax.devices())
+
+
+@functools.lru_cache(maxsize=None)
+def mesh():
+    """A one-axis mesh over all devices."""
+    return jax.make_mesh((count(),), (AXIS,))
+
+
+def interleave(a: np.ndarray, n: int) -> np.ndarray:
+    """Reorder rows so that a contiguous split over n devices deals them out in turn.
+
+    Row i goes to device i % n, which balances the work between devices when neighbouring
+    rows (image tiles) cost about the same.
+    """
+    k = a.shape[0] // n
+    return a.reshape(k, n, *a.shape[1:]).swapaxes(0, 1).reshape(a.shape)
+
+
+def replicate(tree):
+    """Put a pytree of arrays on every device."""
+    return jax.device_put(tree, NamedSharding(mesh(), P()))
+
+
+def split(tree):
+    """Split a pytree of arrays over the devices along their first axis."""
+    return jax.device_put(tree, NamedSharding(mesh(), P(AXIS)))
