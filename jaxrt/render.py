@@ -61,7 +61,10 @@ class RenderResult:
         stats: per ray kind ("primary", "reflection1".., "shadow"): a dict of (H, W) int arrays
             ``interior``, ``leaves``, ``tests``, ``iterations`` (shadow: summed over lights and
             levels) and ``rays`` (rays of that kind cast at the pixel); plus ``"totals"``: per kind
-            the summed counters and ray counts, and ``"rays"`` (all rays).
+            the summed counters and ray counts, with the packet-level ``packets`` (packets
+            traced; per-ray tracing counts each ray as a packet), ``packet_steps`` (their loop
+            iterations) and ``idle`` (slot-iterations without a packet); and ``"rays"`` (all
+            rays).
         tree_stats: the acceleration structure's :class:`~jaxrt.tree.TreeStats`.
     """
 
@@ -87,13 +90,15 @@ def _cast(tree, rows, stack, rays: Rays, any_hit, width, slots, kinds):
         n_rows = rows.shape[0]
         stats = dict(interior=zero, leaves=zero, tests=live * n_rows,
                      iterations=live * max(n_rows // 128, 1))
-        return t.reshape(shape), prim.reshape(shape), {k: v.reshape(shape) for k, v in stats.items()}
+        return (t.reshape(shape), prim.reshape(shape), {k: v.reshape(shape) for k, v in stats.items()},
+                jnp.zeros(3, jnp.int32))
     total = shape[0] * shape[1]
     packed = rays if width == shape[1] else Rays(*(c.reshape(total // width, width) for c in rays))
     r = trace(tree, rows, packed, any_hit=any_hit, slots=slots, stack=stack,
               triangles=kinds[0], spheres=kinds[1])
     stats = {k: getattr(r, k).reshape(shape) for k in STATS}
-    return r.t.reshape(shape), r.prim.reshape(shape), stats
+    packets = jnp.stack([jnp.sum((r.steps > 0).astype(jnp.int32)), jnp.sum(r.steps), r.idle])
+    return r.t.reshape(shape), r.prim.reshape(shape), stats, packets
 
 
 def _render_chunk(tree, prims, mats, lights, background, basis, tiles, size, ambient, *,
@@ -104,10 +109,12 @@ def _render_chunk(tree, prims, mats, lights, background, basis, tiles, size, amb
     shape = dx.shape
     inf = jnp.full(shape, jnp.inf, jnp.float32)
     rays = Rays(ox, oy, oz, dx, dy, dz, jnp.where(valid, 0.0, jnp.inf), inf)
-    t, prim, st = _cast(tree, rows, stack, rays, False, TILE * TILE, slots, kinds_present)
+    t, prim, st, pk = _cast(tree, rows, stack, rays, False, TILE * TILE, slots, kinds_present)
+    packets = {"primary": pk}
     ox, oy, oz = (jnp.broadcast_to(c, shape) for c in (ox, oy, oz))
     kinds = {"primary": dict(st, rays=valid.astype(jnp.int32))}
     shadow_stats = {k: jnp.zeros(shape, jnp.int32) for k in (*STATS, "rays")}
+    shadow_stats["packets"] = jnp.zeros(3, jnp.int32)
     color = [jnp.zeros(shape, jnp.float32) for _ in range(3)]
     weight = jnp.where(valid, 1.0, 0.0).astype(jnp.float32)
     active = valid
@@ -137,9 +144,11 @@ def _render_chunk(tree, prims, mats, lights, background, basis, tiles, size, amb
                 at_light = [jnp.broadcast_to(lp[k], (shape[0], 1)) for k in range(3)]
                 srays = Rays(*at_light, d[0], d[1], d[2], lo,
                              jnp.full(shape, 1.0 - 1e-6, jnp.float32))
-                _, occ, s = _cast(tree, rows, stack, srays, True, TILE * TILE, slots, kinds_present)
+                _, occ, s, spk = _cast(tree, rows, stack, srays, True, TILE * TILE, slots,
+                                       kinds_present)
                 for k in STATS:
                     sstats[k] = sstats[k] + s[k]
+                sstats["packets"] = sstats["packets"] + spk
                 sstats["rays"] = sstats["rays"] + facing.astype(jnp.int32)
                 return facing & (occ < 0)
 
@@ -162,10 +171,14 @@ def _render_chunk(tree, prims, mats, lights, background, basis, tiles, size, amb
         dx, dy, dz = reflect(dx, dy, dz, surf["nx"], surf["ny"], surf["nz"])
         rays = Rays(ox, oy, oz, dx, dy, dz, jnp.where(active, 0.0, jnp.inf), inf)
         refl_slots = slots * (TILE * TILE) // refl_width
-        t, prim, st = _cast(tree, rows, stack, rays, False, refl_width, refl_slots, kinds_present)
+        t, prim, st, pk = _cast(tree, rows, stack, rays, False, refl_width, refl_slots,
+                                kinds_present)
         kinds[f"reflection{level + 1}"] = dict(st, rays=active.astype(jnp.int32))
+        packets[f"reflection{level + 1}"] = pk
+    packets["shadow"] = shadow_stats.pop("packets")
     kinds["shadow"] = shadow_stats
-    return jnp.stack(color), kinds
+    # Per-device packet counters, (1, 3) each so that the devices' rows stack up.
+    return jnp.stack(color), kinds, {k: v[None] for k, v in packets.items()}
 
 
 @functools.lru_cache(maxsize=None)
@@ -175,7 +188,7 @@ def _chunk_function(statics: tuple, n_devices: int):
     body = functools.partial(_render_chunk, **dict(statics))
     rep, split = P(), P(devices.AXIS)
     return jax.jit(jax.shard_map(body, mesh=devices.mesh(), in_specs=(rep,) * 6 + (split, rep, rep),
-                                 out_specs=(P(None, devices.AXIS), split), check_vma=False))
+                                 out_specs=(P(None, devices.AXIS), split, split), check_vma=False))
 
 
 _COMPILED: dict = {}
@@ -267,6 +280,7 @@ def render(scene: Scene, *, accel="kd", width: int | None = None, height: int | 
 
     image = np.zeros((3, height, width), np.float32)
     kinds = RAY_KINDS(max_depth)
+    packet_counts = {k: np.zeros(3, np.int64) for k in kinds}
     stats = {k: {s: np.zeros((height, width), np.int64) for s in (*STATS, "rays")} for k in kinds}
     show = sys.stderr.isatty() if progress is None else progress
     from tqdm import tqdm
@@ -279,24 +293,28 @@ def render(scene: Scene, *, accel="kd", width: int | None = None, height: int | 
         chunk = devices.interleave(padded[c * per_call:(c + 1) * per_call], n_dev)
         out = compiled(*fixed, chunks[c], *extra)
         if pending is not None:
-            _scatter(image, stats, *pending, width, height)
+            _scatter(image, stats, packet_counts, *pending, width, height)
             bar.update(1)
         pending = (chunk, out)
     if pending is not None:
-        _scatter(image, stats, *pending, width, height)
+        _scatter(image, stats, packet_counts, *pending, width, height)
         bar.update(1)
     bar.close()
     timings["execute"] = time.perf_counter() - start
     timings["total"] = timings["build"] + timings["compile"] + timings["execute"]
     totals = {k: {s: int(v.sum()) for s, v in d.items()} for k, d in stats.items()}
+    for k, (n_packets, steps, idle) in packet_counts.items():
+        totals[k].update(packets=int(n_packets), packet_steps=int(steps), idle=int(idle))
     stats["totals"] = totals
     stats["rays"] = sum(d["rays"] for d in totals.values())
     return RenderResult(np.ascontiguousarray(image.transpose(1, 2, 0)), timings, stats, tree.stats)
 
 
-def _scatter(image, stats, chunk, out, width, height):
+def _scatter(image, stats, packet_counts, chunk, out, width, height):
     """Copy a chunk's per-tile results into the image and the statistics arrays."""
-    color, kinds = out
+    color, kinds, packets = jax.device_get(out)
+    for k, v in packets.items():
+        packet_counts[k] += np.asarray(v, np.int64).sum(axis=0)
     color = np.asarray(color)
     lane = np.arange(TILE * TILE)
     px = chunk[:, :1] * TILE + lane[None] % TILE

@@ -143,6 +143,10 @@ def test_result_fields_and_statistics(shadow_scene):
     assert r.stats["totals"]["reflection1"]["rays"] == 0
     assert r.stats["totals"]["shadow"]["rays"] > SIZE * SIZE
     assert r.stats["rays"] == sum(d["rays"] for d in r.stats["totals"].values())
+    # Packet level: the 33x33 image is 25 tiles of 8x8 (5 x 5), each traced as one packet.
+    totals = r.stats["totals"]["primary"]
+    assert totals["packets"] == 25 and totals["packet_steps"] >= 25
+    assert r.stats["totals"]["reflection1"]["packets"] == 0
 
 
 def test_size_defaults_and_aspect(lambert_scene):
