@@ -28,7 +28,6 @@ def main(argv=None):
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    log = {}
     for name in args.scenes:
         scene = jaxrt.scenes.get(name)
         result = jaxrt.render(scene, accel="kd", width=args.size, height=args.size)
@@ -36,9 +35,8 @@ def main(argv=None):
             jaxrt.write_image(out / f"{name}.exr", result.image)
         rgb = (np.clip(srgb_encode(np.clip(result.image, 0, 1)), 0, 1) * 255 + 0.5).astype(np.uint8)
         Image.fromarray(rgb).resize((512, 512), Image.LANCZOS).save(out / f"{name}.jpg", quality=88)
-        log[name] = {"size": args.size, "timings": result.timings, "rays": result.stats["rays"]}
-        print(name, result.timings, result.stats["rays"])
-    (out / "render_log.json").write_text(json.dumps(log, indent=2))
+        print(name, json.dumps({"size": args.size, "timings": result.timings,
+                                "rays": result.stats["rays"]}))
 
 
 if __name__ == "__main__":
