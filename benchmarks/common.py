@@ -1,0 +1,321 @@
+"""Shared pieces of the benchmarks: machine facts, the paper's figures, timed renders,
+brute force on a pixel subsample, the persistent-cache compile probe, output helpers.
+
+Timing rules used everywhere:
+
+* ``compile`` is the render's own ``timings["compile"]`` (jit lowering + XLA compilation), kept
+  apart from ``execute`` (tracing and shading). The render caches its compiled function per
+  (shapes, settings) inside the process, so only the first render of a shape compiles.
+* steady-state render time = the median of ``repeats`` further renders' ``timings["execute"]``
+  (after the compiling one); ``first_execute`` is the compiling render's own execute time.
+* "no tree" (brute force) renders a smaller image of the same camera: ``camera_basis`` keeps the
+  field of view for any image size, so the pixels of a w x h image are a uniform subsample of
+  the directions of the W x H one. Its execute time is scaled by (W*H)/(w*h).
+
+A benchmark measures; it never passes or fails on a time.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+
+# The paper's Table 2 (seconds). Hardware not stated, circa 2008-2010.
+PAPER_TABLE2 = {
+    "ships": dict(build_bsp=0.01, build_kd=0.01, render_bsp=4.58, render_kd=3.85,
+                  total_bsp=4.59, total_kd=3.86, none=120.35),
+    "tree": dict(build_bsp=0.97, build_kd=2.22, render_bsp=1.32, render_kd=0.82,
+                 total_bsp=2.29, total_kd=3.04, none=13 * 3600 + 46 * 60),
+    "balls": dict(build_bsp=0.70, build_kd=4.58, render_bsp=94.42, render_kd=12.13,
+                  total_bsp=95.12, total_kd=16.71, none=19 * 3600 + 52 * 60),
+}
+PAPER_NONE_TEXT = {"ships": "120.35 s", "tree": "13 h 46 min", "balls": "19 h 52 min"}
+STAT_NAMES = ("interior", "leaves", "tests", "iterations")
+
+
+def machine_info() -> dict:
+    """CPU model, cores available to this process, versions, date, load."""
+    import jax
+
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:
+        cores = os.cpu_count()
+    try:
+        load = os.getloadavg()
+    except OSError:
+        load = None
+    import jaxrt
+
+    return dict(cpu=model, cores=cores, jax=jax.__version__, jaxrt=jaxrt.__version__,
+                jax_devices=len(jax.devices()), python=platform.python_version(),
+                date=time.strftime("%Y-%m-%d %H:%M:%S %Z"), load_average_at_start=load)
+
+
+def header_lines(info: dict) -> list[str]:
+    load = info.get("load_average_at_start")
+    load_txt = ", ".join(f"{x:.2f}" for x in load) if load else "n/a"
+    return [f"Machine: {info['cpu']}, {info['cores']} cores available "
+            f"({info['jax_devices']} JAX CPU devices), jax {info['jax']}, jaxrt {info['jaxrt']}, "
+            f"Python {info['python']}, {info['date']}.",
+            f"Load average at start: {load_txt}. Other work shares this CPU, so timings are noisy "
+            "(expect +-20 % or worse)."]
+
+
+def enable_persistent_cache(path: str) -> None:
+    """Turn on JAX's persistent compilation cache (must run before any compile)."""
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+
+
+def get_scene(name: str, size_factor=None):
+    import jaxrt
+
+    return jaxrt.scenes.get(name, size_factor=size_factor)
+
+
+def median(xs):
+    xs = [x for x in xs if x is not None]
+    return statistics.median(xs) if xs else None
+
+
+def ray_summary(result) -> dict:
+    """Per ray kind: rays cast and mean traversal counters per ray (totals / rays)."""
+    out = {}
+    for kind, tot in result.stats["totals"].items():
+        rays = int(tot["rays"])
+        d = {"rays": rays}
+        for s in STAT_NAMES:
+            d[f"total_{s}"] = int(tot[s])
+            d[f"mean_{s}"] = tot[s] / rays if rays else 0.0
+        out[kind] = d
+    return out
+
+
+def tree_summary(stats) -> dict:
+    keys = ("kind", "nodes", "leaves", "empty_leaves", "depth", "references", "primitives",
+            "sah_cost", "build_seconds", "references_per_primitive")
+    return {k: (getattr(stats, k) if not isinstance(getattr(stats, k), float)
+                else float(getattr(stats, k))) for k in keys if hasattr(stats, k)}
+
+
+def timed_render(scene, accel, width, height, *, repeats=3, max_seconds=None, max_depth=3,
+                 shadows=True, chunk_tiles=16384) -> dict:
+    """One compiling render, then up to ``repeats`` timed renders (steady state).
+
+    ``max_seconds``: cap on the time spent on the extra renders: the number of repeats is cut
+    to ``max(1, floor(max_seconds / first_execute))`` (recorded as ``repeats``), so very slow
+    cases are not repeated three times. ``repeats=0`` uses the compiling render's own execute.
+    """
+    import jaxrt
+
+    kw = dict(width=width, height=height, max_depth=max_depth, shadows=shadows,
+              chunk_tiles=chunk_tiles, progress=False)
+    first = jaxrt.render(scene, accel=accel, **kw)
+    t = first.timings
+    n = repeats
+    if max_seconds is not None and n > 1 and t["execute"] > 0:
+        n = max(1, min(n, int(max_seconds // t["execute"])))
+    executes, last = [], first
+    for _ in range(n):
+        last = jaxrt.render(scene, accel=accel, **kw)
+        executes.append(last.timings["execute"])
+    execute = median(executes) if executes else t["execute"]
+    rays = int(last.stats["rays"])
+    return dict(width=width, height=height, compile=t["compile"], first_execute=t["execute"],
+                executes=executes, repeats=n, execute=execute, rays=rays,
+                mrays_per_s=rays / execute / 1e6 if execute > 0 else None,
+                per_kind=ray_summary(last), tree=tree_summary(last.tree_stats),
+                build_in_render=t["build"])
+
+
+def subsample_size(width: int, height: int, fraction: float) -> tuple[int, int]:
+    """An image of the same aspect with about ``fraction`` of the pixels (at least 8 x 8)."""
+    s = math.sqrt(fraction)
+    return max(8, min(width, round(width * s))), max(8, min(height, round(height * s)))
+
+
+def brute_force(scene, width, height, fraction, *, max_depth=3, shadows=True, repeats=1) -> dict:
+    """Brute force (accel="none") on a uniform pixel subsample, extrapolated to W x H."""
+    w, h = subsample_size(width, height, fraction)
+    r = timed_render(scene, "none", w, h, repeats=repeats, max_depth=max_depth, shadows=shadows)
+    scale = (width * height) / (w * h)
+    r.update(sub_width=w, sub_height=h, fraction=1.0 / scale, scale=scale,
+             sub_execute=r["execute"], execute=r["execute"] * scale,
+             sub_rays=r["rays"], rays_extrapolated=int(round(r["rays"] * scale)))
+    r["width"], r["height"] = width, height
+    return r
+
+
+def build_times(scene, accel, repeats) -> tuple[list[float], object]:
+    """``jaxrt.build`` repeated; returns the build seconds and the last tree."""
+    import jaxrt
+
+    times, tree = [], None
+    for _ in range(max(1, repeats)):
+        tree = jaxrt.build(scene, accel)
+        times.append(float(tree.stats.build_seconds))
+    return times, tree
+
+
+# ---- persistent-cache compile probe ---------------------------------------------------------
+
+class _StopAfterCompile(Exception):
+    pass
+
+
+def _probe(name, size_factor, width, height, accels, max_depth, shadows, cache_dir) -> dict:
+    """In a fresh process: build, then time the render's compile (same interval as
+    ``timings["compile"]``), stopping before execution.
+
+    The render looks its compiled function up in ``jaxrt.render._COMPILED`` and stores it there
+    right after compiling; a dict that records those two moments and raises on the store ends
+    the render there. Without that private name, the full render runs and its timing is used.
+    """
+    enable_persistent_cache(cache_dir)
+    import importlib
+
+    import jaxrt
+
+    mod = importlib.import_module("jaxrt.render")
+    scene = get_scene(name, size_factor)
+    out = {}
+
+    class Probe(dict):
+        start = None
+
+        def get(self, key, default=None):
+            Probe.start = time.perf_counter()
+            return super().get(key, default)
+
+        def __setitem__(self, key, value):
+            Probe.seconds = time.perf_counter() - Probe.start
+            raise _StopAfterCompile
+
+    for accel in accels:
+        tree = jaxrt.build(scene, accel)
+        kw = dict(width=width, height=height, max_depth=max_depth, shadows=shadows,
+                  progress=False)
+        if hasattr(mod, "_COMPILED") and isinstance(mod._COMPILED, dict):
+            saved = mod._COMPILED
+            mod._COMPILED = Probe()
+            try:
+                jaxrt.render(scene, accel=tree, **kw)
+                out[accel] = dict(compile=0.0, method="cached in process")
+            except _StopAfterCompile:
+                out[accel] = dict(compile=Probe.seconds, method="stopped before execution")
+            finally:
+                mod._COMPILED = saved
+        else:
+            r = jaxrt.render(scene, accel=tree, **kw)
+            out[accel] = dict(compile=r.timings["compile"], method="full render")
+    return out
+
+
+def compile_probe(name, size_factor, width, height, accels, *, max_depth=3, shadows=True,
+                  timeout=900) -> dict:
+    """Cold and warm persistent-cache compile times, each in a fresh subprocess.
+
+    Runs the probe twice with the same empty ``jax_compilation_cache_dir`` (a temp dir): the
+    first run compiles cold and fills the cache, the second finds it (warm; lowering still
+    runs, XLA compilation is read back from disk).
+    """
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="jaxrt-cc-") as cache:
+        runs = []
+        for _ in range(2):
+            cmd = [sys.executable, "-m", "benchmarks.common", "probe", name,
+                   "none" if size_factor is None else str(size_factor), str(width), str(height),
+                   ",".join(accels), str(max_depth), str(int(bool(shadows))), cache]
+            t0 = time.perf_counter()
+            p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
+                               cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+            wall = time.perf_counter() - t0
+            if p.returncode != 0:
+                return dict(error=p.stderr[-2000:])
+            line = [ln for ln in p.stdout.splitlines() if ln.startswith("{")][-1]
+            runs.append((json.loads(line), wall))
+    (cold, cold_wall), (warm, warm_wall) = runs
+    return {a: dict(cold_subprocess=cold[a]["compile"], warm_cache=warm[a]["compile"],
+                    method=warm[a]["method"]) for a in accels} | dict(
+        process_wall_cold=cold_wall, process_wall_warm=warm_wall)
+
+
+# ---- output helpers -------------------------------------------------------------------------
+
+def fmt_s(x, digits=2) -> str:
+    """Seconds as text: '4.58', '2 min 03 s', '13 h 46 min'."""
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "—"
+    if x >= 3600:
+        h = int(x // 3600)
+        return f"{h} h {int(round((x - 3600 * h) / 60)):02d} min"
+    if x >= 120:
+        m = int(x // 60)
+        return f"{m} min {int(round(x - 60 * m)):02d} s"
+    if x < 0.01 and x > 0:
+        return f"{x:.4f}"
+    return f"{x:.{digits}f}"
+
+
+def fmt_ratio(a, b) -> str:
+    if a is None or b is None or b == 0:
+        return "—"
+    r = a / b
+    return f"{r:.3g}x"
+
+
+def md_table(header: list[str], rows: list[list], align=None) -> str:
+    align = align or ["---"] + ["---:"] * (len(header) - 1)
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(align) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def write_outputs(out_dir, stem, markdown: str, data: dict) -> None:
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, f"{stem}.md"), "w") as f:
+        f.write(markdown + "\n")
+    with open(os.path.join(out_dir, f"{stem}.json"), "w") as f:
+        json.dump(data, f, indent=1, default=_json_default)
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 10 and sys.argv[1] == "probe":
+        _, _, nm, sf, w, h, acc, depth, sh, cache = sys.argv
+        res = _probe(nm, None if sf == "none" else int(sf), int(w), int(h), acc.split(","),
+                     int(depth), bool(int(sh)), cache)
+        print(json.dumps(res))
+    else:
+        sys.exit("usage: python -m benchmarks.common probe NAME SF W H ACCELS DEPTH SHADOWS CACHE")

@@ -1,0 +1,187 @@
+"""Embree (via embreex) as a yardstick: the same primary and shadow rays through Embree and
+through ``jaxrt.intersect`` with the KD tree, throughput and agreement.
+
+* Triangles only: embreex is given the scene's triangles (ships: its 1004 triangles, its 13
+  spheres are dropped, on both sides); jaxrt's KD tree is built on the same triangle-only scene,
+  so primitive ids agree (jaxrt numbers triangles first, in scene order, as the Embree mesh does).
+* Primary rays: one per pixel of the W x H camera, directions normalised, in 8x8 tile order
+  (``jaxrt.camera.tile_order``, lanes row by row inside a tile) so that every 64 consecutive
+  rays are one tile; jaxrt traces them with ``packet_width=64``; Embree gets the same array.
+* Shadow rays: for every primary hit (Embree's hits) and every light on the side of the
+  surface's geometric normal facing the eye, a ray from the light towards the hit point with
+  ``t_max = distance * (1 - 1e-4)`` (just short of the point), any-hit; grouped light by light,
+  each group in the primaries' tile order (packets mostly share their origin); jaxrt uses
+  ``any_hit=True, packet_width=64``, Embree ``query="OCCLUDED"``.
+* Timing: median wall time of ``repeats`` calls of ``EmbreeScene.run`` (closest hit, default
+  output = primitive ids; occlusion flags for shadows), with 1 thread and with 2 Python threads
+  each running half of the rays (``run`` is a serial loop that releases the GIL). jaxrt: median
+  wall time of ``jaxrt.intersect`` after one warm-up call (which compiles), host arrays in and
+  out included.
+* Agreement: rays where the two disagree on hit/miss (occluded or not) and, for primary rays
+  hit by both, on the primitive id. Ties at shared edges and grazing hits explain a few.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from .common import median
+
+
+def available() -> bool:
+    try:
+        from embreex import mesh_construction, rtcore_scene  # noqa: F401
+    except Exception:
+        return False
+    return True
+
+
+def triangles_only(scene):
+    """The scene without its spheres (Embree is given triangles only)."""
+    if scene.num_spheres == 0:
+        return scene
+    return scene.replace(sph_center=np.zeros((3, 0)), sph_radius=np.zeros(0),
+                         sph_material=np.zeros(0, np.int32))
+
+
+def embree_scene(scene):
+    from embreex import mesh_construction, rtcore_scene
+
+    es = rtcore_scene.EmbreeScene()
+    verts = np.ascontiguousarray(scene.tri_vertices.transpose(2, 0, 1), dtype=np.float32)
+    mesh = mesh_construction.TriangleMesh(es, verts)
+    return es, mesh
+
+
+def primary_rays(scene, width, height):
+    """Camera rays in 8x8 tile order: origins (N, 3), unit directions (N, 3), pixel ids (N,)."""
+    from jaxrt.camera import TILE, camera_basis, tile_order
+
+    eye, fwd, right, down = camera_basis(scene.camera, width, height).astype(np.float64)
+    tiles = tile_order(width, height)
+    lane = np.arange(TILE * TILE)
+    px = (tiles[:, :1] * TILE + lane[None] % TILE).ravel()
+    py = (tiles[:, 1:2] * TILE + lane[None] // TILE).ravel()
+    ok = (px < width) & (py < height)
+    px, py = px[ok], py[ok]
+    fx = px - (width - 1) / 2.0
+    fy = py - (height - 1) / 2.0
+    d = fwd[None] + fx[:, None] * right[None] + fy[:, None] * down[None]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = np.broadcast_to(eye, d.shape)
+    return (np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32),
+            py * width + px)
+
+
+def run_embree(es, o, d, *, dists=None, query="INTERSECT", threads=1, output=None):
+    """One ``EmbreeScene.run`` over all rays, split into ``threads`` contiguous parts."""
+    kw = dict(query=query)
+    if output is not None:
+        kw["output"] = output
+    if threads <= 1:
+        return es.run(o, d, dists=dists, **kw) if dists is not None else es.run(o, d, **kw)
+    parts = np.array_split(np.arange(o.shape[0]), threads)
+
+    def job(idx):
+        oo, dd = np.ascontiguousarray(o[idx]), np.ascontiguousarray(d[idx])
+        if dists is not None:
+            return es.run(oo, dd, dists=np.ascontiguousarray(dists[idx]), **kw)
+        return es.run(oo, dd, **kw)
+
+    with ThreadPoolExecutor(threads) as ex:
+        res = list(ex.map(job, parts))
+    return np.concatenate(res)
+
+
+def _time(fn, repeats):
+    times, out = [], None
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return median(times), times, out
+
+
+def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
+    """Embree vs jaxrt.intersect (KD) on the scene's primary and shadow rays (see module doc)."""
+    import jaxrt
+
+    tri_scene = triangles_only(scene)
+    t0 = time.perf_counter()
+    es, _mesh = embree_scene(tri_scene)
+    o, d, _pix = primary_rays(tri_scene, width, height)
+    # Embree builds its BVH lazily on the first query: time a first call separately.
+    first = run_embree(es, o[:1], d[:1])
+    embree_build = time.perf_counter() - t0
+    if tree is None or scene.num_spheres:
+        tree = jaxrt.build(tri_scene, "kd")
+    out = dict(triangles=tri_scene.num_triangles, spheres_dropped=scene.num_spheres,
+               width=width, height=height, embree_setup_seconds=embree_build,
+               kd_build_seconds=float(tree.stats.build_seconds), rays={})
+    del first
+
+    # ---- primary
+    n = o.shape[0]
+    e1, e1_all, eprim = _time(lambda: run_embree(es, o, d, threads=1), repeats)
+    e2, e2_all, eprim2 = _time(lambda: run_embree(es, o, d, threads=2), repeats)
+    jaxrt.intersect(tree, o, d, packet_width=64)  # compile
+    jx, jx_all, jres = _time(lambda: jaxrt.intersect(tree, o, d, packet_width=64), repeats)
+    eprim = np.asarray(eprim).astype(np.int64)
+    jprim = np.asarray(jres["prim"]).astype(np.int64)
+    ehit, jhit = eprim >= 0, jprim >= 0
+    both = ehit & jhit
+    out["rays"]["primary"] = dict(
+        count=int(n), embree_hits=int(ehit.sum()), jaxrt_hits=int(jhit.sum()),
+        embree_1t_s=e1, embree_2t_s=e2, jaxrt_s=jx,
+        embree_1t_mrays=n / e1 / 1e6, embree_2t_mrays=n / e2 / 1e6, jaxrt_mrays=n / jx / 1e6,
+        jaxrt_over_embree_1t=e1 / jx, jaxrt_over_embree_2t=e2 / jx,
+        hit_miss_disagree=int((ehit != jhit).sum()),
+        prim_disagree=int((both & (eprim != jprim)).sum()),
+        threads_agree=int((np.asarray(eprim2) == eprim).sum()),
+        jaxrt_mode="jaxrt.intersect, KD, packet_width=64, tile order",
+        times=dict(embree_1t=e1_all, embree_2t=e2_all, jaxrt=jx_all))
+
+    # ---- shadow rays from the lights to Embree's primary hit points
+    full = es.run(o, d, output=1)
+    hit = full["primID"] >= 0
+    t_hit = full["tfar"].astype(np.float64)
+    p = o[hit].astype(np.float64) + t_hit[hit, None] * d[hit].astype(np.float64)
+    ng = full["Ng"][hit].astype(np.float64)
+    ng *= -np.sign(np.sum(ng * d[hit], axis=1, keepdims=True))  # face the eye
+    so, sd, sm = [], [], []
+    for L in tri_scene.light_position.T:
+        v = p - L[None]  # light -> point
+        dist = np.linalg.norm(v, axis=1)
+        facing = np.sum(ng * -v, axis=1) > 0
+        facing &= dist > 0
+        so.append(np.broadcast_to(L, (int(facing.sum()), 3)))
+        sd.append(v[facing] / dist[facing, None])
+        sm.append(dist[facing] * (1 - 1e-4))
+    so = np.ascontiguousarray(np.concatenate(so), np.float32)
+    sd = np.ascontiguousarray(np.concatenate(sd), np.float32)
+    sm = np.ascontiguousarray(np.concatenate(sm), np.float32)
+    ns = so.shape[0]
+    if ns:
+        s1, s1_all, eocc = _time(lambda: run_embree(es, so, sd, dists=sm, query="OCCLUDED",
+                                                    threads=1), repeats)
+        s2, s2_all, _ = _time(lambda: run_embree(es, so, sd, dists=sm, query="OCCLUDED",
+                                                 threads=2), repeats)
+        kw = dict(any_hit=True, t_max=sm, packet_width=64)
+        jaxrt.intersect(tree, so, sd, **kw)
+        sj, sj_all, sres = _time(lambda: jaxrt.intersect(tree, so, sd, **kw), repeats)
+        eo = np.asarray(eocc) >= 0
+        jo = np.asarray(sres["prim"]) >= 0
+        out["rays"]["shadow"] = dict(
+            count=int(ns), lights=int(tri_scene.num_lights),
+            embree_occluded=int(eo.sum()), jaxrt_occluded=int(jo.sum()),
+            embree_1t_s=s1, embree_2t_s=s2, jaxrt_s=sj,
+            embree_1t_mrays=ns / s1 / 1e6, embree_2t_mrays=ns / s2 / 1e6,
+            jaxrt_mrays=ns / sj / 1e6, jaxrt_over_embree_1t=s1 / sj,
+            jaxrt_over_embree_2t=s2 / sj, hit_miss_disagree=int((eo != jo).sum()),
+            prim_disagree=None,
+            jaxrt_mode="jaxrt.intersect, KD, any_hit, packet_width=64, per light in tile order",
+            times=dict(embree_1t=s1_all, embree_2t=s2_all, jaxrt=sj_all))
+    return out
