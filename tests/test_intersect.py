@@ -1,0 +1,96 @@
+"""Ray-primitive tests (jitted, float32) against float64 geometry, property-based."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import jaxrt
+from jaxrt.intersect import ROW, hit_row, pack_primitives, surface_at
+
+N = 256
+
+
+@jax.jit
+def _hit(rows, o, d):
+    cols = [rows[:, k] for k in range(ROW)]
+    return hit_row(cols, o[0], o[1], o[2], d[0], d[1], d[2], 0.0, jnp.inf)
+
+
+def f32(a):
+    return jnp.asarray(np.asarray(a, np.float32))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), scale=st.sampled_from([1e-3, 1.0, 100.0]))
+def test_triangle_hits_at_barycentric_targets(seed, scale):
+    rng = np.random.default_rng(seed)
+    tri = rng.uniform(-1, 1, (N, 3, 3)) * scale
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    normal = np.cross(e1, e2)
+    area = np.linalg.norm(normal, axis=1)
+    # Targets strictly inside (barycentrics >= 0.02) or strictly outside (one below -0.02).
+    b = rng.dirichlet([1, 1, 1], N)
+    inside = rng.random(N) < 0.6
+    b = np.where(inside[:, None], 0.02 + 0.94 * b, b)
+    b[~inside, 0] = -0.05 - rng.random((~inside).sum())
+    b[~inside, 1:] = (1 - b[~inside, :1]) * b[~inside, 1:] / b[~inside, 1:].sum(1, keepdims=True)
+    target = np.einsum("nk,nkj->nj", b, tri)
+    o = target + rng.normal(size=(N, 3)) * 2 * scale
+    d = target - o
+    cos = np.abs(np.sum(normal * d, 1)) / (area * np.linalg.norm(d, axis=1))
+    ok = (cos > 0.05) & (area > 1e-3 * scale * scale)
+    scene = jaxrt.Scene.build(triangles=tri, lights=[[0, 0, 1]])
+    rows = pack_primitives(scene).rows[:N]
+    t, u, v = (np.asarray(a) for a in _hit(rows, f32(o.T), f32(d.T)))
+    hit = np.isfinite(t)
+    assert np.all(hit[ok & inside]) and not np.any(hit[ok & ~inside])
+    np.testing.assert_allclose(t[ok & inside], 1.0, rtol=1e-4)
+    np.testing.assert_allclose(u[ok & inside], b[ok & inside, 1], atol=1e-3)
+    np.testing.assert_allclose(v[ok & inside], b[ok & inside, 2], atol=1e-3)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), radius=st.sampled_from([6.9e-4, 0.05, 1.0, 30.0]),
+       far=st.sampled_from([1.0, 10.0]))
+def test_sphere_hits_match_float64(seed, radius, far):
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-far, far, (N, 3))
+    r = np.full(N, radius)
+    o = c + rng.normal(size=(N, 3)) * (radius + far) * 3
+    # Aim at offsets from the centre, from well inside the disc to well outside it.
+    aim = c + rng.normal(size=(N, 3)) * radius * 0.8
+    d = aim - o
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    oc = o - c
+    b = np.sum(oc * d, 1)
+    miss_dist = np.linalg.norm(oc - b[:, None] * d, axis=1)
+    disc = r * r - miss_dist ** 2
+    t_true = np.where(disc > 0, -b - np.sqrt(np.maximum(disc, 0)), np.inf)
+    t_true = np.where((disc > 0) & (t_true <= 0), -b + np.sqrt(np.maximum(disc, 0)), t_true)
+    clear = np.abs(miss_dist - r) > 1e-3 * r  # not tangent
+    scene = jaxrt.Scene.build(spheres=np.concatenate([c, r[:, None]], 1), lights=[[0, 0, 1]])
+    rows = pack_primitives(scene).rows[:N]
+    t, _, _ = (np.asarray(a) for a in _hit(rows, f32(o.T), f32(d.T)))
+    hit_true = np.isfinite(t_true) & (t_true > 0)
+    assert np.array_equal(np.isfinite(t)[clear], hit_true[clear])
+    both = clear & hit_true
+    # float32: the error of t is about eps32 * |origin| over the ray's grazing factor.
+    tol = 2e-6 * (np.abs(o).max(1) + np.abs(t_true)) * r / np.sqrt(np.maximum(disc, 1e-30))
+    assert np.all(np.abs(t[both] - t_true[both]) <= tol[both] + 1e-6 * np.abs(t_true[both]))
+
+
+def test_surface_normals_face_the_ray_and_sphere_points_lie_on_the_sphere():
+    scene = jaxrt.Scene.build(triangles=[[[-1, -1, 0], [1, -1, 0], [0, 1, 0]]],
+                              spheres=[[5, 0, 0, 0.001]], lights=[[0, 0, 5]])
+    prims = pack_primitives(scene)
+    o = np.array([[0, 0, 3], [0, 0, -3], [5, 0, 4]], np.float32)
+    d = np.array([[0, 0, -1], [0, 0, 1], [0, 0, -1]], np.float32)
+    t = np.array([3, 3, 4 - 0.001], np.float32)
+    s = jax.jit(surface_at)(prims, jnp.array([0, 0, 1]), *(f32(o[:, k]) for k in range(3)),
+                            *(f32(d[:, k]) for k in range(3)), f32(t))
+    np.testing.assert_allclose(np.asarray(s["gz"]), [1, -1, 1], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(s["nz"]), [1, -1, 1], atol=1e-6)
+    dist = np.sqrt((np.asarray(s["px"][2]) - 5) ** 2 + np.asarray(s["py"][2]) ** 2 + np.asarray(s["pz"][2]) ** 2)
+    np.testing.assert_allclose(dist, 0.001, rtol=1e-4)
