@@ -1,0 +1,88 @@
+"""Smoke tests of the benchmark commands in --quick mode: they run, write their outputs, and the
+JSON holds the expected keys with positive times. No test depends on how fast anything is."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+pytest.importorskip("matplotlib")
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    # Both commands render balls at 32x32: a shared persistent cache saves the second compile.
+    return str(tmp_path_factory.mktemp("jax_cache"))
+
+
+def _run(module, out, cache):
+    cmd = [sys.executable, "-m", module, "--quick", "--out", str(out), "--cache-dir", cache]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return p
+
+
+def _positive(x):
+    return isinstance(x, (int, float)) and x > 0
+
+
+def test_table2_quick(tmp_path, cache_dir):
+    p = _run("benchmarks.table2", tmp_path, cache_dir)
+    for name in ("table2.md", "table2.json", "render_times.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    data = json.loads((tmp_path / "table2.json").read_text())
+    assert {"machine", "args", "scenes"} <= set(data)
+    assert data["machine"]["cores"] >= 1 and data["machine"]["jax"]
+    assert data["scenes"], "no scene measured"
+    for s in data["scenes"]:
+        assert set(s["accels"]) == {"bsp", "kd", "none"}
+        for acc in ("bsp", "kd"):
+            r = s["accels"][acc]
+            assert r["build"] >= 0 and _positive(r["execute"]) and r["compile"] >= 0
+            assert r["total"] >= r["execute"]
+            assert _positive(r["rays"]) and _positive(r["mrays_per_s"])
+            assert {"primary", "shadow"} <= set(r["per_kind"])
+            assert r["per_kind"]["primary"]["rays"] == s["width"] * s["height"]
+            assert {"nodes", "leaves", "depth", "references_per_primitive",
+                    "sah_cost"} <= set(r["tree"])
+        none = s["accels"]["none"]
+        assert _positive(none["execute"]) and 0 < none["fraction"] <= 1
+        assert none["execute"] >= none["sub_execute"]
+        assert s["paper"]["render_kd"] == 12.13 or s["scene"] != "balls"
+    assert "| scene | build BSP" in p.stdout
+    if "quick_embree" in data and "error" not in data["quick_embree"]:
+        prim = data["quick_embree"]["rays"]["primary"]
+        assert _positive(prim["embree_1t_mrays"]) and _positive(prim["jaxrt_mrays"])
+        assert prim["hit_miss_disagree"] >= 0
+
+
+def test_scaling_quick(tmp_path, cache_dir):
+    _run("benchmarks.scaling", tmp_path, cache_dir)
+    for name in ("scaling.md", "scaling.json", "scaling.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    data = json.loads((tmp_path / "scaling.json").read_text())
+    assert {"machine", "args", "points"} <= set(data)
+    assert len(data["points"]) >= 2
+    for p in data["points"]:
+        assert _positive(p["primitives"])
+        for acc in ("bsp", "kd", "none"):
+            assert _positive(p["accels"][acc]["execute"]), (p["scene"], acc)
+        for acc in ("bsp", "kd"):
+            assert p["accels"][acc]["build"] >= 0
+
+
+def test_subsample_keeps_aspect_and_fraction():
+    sys.path.insert(0, ROOT)
+    from benchmarks.common import fmt_s, subsample_size
+
+    assert subsample_size(1024, 1024, 1 / 1024) == (32, 32)
+    assert subsample_size(1024, 512, 0.25) == (512, 256)
+    assert subsample_size(16, 16, 1e-9) == (8, 8)
+    assert fmt_s(13 * 3600 + 46 * 60) == "13 h 46 min"
+    assert fmt_s(4.58) == "4.58"
