@@ -10,7 +10,8 @@ Candidate planes, per node, on all three axes:
   bound that lies strictly inside the node, with exact counts (a segmented sweep: the bounds of
   all such nodes are sorted once per axis under a key ``node + position``, and counts come from
   ``searchsorted``);
-* larger nodes: min-max binning with ``clip(N // 2, 4, bins)`` equal bins per axis (a
+* larger nodes: min-max binning (only on the longest axis for nodes with at most
+  ``longest_axis_below`` references) with ``clip(N // 2, 4, bins)`` equal bins per axis (a
   reference's lower bound is counted in the bin holding it, its upper bound likewise; the bin
   boundaries are the candidates). All binned nodes of a level share one ragged flat array.
 
@@ -33,6 +34,9 @@ from .bsp import LevelBuilder, Prepared, check_kwargs, default_depth, empty_tree
 
 __all__ = ["build_kd", "KD_DEFAULTS"]
 
+#: Exact nodes up to this many references use the dense all-pairs count; larger ones the sort.
+DENSE_MAX = 16
+
 #: Defaults of :func:`build_kd`.
 #:
 #: * ``traversal_cost=15, intersection_cost=20, empty_bonus=0.8``: Wald & Havran's constants.
@@ -44,6 +48,9 @@ __all__ = ["build_kd", "KD_DEFAULTS"]
 #:   everywhere cost about 3x the time on the sphereflake for the same SAH cost).
 #: * ``exact_below=4``: exact sweep over the primitive bounds for nodes with at most this many
 #:   references (16 gave 3 % fewer nodes and the same SAH cost, at ~1.3x the build time).
+#: * ``longest_axis_below=32``: binned nodes with at most this many references bin only their
+#:   longest axis (about half the split-selection time on the sphereflake; SAH cost +0.6 % there,
+#:   +0.1 % on the tree scene; longest-axis-only everywhere costs +24 % / +7 %).
 #: * ``clip_triangles=True``: perfect splits for triangles.
 KD_DEFAULTS = dict(
     traversal_cost=15.0,
@@ -53,6 +60,7 @@ KD_DEFAULTS = dict(
     min_prims=1,
     bins=32,
     exact_below=4,
+    longest_axis_below=32,
     clip_triangles=True,
 )
 
@@ -75,81 +83,143 @@ def _sah_cost(b, a, planes, lo, hi, sa, nl, nr):
     return np.where(valid, cost, np.inf)
 
 
-def _first_per_segment(cost, seg_start, seg_len):
-    """Per segment of ``cost``: the minimum and the index of its first occurrence."""
+def _seg_argmin(cost, seg_start):
+    """Per segment of ``cost`` (segments start at ``seg_start``, non-empty, in order): the
+    minimum and the index of its first occurrence."""
     seg_min = np.minimum.reduceat(cost, seg_start)
-    hit = np.flatnonzero(cost == np.repeat(seg_min, seg_len))
-    seg = np.repeat(np.arange(seg_start.size), seg_len)[hit]
-    first = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
-    return seg_min, hit[first]
+    lens = np.diff(np.r_[seg_start, cost.size])
+    idx = np.where(cost == np.repeat(seg_min, lens), np.arange(cost.size), cost.size)
+    return seg_min, np.minimum.reduceat(idx, seg_start)
 
 
-def _choose_binned(b, nodes, nbk, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
-    """Min-max binned SAH for ``nodes``, node i with ``nbk[i]`` bins per axis (a ragged layout:
-    the bins of all nodes lie in one flat array, so that every node is handled at once)."""
-    m = node_lo.shape[1]
-    k = nodes.size
+def _choose_binned(b, nodes, nbk, nax, n, start, node_lo, node_hi, sa, box_lo, box_hi):
+    """Min-max binned SAH for ``nodes`` (node i: ``nbk[i]`` bins on ``nax[i]`` axes: all
+    three, or only its longest one when ``nax[i] == 1``).
+
+    Everything is one ragged flat layout: a *segment* is one (node, axis) pair with
+    ``nbk + 1`` count slots (the last one catches bounds at the node's upper face), and the work
+    items are (segment, reference) pairs, so that one ``bincount`` per bound counts every bin of
+    the level. ``box_lo``/``box_hi`` are the flat (3 R) float32 reference bounds.
+    """
     f32 = np.float32
-    local = np.full(m, -1, np.int64)
-    local[nodes] = np.arange(k)
-    ln_all = local[r_node]
-    rsel = np.flatnonzero(ln_all >= 0)
-    ln = ln_all[rsel]
-    bstart = np.cumsum(nbk) - nbk
-    total = int(nbk.sum())
-    bin_node = np.repeat(np.arange(k), nbk)
-    within = np.arange(total) - np.repeat(bstart, nbk)
-    frac = ((within + 1) / np.repeat(nbk, nbk)).astype(f32)    # boundary after each bin
-    not_last = within < np.repeat(nbk, nbk) - 1
+    k = nodes.size
+    r = box_lo.size // 3
     lo = node_lo[:, nodes]
     hi = node_hi[:, nodes]
     ext = hi - lo
+    longest = np.argmax(ext, axis=0)
+    # Segments: node-major, axis-minor.
+    seg_node = np.repeat(np.arange(k), nax)
+    first_seg = np.cumsum(nax) - nax
+    seg_axis = np.arange(seg_node.size) - np.repeat(first_seg, nax)
+    one = nax == 1
+    seg_axis[first_seg[one]] = longest[one]
+    s = seg_node.size
+    s_nb = nbk[seg_node]
+    s_len = s_nb + 1
+    s_start = np.cumsum(s_len) - s_len
+    total = int(s_start[-1] + s_len[-1])
+    s_lo = lo[seg_axis, seg_node]
+    s_ext = ext[seg_axis, seg_node]
+    s_scale = np.where(s_ext > 0, s_nb / np.where(s_ext > 0, s_ext, 1.0), 0.0).astype(f32)
+    # Work items: the references of each segment's node.
     cnt = n[nodes]
-    n_b = np.repeat(cnt.astype(f32), nbk)
-    inv_sa_b = np.repeat((2.0 / sa[nodes]).astype(f32), nbk)
-    ref_base = bstart[ln]
-    nb_top = nbk[ln] - 1
-    best = np.full(k, np.inf)
-    best_axis = np.zeros(k, np.int64)
-    best_frac = np.zeros(k)
-    for a in range(3):
-        ea = ext[a]
-        scale = np.where(ea > 0, nbk / np.where(ea > 0, ea, 1.0), 0.0).astype(f32)
-        off = lo[a].astype(f32)[ln]
-        sc = scale[ln]
-        bl = ((r_lo[a, rsel] - off) * sc).astype(np.int64)
-        bh = ((r_hi[a, rsel] - off) * sc).astype(np.int64)
-        np.clip(bl, 0, nb_top, out=bl)
-        np.clip(bh, 0, nb_top, out=bh)
-        hl = np.bincount(ref_base + bl, minlength=total)
-        hh = np.bincount(ref_base + bh, minlength=total)
-        cl = np.cumsum(hl)
-        ch = np.cumsum(hh)
-        nl = (cl - np.repeat(cl[bstart] - hl[bstart], nbk)).astype(f32)
-        nr = n_b - (ch - np.repeat(ch[bstart] - hh[bstart], nbk)).astype(f32)
-        e_b = np.repeat(ea.astype(f32), nbk)
-        eb = ext[(a + 1) % 3]
-        ec = ext[(a + 2) % 3]
-        cross = np.repeat((eb * ec).astype(f32), nbk)
-        side = np.repeat((eb + ec).astype(f32), nbk)
-        w = frac * e_b
-        cost = (cross + w * side) * nl
-        cost += (cross + (e_b - w) * side) * nr
-        cost *= inv_sa_b * f32(b.ci)
-        cost += f32(b.ct)
-        cost[(nl == 0) | (nr == 0)] *= f32(b.empty_bonus)
-        cost[~not_last | (e_b <= 0)] = np.inf
-        c_min, at = _first_per_segment(cost, bstart, nbk)
-        better = c_min < best
-        best = np.where(better, c_min, best)
-        best_axis = np.where(better, a, best_axis)
-        best_frac = np.where(better, frac[at], best_frac)
+    s_cnt = cnt[seg_node]
+    w = int(s_cnt.sum())
+    w_start = np.cumsum(s_cnt) - s_cnt
+    ref = np.arange(w) - np.repeat(w_start - (start[nodes][seg_node] + seg_axis * r), s_cnt)
+    off = np.repeat(s_lo.astype(f32), s_cnt)
+    sc = np.repeat(s_scale, s_cnt)
+    base = np.repeat(s_start, s_cnt)
+    t = box_lo[ref]
+    t -= off
+    t *= sc
+    key_lo = t.astype(np.int64)
+    key_lo += base
+    t = box_hi[ref]
+    t -= off
+    t *= sc
+    key_hi = t.astype(np.int64)
+    key_hi += base
+    del t, off, sc, ref
+    hl = np.bincount(key_lo, minlength=total)
+    hh = np.bincount(key_hi, minlength=total)
+    del key_lo, key_hi
+    # Counts at the boundary after each slot.
+    cl = np.cumsum(hl)
+    ch = np.cumsum(hh)
+    first = s_start
+    nl = (cl - np.repeat(cl[first] - hl[first], s_len)).astype(f32)
+    nr = (np.repeat(s_cnt, s_len) - (ch - np.repeat(ch[first] - hh[first], s_len))).astype(f32)
+    within = np.arange(total) - np.repeat(s_start, s_len)
+    frac = ((within + 1) / np.repeat(s_nb, s_len)).astype(f32)
+    e_a = s_ext
+    e_b = ext[(seg_axis + 1) % 3, seg_node]
+    e_c = ext[(seg_axis + 2) % 3, seg_node]
+    cross = np.repeat((e_b * e_c).astype(f32), s_len)
+    side = np.repeat((e_b + e_c).astype(f32), s_len)
+    wpos = frac * np.repeat(e_a.astype(f32), s_len)
+    cost = (cross + wpos * side) * nl
+    cost += (cross + (np.repeat(e_a.astype(f32), s_len) - wpos) * side) * nr
+    cost *= np.repeat((2.0 * b.ci / sa[nodes]).astype(f32)[seg_node], s_len)
+    cost += f32(b.ct)
+    cost[(nl == 0) | (nr == 0)] *= f32(b.empty_bonus)
+    bad = within >= np.repeat(s_nb - 1, s_len)
+    bad |= np.repeat(e_a <= 0, s_len)
+    cost[bad] = np.inf
+    best, at = _seg_argmin(cost, s_start[first_seg])
+    seg = np.searchsorted(s_start, at, "right") - 1
+    axis = seg_axis[seg]
     rows = np.arange(k)
-    blo = lo[best_axis, rows]
-    bhi = hi[best_axis, rows]
-    split = to_f32(blo + (bhi - blo) * best_frac.astype(np.float64))
-    best = np.where((split > blo) & (split < bhi), best, np.inf)
-    return best, best_axis, split
+    blo = lo[axis, rows]
+    bhi = hi[axis, rows]
+    split = to_f32(blo + (bhi - blo) * frac[at].astype(np.float64))
+    best = np.where((split > blo) & (split < bhi), best.astype(np.float64), np.inf)
+    return best, axis, split
+
+
+def _choose_dense(b, nodes, n, start, node_lo, node_hi, sa, box_lo, box_hi, p):
+    """Exact SAH over every bound of every reference (all three axes) for nodes with at most
+    ``p`` references, in a dense (3, K, p) layout (padding: lower +inf, upper -inf)."""
+    k = nodes.size
+    r = box_lo.size // 3
+    cnt = n[nodes]
+    tot = int(cnt.sum())
+    loc = np.repeat(np.arange(k) * p - np.cumsum(cnt) + cnt, cnt) + np.arange(tot)
+    ref = np.repeat(start[nodes] - np.cumsum(cnt) + cnt, cnt) + np.arange(tot)
+    dlo = np.full((3, k * p), np.inf, np.float32)
+    dhi = np.full((3, k * p), -np.inf, np.float32)
+    for a in range(3):
+        dlo[a, loc] = box_lo[a * r + ref]
+        dhi[a, loc] = box_hi[a * r + ref]
+    dlo = dlo.reshape(3, k, p)
+    dhi = dhi.reshape(3, k, p)
+    cand = np.concatenate([dlo, dhi], axis=2)                       # (3, K, 2p)
+    nl = (dlo[:, :, None, :] <= cand[:, :, :, None]).sum(axis=3, dtype=np.int32)
+    nr = (dhi[:, :, None, :] >= cand[:, :, :, None]).sum(axis=3, dtype=np.int32)
+    lo = node_lo[:, nodes]
+    hi = node_hi[:, nodes]
+    ext = hi - lo
+    c = cand.astype(np.float64)
+    cost = np.empty((3, k, 2 * p))
+    for a in range(3):
+        eb = ext[(a + 1) % 3][:, None]
+        ec = ext[(a + 2) % 3][:, None]
+        cross, side = eb * ec, eb + ec
+        sa_l = cross + (c[a] - lo[a][:, None]) * side
+        sa_r = cross + (hi[a][:, None] - c[a]) * side
+        with np.errstate(invalid="ignore"):
+            ca = b.ct + b.ci * 2.0 * (sa_l * nl[a] + sa_r * nr[a]) / sa[nodes][:, None]
+        ca = np.where((nl[a] == 0) | (nr[a] == 0), ca * b.empty_bonus, ca)
+        ok = (c[a] > lo[a][:, None]) & (c[a] < hi[a][:, None])
+        cost[a] = np.where(ok, ca, np.inf)
+    flat = cost.transpose(1, 0, 2).reshape(k, 6 * p)
+    j = np.argmin(flat, axis=1)
+    rows = np.arange(k)
+    best = flat[rows, j]
+    axis = j // (2 * p)
+    split = c.transpose(1, 0, 2).reshape(k, 6 * p)[rows, j]
+    return best, axis, np.where(np.isfinite(split), split, 0.0)
 
 
 def _choose_exact(b, nodes, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
@@ -210,19 +280,42 @@ def _choose_exact(b, nodes, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
 
 def _choose_sah(b, cand, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
     nc = n[cand]
+    start = np.cumsum(n) - n
+    box_lo = r_lo.reshape(-1)
+    box_hi = r_hi.reshape(-1)
     best = np.full(cand.size, np.inf)
     axis = np.zeros(cand.size, np.int64)
     split = np.zeros(cand.size)
-    # Exact sweep for small nodes; binning above, with N / 2 bins (at least 4, at most
-    # ``bins``): the binned work scales with nodes x bins, so small nodes get few bins.
+
+    def put(pos, res):
+        best[pos], axis[pos], split[pos] = res
+
     exact = nc <= b.exact_below
-    nbk = np.minimum(b.bins, np.maximum(4, nc // 2))
-    for mask, fn, extra in ((exact, _choose_exact, ()), (~exact, _choose_binned, None)):
-        pos = np.flatnonzero(mask)
+    # Exact SAH: dense all-pairs counts for small nodes (padded to a power of two), the
+    # segmented sort-based sweep above DENSE_MAX references.
+    p = 2
+    while True:
+        pos = np.flatnonzero(exact & (nc <= p) & (nc > p // 2 if p > 2 else True))
         if pos.size:
-            args = () if extra is not None else (nbk[pos],)
-            c, a, s = fn(b, cand[pos], *args, n, node_lo, node_hi, sa, r_node, r_lo, r_hi)
-            best[pos], axis[pos], split[pos] = c, a, s
+            # Chunks of at most ~2^22 (node, candidate, reference) triples per axis.
+            step = max(1, (1 << 22) // (2 * p * p))
+            for c0 in range(0, pos.size, step):
+                q = pos[c0:c0 + step]
+                put(q, _choose_dense(b, cand[q], n, start, node_lo, node_hi, sa, box_lo, box_hi, p))
+        if p >= DENSE_MAX:
+            break
+        p *= 2
+    pos = np.flatnonzero(exact & (nc > DENSE_MAX))
+    if pos.size:
+        put(pos, _choose_exact(b, cand[pos], n, node_lo, node_hi, sa, r_node, r_lo, r_hi))
+    # Binned SAH above, with N / 2 bins (at least 4, at most ``bins``): the binned work scales
+    # with nodes x bins, so small nodes get few bins. Nodes with at most ``longest_axis_below``
+    # references bin only their longest axis.
+    pos = np.flatnonzero(~exact)
+    if pos.size:
+        nbk = np.minimum(b.bins, np.maximum(4, nc[pos] // 2))
+        nax = np.where(nc[pos] <= b.longest_axis_below, 1, 3)
+        put(pos, _choose_binned(b, cand[pos], nbk, nax, n, start, node_lo, node_hi, sa, box_lo, box_hi))
     ok = best < b.ci * nc
     return axis, split, ok
 
@@ -239,6 +332,8 @@ def build_kd(scene, **kwargs):
         bins: most min-max bins per axis for nodes with more than ``exact_below`` references
             (a node with N references gets ``clip(N // 2, 4, bins)``).
         exact_below: nodes with at most this many references use an exact sweep.
+        longest_axis_below: binned nodes with at most this many references consider only
+            their longest axis (0: all three axes everywhere).
         clip_triangles: clip straddling triangles to the split plane ("perfect splits").
 
     Returns:
@@ -264,6 +359,7 @@ def build_kd(scene, **kwargs):
     builder.empty_bonus = float(params["empty_bonus"])
     builder.bins = int(params["bins"])
     builder.exact_below = int(params["exact_below"])
+    builder.longest_axis_below = int(params["longest_axis_below"])
     tree = builder.run(_choose_sah)
     tree.stats.kind = "kd"
     tree.stats.params = params
