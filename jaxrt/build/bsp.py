@@ -73,6 +73,15 @@ def round_out_f32(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return lo32.astype(np.float64), hi32.astype(np.float64)
 
 
+def _round_out_f32(x: np.ndarray, direction: int) -> np.ndarray:
+    """``x`` rounded to float32 downwards (direction -1) or upwards (+1), as float32."""
+    x32 = x.astype(np.float32)
+    wrong = x32 < x if direction > 0 else x32 > x
+    if wrong.any():
+        x32[wrong] = np.nextafter(x32[wrong], np.float32(direction * np.inf))
+    return x32
+
+
 def to_f32(x: np.ndarray) -> np.ndarray:
     """Round to the nearest float32 value, kept as float64."""
     return np.asarray(x, np.float64).astype(np.float32).astype(np.float64)
@@ -160,6 +169,7 @@ class LevelBuilder:
     def run(self, choose) -> TreeArrays:
         prep = self.prep
         n_prims = prep.num_prims
+        f32 = np.float32
         timer = self.timings = {}
         clock = [time.perf_counter()]
 
@@ -168,14 +178,21 @@ class LevelBuilder:
             timer[phase] = timer.get(phase, 0.0) + now - clock[0]
             clock[0] = now
 
+        def excl(c):
+            return np.cumsum(c) - c
+
         # Level state. References: node (local index, sorted), primitive id and bounds as one
-        # float32 array (6, R): rows 0-2 lower, 3-5 upper bounds, rounded outwards.
+        # float32 array (6, R): rows 0-2 lower, 3-5 upper bounds, rounded outwards. Since the
+        # references are sorted by node, per-reference copies of per-node values are made with
+        # ``np.repeat`` over the node counts ``n`` (sequential, cheaper than gathers).
         node_lo = prep.lo[:, None].copy()
         node_hi = prep.hi[:, None].copy()
         r_node = np.zeros(n_prims, np.int64)
         r_prim = np.arange(n_prims, dtype=np.int64)
-        plo, phi = round_out_f32(np.maximum(prep.prim_lo, node_lo), np.minimum(prep.prim_hi, node_hi))
-        box = np.concatenate([plo, phi]).astype(np.float32)
+        n = np.array([n_prims], np.int64)
+        box = np.empty((6, n_prims), f32)
+        box[:3] = _round_out_f32(np.maximum(prep.prim_lo, node_lo), -1)
+        box[3:] = _round_out_f32(np.minimum(prep.prim_hi, node_hi), 1)
         # Without clipping beyond the node box, a reference's clipped bounds classify exactly
         # like its primitive's bounds (the split lies inside the node), so the bounds need not
         # travel with the references: the midpoint BSP only moves primitive ids.
@@ -197,7 +214,6 @@ class LevelBuilder:
         while True:
             m = node_lo.shape[1]
             r = r_node.size
-            n = np.bincount(r_node, minlength=m)
             sa = surface_area(node_lo, node_hi)
             leaf = (n <= self.min_prims) | (n == 0) | (depth >= self.max_depth) | (sa <= 0)
             axis = np.full(m, LEAF, np.int64)
@@ -211,37 +227,53 @@ class LevelBuilder:
                 split[cand] = np.where(c_ok, c_split, 0.0)
                 leaf[cand[~c_ok]] = True
             tick("choose")
-            # Classify the references of split nodes.
-            r_axis = axis[r_node]
-            idx = np.flatnonzero(r_axis != LEAF)
-            ax_i = r_axis[idx]
-            s_i = split[r_node[idx]]
+            # Classify the references of split nodes (``idx``: their positions, in order).
+            start = excl(n)
+            sp = np.flatnonzero(axis != LEAF)
+            ns = n[sp]
+            tot = int(ns.sum())
+            seq = np.arange(tot)
+            first_ref = start[sp] - excl(ns)
+            idx = np.repeat(first_ref, ns) + seq
+            ref_rank = np.repeat(np.arange(sp.size), ns)
+            s_sp = split[sp].astype(f32)
+            s_i = np.repeat(s_sp, ns)
             if carry:
-                flat, where_l, where_r = box.reshape(-1), ax_i * r + idx, (ax_i + 3) * r + idx
+                flat = box.reshape(-1)
+                where_l = np.repeat(first_ref + axis[sp] * r, ns) + seq
             else:
-                p_i = r_prim[idx]
-                flat, where_l, where_r = gbox, ax_i * n_prims + p_i, (ax_i + 3) * n_prims + p_i
+                flat = gbox
+                where_l = np.repeat(axis[sp] * n_prims, ns) + r_prim[idx]
             go_l = flat[where_l] <= s_i
-            go_r = flat[where_r] >= s_i
-            if self.max_no_progress is not None and idx.size:
-                nl = np.bincount(r_node[idx[go_l]], minlength=m)
-                nr = np.bincount(r_node[idx[go_r]], minlength=m)
-                no_prog = (np.minimum(nl, nr) >= n) & (axis != LEAF)
-                bad = bad + no_prog
-                stop = (bad > self.max_no_progress) & (axis != LEAF)
-                if stop.any():
-                    axis[stop] = LEAF
-                    split[stop] = 0.0
-                    leaf[stop] = True
-                    keep = ~stop[r_node[idx]]
-                    idx, ax_i, s_i, go_l, go_r = idx[keep], ax_i[keep], s_i[keep], go_l[keep], go_r[keep]
+            where_l += 3 * (r if carry else n_prims)
+            go_r = flat[where_l] >= s_i
+            del where_l
+            rank_l, rank_r = ref_rank[go_l], ref_rank[go_r]
+            nl_k = np.bincount(rank_l, minlength=sp.size)
+            nr_k = np.bincount(rank_r, minlength=sp.size)
+            if self.max_no_progress is not None and sp.size:
+                no_prog = np.minimum(nl_k, nr_k) >= ns
+                bad_sp = bad[sp] + no_prog
+                bad[sp] = bad_sp
+                stop_k = bad_sp > self.max_no_progress
+                if stop_k.any():
+                    axis[sp[stop_k]] = LEAF
+                    split[sp[stop_k]] = 0.0
+                    leaf[sp[stop_k]] = True
+                    keep = ~np.repeat(stop_k, ns)
+                    new_rank = np.cumsum(~stop_k) - 1
+                    idx, s_i, go_l, go_r = idx[keep], s_i[keep], go_l[keep], go_r[keep]
+                    rank_l = new_rank[rank_l[~stop_k[rank_l]]]
+                    rank_r = new_rank[rank_r[~stop_k[rank_r]]]
+                    sp, ns, s_sp = sp[~stop_k], ns[~stop_k], s_sp[~stop_k]
+                    nl_k, nr_k = nl_k[~stop_k], nr_k[~stop_k]
             is_split = axis != LEAF
-            n_split = int(is_split.sum())
+            n_split = sp.size
             tick("classify")
             # Leaves of this level.
             cnt_leaf = np.where(leaf, n, 0)
-            offs = leaf_base + np.cumsum(cnt_leaf) - cnt_leaf
-            out_leaf.append(r_prim[leaf[r_node]])
+            offs = leaf_base + excl(cnt_leaf)
+            out_leaf.append(r_prim[np.repeat(leaf, n)])
             leaf_base += int(cnt_leaf.sum())
             leaves += int(leaf.sum())
             empty_leaves += int((leaf & (n == 0)).sum())
@@ -258,26 +290,21 @@ class LevelBuilder:
             base += m
             depth += 1
             # Children boxes, interleaved (left, right).
-            sp = np.flatnonzero(is_split)
-            s_sp = split[sp]
             a_sp = axis[sp]
             col = np.arange(n_split)
             new_lo = np.repeat(node_lo[:, sp], 2, axis=1)
             new_hi = np.repeat(node_hi[:, sp], 2, axis=1)
-            new_hi[a_sp, 2 * col] = s_sp
-            new_lo[a_sp, 2 * col + 1] = s_sp
+            new_hi[a_sp, 2 * col] = split[sp]
+            new_lo[a_sp, 2 * col + 1] = split[sp]
             # Scatter both sides into the children's blocks (left child 2k, right child 2k + 1):
             # compute each reference's destination, invert it into a gather index, then gather
             # the parent arrays row by row (1-D gathers are several times faster than 2-D ones).
             il, ir = idx[go_l], idx[go_r]
-            rank_l, rank_r = rank[r_node[il]], rank[r_node[ir]]
-            nl_k = np.bincount(rank_l, minlength=n_split)
-            nr_k = np.bincount(rank_r, minlength=n_split)
             counts = np.empty(2 * n_split, np.int64)
             counts[0::2], counts[1::2] = nl_k, nr_k
-            new_start = np.cumsum(counts) - counts
-            dest_l = np.arange(il.size) + (new_start[0::2] - (np.cumsum(nl_k) - nl_k))[rank_l]
-            dest_r = np.arange(ir.size) + (new_start[1::2] - (np.cumsum(nr_k) - nr_k))[rank_r]
+            new_start = excl(counts)
+            dest_l = np.arange(il.size) + np.repeat(new_start[0::2] - excl(nl_k), nl_k)
+            dest_r = np.arange(ir.size) + np.repeat(new_start[1::2] - excl(nr_k), nr_k)
             total = il.size + ir.size
             src = np.empty(total, np.int64)
             src[dest_l] = il
@@ -286,15 +313,16 @@ class LevelBuilder:
             new_node = np.repeat(np.arange(2 * n_split), counts)
             new_box = None
             if carry:
-                new_box = np.empty((6, total), np.float32)
+                new_box = np.empty((6, total), f32)
                 for row in range(6):
                     np.take(box[row], src, out=new_box[row])
                 # Clip the bounds to the child on the split axis.
                 nf = new_box.reshape(-1)
-                pos = (ax_i[go_l] + 3) * total + dest_l
-                nf[pos] = np.minimum(nf[pos], s_i[go_l].astype(np.float32))
-                pos = ax_i[go_r] * total + dest_r
-                nf[pos] = np.maximum(nf[pos], s_i[go_r].astype(np.float32))
+                pos = dest_l + np.repeat((a_sp + 3) * total, nl_k)
+                nf[pos] = np.minimum(nf[pos], np.repeat(s_sp, nl_k))
+                pos = dest_r + np.repeat(a_sp * total, nr_k)
+                nf[pos] = np.maximum(nf[pos], np.repeat(s_sp, nr_k))
+                del pos
                 tick("partition")
                 if self.clip_triangles and prep.num_triangles:
                     both = go_l & go_r & (r_prim[idx] < prep.num_triangles)
@@ -302,11 +330,14 @@ class LevelBuilder:
                         b = np.flatnonzero(both)
                         d_l = dest_l[(np.cumsum(go_l) - 1)[b]]
                         d_r = dest_r[(np.cumsum(go_r) - 1)[b]]
-                        valid = self._clip(r_prim[idx[b]], ax_i[b], s_i[b], d_l, d_r, new_box)
+                        ax_b = np.repeat(a_sp, ns)[b]
+                        valid = self._clip(r_prim[idx[b]], ax_b, s_i[b].astype(np.float64),
+                                           d_l, d_r, new_box)
                         if valid is not None:
                             new_box, new_prim, new_node = new_box[:, valid], new_prim[valid], new_node[valid]
+                            counts = np.bincount(new_node, minlength=2 * n_split)
                 tick("clip")
-            r_node, r_prim, box = new_node, new_prim, new_box
+            r_node, r_prim, box, n = new_node, new_prim, new_box, counts
             node_lo, node_hi = new_lo, new_hi
             bad = np.repeat(bad[sp], 2)
             tick("partition")
