@@ -92,18 +92,17 @@ def _seg_argmin(cost, seg_start):
     return seg_min, np.minimum.reduceat(idx, seg_start)
 
 
-def _choose_binned(b, nodes, nbk, nax, n, start, node_lo, node_hi, sa, box_lo, box_hi):
+def _choose_binned(b, nodes, nbk, nax, n, node_lo, node_hi, sa, r_lo, r_hi):
     """Min-max binned SAH for ``nodes`` (node i: ``nbk[i]`` bins on ``nax[i]`` axes: all
     three, or only its longest one when ``nax[i] == 1``).
 
     Everything is one ragged flat layout: a *segment* is one (node, axis) pair with
-    ``nbk + 1`` count slots (the last one catches bounds at the node's upper face), and the work
-    items are (segment, reference) pairs, so that one ``bincount`` per bound counts every bin of
-    the level. ``box_lo``/``box_hi`` are the flat (3 R) float32 reference bounds.
+    ``nbk + 1`` count slots (the last one catches bounds at the node's upper face), so that one
+    ``bincount`` per bound and axis counts every bin of
+    the level. ``r_lo``/``r_hi``: the (3, R) float32 reference bounds.
     """
     f32 = np.float32
     k = nodes.size
-    r = box_lo.size // 3
     lo = node_lo[:, nodes]
     hi = node_hi[:, nodes]
     ext = hi - lo
@@ -122,29 +121,35 @@ def _choose_binned(b, nodes, nbk, nax, n, start, node_lo, node_hi, sa, box_lo, b
     s_lo = lo[seg_axis, seg_node]
     s_ext = ext[seg_axis, seg_node]
     s_scale = np.where(s_ext > 0, s_nb / np.where(s_ext > 0, s_ext, 1.0), 0.0).astype(f32)
-    # Work items: the references of each segment's node.
+    # Per axis: the references of the nodes that bin it (a mask over the level's references,
+    # which are sorted by node), binned into their segment's slots.
     cnt = n[nodes]
     s_cnt = cnt[seg_node]
-    w = int(s_cnt.sum())
-    w_start = np.cumsum(s_cnt) - s_cnt
-    ref = np.arange(w) - np.repeat(w_start - (start[nodes][seg_node] + seg_axis * r), s_cnt)
-    off = np.repeat(s_lo.astype(f32), s_cnt)
-    sc = np.repeat(s_scale, s_cnt)
-    base = np.repeat(s_start, s_cnt)
-    t = box_lo[ref]
-    t -= off
-    t *= sc
-    key_lo = t.astype(np.int64)
-    key_lo += base
-    t = box_hi[ref]
-    t -= off
-    t *= sc
-    key_hi = t.astype(np.int64)
-    key_hi += base
-    del t, off, sc, ref
-    hl = np.bincount(key_lo, minlength=total)
-    hh = np.bincount(key_hi, minlength=total)
-    del key_lo, key_hi
+    seg_of = np.repeat(first_seg[None, :], 3, axis=0) + np.where(one, 0, np.arange(3)[:, None])
+    uses = ~one[None, :] | (np.arange(3)[:, None] == longest[None, :])
+    hl = np.zeros(total, np.int64)
+    hh = np.zeros(total, np.int64)
+    m = n.size
+    for a in range(3):
+        sel = np.flatnonzero(uses[a])
+        if not sel.size:
+            continue
+        gmask = np.zeros(m, bool)
+        gmask[nodes[sel]] = True
+        rmask = np.repeat(gmask, n)
+        c = cnt[sel]
+        sg = seg_of[a, sel]
+        off = np.repeat(lo[a, sel].astype(f32), c)
+        sc = np.repeat(s_scale[sg], c)
+        base = np.repeat(s_start[sg], c)
+        for rows, h in ((r_lo, hl), (r_hi, hh)):
+            t = rows[a][rmask]
+            t -= off
+            t *= sc
+            key = t.astype(np.int64)
+            key += base
+            h += np.bincount(key, minlength=total)
+        del t, key, off, sc, base, rmask
     # Counts at the boundary after each slot.
     cl = np.cumsum(hl)
     ch = np.cumsum(hh)
@@ -315,7 +320,7 @@ def _choose_sah(b, cand, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
     if pos.size:
         nbk = np.minimum(b.bins, np.maximum(4, nc[pos] // 2))
         nax = np.where(nc[pos] <= b.longest_axis_below, 1, 3)
-        put(pos, _choose_binned(b, cand[pos], nbk, nax, n, start, node_lo, node_hi, sa, box_lo, box_hi))
+        put(pos, _choose_binned(b, cand[pos], nbk, nax, n, node_lo, node_hi, sa, r_lo, r_hi))
     ok = best < b.ci * nc
     return axis, split, ok
 
