@@ -200,8 +200,12 @@ def _choose_dense(b, nodes, n, start, node_lo, node_hi, sa, box_lo, box_hi, p):
     dlo = dlo.reshape(3, k, p)
     dhi = dhi.reshape(3, k, p)
     cand = np.concatenate([dlo, dhi], axis=2)                       # (3, K, 2p)
-    nl = (dlo[:, :, None, :] <= cand[:, :, :, None]).sum(axis=3, dtype=np.int32)
-    nr = (dhi[:, :, None, :] >= cand[:, :, :, None]).sum(axis=3, dtype=np.int32)
+    # Counts by a loop over the p slots (a reduction over a short last axis is slow).
+    nl = np.zeros(cand.shape, np.int16)
+    nr = np.zeros(cand.shape, np.int16)
+    for j in range(p):
+        nl += dlo[:, :, j:j + 1] <= cand
+        nr += dhi[:, :, j:j + 1] >= cand
     lo = node_lo[:, nodes]
     hi = node_hi[:, nodes]
     ext = hi - lo
