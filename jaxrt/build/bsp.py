@@ -48,6 +48,9 @@ __all__ = ["build_bsp", "BSP_DEFAULTS"]
 #:   node, such as the sphereflake's floor: the tree then stopped at depth 3.) Memory stays
 #:   bounded through the depth limit: 26 levels give 71 k nodes and 1.34 references per
 #:   sphere on the sphereflake, while 33 levels and N <= 2 gave 46 M nodes (spec G).
+#:   A shallower limit is not worth its build time: depth 24 / 22 on the sphereflake cut the
+#:   build by ~10 / ~30 % but raised the SAH cost from 175 to 225 / 341 (depth 28: 158, at
+#:   2.5x the nodes); ``min_prims`` 4 or 8 changed the cost by under 0.3 %.
 #: * ``traversal_cost`` / ``intersection_cost``: only for the reported SAH cost (same constants
 #:   as the KD tree, so that the two compare).
 BSP_DEFAULTS = dict(

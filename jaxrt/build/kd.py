@@ -7,9 +7,10 @@ becomes a leaf when its best split costs at least ``C_I * N`` (the cost of not s
 Candidate planes, per node, on all three axes:
 
 * nodes with at most ``exact_below`` references: every reference's (clipped) lower and upper
-  bound that lies strictly inside the node, with exact counts (a segmented sweep: the bounds of
-  all such nodes are sorted once per axis under a key ``node + position``, and counts come from
-  ``searchsorted``);
+  bound that lies strictly inside the node, with exact counts (up to ``DENSE_MAX`` references:
+  all-pairs comparisons in a dense (node, slot) layout padded to a power of two; above that a
+  segmented sweep: the bounds are sorted once per axis under a key ``node + position``, and
+  counts come from ``searchsorted``);
 * larger nodes: min-max binning (only on the longest axis for nodes with at most
   ``longest_axis_below`` references) with ``clip(N // 2, 4, bins)`` equal bins per axis (a
   reference's lower bound is counted in the bin holding it, its upper bound likewise; the bin
