@@ -73,6 +73,9 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--size-factor", type=int, help="SPD size factor for balls and tree")
     r.add_argument("--ambient", type=float, default=0.0, help="ambient term weight (default 0)")
     r.add_argument("--stats", action="store_true", help="print ray and traversal statistics")
+    r.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                   help="progress bar (default: on a terminal). Compiled code with a bar is not "
+                   "kept in the compile cache, so --no-progress makes repeated runs start faster")
 
     e = sub.add_parser("export", help="write a built-in scene (or a loaded file) as NFF")
     e.add_argument("scene")
@@ -86,6 +89,22 @@ def _build_parser() -> argparse.ArgumentParser:
     i.add_argument("--accel", choices=("kd", "bsp", "none"))
     i.add_argument("--size-factor", type=int)
     return p
+
+
+def _enable_compile_cache() -> None:
+    """Keep compiled renderers between runs (JAX's persistent cache): a second ``jaxrt render``
+    of a similar scene skips most of the compile. ``JAXRT_CACHE_DIR`` chooses the folder
+    (default ``~/.cache/jaxrt/xla``); set it to an empty string to turn the cache off."""
+    import jax
+
+    folder = os.environ.get("JAXRT_CACHE_DIR")
+    if folder is None:
+        folder = str(Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "jaxrt" / "xla")
+    if folder:
+        try:
+            jax.config.update("jax_compilation_cache_dir", folder)
+        except Exception:  # a cache is an optimisation; never fail a render over it
+            pass
 
 
 def _render(args) -> int:
@@ -112,8 +131,9 @@ def _render(args) -> int:
         from .scenes import PAPER_RESOLUTION
 
         width, height = PAPER_RESOLUTION
+    _enable_compile_cache()
     result = render(scene, accel=args.accel, width=width, height=height, max_depth=args.depth,
-                    shadows=not args.no_shadows, ambient=args.ambient)
+                    shadows=not args.no_shadows, ambient=args.ambient, progress=args.progress)
     write_image(out, result.image)
     t = result.timings
     h, w = result.image.shape[:2]

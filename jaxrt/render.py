@@ -74,7 +74,7 @@ class RenderResult:
     tree_stats: object
 
 
-def _cast(tree, rows, stack, rays: Rays, any_hit, width, slots, kinds):
+def _cast(tree, rows, stack, rays: Rays, any_hit, width, slots, kinds, progress):
     """Trace (P, 64)-laid rays; ``width`` 64 keeps the tiles as packets, 1 traces per ray.
 
     Origins may be (P, 1) (shared per packet); they stay so when the packets are kept.
@@ -90,6 +90,8 @@ def _cast(tree, rows, stack, rays: Rays, any_hit, width, slots, kinds):
         n_rows = rows.shape[0]
         stats = dict(interior=zero, leaves=zero, tests=live * n_rows,
                      iterations=live * max(n_rows // 128, 1))
+        if progress:
+            jax.debug.callback(_pass_done, prim[0])
         return (t.reshape(shape), prim.reshape(shape), {k: v.reshape(shape) for k, v in stats.items()},
                 jnp.zeros(3, jnp.int32))
     total = shape[0] * shape[1]
@@ -98,85 +100,114 @@ def _cast(tree, rows, stack, rays: Rays, any_hit, width, slots, kinds):
               triangles=kinds[0], spheres=kinds[1])
     stats = {k: getattr(r, k).reshape(shape) for k in STATS}
     packets = jnp.stack([jnp.sum((r.steps > 0).astype(jnp.int32)), jnp.sum(r.steps), r.idle])
+    if progress:  # a host callback after the trace (it depends on the trace's result)
+        jax.debug.callback(_pass_done, packets[0])
     return r.t.reshape(shape), r.prim.reshape(shape), stats, packets
 
 
+class _Progress:
+    """The progress bar of the render in flight: it advances as each device ends a pass."""
+
+    bar = None
+
+
+def _pass_done(_packets):
+    bar = _Progress.bar
+    if bar is not None:
+        bar.update(1)
+
+
 def _render_chunk(tree, prims, mats, lights, background, basis, tiles, size, ambient, *,
-                  stack, depth, shadows, refl_width, slots, kinds_present):
+                  stack, depth, shadows, refl_width, slots, kinds_present, progress):
     rows = prims.rows
     width, height = size[0], size[1]
     ox, oy, oz, dx, dy, dz, valid, _, _ = primary_rays(basis, tiles, width, height)
     shape = dx.shape
     inf = jnp.full(shape, jnp.inf, jnp.float32)
     rays = Rays(ox, oy, oz, dx, dy, dz, jnp.where(valid, 0.0, jnp.inf), inf)
-    t, prim, st, pk = _cast(tree, rows, stack, rays, False, TILE * TILE, slots, kinds_present)
+    t, prim, st, pk = _cast(tree, rows, stack, rays, False, TILE * TILE, slots, kinds_present,
+                            progress)
     packets = {"primary": pk}
     ox, oy, oz = (jnp.broadcast_to(c, shape) for c in (ox, oy, oz))
     kinds = {"primary": dict(st, rays=valid.astype(jnp.int32))}
-    shadow_stats = {k: jnp.zeros(shape, jnp.int32) for k in (*STATS, "rays")}
-    shadow_stats["packets"] = jnp.zeros(3, jnp.int32)
-    color = [jnp.zeros(shape, jnp.float32) for _ in range(3)]
     weight = jnp.where(valid, 1.0, 0.0).astype(jnp.float32)
     active = valid
-    num_lights = lights.shape[1]
+    flat = lambda a: a.reshape(-1)
+    levels = []
+    # Closest hits, level by level (unrolled): the primary hit and up to `depth` reflections.
     for level in range(depth + 1):
         hit = active & (prim >= 0)
-        flat = lambda a: a.reshape(-1)
         surf = surface_at(prims, flat(prim), *(flat(c) for c in (ox, oy, oz, dx, dy, dz)), flat(t))
         surf = {k: v.reshape(shape) for k, v in surf.items()}
         m = surf["material"]
         mat = dict(r=mats[0][m], g=mats[1][m], b=mats[2][m], kd=mats[3][m], ks=mats[4][m],
                    shine=mats[5][m])
         eps = offset_scale(surf["px"], surf["py"], surf["pz"], t)
-        surf["origin"] = (surf["px"] + eps * surf["gx"], surf["py"] + eps * surf["gy"],
-                          surf["pz"] + eps * surf["gz"])
-        surf["hit"] = hit
-        view = (-dx, -dy, -dz)
-
-        def light_step(i, carry):
-            rgb, sstats = carry
-            lp, lc = lights[:3, i], lights[3:, i]
-
-            def visible(facing, d):
-                if not shadows:
-                    return facing
-                lo = jnp.where(facing, 0.0, jnp.inf)
-                at_light = [jnp.broadcast_to(lp[k], (shape[0], 1)) for k in range(3)]
-                srays = Rays(*at_light, d[0], d[1], d[2], lo,
-                             jnp.full(shape, 1.0 - 1e-6, jnp.float32))
-                _, occ, s, spk = _cast(tree, rows, stack, srays, True, TILE * TILE, slots,
-                                       kinds_present)
-                for k in STATS:
-                    sstats[k] = sstats[k] + s[k]
-                sstats["packets"] = sstats["packets"] + spk
-                sstats["rays"] = sstats["rays"] + facing.astype(jnp.int32)
-                return facing & (occ < 0)
-
-            sstats = dict(sstats)
-            contrib, _, _ = local_light(surf, view, mat, lp, lc, visible)
-            return tuple(a + b for a, b in zip(rgb, contrib)), sstats
-
-        zero3 = tuple(jnp.zeros(shape, jnp.float32) for _ in range(3))
-        direct, shadow_stats = lax.fori_loop(0, num_lights, light_step, (zero3, shadow_stats))
-        for k, c in enumerate("rgb"):
-            local = direct[k] + ambient * mat["kd"] * mat[c]
-            value = jnp.where(hit, local, background[k])
-            color[k] = color[k] + jnp.where(active, weight * value, 0.0)
+        origin = (surf["px"] + eps * surf["gx"], surf["py"] + eps * surf["gy"],
+                  surf["pz"] + eps * surf["gz"])
+        levels.append(dict(surf=surf, mat=mat, hit=hit, active=active, weight=weight,
+                           origin=origin, view=(-dx, -dy, -dz)))
         if level == depth:
             break
         # Reflected rays where the surface is specular.
         active = hit & (mat["ks"] > 0.0)
         weight = weight * jnp.where(active, mat["ks"], 0.0)
-        ox, oy, oz = surf["origin"]
+        ox, oy, oz = origin
         dx, dy, dz = reflect(dx, dy, dz, surf["nx"], surf["ny"], surf["nz"])
         rays = Rays(ox, oy, oz, dx, dy, dz, jnp.where(active, 0.0, jnp.inf), inf)
         refl_slots = slots * (TILE * TILE) // refl_width
         t, prim, st, pk = _cast(tree, rows, stack, rays, False, refl_width, refl_slots,
-                                kinds_present)
+                                kinds_present, progress)
         kinds[f"reflection{level + 1}"] = dict(st, rays=active.astype(jnp.int32))
         packets[f"reflection{level + 1}"] = pk
-    packets["shadow"] = shadow_stats.pop("packets")
-    kinds["shadow"] = shadow_stats
+
+    # Direct light at every level's hits. Shadow rays do not change where reflections go, so
+    # the hits of all levels are stacked along the packet axis and each light's shadow rays for
+    # all of them are traced in one pass (one traversal loop in the program, not one per level).
+    n = len(levels)
+    cat = lambda xs: jnp.concatenate(xs, axis=0)
+    surf = {k: cat([lv["surf"][k] for lv in levels]) for k in levels[0]["surf"]}
+    surf["origin"] = tuple(cat([lv["origin"][k] for lv in levels]) for k in range(3))
+    surf["hit"] = cat([lv["hit"] for lv in levels])
+    mat = {k: cat([lv["mat"][k] for lv in levels]) for k in levels[0]["mat"]}
+    view = tuple(cat([lv["view"][k] for lv in levels]) for k in range(3))
+    stacked = surf["hit"].shape
+
+    def light_step(i, carry):
+        rgb, sstats, spackets = carry
+        lp, lc = lights[:3, i], lights[3:, i]
+        found = {}
+
+        def visible(facing, d):
+            if not shadows:
+                return facing
+            lo = jnp.where(facing, 0.0, jnp.inf)
+            at_light = [jnp.broadcast_to(lp[k], (stacked[0], 1)) for k in range(3)]
+            srays = Rays(*at_light, d[0], d[1], d[2], lo, jnp.full(stacked, 1.0 - 1e-6, jnp.float32))
+            _, occ, s, spk = _cast(tree, rows, stack, srays, True, TILE * TILE, slots,
+                                   kinds_present, progress)
+            found.update(s, rays=facing.astype(jnp.int32), packets=spk)
+            return facing & (occ < 0)
+
+        contrib, _, _ = local_light(surf, view, mat, lp, lc, visible)
+        rgb = tuple(a + b for a, b in zip(rgb, contrib))
+        if found:
+            sstats = {k: sstats[k] + found[k] for k in sstats}
+            spackets = spackets + found["packets"]
+        return rgb, sstats, spackets
+
+    zero = jnp.zeros(stacked, jnp.float32)
+    sstats = {k: jnp.zeros(stacked, jnp.int32) for k in (*STATS, "rays")}
+    direct, sstats, spackets = lax.fori_loop(0, lights.shape[1], light_step,
+                                             ((zero, zero, zero), sstats, jnp.zeros(3, jnp.int32)))
+    color = [jnp.zeros(shape, jnp.float32) for _ in range(3)]
+    for k, c in enumerate("rgb"):
+        local = jnp.where(surf["hit"], direct[k] + ambient * mat["kd"] * mat[c], background[k])
+        for level, lv in enumerate(levels):
+            part = local[level * shape[0]:(level + 1) * shape[0]]
+            color[k] = color[k] + jnp.where(lv["active"], lv["weight"] * part, 0.0)
+    kinds["shadow"] = {k: v.reshape(n, *shape).sum(axis=0) for k, v in sstats.items()}
+    packets["shadow"] = spackets
     # Per-device packet counters, (1, 3) each so that the devices' rows stack up.
     return jnp.stack(color), kinds, {k: v[None] for k, v in packets.items()}
 
@@ -222,7 +253,9 @@ def render(scene: Scene, *, accel="kd", width: int | None = None, height: int | 
         chunk_tiles: 8x8 tiles traced per jitted call (bounds memory; larger is faster).
         reflection_packets: trace reflected rays as 8x8 packets instead of one by one.
         slots: packets in flight per traversal.
-        progress: show a progress bar over chunks; default: when stderr is a terminal.
+        progress: show a progress bar (one tick per tracing pass per device); default: when
+            stderr is a terminal. The bar needs host callbacks in the compiled code, and JAX's
+            persistent compilation cache does not store such code.
 
     Returns:
         A :class:`RenderResult` with ``.image`` (H, W, 3) float32 linear RGB, ``.timings``,
@@ -260,10 +293,11 @@ def render(scene: Scene, *, accel="kd", width: int | None = None, height: int | 
     mats, lights, background = _scene_arrays(scene)
     basis = jnp.asarray(camera_basis(scene.camera, width, height))
     size = jnp.asarray([width, height], jnp.int32)
+    show = bool(sys.stderr.isatty() if progress is None else progress)
     statics = tuple(sorted(dict(
         stack=tree.stack, depth=int(max_depth), shadows=bool(shadows),
         refl_width=TILE * TILE if reflection_packets else 1, slots=int(slots),
-        kinds_present=tree.kinds_present).items()))
+        kinds_present=tree.kinds_present, progress=show).items()))
     fixed = devices.replicate((tree.tree, tree.prims, mats, lights, background, basis))
     extra = devices.replicate((size, jnp.float32(ambient)))
     chunks = [devices.split(jnp.asarray(devices.interleave(padded[c * per_call:(c + 1) * per_call], n_dev)))
@@ -282,23 +316,25 @@ def render(scene: Scene, *, accel="kd", width: int | None = None, height: int | 
     kinds = RAY_KINDS(max_depth)
     packet_counts = {k: np.zeros(3, np.int64) for k in kinds}
     stats = {k: {s: np.zeros((height, width), np.int64) for s in (*STATS, "rays")} for k in kinds}
-    show = sys.stderr.isatty() if progress is None else progress
     from tqdm import tqdm
 
     start = time.perf_counter()
-    bar = tqdm(total=n_chunks, unit="chunk", desc=f"render {accel if isinstance(accel, str) else tree.kind}",
-               disable=not show, leave=False)
+    # One tick per tracing pass per device: primary, each reflection level, and the shadow
+    # rays of each light (all levels at once).
+    passes = (1 + max_depth) + lights.shape[1] * bool(shadows)
+    bar = tqdm(total=n_chunks * passes * n_dev, unit="pass", disable=not show, leave=False,
+               desc=f"render {tree.kind} {width}x{height}", bar_format="{l_bar}{bar}| {elapsed}<{remaining}")
+    _Progress.bar = None if bar.disable else bar
     pending = None
     for c in range(n_chunks):
         chunk = devices.interleave(padded[c * per_call:(c + 1) * per_call], n_dev)
         out = compiled(*fixed, chunks[c], *extra)
         if pending is not None:
             _scatter(image, stats, packet_counts, *pending, width, height)
-            bar.update(1)
         pending = (chunk, out)
     if pending is not None:
         _scatter(image, stats, packet_counts, *pending, width, height)
-        bar.update(1)
+    _Progress.bar = None
     bar.close()
     timings["execute"] = time.perf_counter() - start
     timings["total"] = timings["build"] + timings["compile"] + timings["execute"]
