@@ -9,11 +9,12 @@ from __future__ import annotations
 import dataclasses
 import time
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .errors import SceneError
-from .intersect import PrimTable, pack_primitives
+from .intersect import PrimTable, pack_primitives, surface_at
 from .scene import Scene
 from .traverse import Rays, brute_force, trace
 from .tree import FrozenTree, TreeArrays, TreeStats, bucket_size, freeze, stack_depth
@@ -138,7 +139,8 @@ def intersect(tree: Accel, origins, directions, *, any_hit: bool = False, t_min=
 
     Returns:
         A dict of NumPy arrays of shape (N,): ``t`` (+inf on a miss), ``prim`` (the global
-        primitive id, -1 on a miss), and the per-ray statistics ``interior``, ``leaves``,
+        primitive id, -1 on a miss), ``u`` and ``v`` (for triangles, the barycentric weights of
+        the second and third corner at the hit; 0 for spheres and misses), the per-ray statistics ``interior``, ``leaves``,
         ``tests``, ``iterations`` (see :mod:`jaxrt.traverse`); plus ``steps`` (per packet) and
         ``idle`` (slot-iterations without a packet).
 
@@ -159,7 +161,8 @@ def intersect(tree: Accel, origins, directions, *, any_hit: bool = False, t_min=
         live = np.asarray(flat[6])[:n] < np.asarray(flat[7])[:n]
         tests = np.where(live, tree.num_primitives, 0).astype(np.int32)
         zero = np.zeros(n, np.int32)
-        return dict(t=t, prim=prim, interior=zero, leaves=zero, tests=tests,
+        return dict(t=t, prim=prim, **_barycentrics(tree, rays, t, prim, n), interior=zero,
+                    leaves=zero, tests=tests,
                     iterations=np.where(live, tree.prims.rows.shape[0] // 128 or 1, 0).astype(np.int32),
                     steps=np.zeros(0, np.int32), idle=0)
     if slots is None:
@@ -169,6 +172,19 @@ def intersect(tree: Accel, origins, directions, *, any_hit: bool = False, t_min=
               triangles=tri, spheres=sph)
     out = {k: np.asarray(getattr(r, k)).reshape(-1)[:n]
            for k in ("t", "prim", "interior", "leaves", "tests", "iterations")}
+    out.update(_barycentrics(tree, rays, out["t"], out["prim"], n))
     out["steps"] = np.asarray(r.steps)[: -(-n // packet_width)]
     out["idle"] = int(r.idle)
     return out
+
+
+def _barycentrics(tree, rays, t, prim, n):
+    """u, v of each ray's hit (0 on a miss and for spheres), from one more test per ray."""
+    flat = [np.asarray(c).reshape(-1)[:n] for c in rays[:6]]
+    s = _surface(tree.prims, jnp.asarray(prim), *(jnp.asarray(c) for c in flat),
+                 jnp.asarray(np.where(np.isfinite(t), t, 0.0).astype(np.float32)))
+    hit = prim >= 0
+    return {k: np.where(hit, np.asarray(s[k]), 0.0).astype(np.float32) for k in ("u", "v")}
+
+
+_surface = jax.jit(surface_at)

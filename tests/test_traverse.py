@@ -148,7 +148,7 @@ def test_intersect_under_the_public_api_returns_numpy_per_ray():
     scene = jaxrt.Scene.build(spheres=[[0, 0, 0, 1], [0, 0, 3, 1]], lights=[[0, 0, 9]])
     tree = jaxrt.build(scene, "kd")
     out = jaxrt.intersect(tree, [[0, 0, -5], [5, 5, 5]], [[0, 0, 1], [1, 0, 0]])
-    assert set(out) >= {"t", "prim", "interior", "leaves", "tests", "iterations"}
+    assert set(out) >= {"t", "prim", "u", "v", "interior", "leaves", "tests", "iterations"}
     assert out["t"].shape == (2,) and isinstance(out["t"], np.ndarray)
     np.testing.assert_allclose(out["t"], [4.0, np.inf], rtol=1e-6)
     assert list(out["prim"]) == [0, -1]
@@ -156,6 +156,11 @@ def test_intersect_under_the_public_api_returns_numpy_per_ray():
     # Any-hit with a range that stops before the first sphere sees nothing.
     short = jaxrt.intersect(tree, [[0, 0, -5]], [[0, 0, 1]], any_hit=True, t_max=3.5)
     assert short["prim"][0] == -1
+    # Barycentrics of a triangle hit: the ray through 0.2 v1 + 0.3 v2 + 0.5 v0.
+    tri = jaxrt.Scene.build(triangles=[[[0, 0, 0], [1, 0, 0], [0, 1, 0]]], lights=[[0, 0, 9]])
+    for accel in ("kd", "none"):
+        hit = jaxrt.intersect(jaxrt.build(tri, accel), [[0.2, 0.3, 1.0]], [[0, 0, -1]])
+        np.testing.assert_allclose([hit["u"][0], hit["v"][0], hit["t"][0]], [0.2, 0.3, 1.0], rtol=1e-6)
 
 
 def test_renders_with_none_bsp_and_kd_agree():
