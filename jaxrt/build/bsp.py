@@ -408,7 +408,6 @@ def empty_tree(prep: Prepared, kind: str, params: dict, t0: float) -> TreeArrays
 def _choose_midpoint(b: LevelBuilder, cand, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
     ext = node_hi[:, cand] - node_lo[:, cand]
     axis = np.argmax(ext, axis=0)
-    col = np.arange(cand.size)
     lo = node_lo[axis, cand]
     hi = node_hi[axis, cand]
     s = to_f32(0.5 * (lo + hi))

@@ -114,12 +114,10 @@ def _choose_binned(b, nodes, nbk, nax, n, node_lo, node_hi, sa, r_lo, r_hi):
     seg_axis = np.arange(seg_node.size) - np.repeat(first_seg, nax)
     one = nax == 1
     seg_axis[first_seg[one]] = longest[one]
-    s = seg_node.size
     s_nb = nbk[seg_node]
     s_len = s_nb + 1
     s_start = np.cumsum(s_len) - s_len
     total = int(s_start[-1] + s_len[-1])
-    s_lo = lo[seg_axis, seg_node]
     s_ext = ext[seg_axis, seg_node]
     s_scale = np.where(s_ext > 0, s_nb / np.where(s_ext > 0, s_ext, 1.0), 0.0).astype(f32)
     # Per axis: the references of the nodes that bin it (a mask over the level's references,

@@ -6,13 +6,12 @@ renamed over the target, so a failure never leaves a half-written file behind.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import SceneError, SceneFileError
+from ._atomic import write_atomically
 
 __all__ = ["write_image", "read_image", "srgb_encode", "srgb_decode"]
 
@@ -62,26 +61,13 @@ def write_image(path, image) -> None:
         raise SceneError(f"an image must hold numbers, got dtype {img.dtype}") from None
     if not np.isfinite(img).all():
         raise SceneError("the image contains NaN or infinite values")
-    directory = path.parent if str(path.parent) else Path(".")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix + ".tmp", dir=directory)
-    except OSError as exc:
-        raise SceneError(f"cannot write {path}: {exc.strerror or exc}") from None
-    os.close(fd)
-    try:
+    def write(tmp):
         if suffix == ".exr":
             _write_exr(tmp, np.ascontiguousarray(img.astype(np.float32)))
         else:
             _write_png(tmp, img)
-        os.replace(tmp, path)
-    except BaseException as exc:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(exc, OSError):
-            raise SceneError(f"cannot write {path}: {exc.strerror or exc}") from None
-        raise
+
+    write_atomically(path, write)
 
 
 def _write_exr(tmp: str, img: np.ndarray) -> None:

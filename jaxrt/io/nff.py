@@ -28,7 +28,6 @@ scene))`` reproduces the scene's geometry, camera, lights and per-primitive mate
 from __future__ import annotations
 
 import math
-import os
 import re
 from pathlib import Path
 
@@ -45,6 +44,7 @@ from ..scene import (
     framing_camera,
 )
 from ..tessellate import cones
+from ._atomic import write_atomically
 
 __all__ = ["load_nff", "parse_nff", "save_nff", "format_nff"]
 
@@ -563,14 +563,9 @@ def save_nff(scene: Scene, path) -> None:
     """Write a scene as NFF (see :func:`format_nff`), atomically (temporary file, then rename)."""
     path = Path(path)
     text = format_nff(scene)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+
+    def write(tmp):
         with open(tmp, "w", encoding="ascii", newline="\n") as fh:
             fh.write(text)
-        os.replace(tmp, path)
-    except OSError as exc:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise SceneError(f"cannot write {path}: {exc.strerror or exc}") from None
+
+    write_atomically(path, write)

@@ -1,0 +1,120 @@
+"""Design choices of the traversal, measured side by side in one run.
+
+    python -m benchmarks.variants [--size 1024] [--repeats 5] [--quick] [--out DIR]
+
+1. **Devices**: primary rays of the tree scene (render with max_depth=0, no shadows) with one
+   CPU device spanning both cores, one device pinned to one core, and one device per core
+   (jaxrt's default). Each variant runs in its own process, because the device count and the
+   CPU affinity must be fixed before JAX starts.
+2. **Reflected rays**: the full Whitted render of the ships and the sphereflake (balls) with
+   reflected rays traced one by one (the default) or in 8x8 packets
+   (``reflection_packets=True``).
+
+Times are medians of ``--repeats`` steady-state runs (compile excluded and reported apart).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+_CHILD = r"""
+import json, os, sys
+mode = sys.argv[1]
+if mode == "pinned":
+    os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+os.environ["JAXRT_CPU_DEVICES"] = "1" if mode in ("one", "pinned") else ""
+import jaxrt
+size, repeats, factor = int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+scene = jaxrt.scenes.get("tree", size_factor=factor)
+tree = jaxrt.build(scene, "kd")
+times, compile_s = [], None
+for i in range(repeats + 1):
+    r = jaxrt.render(scene, accel=tree, width=size, height=size, max_depth=0, shadows=False,
+                     progress=False)
+    if i == 0:
+        compile_s = r.timings["compile"]
+    else:
+        times.append(r.timings["execute"])
+print(json.dumps({"times": times, "compile": compile_s, "rays": r.stats["rays"],
+                  "devices": jaxrt.devices.count()}))
+"""
+
+
+def devices_variants(size: int, repeats: int, factor: int) -> list[dict]:
+    rows = []
+    for mode, label in (("one", "1 device, both cores"), ("pinned", "1 device, pinned to 1 core"),
+                        ("default", "1 device per core (default)")):
+        env = dict(os.environ)
+        env.pop("JAXRT_CPU_DEVICES", None)
+        out = subprocess.run([sys.executable, "-c", _CHILD, mode, str(size), str(repeats), str(factor)],
+                             capture_output=True, text=True, env=env, check=True)
+        data = json.loads(out.stdout.strip().splitlines()[-1])
+        med = statistics.median(data["times"])
+        rows.append(dict(variant=label, devices=data["devices"], seconds=med,
+                         mrays_per_s=data["rays"] / med / 1e6, compile=data["compile"],
+                         runs=data["times"]))
+    return rows
+
+
+def reflection_variants(size: int, repeats: int, balls_factor: int) -> list[dict]:
+    import jaxrt
+
+    rows = []
+    for name, kwargs in (("ships", {}), ("balls", {"size_factor": balls_factor})):
+        scene = jaxrt.scenes.get(name, **kwargs)
+        tree = jaxrt.build(scene, "kd")
+        for packets in (False, True):
+            times = []
+            for i in range(repeats + 1):
+                r = jaxrt.render(scene, accel=tree, width=size, height=size,
+                                 reflection_packets=packets, progress=False)
+                if i:
+                    times.append(r.timings["execute"])
+            refl = sum(r.stats["totals"][k]["rays"] for k in r.stats["totals"] if k.startswith("reflection"))
+            med = statistics.median(times)
+            rows.append(dict(scene=f"{name}" + (f" SF{balls_factor}" if kwargs else ""),
+                             reflections="8x8 packets" if packets else "per ray",
+                             seconds=med, reflection_rays=refl, all_rays=r.stats["rays"],
+                             mrays_per_s=r.stats["rays"] / med / 1e6, runs=times))
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description="Measure the traversal's design choices.")
+    p.add_argument("--size", type=int, default=1024)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--quick", action="store_true", help="tiny sizes, one repeat")
+    p.add_argument("--out", default=None, help="folder for variants.md and variants.json")
+    args = p.parse_args(argv)
+    size, repeats, tree_sf, balls_sf = args.size, args.repeats, 11, 6
+    if args.quick:
+        size, repeats, tree_sf, balls_sf = 32, 1, 3, 2
+    dev = devices_variants(size, repeats, tree_sf)
+    refl = reflection_variants(size, repeats, balls_sf)
+    lines = [f"### Devices: tree (SF {tree_sf}) primary rays, {size}x{size}, median of {repeats}", "",
+             "| variant | devices | render s | Mrays/s | compile s |", "|---|---:|---:|---:|---:|"]
+    lines += [f"| {r['variant']} | {r['devices']} | {r['seconds']:.3f} | {r['mrays_per_s']:.2f} | "
+              f"{r['compile']:.1f} |" for r in dev]
+    lines += ["", f"### Reflected rays: full render, {size}x{size}, median of {repeats}", "",
+              "| scene | reflected rays traced | render s | reflection rays | all rays | Mrays/s |",
+              "|---|---|---:|---:|---:|---:|"]
+    lines += [f"| {r['scene']} | {r['reflections']} | {r['seconds']:.2f} | {r['reflection_rays']:,} | "
+              f"{r['all_rays']:,} | {r['mrays_per_s']:.2f} |" for r in refl]
+    text = "\n".join(lines)
+    print(text)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "variants.md").write_text(text + "\n")
+        (out / "variants.json").write_text(json.dumps({"devices": dev, "reflections": refl}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
