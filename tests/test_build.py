@@ -364,3 +364,15 @@ def test_split_values_are_float32_and_inside_boxes():
         assert np.all(s >= lo[a, inner]) and np.all(s <= hi[a, inner])
         assert np.all(tree.lo.astype(np.float32).astype(np.float64) == tree.lo)
         assert np.all(tree.hi.astype(np.float32).astype(np.float64) == tree.hi)
+
+
+def test_bsp_reference_budget_bounds_duplication():
+    # Large overlapping spheres: every midpoint plane cuts many of them, so without a budget
+    # the references multiply level after level.
+    rng = np.random.default_rng(7)
+    sph = np.concatenate([rng.uniform(-1, 1, (3000, 3)), rng.uniform(0.2, 0.5, (3000, 1))], 1)
+    scene = Scene.build(spheres=sph, lights=[[0, 0, 5]])
+    capped = build_bsp(scene)
+    assert capped.stats.references <= 2.0 * scene.num_primitives
+    loose = build_bsp(scene, max_refs_per_prim=None, max_depth=16)
+    assert loose.stats.references > 2.0 * scene.num_primitives

@@ -36,10 +36,19 @@ __all__ = ["build_bsp", "BSP_DEFAULTS"]
 #:
 #: * ``min_prims=2``: a node with at most two references becomes a leaf (the paper's "minimum
 #:   number of objects").
-#: * ``max_depth=None`` means ``round(7 + log2 N)``, capped at 40 (26 on the sphereflake,
-#:   24 on the tree). The midpoint tree does not
-#:   adapt to the geometry, so a deep limit only duplicates straddlers; the pbrt/Mitsuba limit
-#:   ``8 + 1.3 log2 N`` (33 on the sphereflake) exploded to 46 M nodes and 9 GB (spec G).
+#: * ``max_depth=None`` means pbrt's ``round(8 + 1.3 floor(log2 N))``, capped at 48, as for
+#:   the KD tree (33 on the sphereflake, 30 on the tree). An earlier default,
+#:   ``round(7 + log2 N)`` (24 on the tree), left the tree scene with 200 triangles per
+#:   non-empty leaf: its 100 x 100 ground quad costs the midpoint splits ~10 levels before they
+#:   reach the tree's scale, and the BSP rendered 4x slower than the KD tree.
+#: * ``max_refs_per_prim=2``: a reference budget. A level whose split would take the tree past
+#:   2 references per primitive is not split. Without it the depth limit alone explodes on the
+#:   sphereflake (33 levels: 46 M nodes, 103 references per sphere, 9 GB; spec G), because
+#:   midpoint planes keep cutting through spheres; the budget stops it where duplication takes
+#:   over. Measured (2026-12-12, 256x256 renders with the BSP, noisy machine): sphereflake budget 2:
+#:   depth 29, 277 k nodes, SAH 153, render 6.9 s; budget 3: depth 31, 668 k nodes, SAH 150,
+#:   8.0 s; the old depth-26 rule: 71 k nodes, SAH 175, 9.8 s. Tree: budget 2: depth 28, SAH
+#:   120, 9.2 s; budget 3: depth 30, 8.7 s; old depth 24: SAH 135, 18.9 s.
 #: * ``max_no_progress=1``: a split that does not reduce the larger child's count below the
 #:   node's count in *both* children (every reference straddles: coincident primitives, or a
 #:   cell inside one big primitive) is "no progress"; a node whose path holds more than this
@@ -57,6 +66,7 @@ BSP_DEFAULTS = dict(
     max_depth=None,
     min_prims=2,
     max_no_progress=1,
+    max_refs_per_prim=2.0,
     traversal_cost=15.0,
     intersection_cost=20.0,
 )
@@ -168,6 +178,7 @@ class LevelBuilder:
         self.ct = float(traversal_cost)
         self.ci = float(intersection_cost)
         self.carry_bounds = True
+        self.max_references = None  # stop splitting when a level would exceed this many refs
 
     def run(self, choose) -> TreeArrays:
         prep = self.prep
@@ -254,11 +265,19 @@ class LevelBuilder:
             rank_l, rank_r = ref_rank[go_l], ref_rank[go_r]
             nl_k = np.bincount(rank_l, minlength=sp.size)
             nr_k = np.bincount(rank_r, minlength=sp.size)
+            stop_k = np.zeros(sp.size, bool)
             if self.max_no_progress is not None and sp.size:
                 no_prog = np.minimum(nl_k, nr_k) >= ns
                 bad_sp = bad[sp] + no_prog
                 bad[sp] = bad_sp
                 stop_k = bad_sp > self.max_no_progress
+            if self.max_references is not None and sp.size:
+                # Reference budget: if splitting this level would take the tree past it, the
+                # whole level stays leaves (memory and build time stay bounded).
+                kept = leaf_base + int(n[leaf].sum()) + int(ns[stop_k].sum())
+                if kept + int(nl_k[~stop_k].sum() + nr_k[~stop_k].sum()) > self.max_references:
+                    stop_k[:] = True
+            if sp.size:
                 if stop_k.any():
                     axis[sp[stop_k]] = LEAF
                     split[sp[stop_k]] = 0.0
@@ -419,12 +438,14 @@ def build_bsp(scene, **kwargs) -> TreeArrays:
     """Build a midpoint BSP tree (paper 3.1) for ``scene``.
 
     Keyword arguments (defaults in :data:`BSP_DEFAULTS`):
-        max_depth: deepest allowed leaf depth (root = 0); None means ``round(7 + log2 N)``
-            capped at 40.
+        max_depth: deepest allowed leaf depth (root = 0); None means
+            ``round(8 + 1.3 floor(log2 N))`` capped at 48.
         min_prims: a node with at most this many references becomes a leaf.
         max_no_progress: a node becomes a leaf when more than this many splits on its path
             (its own included) sent all of the node's references to both children; None
             disables the rule.
+        max_refs_per_prim: the reference budget: a level is not split if that would give the
+            tree more than this many references per primitive; None disables it.
         traversal_cost, intersection_cost: constants for the reported SAH cost only.
 
     Each node is split at the middle of its longest axis (rounded to float32); primitives whose
@@ -438,7 +459,7 @@ def build_bsp(scene, **kwargs) -> TreeArrays:
     prep = Prepared(scene)
     n = prep.num_prims
     if params["max_depth"] is None:
-        params["max_depth"] = min(40, int(round(7 + math.log2(max(n, 1)))))
+        params["max_depth"] = default_depth(n)
     if n == 0:
         return empty_tree(prep, "bsp", params, t0)
     builder = LevelBuilder(prep, max_depth=params["max_depth"], min_prims=params["min_prims"],
@@ -446,6 +467,8 @@ def build_bsp(scene, **kwargs) -> TreeArrays:
                            traversal_cost=params["traversal_cost"],
                            intersection_cost=params["intersection_cost"])
     builder.carry_bounds = False
+    if params["max_refs_per_prim"] is not None:
+        builder.max_references = int(params["max_refs_per_prim"] * n)
     tree = builder.run(_choose_midpoint)
     tree.stats.kind = "bsp"
     tree.stats.params = params
