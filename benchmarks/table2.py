@@ -51,7 +51,10 @@ def parse(argv):
     ap.add_argument("--out", default="bench_out")
     ap.add_argument("--no-embree", action="store_true")
     ap.add_argument("--none-fraction", type=float, default=None,
-                    help="pixel fraction for brute force (default 1/1024: 32x32 of 1024x1024)")
+                    help="pixel fraction for brute force (default: from --none-budget)")
+    ap.add_argument("--none-budget", type=float, default=6e7,
+                    help="default brute-force subsample: about budget/primitives pixels "
+                         "(at least 8x8); 6e7 keeps each scene near a minute here")
     ap.add_argument("--max-render-seconds", type=float, default=150.0,
                     help="time allowed for the steady-state repeats of one (scene, accel)")
     ap.add_argument("--no-cache-probe", action="store_true",
@@ -65,7 +68,8 @@ def parse(argv):
     args.scenes = args.scenes or (["balls"] if q else ["ships", "tree", "balls"])
     args.size = args.size or (32 if q else 1024)
     args.repeats = args.repeats if args.repeats is not None else (1 if q else 3)
-    args.none_fraction = args.none_fraction or (0.25 if q else 1 / 1024)
+    if q and args.none_fraction is None:
+        args.none_fraction = 0.25
     args.size_factor = 1 if q else None
     if q:
         args.no_cache_probe = True
@@ -94,7 +98,8 @@ def run_scene(name, args, log) -> dict:
         rec["accels"][accel] = r
         log(f"  {name} {accel}: compile {r['compile']:.1f} s, execute {r['execute']:.2f} s "
             f"(median of {r['repeats']}), {r['mrays_per_s']:.3f} Mrays/s")
-    r = common.brute_force(scene, W, H, args.none_fraction, max_depth=args.max_depth)
+    fraction = args.none_fraction or min(1.0, args.none_budget / (scene.num_primitives * W * H))
+    r = common.brute_force(scene, W, H, fraction, max_depth=args.max_depth)
     r["build"] = 0.0
     r["total"] = r["execute"]
     rec["accels"]["none"] = r
@@ -128,9 +133,9 @@ def markdown(data) -> str:
                f"Build: median of {a['repeats']} `jaxrt.build`. Render: median of the steady-state "
                "renders' `execute` (after the compiling render; repeats per row below). "
                "Total = build + render (compile excluded, as the paper has no compile). "
-               f"No tree: brute force on a {_none_size(data)} image of the same camera "
-               "(a uniform subsample of the pixel directions), execute time scaled by the pixel "
-               "ratio.")
+               "No tree: brute force on a smaller image of the same camera "
+               f"({_none_size(data)}; a uniform subsample of the pixel directions), execute "
+               "time scaled by the pixel ratio.")
     out.append("")
     rows = []
     for s in data["scenes"]:
@@ -238,10 +243,12 @@ def markdown(data) -> str:
 
 
 def _none_size(data):
+    parts = []
     for s in data["scenes"]:
         r = s["accels"]["none"]
-        return f"{r['sub_width']}x{r['sub_height']} (fraction {r['fraction']:.6g})"
-    return "?"
+        parts.append(f"{s['scene']}: {r['sub_width']}x{r['sub_height']}, fraction "
+                     f"{r['fraction']:.3g}")
+    return "; ".join(parts) or "?"
 
 
 def plot(data, path):
