@@ -109,7 +109,9 @@ def run_scene(name, args, log) -> dict:
         log(f"  {name}: persistent-cache compile probe (2 subprocesses)")
         rec["compile_probe"] = common.compile_probe(name, sf, W, H, list(ACCELS),
                                                     max_depth=args.max_depth)
-    if scene.num_triangles and not args.no_embree and args.embree_ok and not args.quick:
+    # Embree sees triangles only: run it where they are most of the scene (tree, ships).
+    mostly_triangles = scene.num_triangles >= 0.5 * scene.num_primitives
+    if mostly_triangles and not args.no_embree and args.embree_ok and not args.quick:
         log(f"  {name}: Embree comparison")
         rec["embree"] = _embree(scene, W, H, args, trees.get("kd"))
     rec["paper"] = PAPER_TABLE2.get(name)
