@@ -118,7 +118,7 @@ def _pass_done(_packets):
 
 
 def _render_chunk(tree, prims, mats, lights, background, basis, tiles, size, ambient, *,
-                  stack, depth, shadows, refl_width, slots, kinds_present, progress):
+                  stack, depth, shadows, refl_width, shadow_width, slots, kinds_present, progress):
     rows = prims.rows
     width, height = size[0], size[1]
     ox, oy, oz, dx, dy, dz, valid, _, _ = primary_rays(basis, tiles, width, height)
@@ -184,8 +184,8 @@ def _render_chunk(tree, prims, mats, lights, background, basis, tiles, size, amb
             lo = jnp.where(facing, 0.0, jnp.inf)
             at_light = [jnp.broadcast_to(lp[k], (stacked[0], 1)) for k in range(3)]
             srays = Rays(*at_light, d[0], d[1], d[2], lo, jnp.full(stacked, 1.0 - 1e-6, jnp.float32))
-            _, occ, s, spk = _cast(tree, rows, stack, srays, True, TILE * TILE, slots,
-                                   kinds_present, progress)
+            _, occ, s, spk = _cast(tree, rows, stack, srays, True, shadow_width,
+                                   slots * (TILE * TILE) // shadow_width, kinds_present, progress)
             found.update(s, rays=facing.astype(jnp.int32), packets=spk)
             return facing & (occ < 0)
 
@@ -238,7 +238,8 @@ def _scene_arrays(scene: Scene):
 
 def render(scene: Scene, *, accel="kd", width: int | None = None, height: int | None = None,
            max_depth: int = 3, shadows: bool = True, ambient: float = 0.0,
-           chunk_tiles: int = 16384, reflection_packets: bool = False, slots: int = 64,
+           chunk_tiles: int = 16384, reflection_packets: bool = False,
+           shadow_packets: bool = False, slots: int = 64,
            progress: bool | None = None) -> RenderResult:
     """Render a scene with Whitted ray tracing.
 
@@ -252,6 +253,10 @@ def render(scene: Scene, *, accel="kd", width: int | None = None, height: int | 
         ambient: an ambient term ``ambient * Kd * colour`` (NFF has none; default 0).
         chunk_tiles: 8x8 tiles traced per jitted call (bounds memory; larger is faster).
         reflection_packets: trace reflected rays as 8x8 packets instead of one by one.
+        shadow_packets: trace shadow rays as 8x8 packets (all from the light) instead of one by
+            one. Per ray is the default: on the sphereflake at 1024x1024 it took 21 s against 39 s
+            in packets (hit points on tiny spheres make a tile's shadow rays diverge), while on
+            the tree scene packets were 12-40 % faster (benchmarks/RESULTS.md).
         slots: packets in flight per traversal.
         progress: show a progress bar (one tick per tracing pass per device); default: when
             stderr is a terminal. The bar needs host callbacks in the compiled code, and JAX's
@@ -296,7 +301,8 @@ def render(scene: Scene, *, accel="kd", width: int | None = None, height: int | 
     show = bool(sys.stderr.isatty() if progress is None else progress)
     statics = tuple(sorted(dict(
         stack=tree.stack, depth=int(max_depth), shadows=bool(shadows),
-        refl_width=TILE * TILE if reflection_packets else 1, slots=int(slots),
+        refl_width=TILE * TILE if reflection_packets else 1,
+        shadow_width=TILE * TILE if shadow_packets else 1, slots=int(slots),
         kinds_present=tree.kinds_present, progress=show).items()))
     fixed = devices.replicate((tree.tree, tree.prims, mats, lights, background, basis))
     extra = devices.replicate((size, jnp.float32(ambient)))

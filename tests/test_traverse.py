@@ -174,4 +174,7 @@ def test_renders_with_none_bsp_and_kd_agree():
     assert kd["tests"] < none["tests"] and none["tests"] == none["rays"] * 128
     np.testing.assert_allclose(images["bsp"], images["none"], atol=1e-5)
     np.testing.assert_allclose(images["kd"], images["none"], atol=1e-5)
+    # Packets or single rays for the secondary rays: the same picture.
+    other = jaxrt.render(scene, accel="kd", reflection_packets=True, shadow_packets=False).image
+    np.testing.assert_allclose(other, images["none"], atol=1e-5)
     assert images["kd"].std() > 0.01  # a real picture, not a blank
