@@ -24,6 +24,7 @@ through ``jaxrt.intersect`` with the KD tree, throughput and agreement.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -185,3 +186,47 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
             jaxrt_mode="jaxrt.intersect, KD, any_hit, packet_width=64, per light in tile order",
             times=dict(embree_1t=s1_all, embree_2t=s2_all, jaxrt=sj_all))
     return out
+
+
+def main(argv=None) -> int:
+    """``python -m benchmarks.embree [--scenes tree ships] [--size 1024] [--repeats 3]``:
+    the Embree comparison of :mod:`benchmarks.table2` on its own."""
+    import argparse
+    import json
+
+    import jaxrt
+
+    from .common import md_table
+
+    ap = argparse.ArgumentParser(description="Embree vs jaxrt.intersect on the paper's scenes")
+    ap.add_argument("--scenes", nargs="+", default=["ships", "tree"])
+    ap.add_argument("--size", type=int, default=1024)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", default=None, help="write embree.json here")
+    args = ap.parse_args(argv)
+    if not available():
+        print("embreex is not installed (pip install '.[bench]')")
+        return 1
+    rows, results = [], {}
+    for name in args.scenes:
+        e = compare(jaxrt.scenes.get(name), args.size, args.size, repeats=args.repeats)
+        results[name] = e
+        label = name + (f" ({e['triangles']} triangles only)" if e["spheres_dropped"] else "")
+        for kind, d in e["rays"].items():
+            rows.append([label, kind, d["count"], f"{d['embree_1t_mrays']:.2f}",
+                         f"{d['embree_2t_mrays']:.2f}", f"{d['jaxrt_mrays']:.3f}",
+                         f"{d['jaxrt_over_embree_1t']:.3f}", f"{d['jaxrt_over_embree_2t']:.3f}",
+                         d["hit_miss_disagree"], "—" if d["prim_disagree"] is None else d["prim_disagree"]])
+    print(md_table(["scene", "rays", "count", "Embree 1 thread Mrays/s", "Embree 2 threads Mrays/s",
+                    "jaxrt KD Mrays/s", "jaxrt/Embree 1t", "jaxrt/Embree 2t", "hit/miss disagree",
+                    "prim id disagree"], rows, ["---", "---"] + ["---:"] * 8))
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "embree.json").write_text(json.dumps(results, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

@@ -7,12 +7,15 @@ force: every ray against every primitive, the oracle the trees are tested agains
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import PartitionSpec as P
 
+from . import devices
 from .errors import SceneError
 from .intersect import PrimTable, pack_primitives, surface_at
 from .scene import Scene
@@ -109,13 +112,13 @@ def _as_rays(origins, directions, t_min, t_max, width):
     tmin = np.broadcast_to(np.asarray(0.0 if t_min is None else t_min, np.float64), (n,))
     tmax = np.broadcast_to(np.asarray(np.inf if t_max is None else t_max, np.float64), (n,))
     zero_dir = ~np.any(directions != 0, axis=1)
-    packets = bucket_size(-(-n // width), 1)
+    packets = bucket_size(-(-n // width), devices.count())
     total = packets * width
 
     def lanes(a, fill):
         out = np.full(total, fill, np.float32)
         out[:n] = a
-        return jnp.asarray(out.reshape(packets, width))
+        return out.reshape(packets, width)
 
     tmin_eff = np.where(zero_dir, np.inf, tmin)
     return n, Rays(*(lanes(origins[:, k], 0.0) for k in range(3)),
@@ -155,7 +158,7 @@ def intersect(tree: Accel, origins, directions, *, any_hit: bool = False, t_min=
         raise SceneError("packet_width must be positive")
     n, rays = _as_rays(origins, directions, t_min, t_max, packet_width)
     if tree.kind == "none":
-        flat = [jnp.ravel(c) for c in rays]
+        flat = [jnp.ravel(jnp.asarray(c)) for c in rays]
         t, prim = brute_force(tree.prims.rows, *flat, any_hit=any_hit)
         t, prim = np.asarray(t)[:n], np.asarray(prim)[:n]
         live = np.asarray(flat[6])[:n] < np.asarray(flat[7])[:n]
@@ -168,14 +171,31 @@ def intersect(tree: Accel, origins, directions, *, any_hit: bool = False, t_min=
     if slots is None:
         slots = max(1, 4096 // packet_width)
     tri, sph = tree.kinds_present
-    r = trace(tree.tree, tree.prims.rows, rays, any_hit=any_hit, slots=slots, stack=tree.stack,
-              triangles=tri, spheres=sph)
-    out = {k: np.asarray(getattr(r, k)).reshape(-1)[:n]
+    n_dev = devices.count()
+    fn = _sharded_trace(n_dev, any_hit=any_hit, slots=slots, stack=tree.stack, triangles=tri,
+                        spheres=sph)
+    dealt = devices.split(Rays(*(jnp.asarray(devices.interleave(c, n_dev)) for c in rays)))
+    r = jax.device_get(fn(*devices.replicate((tree.tree, tree.prims.rows)), dealt))
+    undeal = lambda a: devices.deinterleave(np.asarray(a), n_dev)
+    out = {k: undeal(getattr(r, k)).reshape(-1)[:n]
            for k in ("t", "prim", "interior", "leaves", "tests", "iterations")}
     out.update(_barycentrics(tree, rays, out["t"], out["prim"], n))
-    out["steps"] = np.asarray(r.steps)[: -(-n // packet_width)]
-    out["idle"] = int(r.idle)
+    out["steps"] = undeal(r.steps)[: -(-n // packet_width)]
+    out["idle"] = int(np.sum(r.idle))
     return out
+
+
+@functools.lru_cache(maxsize=None)
+def _sharded_trace(n_dev: int, **statics):
+    """:func:`jaxrt.traverse.trace` with the packets split over the devices."""
+
+    def body(tree, rows, rays):
+        r = trace(tree, rows, rays, **statics)
+        return r._replace(idle=r.idle[None])
+
+    rep, split = P(), P(devices.AXIS)
+    return jax.jit(jax.shard_map(body, mesh=devices.mesh(), in_specs=(rep, rep, split),
+                                 out_specs=split, check_vma=False))
 
 
 def _barycentrics(tree, rays, t, prim, n):

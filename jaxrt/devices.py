@@ -21,7 +21,7 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-__all__ = ["configure", "count", "mesh", "interleave", "replicate", "split"]
+__all__ = ["configure", "count", "mesh", "interleave", "deinterleave", "replicate", "split"]
 
 AXIS = "packets"
 
@@ -62,6 +62,12 @@ def interleave(a: np.ndarray, n: int) -> np.ndarray:
     """
     k = a.shape[0] // n
     return a.reshape(k, n, *a.shape[1:]).swapaxes(0, 1).reshape(a.shape)
+
+
+def deinterleave(a: np.ndarray, n: int) -> np.ndarray:
+    """Undo :func:`interleave` (rows back in their original order)."""
+    k = a.shape[0] // n
+    return a.reshape(n, k, *a.shape[1:]).swapaxes(0, 1).reshape(a.shape)
 
 
 def replicate(tree):
