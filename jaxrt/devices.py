@@ -2,8 +2,9 @@
 
 On XLA-CPU a single device runs the small operations of a traversal loop on a thread pool
 that spans every core, and the hand-offs between threads at each loop iteration cost more
-than they gain (measured here: 0.32 Mrays/s on 2 cores vs 1.44 pinned to one). One device per
-core, with the work split between the devices, avoids that (2.2 Mrays/s on the same rays).
+than they gain (measured on the tree scene's primary rays: 0.61 Mrays/s on 2 cores vs 0.91
+pinned to one). One device per core, with the work split between the devices, avoids that
+(1.40 Mrays/s on the same rays; ``benchmarks/RESULTS.md``).
 
 :func:`configure` asks JAX for one CPU device per core in this process's affinity mask. It
 must run before JAX starts its backend, so ``import jaxrt`` calls it; if JAX is already running

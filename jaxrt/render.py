@@ -12,7 +12,8 @@ Per pixel (see the README for the exact model):
 
 ``max_depth`` counts reflected rays after the primary hit: 3 (the paper's "third level") means
 the primary ray and up to three bounces, each with its shadow rays. The recursion is unrolled
-inside jit. The image is traced in chunks of tiles (one tile of 8x8 pixels is one packet), so
+inside jit: one closest-hit traversal per level, then, since shadow rays do not change where
+reflections go, each light's shadow rays for the hits of all levels in one traversal. The image is traced in chunks of tiles (one tile of 8x8 pixels is one packet), so
 memory stays bounded for any image size, and every chunk reuses one compiled function.
 """
 
@@ -40,12 +41,12 @@ from .shade import local_light, offset_scale, reflect
 from .traverse import Rays, brute_force, trace
 from .tree import bucket_size
 
-__all__ = ["RenderResult", "render", "RAY_KINDS"]
+__all__ = ["RenderResult", "render", "ray_kinds"]
 
 STATS = ("interior", "leaves", "tests", "iterations")
 
 
-def RAY_KINDS(max_depth: int) -> list[str]:
+def ray_kinds(max_depth: int) -> list[str]:
     """Names of the ray kinds a render with this depth reports statistics for."""
     return ["primary"] + [f"reflection{k}" for k in range(1, max_depth + 1)] + ["shadow"]
 
@@ -319,7 +320,7 @@ def render(scene: Scene, *, accel="kd", width: int | None = None, height: int | 
     timings["compile"] = time.perf_counter() - start
 
     image = np.zeros((3, height, width), np.float32)
-    kinds = RAY_KINDS(max_depth)
+    kinds = ray_kinds(max_depth)
     packet_counts = {k: np.zeros(3, np.int64) for k in kinds}
     stats = {k: {s: np.zeros((height, width), np.int64) for s in (*STATS, "rays")} for k in kinds}
     from tqdm import tqdm
