@@ -86,3 +86,19 @@ def test_subsample_keeps_aspect_and_fraction():
     assert subsample_size(16, 16, 1e-9) == (8, 8)
     assert fmt_s(13 * 3600 + 46 * 60) == "13 h 46 min"
     assert fmt_s(4.58) == "4.58"
+
+
+def test_variants_quick(tmp_path):
+    cmd = [sys.executable, "-m", "benchmarks.variants", "--quick", "--out", str(tmp_path)]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    data = json.loads((tmp_path / "variants.json").read_text())
+    assert [r["devices"] for r in data["devices"]] == [1, 1, len(os.sched_getaffinity(0))]
+    assert all(_positive(r["mrays_per_s"]) for r in data["devices"])
+    refl = data["reflections"]
+    assert {r["reflections"] for r in refl} == {"per ray", "8x8 packets"}
+    # Both ways trace the same reflected rays.
+    by_scene = {}
+    for r in refl:
+        by_scene.setdefault(r["scene"], set()).add(r["reflection_rays"])
+    assert all(len(v) == 1 and v.pop() > 0 for v in by_scene.values())
