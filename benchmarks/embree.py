@@ -188,15 +188,36 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
     return out
 
 
+
+def markdown(results) -> str:
+    """The comparison as a markdown table; ``results`` is a list of (scene name, compare())."""
+    from .common import md_table
+
+    rows = []
+    for name, e in results:
+        if "error" in e:
+            rows.append([name, "error: " + e["error"], *[""] * 8])
+            continue
+        label = name + (f" ({e['triangles']} triangles only)" if e["spheres_dropped"] else "")
+        for kind, d in e["rays"].items():
+            rows.append([label, kind, d["count"], f"{d['embree_1t_mrays']:.2f}",
+                         f"{d['embree_2t_mrays']:.2f}", f"{d['jaxrt_mrays']:.3f}",
+                         f"{d['jaxrt_over_embree_1t']:.3f}", f"{d['jaxrt_over_embree_2t']:.3f}",
+                         d["hit_miss_disagree"],
+                         "—" if d["prim_disagree"] is None else d["prim_disagree"]])
+    return md_table(["scene", "rays", "count", "Embree 1 thread Mrays/s",
+                     "Embree 2 threads Mrays/s", "jaxrt KD Mrays/s", "jaxrt/Embree 1t",
+                     "jaxrt/Embree 2t", "hit/miss disagree", "prim id disagree"], rows,
+                    ["---", "---"] + ["---:"] * 8)
+
+
 def main(argv=None) -> int:
-    """``python -m benchmarks.embree [--scenes tree ships] [--size 1024] [--repeats 3]``:
+    """``python -m benchmarks.embree [--scenes ships tree] [--size 1024] [--repeats 3]``:
     the Embree comparison of :mod:`benchmarks.table2` on its own."""
     import argparse
     import json
 
     import jaxrt
-
-    from .common import md_table
 
     ap = argparse.ArgumentParser(description="Embree vs jaxrt.intersect on the paper's scenes")
     ap.add_argument("--scenes", nargs="+", default=["ships", "tree"])
@@ -207,19 +228,9 @@ def main(argv=None) -> int:
     if not available():
         print("embreex is not installed (pip install '.[bench]')")
         return 1
-    rows, results = [], {}
-    for name in args.scenes:
-        e = compare(jaxrt.scenes.get(name), args.size, args.size, repeats=args.repeats)
-        results[name] = e
-        label = name + (f" ({e['triangles']} triangles only)" if e["spheres_dropped"] else "")
-        for kind, d in e["rays"].items():
-            rows.append([label, kind, d["count"], f"{d['embree_1t_mrays']:.2f}",
-                         f"{d['embree_2t_mrays']:.2f}", f"{d['jaxrt_mrays']:.3f}",
-                         f"{d['jaxrt_over_embree_1t']:.3f}", f"{d['jaxrt_over_embree_2t']:.3f}",
-                         d["hit_miss_disagree"], "—" if d["prim_disagree"] is None else d["prim_disagree"]])
-    print(md_table(["scene", "rays", "count", "Embree 1 thread Mrays/s", "Embree 2 threads Mrays/s",
-                    "jaxrt KD Mrays/s", "jaxrt/Embree 1t", "jaxrt/Embree 2t", "hit/miss disagree",
-                    "prim id disagree"], rows, ["---", "---"] + ["---:"] * 8))
+    results = {name: compare(jaxrt.scenes.get(name), args.size, args.size, repeats=args.repeats)
+               for name in args.scenes}
+    print(markdown(list(results.items())))
     if args.out:
         Path(args.out).mkdir(parents=True, exist_ok=True)
         (Path(args.out) / "embree.json").write_text(json.dumps(results, indent=2, default=float))

@@ -219,23 +219,10 @@ def markdown(data) -> str:
     out += ["", "## Embree yardstick (embreex) on the same rays", ""]
     if not em:
         out.append(data.get("embree_note", "Not run."))
-    rows = []
-    for name, e in em:
-        if "error" in e:
-            rows.append([name, "error: " + e["error"], *[""] * 9])
-            continue
-        label = name + (f" ({e['triangles']} triangles only)" if e["spheres_dropped"] else "")
-        for kind, d in e["rays"].items():
-            rows.append([label, kind, d["count"], f"{d['embree_1t_mrays']:.2f}",
-                         f"{d['embree_2t_mrays']:.2f}", f"{d['jaxrt_mrays']:.3f}",
-                         f"{d['jaxrt_over_embree_1t']:.3f}", f"{d['jaxrt_over_embree_2t']:.3f}",
-                         d["hit_miss_disagree"],
-                         "—" if d["prim_disagree"] is None else d["prim_disagree"]])
-    if rows:
-        out.append(md_table(["scene", "rays", "count", "Embree 1 thread Mrays/s",
-                             "Embree 2 threads Mrays/s", "jaxrt KD Mrays/s", "jaxrt/Embree 1t",
-                             "jaxrt/Embree 2t", "hit/miss disagree", "prim id disagree"], rows,
-                            ["---", "---"] + ["---:"] * 8))
+    if em:
+        from .embree import markdown
+
+        out.append(markdown(em))
         out += ["", "Primary: every pixel, tile order; jaxrt = `jaxrt.intersect(kd, ..., "
                 "packet_width=64)` (host arrays in and out, compile excluded). Shadow: from each "
                 "light to Embree's primary hit points facing it, t_max = 0.9999 x distance, "
