@@ -115,3 +115,19 @@ def test_failed_write_leaves_no_file_and_keeps_old_one(tmp_path, img, monkeypatc
 def test_write_into_missing_directory(tmp_path, img):
     with pytest.raises(SceneError):
         write_image(tmp_path / "no" / "such" / "dir.png", img)
+
+
+def test_written_files_get_the_usual_permissions(tmp_path):
+    import stat
+
+    import jaxrt
+    from jaxrt.io import save_nff
+
+    umask = os.umask(0o022)
+    try:
+        write_image(tmp_path / "a.png", np.zeros((2, 2, 3)))
+        save_nff(jaxrt.Scene.build(spheres=[[0, 0, 0, 1]], lights=[[0, 0, 5]]), tmp_path / "a.nff")
+    finally:
+        os.umask(umask)
+    for name in ("a.png", "a.nff"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o644
