@@ -307,8 +307,10 @@ def render(scene: Scene, *, accel="kd", width: int | None = None, height: int | 
         kinds_present=tree.kinds_present, progress=show).items()))
     fixed = devices.replicate((tree.tree, tree.prims, mats, lights, background, basis))
     extra = devices.replicate((size, jnp.float32(ambient)))
-    chunks = [devices.split(jnp.asarray(devices.interleave(padded[c * per_call:(c + 1) * per_call], n_dev)))
-              for c in range(n_chunks)]
+    # Each chunk's tiles dealt out between the devices (kept on the host for the scatter).
+    host_chunks = [devices.interleave(padded[c * per_call:(c + 1) * per_call], n_dev)
+                   for c in range(n_chunks)]
+    chunks = [devices.split(jnp.asarray(c)) for c in host_chunks]
     args = (*fixed, chunks[0], *extra)
     key = (jax.tree_util.tree_structure(args),
            tuple((a.shape, a.dtype) for a in jax.tree_util.tree_leaves(args)), statics, n_dev)
@@ -334,7 +336,7 @@ def render(scene: Scene, *, accel="kd", width: int | None = None, height: int | 
     _Progress.bar = None if bar.disable else bar
     pending = None
     for c in range(n_chunks):
-        chunk = devices.interleave(padded[c * per_call:(c + 1) * per_call], n_dev)
+        chunk = host_chunks[c]
         out = compiled(*fixed, chunks[c], *extra)
         if pending is not None:
             _scatter(image, stats, packet_counts, *pending, width, height)

@@ -10,8 +10,8 @@ entry of four parallel arrays:
 * ``count``: leaf: number of primitives it lists; interior: 0.
 
 ``leaf_prims`` lists global primitive ids (triangles first, then spheres; see
-:mod:`jaxrt.scene`). The brute-force "tree" (``accel="none"``) is a single leaf listing every
-primitive.
+:mod:`jaxrt.scene`). Brute force (``accel="none"``) uses no tree: see
+:func:`jaxrt.traverse.brute_force`.
 
 :func:`freeze` pads the arrays to size buckets (powers of two) so that scenes of similar size
 reuse one compiled traversal, and returns a :class:`FrozenTree`, a JAX pytree.
@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-__all__ = ["LEAF", "TreeArrays", "TreeStats", "FrozenTree", "freeze", "bucket_size", "stack_depth", "node_boxes", "single_leaf"]
+__all__ = ["LEAF", "TreeArrays", "TreeStats", "FrozenTree", "freeze", "bucket_size", "stack_depth", "node_boxes"]
 
 LEAF = 3
 
@@ -156,14 +156,3 @@ def node_boxes(tree: TreeArrays) -> Float[np.ndarray, "N 6"]:
         frontier = np.concatenate([left, right])
     return boxes
 
-
-def single_leaf(num_primitives: int, lo, hi) -> TreeArrays:
-    """The trivial tree: one leaf listing every primitive (brute force through the tree path)."""
-    return TreeArrays(
-        axis=np.array([LEAF], np.int32), split=np.zeros(1, np.float32),
-        child=np.zeros(1, np.int32), count=np.array([num_primitives], np.int32),
-        leaf_prims=np.arange(num_primitives, dtype=np.int32),
-        lo=np.asarray(lo, np.float64), hi=np.asarray(hi, np.float64),
-        stats=TreeStats("single-leaf", 1, 1, int(num_primitives == 0), 0, num_primitives,
-                        num_primitives, 0.0),
-    )
