@@ -14,7 +14,7 @@ import platform
 import statistics
 import time
 
-from jaxrt.build import build_bsp, build_kd
+from jaxrt.builders import build_bsp, build_kd
 
 PAPER_BUILD = {("ships", "bsp"): 0.01, ("ships", "kd"): 0.01, ("tree", "bsp"): 0.97,
                ("tree", "kd"): 2.22, ("balls", "bsp"): 0.70, ("balls", "kd"): 4.58}

@@ -195,7 +195,7 @@ def _probe(name, size_factor, width, height, accels, max_depth, shadows, cache_d
 
     import jaxrt
 
-    mod = importlib.import_module("jaxrt.render")
+    mod = importlib.import_module("jaxrt.whitted")
     scene = get_scene(name, size_factor)
     out = {}
 

@@ -1,24 +1,34 @@
 """jaxrt: a Whitted ray tracer written as JAX array programs, for studying BSP and KD trees.
 
-The public API is re-exported here; the modules behind it are one concept each:
-``scene`` (data), ``io`` (NFF, meshes, images), ``build`` (NumPy tree builders), ``tree``
-(frozen arrays), ``intersect`` and ``traverse`` (jitted), ``shade``, ``render``, ``scenes``.
+This file only re-exports the public API; each module behind it owns one concept (see
+``docs/design.md``): ``scene`` (data), ``io`` (NFF, meshes, images), ``builders`` (NumPy tree
+builders), ``tree`` (frozen arrays), ``primitives`` (ray-primitive tests, brute force),
+``traverse`` (the jitted tree walk), ``accel`` (``build``, ``intersect``, the one ray cast),
+``camera``, ``shade``, ``whitted`` (the renderer) and ``scenes`` (generators).
 """
 
 from . import devices as _devices
 
 _devices.configure()  # one CPU device per core; must precede any JAX operation
 
-from .errors import JaxrtError, SceneError, SceneFileError
-from .scene import Camera, Materials, Scene, default_light_intensity
-
-# The builders' subpackage is imported first, so that the name ``jaxrt.build`` is bound to the
-# function below and stays so (importing a submodule binds its name on the parent package).
-from . import build as _builders  # noqa: F401
-from .accel import ACCELS, Accel, build, intersect
-from .io import load, read_image, save, write_image
-from .render import RenderResult, render
-from . import scenes
+from . import scenes as scenes  # noqa: E402
+from .accel import ACCELS as ACCELS  # noqa: E402
+from .accel import Accel as Accel  # noqa: E402
+from .accel import build as build  # noqa: E402
+from .accel import intersect as intersect  # noqa: E402
+from .errors import JaxrtError as JaxrtError  # noqa: E402
+from .errors import SceneError as SceneError  # noqa: E402
+from .errors import SceneFileError as SceneFileError  # noqa: E402
+from .io import load as load  # noqa: E402
+from .io import read_image as read_image  # noqa: E402
+from .io import save as save  # noqa: E402
+from .io import write_image as write_image  # noqa: E402
+from .scene import Camera as Camera  # noqa: E402
+from .scene import Materials as Materials  # noqa: E402
+from .scene import Scene as Scene  # noqa: E402
+from .scene import default_light_intensity as default_light_intensity  # noqa: E402
+from .whitted import RenderResult as RenderResult  # noqa: E402
+from .whitted import render as render  # noqa: E402
 
 __all__ = [
     "JaxrtError", "SceneError", "SceneFileError",

@@ -17,10 +17,11 @@ from jax.sharding import PartitionSpec as P
 
 from . import devices
 from .errors import SceneError
-from .intersect import PrimTable, pack_primitives, surface_at
+from .primitives import PrimTable, pack_primitives, surface_at
 from .scene import Scene
 from .traverse import Rays, brute_force, trace
-from .tree import FrozenTree, TreeArrays, TreeStats, bucket_size, freeze, stack_depth
+from ._padding import bucket_size
+from .tree import FrozenTree, TreeArrays, TreeStats, freeze, stack_depth
 
 __all__ = ["ACCELS", "Accel", "build", "intersect"]
 
@@ -68,8 +69,8 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
     Arguments:
         scene: the scene.
         accel: "kd", "bsp" or "none".
-        **params: builder parameters (see :func:`jaxrt.build.build_kd` and
-            :func:`jaxrt.build.build_bsp`); unknown names raise TypeError.
+        **params: builder parameters (see :func:`jaxrt.builders.build_kd` and
+            :func:`jaxrt.builders.build_bsp`); unknown names raise TypeError.
 
     Returns:
         An :class:`Accel`; ``.stats`` holds node and leaf counts, depth, references per
@@ -91,7 +92,7 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
             raise TypeError(f"accel 'none' takes no parameters, got {sorted(params)}")
         stats = TreeStats("none", 1, 1, int(n == 0), 0, n, n, 20.0 * n)
         return Accel("none", prims, None, None, stats, 0, n, scene.num_triangles)
-    from .build import build_bsp, build_kd
+    from .builders import build_bsp, build_kd
 
     start = time.perf_counter()
     arrays = (build_kd if accel == "kd" else build_bsp)(scene, **params)

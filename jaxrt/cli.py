@@ -110,7 +110,7 @@ def _enable_compile_cache() -> None:
 def _render(args) -> int:
     from .errors import SceneError
     from .io import write_image
-    from .render import render
+    from .whitted import render
 
     out = Path(args.output) if args.output else None
     if out is not None and out.suffix.lower() not in IMAGE_EXTENSIONS:

@@ -33,7 +33,7 @@ def local_light(surf, view, mat, light_pos, light_rgb, visible_fn):
     """Direct light from one point light at hit points.
 
     Arguments:
-        surf: :func:`jaxrt.intersect.surface_at`'s dict plus ``origin`` (the offset points) and
+        surf: :func:`jaxrt.primitives.surface_at`'s dict plus ``origin`` (the offset points) and
             ``hit`` (bool mask).
         view: unit direction towards the viewer (vx, vy, vz).
         mat: dict of per-hit material values: r, g, b, kd, ks, shine.

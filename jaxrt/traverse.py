@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .intersect import ROW, hit_row
+from .primitives import ROW, hit_row
 from .tree import LEAF, FrozenTree
 
 __all__ = ["Rays", "TraceResult", "trace", "brute_force"]
@@ -108,7 +108,7 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
 
     Arguments:
         tree: the frozen tree (:func:`jaxrt.tree.freeze`).
-        rows: the primitive rows, (P, ROW) float32 (:class:`jaxrt.intersect.PrimTable`).
+        rows: the primitive rows, (P, ROW) float32 (:class:`jaxrt.primitives.PrimTable`).
         rays: the rays, (packets, W) per field.
         any_hit: stop each ray at its first hit inside (tmin, tmax) (shadow rays) instead of
             finding the closest one.

@@ -11,7 +11,7 @@ entry of four parallel arrays:
 
 ``leaf_prims`` lists global primitive ids (triangles first, then spheres; see
 :mod:`jaxrt.scene`). Brute force (``accel="none"``) uses no tree: see
-:func:`jaxrt.traverse.brute_force`.
+:func:`jaxrt.primitives.brute_force`.
 
 :func:`freeze` pads the arrays to size buckets (powers of two) so that scenes of similar size
 reuse one compiled traversal, and returns a :class:`FrozenTree`, a JAX pytree.
@@ -26,7 +26,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-__all__ = ["LEAF", "TreeArrays", "TreeStats", "FrozenTree", "freeze", "bucket_size", "stack_depth", "node_boxes"]
+from ._padding import bucket_size
+
+__all__ = ["LEAF", "TreeArrays", "TreeStats", "FrozenTree", "freeze", "stack_depth", "node_boxes"]
 
 LEAF = 3
 
@@ -63,7 +65,7 @@ class TreeStats:
 
 @dataclasses.dataclass
 class TreeArrays:
-    """A built tree in NumPy (unpadded), as the builders in :mod:`jaxrt.build` return it."""
+    """A built tree in NumPy (unpadded), as the builders in :mod:`jaxrt.builders` return it."""
 
     axis: Int[np.ndarray, " N"]
     split: Float[np.ndarray, " N"]
@@ -98,11 +100,6 @@ class FrozenTree(NamedTuple):
 def stack_depth(tree: TreeArrays) -> int:
     """Traversal stack entries needed by a tree, bucketed so similar trees share a compile."""
     return bucket_size(tree.stats.depth + 2, 16)
-
-
-def bucket_size(n: int, minimum: int = 16) -> int:
-    """The padded size for ``n`` entries: the next power of two, at least ``minimum``."""
-    return max(minimum, 1 << max(int(n) - 1, 0).bit_length())
 
 
 def freeze(tree: TreeArrays) -> FrozenTree:

@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from jaxrt import Scene
-from jaxrt.build import BSP_DEFAULTS, KD_DEFAULTS, build_bsp, build_kd
+from jaxrt.builders import BSP_DEFAULTS, KD_DEFAULTS, build_bsp, build_kd
 from jaxrt.tree import LEAF
 
 BUILDERS = {"bsp": build_bsp, "kd": build_kd}

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import jaxrt
-from jaxrt.intersect import ROW, hit_row, pack_primitives, surface_at
+from jaxrt.primitives import ROW, hit_row, pack_primitives, surface_at
 
 N = 256
 

@@ -7,8 +7,8 @@ import pytest
 
 from jaxrt import scenes
 from jaxrt.errors import SceneError
-from jaxrt.scenes.balls import canonical_directions, sphereflake_count
-from jaxrt.scenes.tree import TRIANGLES_PER_BRANCH, branch_count
+from jaxrt.scenes._balls import canonical_directions, sphereflake_count
+from jaxrt.scenes._tree import TRIANGLES_PER_BRANCH, branch_count
 
 
 # --- balls ---------------------------------------------------------------------------------

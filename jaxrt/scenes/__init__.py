@@ -26,12 +26,11 @@ from typing import Callable
 
 from ..errors import SceneError
 from ..scene import Scene
-from . import balls as _balls_mod
-from . import tree as _tree_mod
-from .balls import balls, sphereflake_spheres
-from .ships import ships
-from .table import PAPER_TABLE1, format_table1, table1
-from .tree import tree, tree_branches
+from . import _balls, _tree
+from ._balls import balls, sphereflake_spheres
+from ._ships import ships
+from ._table import PAPER_TABLE1, format_table1, table1
+from ._tree import tree, tree_branches
 
 __all__ = ["names", "get", "paper_resolution", "PAPER_SCENES", "PAPER_RESOLUTION",
            "balls", "tree", "ships", "default", "table1", "format_table1", "PAPER_TABLE1",
@@ -55,8 +54,8 @@ def default() -> Scene:
 # name -> (generator taking size_factor or None, (min, max) size factor or None)
 _REGISTRY: dict[str, tuple[Callable[..., Scene], tuple[int, int] | None]] = {
     "ships": (ships, None),
-    "tree": (tree, (0, _tree_mod.MAX_SIZE_FACTOR)),
-    "balls": (balls, (0, _balls_mod.MAX_SIZE_FACTOR)),
+    "tree": (tree, (0, _tree.MAX_SIZE_FACTOR)),
+    "balls": (balls, (0, _balls.MAX_SIZE_FACTOR)),
     "default": (default, None),
 }
 

@@ -1,6 +1,6 @@
 """Midpoint BSP trees, built one level at a time in NumPy (paper section 3.1).
 
-This module also holds the level-at-a-time machinery shared with :mod:`jaxrt.build.kd`: every
+This module also holds the level-at-a-time machinery shared with :mod:`jaxrt.builders.kd`: every
 depth of the tree is processed in one go. The references (primitive id, clipped bounds, local
 node index) of all nodes of the level live in flat arrays sorted by node; counts, splits,
 classification and the partition into the children are segmented NumPy operations keyed by the

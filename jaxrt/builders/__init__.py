@@ -1,6 +1,6 @@
 """Tree builders: level-at-a-time NumPy builds of midpoint BSP trees and SAH kd-trees.
 
-Both return a :class:`jaxrt.tree.TreeArrays`; see :mod:`jaxrt.build.bsp` for the conventions
+Both return a :class:`jaxrt.tree.TreeArrays`; see :mod:`jaxrt.builders.bsp` for the conventions
 they share (float32 split values, conservative classification, padded bounds).
 """
 

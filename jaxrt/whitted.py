@@ -35,11 +35,11 @@ from . import devices
 from .accel import ACCELS, Accel, build
 from .camera import TILE, camera_basis, primary_rays, tile_order
 from .errors import SceneError
-from .intersect import surface_at
+from .primitives import surface_at
 from .scene import Scene
 from .shade import local_light, offset_scale, reflect
 from .traverse import Rays, brute_force, trace
-from .tree import bucket_size
+from ._padding import bucket_size
 
 __all__ = ["RenderResult", "render", "ray_kinds"]
 

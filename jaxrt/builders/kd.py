@@ -18,7 +18,7 @@ Candidate planes, per node, on all three axes:
 
 Candidate positions are rounded to float32 before they are costed, and a candidate that rounds
 onto the node's boundary is discarded. Classification is conservative (``lo <= split`` goes left,
-``hi >= split`` goes right; see :mod:`jaxrt.build.bsp`). With ``clip_triangles`` a triangle that
+``hi >= split`` goes right; see :mod:`jaxrt.builders.bsp`). With ``clip_triangles`` a triangle that
 straddles the plane is clipped to each half-space and its child bounds become the bounds of
 that part intersected with its previous bounds ("perfect splits", made incrementally, one plane
 per level); when the intersection is empty the triangle does not touch the child and is dropped.

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .tree import bucket_size
+from ._padding import bucket_size
 
 __all__ = ["ROW", "PrimTable", "pack_primitives", "hit_row", "surface_at"]
 

@@ -1,0 +1,52 @@
+"""One name, one thing: no submodule shadows a public function of ``jaxrt`` or ``jaxrt.scenes``.
+
+Importing a submodule binds its name on the parent package; a module that shares its name with
+a public function would silently replace that function. Walking (and so importing) every
+submodule first, then checking the public names, catches that whatever the import order.
+"""
+
+import importlib
+import inspect
+import pkgutil
+
+import jaxrt
+import jaxrt.scenes
+
+PUBLIC_FUNCTIONS = {
+    jaxrt: ("build", "intersect", "render", "load", "save", "read_image", "write_image",
+            "default_light_intensity"),
+    jaxrt.scenes: ("balls", "tree", "ships", "default", "get", "names", "paper_resolution",
+                   "table1", "format_table1", "sphereflake_spheres", "tree_branches"),
+}
+
+
+def _all_submodules():
+    names = []
+    for info in pkgutil.walk_packages(jaxrt.__path__, prefix="jaxrt."):
+        importlib.import_module(info.name)
+        names.append(info.name)
+    return names
+
+
+def test_every_submodule_imports_and_no_public_function_is_shadowed():
+    names = _all_submodules()
+    assert "jaxrt.builders.kd" in names and "jaxrt.whitted" in names
+    for package, functions in PUBLIC_FUNCTIONS.items():
+        for name in functions:
+            obj = getattr(package, name)
+            assert inspect.isfunction(obj), f"{package.__name__}.{name} is {obj!r}"
+            assert not inspect.ismodule(obj)
+
+
+def test_no_submodule_name_equals_a_public_name():
+    """A public attribute of a package is never also the name of one of its submodules."""
+    for package in (jaxrt, jaxrt.scenes):
+        subs = {m.name for m in pkgutil.iter_modules(package.__path__)}
+        public = set(getattr(package, "__all__", ()))
+        assert not (subs & (public - {"scenes"})), subs & public
+
+
+def test_all_lists_only_existing_names():
+    for package in (jaxrt, jaxrt.scenes):
+        for name in package.__all__:
+            assert hasattr(package, name), f"{package.__name__}.__all__ names missing {name}"
