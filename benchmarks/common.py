@@ -36,7 +36,6 @@ PAPER_TABLE2 = {
                   total_bsp=95.12, total_kd=16.71, none=19 * 3600 + 52 * 60),
 }
 PAPER_NONE_TEXT = {"ships": "120.35 s", "tree": "13 h 46 min", "balls": "19 h 52 min"}
-STAT_NAMES = ("interior", "leaves", "tests", "iterations")
 
 
 def machine_info() -> dict:
@@ -99,11 +98,13 @@ def median(xs):
 
 def ray_summary(result) -> dict:
     """Per ray kind: rays cast and mean traversal counters per ray (totals / rays)."""
+    from jaxrt import COUNTERS
+
     out = {}
     for kind, tot in result.stats["totals"].items():
         rays = int(tot["rays"])
         d = {"rays": rays}
-        for s in STAT_NAMES:
+        for s in COUNTERS:
             d[f"total_{s}"] = int(tot[s])
             d[f"mean_{s}"] = tot[s] / rays if rays else 0.0
         out[kind] = d
@@ -178,55 +179,19 @@ def build_times(scene, accel, repeats) -> tuple[list[float], object]:
 
 # ---- persistent-cache compile probe ---------------------------------------------------------
 
-class _StopAfterCompile(Exception):
-    pass
-
-
 def _probe(name, size_factor, width, height, accels, max_depth, shadows, cache_dir) -> dict:
-    """In a fresh process: build, then time the render's compile (same interval as
-    ``timings["compile"]``), stopping before execution.
-
-    The render looks its compiled function up in ``jaxrt.render._COMPILED`` and stores it there
-    right after compiling; a dict that records those two moments and raises on the store ends
-    the render there. Without that private name, the full render runs and its timing is used.
-    """
+    """In a fresh process: build, then time the render's compile alone
+    (``jaxrt.prepare_render(...).compile()``, the interval of ``timings["compile"]``)."""
     enable_persistent_cache(cache_dir)
-    import importlib
-
     import jaxrt
 
-    mod = importlib.import_module("jaxrt.whitted")
     scene = get_scene(name, size_factor)
     out = {}
-
-    class Probe(dict):
-        start = None
-
-        def get(self, key, default=None):
-            Probe.start = time.perf_counter()
-            return super().get(key, default)
-
-        def __setitem__(self, key, value):
-            Probe.seconds = time.perf_counter() - Probe.start
-            raise _StopAfterCompile
-
     for accel in accels:
         tree = jaxrt.build(scene, accel)
-        kw = dict(width=width, height=height, max_depth=max_depth, shadows=shadows,
-                  progress=False)
-        if hasattr(mod, "_COMPILED") and isinstance(mod._COMPILED, dict):
-            saved = mod._COMPILED
-            mod._COMPILED = Probe()
-            try:
-                jaxrt.render(scene, accel=tree, **kw)
-                out[accel] = dict(compile=0.0, method="cached in process")
-            except _StopAfterCompile:
-                out[accel] = dict(compile=Probe.seconds, method="stopped before execution")
-            finally:
-                mod._COMPILED = saved
-        else:
-            r = jaxrt.render(scene, accel=tree, **kw)
-            out[accel] = dict(compile=r.timings["compile"], method="full render")
+        job = jaxrt.prepare_render(scene, accel=tree, width=width, height=height,
+                                   max_depth=max_depth, shadows=shadows, progress=False)
+        out[accel] = dict(compile=job.compile(), method="prepare_render().compile()")
     return out
 
 

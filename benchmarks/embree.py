@@ -131,7 +131,7 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
     jaxrt.intersect(tree, o, d, packet_width=64)  # compile
     jx, jx_all, jres = _time(lambda: jaxrt.intersect(tree, o, d, packet_width=64), repeats)
     eprim = np.asarray(eprim).astype(np.int64)
-    jprim = np.asarray(jres["prim"]).astype(np.int64)
+    jprim = np.asarray(jres.prim).astype(np.int64)
     ehit, jhit = eprim >= 0, jprim >= 0
     both = ehit & jhit
     out["rays"]["primary"] = dict(
@@ -174,7 +174,7 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
         jaxrt.intersect(tree, so, sd, **kw)
         sj, sj_all, sres = _time(lambda: jaxrt.intersect(tree, so, sd, **kw), repeats)
         eo = np.asarray(eocc) >= 0
-        jo = np.asarray(sres["prim"]) >= 0
+        jo = np.asarray(sres.prim) >= 0
         out["rays"]["shadow"] = dict(
             count=int(ns), lights=int(tri_scene.num_lights),
             embree_occluded=int(eo.sum()), jaxrt_occluded=int(jo.sum()),

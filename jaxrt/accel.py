@@ -1,4 +1,6 @@
-"""Acceleration structures as users see them: ``build`` a tree, ``intersect`` arbitrary rays.
+"""Acceleration structures as users see them: ``build`` one, ``intersect`` arbitrary rays, and
+:func:`cast`, the one function that traces rays through an :class:`Accel` (a tree or brute
+force), used by ``intersect`` and by the renderer alike.
 
 ``accel`` names: ``"kd"`` (SAH kd-tree), ``"bsp"`` (midpoint BSP tree) and ``"none"`` (brute
 force: every ray against every primitive, the oracle the trees are tested against).
@@ -8,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -16,19 +18,34 @@ import numpy as np
 from jax.sharding import PartitionSpec as P
 
 from . import devices
-from .errors import SceneError
-from .primitives import PrimTable, pack_primitives, surface_at
-from .scene import Scene
-from .traverse import Rays, brute_force, trace
 from ._padding import bucket_size
+from .errors import SceneError
+from .primitives import BRUTE_FORCE_BLOCK, PrimTable, brute_force, pack_primitives, surface_at
+from .scene import Scene
+from .traverse import Counters, Rays, TraceResult, trace
 from .tree import FrozenTree, TreeArrays, TreeStats, freeze, stack_depth
 
-__all__ = ["ACCELS", "Accel", "build", "intersect"]
+__all__ = ["ACCELS", "Accel", "TraceConfig", "Hits", "build", "intersect", "cast"]
 
 ACCELS = ("kd", "bsp", "none")
 
 
-@dataclasses.dataclass
+class TraceConfig(NamedTuple):
+    """What a traversal needs to know of an :class:`Accel` at compile time (hashable, static).
+
+    Attributes:
+        brute_force: no tree: test every ray against every primitive.
+        stack: traversal stack entries per packet.
+        triangles, spheres: whether the scene has primitives of that kind.
+    """
+
+    brute_force: bool
+    stack: int
+    triangles: bool
+    spheres: bool
+
+
+@dataclasses.dataclass(frozen=True)
 class Accel:
     """A scene ready for ray queries: its packed primitives and, unless brute force, a tree.
 
@@ -38,8 +55,7 @@ class Accel:
         tree: the frozen tree (None for "none").
         arrays: the unpadded NumPy tree (None for "none").
         stats: the tree's figures (:class:`jaxrt.tree.TreeStats`).
-        stack: traversal stack size (static for jit).
-        num_primitives: primitives in the scene.
+        config: the static traversal settings (:class:`TraceConfig`).
     """
 
     kind: str
@@ -47,14 +63,7 @@ class Accel:
     tree: FrozenTree | None
     arrays: TreeArrays | None
     stats: TreeStats
-    stack: int
-    num_primitives: int
-    num_triangles: int = 0
-
-    @property
-    def kinds_present(self) -> tuple[bool, bool]:
-        """Whether the scene has (triangles, spheres): static flags for the traversal."""
-        return self.num_triangles > 0, self.num_primitives - self.num_triangles > 0
+    config: TraceConfig
 
     def __repr__(self):
         s = self.stats
@@ -86,20 +95,82 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
     if accel not in ACCELS:
         raise SceneError(f"unknown accel {accel!r}; choose one of {', '.join(ACCELS)}")
     prims = pack_primitives(scene)
-    n = scene.num_primitives
+    n, tri = scene.num_primitives, scene.num_triangles
     if accel == "none":
         if params:
             raise TypeError(f"accel 'none' takes no parameters, got {sorted(params)}")
-        stats = TreeStats("none", 1, 1, int(n == 0), 0, n, n, 20.0 * n)
-        return Accel("none", prims, None, None, stats, 0, n, scene.num_triangles)
+        stats = TreeStats(kind="none", nodes=1, leaves=1, empty_leaves=int(n == 0), depth=0,
+                          references=n, primitives=n, sah_cost=20.0 * n)
+        return Accel("none", prims, None, None, stats, TraceConfig(True, 0, tri > 0, n > tri))
     from .builders import build_bsp, build_kd
 
-    start = time.perf_counter()
     arrays = (build_kd if accel == "kd" else build_bsp)(scene, **params)
-    seconds = time.perf_counter() - start
-    arrays.stats.build_seconds = seconds
-    return Accel(accel, prims, freeze(arrays), arrays, arrays.stats, stack_depth(arrays), n,
-                 scene.num_triangles)
+    config = TraceConfig(False, stack_depth(arrays), tri > 0, n > tri)
+    return Accel(accel, prims, freeze(arrays), arrays, arrays.stats, config)
+
+
+def cast(tree: FrozenTree | None, rows, rays: Rays, config: TraceConfig, *,
+         any_hit: bool = False, packet_width: int | None = None, slots: int = 64) -> TraceResult:
+    """Trace rays through a tree, or brute force when ``config.brute_force``; inside jit.
+
+    Arguments:
+        tree: :attr:`Accel.tree` (ignored for brute force); rows: :attr:`Accel.prims` ``.rows``.
+        rays: (P, W) per field (origins may be (P, 1), shared per packet).
+        config: :attr:`Accel.config` (static).
+        any_hit: shadow rays: stop at the first hit inside (tmin, tmax).
+        packet_width: rays traced together; default W (the given packets). Any divisor of
+            P * W re-lays the rays, e.g. 1 traces them one by one.
+        slots: packets in flight.
+
+    Returns:
+        A :class:`~jaxrt.traverse.TraceResult` whose per-ray fields have the rays' (P, W) shape.
+        Brute force counts one test per row of the padded primitive table and one iteration
+        per block of :data:`~jaxrt.primitives.BRUTE_FORCE_BLOCK` rows; it has no packets
+        (``steps`` is empty, ``idle`` 0).
+    """
+    shape = rays.dx.shape
+    width = shape[1] if packet_width is None else packet_width
+    if config.brute_force or width != shape[1]:
+        rays = Rays(*(jnp.broadcast_to(c, shape) for c in rays))
+    if config.brute_force:
+        flat = Rays(*(jnp.ravel(c) for c in rays))
+        t, prim = brute_force(rows, *flat, any_hit=any_hit)
+        live = (flat.tmin < flat.tmax).astype(jnp.int32)
+        n_rows = rows.shape[0]
+        zero = jnp.zeros_like(live)
+        stats = Counters(interior=zero, leaves=zero, tests=live * n_rows,
+                         iterations=live * max(n_rows // BRUTE_FORCE_BLOCK, 1))
+        return TraceResult(t.reshape(shape), prim.reshape(shape),
+                           Counters(*(c.reshape(shape) for c in stats)),
+                           jnp.zeros((0,), jnp.int32), jnp.zeros((), jnp.int32))
+    if width != shape[1]:
+        rays = Rays(*(c.reshape(-1, width) for c in rays))
+    r = trace(tree, rows, rays, any_hit=any_hit, slots=slots, stack=config.stack,
+              triangles=config.triangles, spheres=config.spheres)
+    return r._replace(t=r.t.reshape(shape), prim=r.prim.reshape(shape),
+                      stats=Counters(*(c.reshape(shape) for c in r.stats)))
+
+
+class Hits(NamedTuple):
+    """What :func:`intersect` returns: NumPy arrays, (N,) per ray.
+
+    Attributes:
+        t: hit distance, +inf on a miss (in units of the direction's length).
+        prim: the global primitive id, -1 on a miss.
+        u, v: for triangles, the barycentric weights of the second and third corner at the
+            hit; 0 for spheres and misses.
+        stats: the per-ray traversal counters (:class:`~jaxrt.traverse.Counters`).
+        steps: per packet, loop iterations from load to finish (empty for brute force).
+        idle: slot-iterations without a packet.
+    """
+
+    t: np.ndarray
+    prim: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    stats: Counters
+    steps: np.ndarray
+    idle: int
 
 
 def _as_rays(origins, directions, t_min, t_max, width):
@@ -127,12 +198,12 @@ def _as_rays(origins, directions, t_min, t_max, width):
                    lanes(tmin_eff, np.inf), lanes(tmax, 0.0))
 
 
-def intersect(tree: Accel, origins, directions, *, any_hit: bool = False, t_min=None,
-              t_max=None, packet_width: int = 1, slots: int | None = None) -> dict:
+def intersect(accel: Accel, origins, directions, *, any_hit: bool = False, t_min=None,
+              t_max=None, packet_width: int = 1, slots: int | None = None) -> Hits:
     """Intersect arbitrary rays with a scene through its acceleration structure.
 
     Arguments:
-        tree: from :func:`build`.
+        accel: from :func:`build`.
         origins, directions: (N, 3) arrays; directions need not be unit length (t is in units
             of the direction's length).
         any_hit: shadow-ray mode: stop at the first hit with t_min < t < t_max.
@@ -142,56 +213,42 @@ def intersect(tree: Accel, origins, directions, *, any_hit: bool = False, t_min=
         slots: packets in flight (default: 4096 rays' worth).
 
     Returns:
-        A dict of NumPy arrays of shape (N,): ``t`` (+inf on a miss), ``prim`` (the global
-        primitive id, -1 on a miss), ``u`` and ``v`` (for triangles, the barycentric weights of
-        the second and third corner at the hit; 0 for spheres and misses), the per-ray statistics ``interior``, ``leaves``,
-        ``tests``, ``iterations`` (see :mod:`jaxrt.traverse`); plus ``steps`` (per packet) and
-        ``idle`` (slot-iterations without a packet).
+        :class:`Hits`: ``t``, ``prim``, ``u``, ``v``, the per-ray ``stats`` (see
+        :mod:`jaxrt.traverse`), and per packet ``steps``, and ``idle``.
 
     Example:
         >>> import numpy as np, jaxrt
         >>> scene = jaxrt.Scene.build(spheres=[[0, 0, 0, 1]], lights=[[0, 0, 9]])
         >>> hits = jaxrt.intersect(jaxrt.build(scene, "kd"), [[0, 0, -5]], [[0, 0, 1]])
-        >>> float(hits["t"][0]), int(hits["prim"][0])
+        >>> float(hits.t[0]), int(hits.prim[0])
         (4.0, 0)
     """
     if packet_width < 1:
         raise SceneError("packet_width must be positive")
     n, rays = _as_rays(origins, directions, t_min, t_max, packet_width)
-    if tree.kind == "none":
-        flat = [jnp.ravel(jnp.asarray(c)) for c in rays]
-        t, prim = brute_force(tree.prims.rows, *flat, any_hit=any_hit)
-        t, prim = np.asarray(t)[:n], np.asarray(prim)[:n]
-        live = np.asarray(flat[6])[:n] < np.asarray(flat[7])[:n]
-        tests = np.where(live, tree.num_primitives, 0).astype(np.int32)
-        zero = np.zeros(n, np.int32)
-        return dict(t=t, prim=prim, **_barycentrics(tree, rays, t, prim, n), interior=zero,
-                    leaves=zero, tests=tests,
-                    iterations=np.where(live, tree.prims.rows.shape[0] // 128 or 1, 0).astype(np.int32),
-                    steps=np.zeros(0, np.int32), idle=0)
     if slots is None:
         slots = max(1, 4096 // packet_width)
-    tri, sph = tree.kinds_present
     n_dev = devices.count()
-    fn = _sharded_trace(n_dev, any_hit=any_hit, slots=slots, stack=tree.stack, triangles=tri,
-                        spheres=sph)
+    fn = _sharded_cast(n_dev, accel.config, any_hit=any_hit, slots=slots)
     dealt = devices.split(Rays(*(jnp.asarray(devices.interleave(c, n_dev)) for c in rays)))
-    r = jax.device_get(fn(*devices.replicate((tree.tree, tree.prims.rows)), dealt))
-    undeal = lambda a: devices.deinterleave(np.asarray(a), n_dev)
-    out = {k: undeal(getattr(r, k)).reshape(-1)[:n]
-           for k in ("t", "prim", "interior", "leaves", "tests", "iterations")}
-    out.update(_barycentrics(tree, rays, out["t"], out["prim"], n))
-    out["steps"] = undeal(r.steps)[: -(-n // packet_width)]
-    out["idle"] = int(np.sum(r.idle))
-    return out
+    r = jax.device_get(fn(*devices.replicate((accel.tree, accel.prims.rows)), dealt))
+
+    def per_ray(a):
+        return devices.deinterleave(np.asarray(a), n_dev).reshape(-1)[:n]
+
+    t, prim = per_ray(r.t), per_ray(r.prim)
+    u, v = _barycentrics(accel.prims, rays, t, prim, n)
+    return Hits(t=t, prim=prim, u=u, v=v, stats=Counters(*map(per_ray, r.stats)),
+                steps=devices.deinterleave(np.asarray(r.steps), n_dev)[: -(-n // packet_width)],
+                idle=int(np.sum(r.idle)))
 
 
 @functools.lru_cache(maxsize=None)
-def _sharded_trace(n_dev: int, **statics):
-    """:func:`jaxrt.traverse.trace` with the packets split over the devices."""
+def _sharded_cast(n_dev: int, config: TraceConfig, **statics):
+    """:func:`cast` with the packets split over the devices."""
 
     def body(tree, rows, rays):
-        r = trace(tree, rows, rays, **statics)
+        r = cast(tree, rows, rays, config, **statics)
         return r._replace(idle=r.idle[None])
 
     rep, split = P(), P(devices.AXIS)
@@ -199,13 +256,13 @@ def _sharded_trace(n_dev: int, **statics):
                                  out_specs=split, check_vma=False))
 
 
-def _barycentrics(tree, rays, t, prim, n):
+def _barycentrics(prims: PrimTable, rays: Rays, t, prim, n):
     """u, v of each ray's hit (0 on a miss and for spheres), from one more test per ray."""
     flat = [np.asarray(c).reshape(-1)[:n] for c in rays[:6]]
-    s = _surface(tree.prims, jnp.asarray(prim), *(jnp.asarray(c) for c in flat),
+    s = _surface(prims, jnp.asarray(prim), *(jnp.asarray(c) for c in flat),
                  jnp.asarray(np.where(np.isfinite(t), t, 0.0).astype(np.float32)))
     hit = prim >= 0
-    return {k: np.where(hit, np.asarray(s[k]), 0.0).astype(np.float32) for k in ("u", "v")}
+    return tuple(np.where(hit, np.asarray(c), 0.0).astype(np.float32) for c in (s.u, s.v))
 
 
 _surface = jax.jit(surface_at)

@@ -12,6 +12,8 @@ import re
 import sys
 from pathlib import Path
 
+from .accel import ACCELS
+
 __all__ = ["main"]
 
 IMAGE_EXTENSIONS = (".png", ".exr")
@@ -65,7 +67,7 @@ def _build_parser() -> argparse.ArgumentParser:
                    "(ships, tree, balls, default); default: the small built-in 'default'")
     r.add_argument("-o", "--output", help="output image, .png (sRGB) or .exr (linear float); "
                    "default: SCENE.png in the current directory")
-    r.add_argument("--accel", choices=("kd", "bsp", "none"), default="kd")
+    r.add_argument("--accel", choices=ACCELS, default="kd")
     r.add_argument("--size", type=_size, help="image size W or WxH; default: the scene's "
                    "(1024x1024 for the paper's scenes)")
     r.add_argument("--depth", type=int, default=3, help="reflection levels after the primary hit (default 3)")
@@ -86,7 +88,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
     i = sub.add_parser("info", help="print a scene's counts and, with --accel, its tree's figures")
     i.add_argument("scene")
-    i.add_argument("--accel", choices=("kd", "bsp", "none"))
+    i.add_argument("--accel", choices=ACCELS)
     i.add_argument("--size-factor", type=int)
     return p
 
@@ -140,11 +142,12 @@ def _render(args) -> int:
     print(f"{out}: {w}x{h}, {args.accel}: build {t['build']:.3f} s, compile {t['compile']:.2f} s, "
           f"render {t['execute']:.2f} s, {result.stats['rays']:,} rays")
     if args.stats:
+        from .traverse import COUNTERS
+
         for kind, d in result.stats["totals"].items():
             n = max(d["rays"], 1)
-            print(f"  {kind:12s} {d['rays']:>10,} rays  per ray: {d['interior'] / n:6.1f} interior, "
-                  f"{d['leaves'] / n:5.1f} leaves, {d['tests'] / n:6.1f} tests, "
-                  f"{d['iterations'] / n:6.1f} iterations")
+            per_ray = ", ".join(f"{d[c] / n:6.1f} {c}" for c in COUNTERS)
+            print(f"  {kind:12s} {d['rays']:>10,} rays  per ray: {per_ray}")
     return 0
 
 

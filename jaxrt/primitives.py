@@ -13,15 +13,19 @@ over a minor axis of size 3 cost ~70x.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
+from jax import lax
 import numpy as np
 from jaxtyping import Array, Float
 
 from ._padding import bucket_size
 
-__all__ = ["ROW", "PrimTable", "pack_primitives", "hit_row", "surface_at"]
+__all__ = ["ROW", "PrimTable", "pack_primitives", "hit_row", "Surface", "surface_at", "brute_force",
+           "BRUTE_FORCE_BLOCK"]
 
 ROW = 12
 KIND_TRIANGLE, KIND_SPHERE, KIND_PAD = 0.0, 1.0, 2.0
@@ -30,6 +34,9 @@ KIND_TRIANGLE, KIND_SPHERE, KIND_PAD = 0.0, 1.0, 2.0
 # triangles that meet there, whatever the rounding (rays through edges are hit twice, which
 # is harmless for the closest hit).
 BARY_EPS = 1e-6
+
+#: Primitives tested per iteration of :func:`brute_force` (tables are padded to a multiple).
+BRUTE_FORCE_BLOCK = 128
 
 
 class PrimTable(NamedTuple):
@@ -49,7 +56,7 @@ class PrimTable(NamedTuple):
 def pack_primitives(scene) -> PrimTable:
     """Pack a :class:`~jaxrt.scene.Scene`'s triangles and spheres into a :class:`PrimTable`."""
     t, s = scene.num_triangles, scene.num_spheres
-    n = bucket_size(t + s, 128)
+    n = bucket_size(t + s, BRUTE_FORCE_BLOCK)
     rows = np.zeros((n, ROW), np.float64)
     rows[:, 11] = KIND_PAD
     v = scene.tri_vertices
@@ -120,7 +127,29 @@ def hit_row(row, ox, oy, oz, dx, dy, dz, tmin, tmax, *, triangles=True, spheres=
     return t, jnp.where(is_tri, u, 0.0), jnp.where(is_tri, v, 0.0)
 
 
-def surface_at(prims: PrimTable, prim, ox, oy, oz, dx, dy, dz, t):
+class Surface(NamedTuple):
+    """What :func:`surface_at` finds at ray hits; every field has the rays' shape.
+
+    ``px, py, pz``: the hit point (reprojected onto the sphere for spheres); ``gx, gy, gz``:
+    the unit geometric normal and ``nx, ny, nz`` the unit shading normal, both turned to face
+    the incoming ray; ``material``: the material index; ``u, v``: triangle barycentrics.
+    """
+
+    px: Array
+    py: Array
+    pz: Array
+    gx: Array
+    gy: Array
+    gz: Array
+    nx: Array
+    ny: Array
+    nz: Array
+    material: Array
+    u: Array
+    v: Array
+
+
+def surface_at(prims: PrimTable, prim, ox, oy, oz, dx, dy, dz, t) -> Surface:
     """Hit point and normals of rays at their hits (one primitive per ray).
 
     Arguments:
@@ -128,9 +157,7 @@ def surface_at(prims: PrimTable, prim, ox, oy, oz, dx, dy, dz, t):
         ox..dz, t: the rays and their hit distances, (N,).
 
     Returns:
-        dict of (N,) arrays: ``px, py, pz`` the hit point (reprojected onto the sphere for
-        spheres), ``gx, gy, gz`` the unit geometric normal and ``nx, ny, nz`` the unit shading
-        normal, both turned to face the incoming ray; ``material``; ``u, v`` barycentrics.
+        A :class:`Surface` of (N,) arrays.
     """
     pid = jnp.clip(prim, 0, prims.rows.shape[0] - 1)
     row = prims.rows[pid]
@@ -168,6 +195,39 @@ def surface_at(prims: PrimTable, prim, ox, oy, oz, dx, dy, dz, t):
     gflip = jnp.where(gx * dx + gy * dy + gz * dz > 0, -1.0, 1.0)
     gx, gy, gz = gx * gflip, gy * gflip, gz * gflip
     sflip = jnp.where(sx_ * gx + sy_ * gy + sz_ * gz < 0, -1.0, 1.0)
-    return dict(px=px, py=py, pz=pz, gx=gx, gy=gy, gz=gz,
-                nx=sx_ * sflip, ny=sy_ * sflip, nz=sz_ * sflip,
-                material=prims.material[pid], u=u, v=v)
+    return Surface(px=px, py=py, pz=pz, gx=gx, gy=gy, gz=gz,
+                   nx=sx_ * sflip, ny=sy_ * sflip, nz=sz_ * sflip,
+                   material=prims.material[pid], u=u, v=v)
+
+
+@functools.partial(jax.jit, static_argnames=("any_hit", "block"))
+def brute_force(rows, ox, oy, oz, dx, dy, dz, tmin, tmax, *, any_hit: bool = False,
+                block: int = BRUTE_FORCE_BLOCK):
+    """Test every ray against every primitive: the oracle, and the paper's "no tree".
+
+    Arguments:
+        rows: (P, ROW) primitive rows with P a multiple of ``block`` (buckets are).
+        ox..tmax: (N,) rays. any_hit: accept any hit (the result's t is then some hit's t).
+
+    Returns:
+        (t, prim): (N,) nearest (or any) hit distance, +inf on a miss, and its primitive id,
+        -1 on a miss.
+    """
+    num = rows.shape[0]
+    block = min(block, num)
+    ray = [c[:, None] for c in (ox, oy, oz, dx, dy, dz)]
+
+    def body(b, carry):
+        best, prim = carry
+        chunk = lax.dynamic_slice_in_dim(rows, b * block, block, axis=0)
+        cols = [chunk[None, :, k] for k in range(ROW)]
+        t, _, _ = hit_row(cols, *ray, tmin[:, None], best[:, None])
+        tb = jnp.min(t, axis=1)
+        ids = b * block + jnp.arange(block, dtype=jnp.int32)[None, :]
+        pb = jnp.min(jnp.where(t == tb[:, None], ids, jnp.iinfo(jnp.int32).max), axis=1)
+        better = tb < best
+        return jnp.where(better, tb, best), jnp.where(better, pb, prim)
+
+    best, prim = lax.fori_loop(0, num // block, body,
+                               (tmax.astype(jnp.float32), jnp.full(ox.shape, -1, jnp.int32)))
+    return jnp.where(prim >= 0, best, jnp.inf), prim

@@ -1,6 +1,7 @@
-"""Whitted shading at ray hits: Lambert diffuse, Phong highlight, shadow rays, reflection rays.
+"""Whitted shading at ray hits: Lambert diffuse, Phong highlight, reflection rays, and the
+material and light tables the shading reads.
 
-All functions work on flat (N,) structure-of-arrays inputs inside jit.
+All functions work on structure-of-arrays inputs inside jit (any common shape).
 
 Self-intersection: secondary rays start from the hit point moved off the surface along the
 geometric normal (turned towards the incoming ray) by :func:`offset_scale` (about 3e-5 of the
@@ -10,11 +11,91 @@ below the smallest sphere of the sphereflake (radius 6.9e-4 at size factor 6).
 
 from __future__ import annotations
 
-import jax.numpy as jnp
+from typing import NamedTuple
 
-__all__ = ["offset_scale", "local_light", "reflect"]
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._padding import bucket_size
+from .primitives import Surface
+
+__all__ = ["OFFSET", "MaterialTable", "LightTable", "ShadingPoint", "LightSample",
+           "offset_scale", "reflect", "shading_point", "sample_light", "direct_light"]
 
 OFFSET = 3e-5
+
+
+class MaterialTable(NamedTuple):
+    """Materials as device columns, padded to a bucket size so that scenes with similar
+    material counts share a compiled render; indexed by :attr:`Surface.material`.
+
+    :meth:`at` gives the same table of the materials' values at hit points.
+    """
+
+    color: Float[Array, "3 M"]
+    kd: Float[Array, " M"]
+    ks: Float[Array, " M"]
+    shine: Float[Array, " M"]
+
+    @classmethod
+    def from_materials(cls, materials) -> MaterialTable:
+        """From a :class:`~jaxrt.scene.Materials`."""
+        size = bucket_size(materials.count, 8)
+
+        def column(a, rows=()):
+            out = np.zeros((*rows, size), np.float32)
+            out[..., : materials.count] = a
+            return jnp.asarray(out)
+
+        return cls(color=column(materials.color, (3,)), kd=column(materials.kd),
+                   ks=column(materials.ks), shine=column(materials.shine))
+
+    def at(self, index) -> MaterialTable:
+        """The materials' values at hits: every field gets ``index``'s shape (colour: 3 x)."""
+        return MaterialTable(color=self.color[:, index], kd=self.kd[index], ks=self.ks[index],
+                             shine=self.shine[index])
+
+
+class LightTable(NamedTuple):
+    """Point lights as device columns, padded to a power of two; padding lights have zero
+    intensity and so light nothing and cast no shadow rays."""
+
+    position: Float[Array, "3 L"]
+    color: Float[Array, "3 L"]
+
+    @classmethod
+    def from_scene(cls, scene) -> LightTable:
+        """From a :class:`~jaxrt.scene.Scene`'s lights."""
+        size = bucket_size(scene.num_lights, 1)
+        pos = np.zeros((3, size), np.float32)
+        col = np.zeros((3, size), np.float32)
+        pos[:, : scene.num_lights] = scene.light_position
+        col[:, : scene.num_lights] = scene.light_color
+        return cls(jnp.asarray(pos), jnp.asarray(col))
+
+    @property
+    def count(self) -> int:
+        """Lights in the table, padding included."""
+        return self.position.shape[1]
+
+
+class ShadingPoint(NamedTuple):
+    """A ray's hit, ready for shading: see :func:`shading_point`."""
+
+    surface: Surface
+    origin: tuple          # (x, y, z): the hit point pushed off the surface (secondary rays)
+    view: tuple            # (x, y, z): unit direction towards the viewer
+    material: MaterialTable  # the material's values at the hit
+    hit: Array             # bool: the ray hit something
+
+
+class LightSample(NamedTuple):
+    """One light seen from shading points: see :func:`sample_light`."""
+
+    direction: tuple       # (x, y, z): unit direction from the point to the light
+    ndotl: Array           # shading normal . direction
+    facing: Array          # bool: the light faces the surface and has some intensity
 
 
 def offset_scale(px, py, pz, t):
@@ -29,38 +110,46 @@ def reflect(dx, dy, dz, nx, ny, nz):
     return dx - k * nx, dy - k * ny, dz - k * nz
 
 
-def local_light(surf, view, mat, light_pos, light_rgb, visible_fn):
-    """Direct light from one point light at hit points.
+def shading_point(surface: Surface, t, direction, materials: MaterialTable, hit) -> ShadingPoint:
+    """Everything shading needs at hits: the surface, its offset origin, the view direction
+    (the reversed ray ``direction``, a unit (x, y, z)) and the material's values."""
+    s = surface
+    eps = offset_scale(s.px, s.py, s.pz, t)
+    origin = (s.px + eps * s.gx, s.py + eps * s.gy, s.pz + eps * s.gz)
+    view = tuple(-c for c in direction)
+    return ShadingPoint(s, origin, view, materials.at(s.material), hit)
+
+
+def sample_light(point: ShadingPoint, light_pos, light_rgb) -> LightSample:
+    """Where a point light is, seen from shading points, and whether it can light them.
 
     Arguments:
-        surf: :func:`jaxrt.primitives.surface_at`'s dict plus ``origin`` (the offset points) and
-            ``hit`` (bool mask).
-        view: unit direction towards the viewer (vx, vy, vz).
-        mat: dict of per-hit material values: r, g, b, kd, ks, shine.
-        light_pos: (3,) position; light_rgb: (3,) intensity.
-        visible_fn: called with (facing mask, dirs from the light to the offset points),
-            returns the mask of points the light reaches (shadow rays), or None for no shadows.
+        point: the shading points. light_pos: (3,) position; light_rgb: (3,) intensity.
 
     Returns:
-        ((r, g, b) contribution, visible mask, shadow-test mask).
+        A :class:`LightSample`; a light behind the surface (seen from the incoming side),
+        behind the shading normal, or of zero intensity is not ``facing``.
     """
-    ox, oy, oz = surf["origin"]
-    lx, ly, lz = light_pos[0] - surf["px"], light_pos[1] - surf["py"], light_pos[2] - surf["pz"]
+    s = point.surface
+    lx, ly, lz = light_pos[0] - s.px, light_pos[1] - s.py, light_pos[2] - s.pz
     inv = 1.0 / jnp.maximum(jnp.sqrt(lx * lx + ly * ly + lz * lz), 1e-30)
     lx, ly, lz = lx * inv, ly * inv, lz * inv
-    # A light behind the surface (seen from the incoming side) cannot light it.
-    facing = surf["hit"] & (surf["gx"] * lx + surf["gy"] * ly + surf["gz"] * lz > 0.0)
-    ndotl = surf["nx"] * lx + surf["ny"] * ly + surf["nz"] * lz
+    facing = point.hit & (s.gx * lx + s.gy * ly + s.gz * lz > 0.0)
+    ndotl = s.nx * lx + s.ny * ly + s.nz * lz
     facing = facing & (ndotl > 0.0) & (jnp.max(light_rgb) > 0.0)
-    if visible_fn is None:
-        visible = facing
-    else:
-        visible = visible_fn(facing, (ox - light_pos[0], oy - light_pos[1], oz - light_pos[2]))
-    diffuse = mat["kd"] * ndotl
+    return LightSample((lx, ly, lz), ndotl, facing)
+
+
+def direct_light(point: ShadingPoint, light: LightSample, light_rgb, visible):
+    """Lambert ``Kd * colour * I * N.L`` plus Phong ``Ks * I * max(0, R.V)^shine`` where the
+    light is ``visible`` (bool); returns the (r, g, b) contribution."""
+    s, mat = point.surface, point.material
+    lx, ly, lz = light.direction
+    diffuse = mat.kd * light.ndotl
     # Phong: the light's mirror direction about the shading normal, against the view.
-    rx, ry, rz = reflect(-lx, -ly, -lz, surf["nx"], surf["ny"], surf["nz"])
-    rdotv = jnp.maximum(rx * view[0] + ry * view[1] + rz * view[2], 0.0)
-    spec = mat["ks"] * jnp.where(rdotv > 0, jnp.power(jnp.maximum(rdotv, 1e-30), mat["shine"]), 0.0)
+    rx, ry, rz = reflect(-lx, -ly, -lz, s.nx, s.ny, s.nz)
+    v = point.view
+    rdotv = jnp.maximum(rx * v[0] + ry * v[1] + rz * v[2], 0.0)
+    spec = mat.ks * jnp.where(rdotv > 0, jnp.power(jnp.maximum(rdotv, 1e-30), mat.shine), 0.0)
     w = jnp.where(visible, 1.0, 0.0)
-    rgb = tuple(w * light_rgb[k] * (diffuse * mat[c] + spec) for k, c in enumerate("rgb"))
-    return rgb, visible, facing
+    return tuple(w * light_rgb[k] * (diffuse * mat.color[k] + spec) for k in range(3))

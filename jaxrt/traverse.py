@@ -39,7 +39,7 @@ from jax import lax
 from .primitives import ROW, hit_row
 from .tree import LEAF, FrozenTree
 
-__all__ = ["Rays", "TraceResult", "trace", "brute_force"]
+__all__ = ["Rays", "Counters", "COUNTERS", "TraceResult", "trace"]
 
 _REL = 4e-6  # relative slack for interval and box decisions (about 32 float32 ulps)
 
@@ -63,17 +63,68 @@ class Rays(NamedTuple):
     tmax: jax.Array
 
 
-class TraceResult(NamedTuple):
-    """What a trace returns; per-ray fields are (P, W), ``steps`` is (P,), ``idle`` a scalar."""
+class Counters(NamedTuple):
+    """The per-ray traversal statistics: the one definition of their names.
 
-    t: jax.Array
-    prim: jax.Array
+    Each field has the rays' shape; see the module docstring for what is counted.
+    """
+
     interior: jax.Array
     leaves: jax.Array
     tests: jax.Array
     iterations: jax.Array
+
+
+#: The counter names, in order (``Counters._fields``).
+COUNTERS = Counters._fields
+
+
+class TraceResult(NamedTuple):
+    """What a trace returns: per-ray fields are (P, W), ``steps`` is (P,), ``idle`` a scalar."""
+
+    t: jax.Array
+    prim: jax.Array
+    stats: Counters
     steps: jax.Array
     idle: jax.Array
+
+
+class _Slots(NamedTuple):
+    """The packets in flight: per-slot fields are (S,), per-lane fields (S, W)."""
+
+    pkt: jax.Array      # (S,) packet index, P when the slot holds none
+    ray: Rays           # (S, W) (origins (S, 1) when shared)
+    inv: tuple          # (S, W) x 3: reciprocal directions
+    node: jax.Array     # (S,) node to visit next, -1 when none
+    cur: jax.Array      # (S,) next primitive of the current leaf in leaf_prims
+    end: jax.Array      # (S,) end of the current leaf in leaf_prims
+    sp: jax.Array       # (S,) stack depth
+    stk: jax.Array      # (S, D) stacked far children
+    lo: jax.Array       # (S, W) each ray's interval in the current node
+    hi: jax.Array
+    best: jax.Array     # (S, W) nearest hit so far (tmax while none)
+    prim: jax.Array     # (S, W) its primitive, -1 while none
+    done: jax.Array     # (S,) the slot's packet is finished (or the slot is empty)
+    steps: jax.Array    # (S,) loop iterations since the packet was loaded
+    stats: Counters     # (S, W)
+
+
+class _Outputs(NamedTuple):
+    """Results of finished packets, (P, W) per ray and (P,) per packet."""
+
+    t: jax.Array
+    prim: jax.Array
+    stats: Counters
+    steps: jax.Array
+
+
+class _Loop(NamedTuple):
+    """The while loop's carry."""
+
+    slots: _Slots
+    next: jax.Array     # position of the next packet in the queue
+    idle: jax.Array     # slot-iterations without a packet
+    out: _Outputs
 
 
 def _inv(d):
@@ -130,61 +181,65 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
     has_rays = jnp.any(rays.tmin < rays.tmax, axis=1)
     queue = jnp.nonzero(has_rays, size=P, fill_value=P)[0].astype(i32)
     queued = jnp.sum(has_rays.astype(i32))
+    root_box = jnp.broadcast_to(tree.box[0], (S, 6))
 
-    def load(state):
+    def load(loop: _Loop) -> _Loop:
         """Write finished slots' results, then give free slots the next packets."""
-        free = state["done"]
-        out_at = jnp.where(free, state["pkt"], P)  # P is out of range: dropped
-        outs = dict(state["out"])
-        outs["t"] = outs["t"].at[out_at].set(jnp.where(state["prim"] >= 0, state["best"], jnp.inf), mode="drop")
-        outs["prim"] = outs["prim"].at[out_at].set(state["prim"], mode="drop")
-        for k in ("interior", "leaves", "tests", "iterations"):
-            outs[k] = outs[k].at[out_at].set(state["n_" + k], mode="drop")
-        outs["steps"] = outs["steps"].at[out_at].set(state["steps"], mode="drop")
+        s = loop.slots
+        free = s.done
+        # Write the finished packets' results (P is out of range: dropped).
+        out_at = jnp.where(free, s.pkt, P)
+
+        def put(dst, value):
+            return dst.at[out_at].set(value, mode="drop")
+
+        o = loop.out
+        out = _Outputs(t=put(o.t, jnp.where(s.prim >= 0, s.best, jnp.inf)),
+                       prim=put(o.prim, s.prim),
+                       stats=Counters(*map(put, o.stats, s.stats)),
+                       steps=put(o.steps, s.steps))
         # Assign the next packets of the queue in slot order.
         rank = jnp.cumsum(free.astype(i32)) - 1
-        new = state["next"] + rank
+        new = loop.next + rank
         gets = free & (new < queued)
-        pkt = jnp.where(free, jnp.where(gets, queue[jnp.clip(new, 0, P - 1)], P), state["pkt"])
-        nxt = jnp.minimum(state["next"] + jnp.sum(free.astype(i32)), queued)
+        pkt = jnp.where(free, jnp.where(gets, queue[jnp.clip(new, 0, P - 1)], P), s.pkt)
+        nxt = jnp.minimum(loop.next + jnp.sum(free.astype(i32)), queued)
         src = jnp.clip(pkt, 0, P - 1)
         g = gets[:, None]
-        ray = {k: jnp.where(g, getattr(rays, k)[src], state["ray"][k]) for k in Rays._fields}
-        ray["tmin"] = jnp.where(gets[:, None] | ~free[:, None], ray["tmin"], jnp.inf)
-        o = (ray["ox"], ray["oy"], ray["oz"])
-        d = (ray["dx"], ray["dy"], ray["dz"])
-        inv = tuple(_inv(c) for c in d)
-        root_box = jnp.broadcast_to(tree.box[0], (S, 6))
-        lo0, hi0 = _clip_box(root_box, o, d, inv, ray["tmin"], ray["tmax"])
+        ray = Rays(*(jnp.where(g, c[src], old) for c, old in zip(rays, s.ray)))
+        ray = ray._replace(tmin=jnp.where(g | ~free[:, None], ray.tmin, jnp.inf))
+        # Clip the new rays to the root box.
+        o3, d3 = (ray.ox, ray.oy, ray.oz), (ray.dx, ray.dy, ray.dz)
+        inv = tuple(_inv(c) for c in d3)
+        lo0, hi0 = _clip_box(root_box, o3, d3, inv, ray.tmin, ray.tmax)
         zero = jnp.zeros(lanes, i32)
-        s = dict(state)
-        s.update(
-            out=outs, pkt=pkt, next=nxt, ray=ray, inv=inv,
-            node=jnp.where(gets, 0, state["node"]),
-            cur=jnp.where(gets, 0, state["cur"]), end=jnp.where(gets, 0, state["end"]),
-            sp=jnp.where(gets, 0, state["sp"]),
-            lo=jnp.where(g, lo0, state["lo"]), hi=jnp.where(g, hi0, state["hi"]),
-            best=jnp.where(g, ray["tmax"], state["best"]),
-            prim=jnp.where(g, -1, state["prim"]),
+        slots_ = _Slots(
+            pkt=pkt, ray=ray, inv=inv,
+            node=jnp.where(gets, 0, s.node),
+            cur=jnp.where(gets, 0, s.cur), end=jnp.where(gets, 0, s.end),
+            sp=jnp.where(gets, 0, s.sp), stk=s.stk,
+            lo=jnp.where(g, lo0, s.lo), hi=jnp.where(g, hi0, s.hi),
+            best=jnp.where(g, ray.tmax, s.best),
+            prim=jnp.where(g, -1, s.prim),
             done=~gets & free,
-            steps=jnp.where(gets, 0, state["steps"]),
+            steps=jnp.where(gets, 0, s.steps),
+            stats=Counters(*(jnp.where(g, zero, c) for c in s.stats)),
         )
-        for k in ("interior", "leaves", "tests", "iterations"):
-            s["n_" + k] = jnp.where(g, zero, state["n_" + k])
-        return s
+        return _Loop(slots_, nxt, loop.idle, out)
 
-    def step(_, s):
-        active = ~s["done"]
-        ray, inv = s["ray"], s["inv"]
-        o = (ray["ox"], ray["oy"], ray["oz"])
-        d = (ray["dx"], ray["dy"], ray["dz"])
-        best, prim, lo, hi = s["best"], s["prim"], s["lo"], s["hi"]
+    def step(_, loop: _Loop) -> _Loop:
+        s = loop.slots
+        active = ~s.done
+        ray, inv = s.ray, s.inv
+        o = (ray.ox, ray.oy, ray.oz)
+        d = (ray.dx, ray.dy, ray.dz)
+        best, prim, lo, hi = s.best, s.prim, s.lo, s.hi
         unhit = (prim < 0) if any_hit else True
         cap = best + _REL * jnp.abs(best)
         live = active[:, None] & (lo <= jnp.minimum(hi, cap)) & unhit
-        cur, end = s["cur"], s["end"]
+        cur, end = s.cur, s.end
         # Visit the current node: descend an interior node, or enter a leaf.
-        node = s["node"]
+        node = s.node
         at_node = active & (cur >= end) & (node >= 0)
         n = jnp.clip(node, 0)
         ax, split, child, count = tree.axis[n], tree.split[n], tree.child[n], tree.count[n]
@@ -210,14 +265,15 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
         r_live = live & (r_lo <= jnp.minimum(r_hi, cap))
         go_l = jnp.any(l_live, axis=1)
         go_r = jnp.any(r_live, axis=1)
+        # Near child first (by the majority of the live rays' directions); push the far one.
         near_left = jnp.sum(live & pos, axis=1) >= jnp.sum(live & neg, axis=1)
         both = go_l & go_r
         take_left = jnp.where(both, near_left, go_l)
         nxt = jnp.where(take_left, child, child + 1)
         far = jnp.where(take_left, child + 1, child)
         push = interior & both
-        stk = s["stk"].at[slot_ids, jnp.where(push, s["sp"], D)].set(far, mode="drop")
-        sp = jnp.where(push, s["sp"] + 1, s["sp"])
+        stk = s.stk.at[slot_ids, jnp.where(push, s.sp, D)].set(far, mode="drop")
+        sp = jnp.where(push, s.sp + 1, s.sp)
         tl = take_left[:, None]
         desc = interior[:, None]
         lo = jnp.where(desc, jnp.where(tl, l_lo, r_lo), lo)
@@ -231,7 +287,7 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
         pid = tree.leaf_prims[jnp.clip(cur, 0, tree.leaf_prims.shape[0] - 1)]
         row = rows[pid]
         cols = [row[:, k:k + 1] for k in range(ROW)]
-        th, _, _ = hit_row(cols, *o, *d, ray["tmin"], best, triangles=triangles, spheres=spheres)
+        th, _, _ = hit_row(cols, *o, *d, ray.tmin, best, triangles=triangles, spheres=spheres)
         testing = in_leaf[:, None] & live
         better = testing & (th < best)
         best = jnp.where(better, th, best)
@@ -241,94 +297,55 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
         # any-hit, when every ray of the packet has its answer).
         need_pop = active & (node < 0) & (cur >= end)
         if any_hit:
-            settled = ~jnp.any((prim < 0) & (ray["tmin"] < ray["tmax"]), axis=1)
+            settled = ~jnp.any((prim < 0) & (ray.tmin < ray.tmax), axis=1)
             finished = active & (settled | (need_pop & (sp == 0)))
         else:
             finished = need_pop & (sp == 0)
         popping = need_pop & ~finished
         top = stk[slot_ids, jnp.clip(sp - 1, 0)]
-        p_lo, p_hi = _clip_box(tree.box[top], o, d, inv, ray["tmin"], best)
+        p_lo, p_hi = _clip_box(tree.box[top], o, d, inv, ray.tmin, best)
         pp = popping[:, None]
         lo = jnp.where(pp, p_lo, lo)
         hi = jnp.where(pp, p_hi, hi)
         node = jnp.where(popping, top, node)
         sp = jnp.where(popping, sp - 1, sp)
         # Statistics.
-        i = lambda m: m.astype(i32)
-        out = dict(s)
-        out.update(
-            best=best, prim=prim, lo=lo, hi=hi, node=node, cur=cur, end=end, stk=stk, sp=sp,
-            done=s["done"] | finished,
-            steps=s["steps"] + i(active),
-            idle=s["idle"] + jnp.sum(i(s["done"])),
-            n_interior=s["n_interior"] + i(interior[:, None] & live),
-            n_leaves=s["n_leaves"] + i(entering[:, None] & live),
-            n_tests=s["n_tests"] + i(testing),
-            n_iterations=s["n_iterations"] + i(live),
-        )
-        return out
+        i = lambda m: m.astype(i32)  # noqa: E731
+        c = s.stats
+        stats = Counters(interior=c.interior + i(interior[:, None] & live),
+                         leaves=c.leaves + i(entering[:, None] & live),
+                         tests=c.tests + i(testing),
+                         iterations=c.iterations + i(live))
+        slots_ = s._replace(best=best, prim=prim, lo=lo, hi=hi, node=node, cur=cur, end=end,
+                            stk=stk, sp=sp, done=s.done | finished, steps=s.steps + i(active),
+                            stats=stats)
+        return loop._replace(slots=slots_, idle=loop.idle + jnp.sum(i(s.done)))
 
     zf = jnp.zeros(lanes, f32)
     zi = jnp.zeros(lanes, i32)
-    state = dict(
-        pkt=jnp.full((S,), P, i32), next=jnp.asarray(0, i32), done=jnp.ones((S,), bool),
-        ray={k: jnp.zeros((S, getattr(rays, k).shape[1]), f32) for k in Rays._fields},
-        inv=(zf, zf, zf),
-        node=jnp.zeros((S,), i32), cur=jnp.zeros((S,), i32), end=jnp.zeros((S,), i32),
-        sp=jnp.zeros((S,), i32), stk=jnp.zeros((S, D), i32),
-        lo=zf, hi=zf, best=zf, prim=zi - 1, steps=jnp.zeros((S,), i32),
-        idle=jnp.asarray(0, i32),
-        n_interior=zi, n_leaves=zi, n_tests=zi, n_iterations=zi,
-        out=dict(
-            t=jnp.full((P, W), jnp.inf, f32), prim=jnp.full((P, W), -1, i32),
-            interior=jnp.zeros((P, W), i32), leaves=jnp.zeros((P, W), i32),
-            tests=jnp.zeros((P, W), i32), iterations=jnp.zeros((P, W), i32),
-            steps=jnp.zeros((P,), i32),
+    zs = jnp.zeros((S,), i32)
+    per_packet = lambda value, dtype: jnp.full((P, W), value, dtype)  # noqa: E731
+    state = _Loop(
+        slots=_Slots(
+            pkt=jnp.full((S,), P, i32),
+            ray=Rays(*(jnp.zeros((S, c.shape[1]), f32) for c in rays)),
+            inv=(zf, zf, zf), node=zs, cur=zs, end=zs, sp=zs, stk=jnp.zeros((S, D), i32),
+            lo=zf, hi=zf, best=zf, prim=zi - 1, done=jnp.ones((S,), bool), steps=zs,
+            stats=Counters(*(zi for _ in COUNTERS)),
         ),
+        next=jnp.asarray(0, i32),
+        idle=jnp.asarray(0, i32),
+        out=_Outputs(t=per_packet(jnp.inf, f32), prim=per_packet(-1, i32),
+                     stats=Counters(*(per_packet(0, i32) for _ in COUNTERS)),
+                     steps=jnp.zeros((P,), i32)),
     )
 
-    def cond(s):
-        return jnp.any(~s["done"]) | (s["next"] < queued)
+    def cond(loop: _Loop):
+        return jnp.any(~loop.slots.done) | (loop.next < queued)
 
-    def body(s):
-        s = load(s)
-        return lax.fori_loop(0, refill, step, s)
+    def body(loop: _Loop) -> _Loop:
+        return lax.fori_loop(0, refill, step, load(loop))
 
-    state = lax.while_loop(cond, body, state)
-    state = load(state)
-    o = state["out"]
-    return TraceResult(o["t"], o["prim"], o["interior"], o["leaves"], o["tests"], o["iterations"],
-                       o["steps"], state["idle"])
-
-
-@functools.partial(jax.jit, static_argnames=("any_hit", "block"))
-def brute_force(rows, ox, oy, oz, dx, dy, dz, tmin, tmax, *, any_hit: bool = False,
-                block: int = 128):
-    """Test every ray against every primitive: the oracle, and the paper's "no tree".
-
-    Arguments:
-        rows: (P, ROW) primitive rows with P a multiple of ``block`` (buckets are).
-        ox..tmax: (N,) rays. any_hit: accept any hit (the result's t is then some hit's t).
-
-    Returns:
-        (t, prim): (N,) nearest (or any) hit distance, +inf on a miss, and its primitive id,
-        -1 on a miss.
-    """
-    num = rows.shape[0]
-    block = min(block, num)
-    ray = [c[:, None] for c in (ox, oy, oz, dx, dy, dz)]
-
-    def body(b, carry):
-        best, prim = carry
-        chunk = lax.dynamic_slice_in_dim(rows, b * block, block, axis=0)
-        cols = [chunk[None, :, k] for k in range(ROW)]
-        t, _, _ = hit_row(cols, *ray, tmin[:, None], best[:, None])
-        tb = jnp.min(t, axis=1)
-        ids = b * block + jnp.arange(block, dtype=jnp.int32)[None, :]
-        pb = jnp.min(jnp.where(t == tb[:, None], ids, jnp.iinfo(jnp.int32).max), axis=1)
-        better = tb < best
-        return jnp.where(better, tb, best), jnp.where(better, pb, prim)
-
-    best, prim = lax.fori_loop(0, num // block, body,
-                               (tmax.astype(jnp.float32), jnp.full(ox.shape, -1, jnp.int32)))
-    return jnp.where(prim >= 0, best, jnp.inf), prim
+    state = load(lax.while_loop(cond, body, state))
+    o = state.out
+    return TraceResult(o.t, o.prim, o.stats, o.steps, state.idle)

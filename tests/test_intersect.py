@@ -90,7 +90,7 @@ def test_surface_normals_face_the_ray_and_sphere_points_lie_on_the_sphere():
     t = np.array([3, 3, 4 - 0.001], np.float32)
     s = jax.jit(surface_at)(prims, jnp.array([0, 0, 1]), *(f32(o[:, k]) for k in range(3)),
                             *(f32(d[:, k]) for k in range(3)), f32(t))
-    np.testing.assert_allclose(np.asarray(s["gz"]), [1, -1, 1], atol=1e-6)
-    np.testing.assert_allclose(np.asarray(s["nz"]), [1, -1, 1], atol=1e-6)
-    dist = np.sqrt((np.asarray(s["px"][2]) - 5) ** 2 + np.asarray(s["py"][2]) ** 2 + np.asarray(s["pz"][2]) ** 2)
+    np.testing.assert_allclose(np.asarray(s.gz), [1, -1, 1], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(s.nz), [1, -1, 1], atol=1e-6)
+    dist = np.sqrt((np.asarray(s.px[2]) - 5) ** 2 + np.asarray(s.py[2]) ** 2 + np.asarray(s.pz[2]) ** 2)
     np.testing.assert_allclose(dist, 0.001, rtol=1e-4)

@@ -111,16 +111,16 @@ def test_closest_hit_matches_brute_force(accel, width, scene, seed):
     o, d = make_rays(scene, tree, seed)
     got = jaxrt.intersect(tree, o, d, packet_width=width)
     want = jaxrt.intersect(oracle, o, d)
-    cos = incidence(scene, want["prim"], o, d, want["t"])
-    close = t_close(got["t"], want["t"], cos)
+    cos = incidence(scene, want.prim, o, d, want.t)
+    close = t_close(got.t, want.t, cos)
     assert np.all(close), np.flatnonzero(~close)[:5]
-    same_t = np.isfinite(want["t"])
-    assert np.all((got["prim"] >= 0) == same_t)
+    same_t = np.isfinite(want.t)
+    assert np.all((got.prim >= 0) == same_t)
     # Ids differ only at ties: the tree's primitive must be hit at the same t by itself.
-    differ = got["prim"] != want["prim"]
+    differ = got.prim != want.prim
     if differ.any():
         alone = jaxrt.intersect(oracle, o[differ], d[differ])
-        assert np.all(t_close(alone["t"], got["t"][differ], cos[differ]))
+        assert np.all(t_close(alone.t, got.t[differ], cos[differ]))
 
 
 @pytest.mark.parametrize("accel", ["kd", "bsp"])
@@ -132,35 +132,35 @@ def test_shadow_answers_match_brute_force(accel, scene, seed, frac):
     o, d = make_rays(scene, tree, seed)
     t_max = np.full(N_RAYS, frac * 2.0)
     near = jaxrt.intersect(oracle, o, d)
-    closest = near["t"]
+    closest = near.t
     # Skip rays whose nearest hit is at t_max within tolerance (either answer is right).
-    clear = ~t_close(closest, t_max, incidence(scene, near["prim"], o, d, closest))
+    clear = ~t_close(closest, t_max, incidence(scene, near.prim, o, d, closest))
     assume(clear.sum() > N_RAYS // 2)
     got = jaxrt.intersect(tree, o, d, any_hit=True, t_max=t_max, packet_width=64)
     occluded = closest < t_max
-    assert np.array_equal((got["prim"] >= 0)[clear], occluded[clear])
+    assert np.array_equal((got.prim >= 0)[clear], occluded[clear])
     # An any-hit answer is a real hit inside the range.
-    hit = got["prim"] >= 0
-    assert np.all(got["t"][hit] < t_max[hit])
+    hit = got.prim >= 0
+    assert np.all(got.t[hit] < t_max[hit])
 
 
 def test_intersect_under_the_public_api_returns_numpy_per_ray():
     scene = jaxrt.Scene.build(spheres=[[0, 0, 0, 1], [0, 0, 3, 1]], lights=[[0, 0, 9]])
     tree = jaxrt.build(scene, "kd")
     out = jaxrt.intersect(tree, [[0, 0, -5], [5, 5, 5]], [[0, 0, 1], [1, 0, 0]])
-    assert set(out) >= {"t", "prim", "u", "v", "interior", "leaves", "tests", "iterations"}
-    assert out["t"].shape == (2,) and isinstance(out["t"], np.ndarray)
-    np.testing.assert_allclose(out["t"], [4.0, np.inf], rtol=1e-6)
-    assert list(out["prim"]) == [0, -1]
-    assert out["tests"][0] >= 1
+    assert set(out.stats._fields) == {"interior", "leaves", "tests", "iterations"}
+    assert out.t.shape == (2,) and isinstance(out.t, np.ndarray)
+    np.testing.assert_allclose(out.t, [4.0, np.inf], rtol=1e-6)
+    assert list(out.prim) == [0, -1]
+    assert out.stats.tests[0] >= 1
     # Any-hit with a range that stops before the first sphere sees nothing.
     short = jaxrt.intersect(tree, [[0, 0, -5]], [[0, 0, 1]], any_hit=True, t_max=3.5)
-    assert short["prim"][0] == -1
+    assert short.prim[0] == -1
     # Barycentrics of a triangle hit: the ray through 0.2 v1 + 0.3 v2 + 0.5 v0.
     tri = jaxrt.Scene.build(triangles=[[[0, 0, 0], [1, 0, 0], [0, 1, 0]]], lights=[[0, 0, 9]])
     for accel in ("kd", "none"):
         hit = jaxrt.intersect(jaxrt.build(tri, accel), [[0.2, 0.3, 1.0]], [[0, 0, -1]])
-        np.testing.assert_allclose([hit["u"][0], hit["v"][0], hit["t"][0]], [0.2, 0.3, 1.0], rtol=1e-6)
+        np.testing.assert_allclose([hit.u[0], hit.v[0], hit.t[0]], [0.2, 0.3, 1.0], rtol=1e-6)
 
 
 def test_renders_with_none_bsp_and_kd_agree():
