@@ -2,7 +2,7 @@
 
 Everything is stored structure-of-arrays: a coordinate axis is a leading dimension, never a
 trailing one, so that the jitted code reads contiguous x, y and z rows (a ``(..., 3)`` layout
-costs ~70x on XLA-CPU; see the spec's part C).
+costs ~70x on XLA-CPU; see ``docs/design.md``).
 
 Primitive ids are global: triangles first, ``0 .. num_triangles-1``, then spheres,
 ``num_triangles .. num_triangles+num_spheres-1``. Trees and intersection results use them.

@@ -1,11 +1,11 @@
 """SPD "balls" (Eric Haines' sphereflake), generated level by level with NumPy.
 
-The facts come from the project spec (``scenes.md`` §1): a root sphere of radius 0.5 at the
-origin, and for every sphere nine children of a third of its radius that touch it, placed along
-nine canonical directions turned by the minimal-arc rotation from +Z onto the parent's
-direction. SPD writes the spheres in pre-order (a sphere, then its children 0..8 depth first);
-this module reproduces that order exactly, so ``sphereflake_spheres(1)[:3]`` equals the first
-lines of the real generator's output.
+It reproduces the ``balls`` program of Eric Haines' Standard Procedural Databases (SPD, public
+domain): a root sphere of radius 0.5 at the origin, and for every sphere nine children of a
+third of its radius that touch it, placed along nine canonical directions turned by the
+minimal-arc rotation from +Z onto the parent's direction. SPD writes the spheres in pre-order
+(a sphere, then its children 0..8 depth first); this module reproduces that order exactly, so
+``sphereflake_spheres(1)[:3]`` equals the first lines of the real generator's output.
 
 Instead of recursing sphere by sphere, one whole depth level is made at once: the rotations of
 all its spheres are built together (batched Rodrigues), and each sphere's pre-order position is

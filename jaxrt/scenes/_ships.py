@@ -1,8 +1,9 @@
 """"ships": our own substitute for the paper's third test scene.
 
 The paper's Table 1 lists a scene "ships" with 1004 triangles, 13 spheres and 2 lights, but no
-source for it exists anywhere (spec ``scenes.md`` §5). This scene is **our own design**; it
-matches the paper's counts exactly (asserted below) and nothing else is known to match.
+public source for it was found (it is neither an SPD nor a BART scene). This scene is **our own
+design**; it matches the paper's counts exactly (asserted below) and nothing else is known to
+match.
 
 What it contains (Z up, the sea is the plane z = 0):
 

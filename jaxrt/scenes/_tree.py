@@ -1,19 +1,21 @@
 """SPD "tree" (Aono & Kunii's botanical tree), generated level by level with NumPy.
 
-The facts come from the project spec (``scenes.md`` §2). Every branch is a cone (base radius
-0.15 * 0.67^depth, apex radius 0.67 times that) with a sphere on its apex. A branch's frame is a
-4x4 matrix in SPD's row-vector convention (``p' = p . M``, translation in row 3); child ``i`` has
-the frame ``Branch_i . M_parent`` where ``Branch_i = Rx(angle_i) . Rz(div_i) . S(c_i) . T(0,0,1)``
-with (angle, divergence, contraction) = (40, 90, 0.65) and (25, 230, 0.70) degrees. SPD writes the
-branches in pre-order (branch, then child 0's subtree, then child 1's); here all branches of one
-depth are made at once and placed by their pre-order index ``p_child = p_parent + 1 + i *
-(2^(SF - depth + 1) - 1)``.
+It reproduces the ``tree`` program of Eric Haines' Standard Procedural Databases (SPD, public
+domain), after Aono & Kunii's tree model (IEEE CG&A, May 1984). Every branch is a cone (base
+radius 0.15 * 0.67^depth, apex radius 0.67 times that) with a sphere on its apex. A branch's
+frame is a 4x4 matrix in SPD's row-vector convention (``p' = p . M``, translation in row 3);
+child ``i`` has the frame ``Branch_i . M_parent`` where
+``Branch_i = Rx(angle_i) . Rz(div_i) . S(c_i) . T(0,0,1)`` with (angle, divergence, contraction)
+= (40, 90, 0.65) and (25, 230, 0.70) degrees. SPD writes the branches in pre-order (branch,
+then child 0's subtree, then child 1's); here all branches of one depth are made at once and
+placed by their pre-order index ``p_child = p_parent + 1 + i * (2^(SF - depth + 1) - 1)``.
 
 Tessellation (our choice). The paper's Table 1 lists 180 182 triangles and no spheres for the
 tree, which is 2 (the ground quad) + 4 095 x 44: 44 triangles per cone + sphere pair at size
-factor 11. SPD's own tessellator cannot give 44 (spec §2.4), so the paper's mesh is unknown. We
-use a 12-segment uncapped cone (24 triangles, true cone normals) plus an icosahedron inscribed in
-the sphere (20 triangles, sphere normals), both smooth-shaded. This matches the paper's triangle
+factor 11. SPD's own tessellator cannot give 44 (its ``-t N`` makes 8N triangles per cone and
+12 N^2 per sphere: 20, 64, 132, ... per pair), so the paper's mesh is unknown. We use a
+12-segment uncapped cone (24 triangles, true cone normals) plus an icosahedron inscribed in the
+sphere (20 triangles, sphere normals), both smooth-shaded. This matches the paper's triangle
 count, not necessarily the paper's geometry.
 
 With ``tessellate=False`` the spheres stay true spheres; the cones are still 12-segment tubes,
