@@ -21,7 +21,6 @@ Example:
 
 from __future__ import annotations
 
-import numbers
 from typing import Callable
 
 from ..errors import SceneError
@@ -29,6 +28,7 @@ from ..scene import Scene
 from . import _balls, _tree
 from ._balls import balls, sphereflake_spheres
 from ._ships import ships
+from ._size import check_size_factor
 from ._table import PAPER_TABLE1, format_table1, table1
 from ._tree import tree, tree_branches
 
@@ -51,11 +51,11 @@ def default() -> Scene:
     return scene.replace(camera=scene.camera.with_resolution(*DEFAULT_RESOLUTION), name="default")
 
 
-# name -> (generator taking size_factor or None, (min, max) size factor or None)
-_REGISTRY: dict[str, tuple[Callable[..., Scene], tuple[int, int] | None]] = {
+# name -> (generator taking size_factor or None, largest size factor, or None for none)
+_REGISTRY: dict[str, tuple[Callable[..., Scene], int | None]] = {
     "ships": (ships, None),
-    "tree": (tree, (0, _tree.MAX_SIZE_FACTOR)),
-    "balls": (balls, (0, _balls.MAX_SIZE_FACTOR)),
+    "tree": (tree, _tree.MAX_SIZE_FACTOR),
+    "balls": (balls, _balls.MAX_SIZE_FACTOR),
     "default": (default, None),
 }
 
@@ -83,18 +83,13 @@ def get(name: str, *, size_factor: int | None = None) -> Scene:
     """
     if not isinstance(name, str) or name not in _REGISTRY:
         raise SceneError(f"unknown scene {name!r}; known scenes: {_known()}")
-    make, limits = _REGISTRY[name]
+    make, largest = _REGISTRY[name]
     if size_factor is None:
         return make()
-    if limits is None:
+    if largest is None:
         raise SceneError(f"scene {name!r} has no size factor (scenes with one: "
-                         f"{', '.join(n for n, (_, lim) in _REGISTRY.items() if lim)})")
-    if isinstance(size_factor, bool) or not isinstance(size_factor, numbers.Integral):
-        raise SceneError(f"size factor must be an integer, got {size_factor!r}")
-    lo, hi = limits
-    if not lo <= int(size_factor) <= hi:
-        raise SceneError(f"size factor for {name!r} must lie in {lo}..{hi}, got {size_factor}")
-    return make(int(size_factor))
+                         f"{', '.join(n for n, (_, lim) in _REGISTRY.items() if lim is not None)})")
+    return make(check_size_factor(name, size_factor, largest))
 
 
 def paper_resolution(name: str) -> tuple[int, int]:

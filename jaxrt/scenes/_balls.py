@@ -24,8 +24,8 @@ import math
 import numpy as np
 from jaxtyping import Float
 
-from ..errors import SceneError
 from ..scene import Camera, Materials, Scene
+from ._size import check_size_factor
 
 __all__ = ["balls", "sphereflake_spheres", "sphereflake_count", "canonical_directions",
            "MAX_SIZE_FACTOR", "DEFAULT_SIZE_FACTOR"]
@@ -85,18 +85,9 @@ def sphereflake_count(size_factor: int) -> int:
     return (9 ** (size_factor + 1) - 1) // 8
 
 
-def _check_size_factor(size_factor) -> int:
-    if isinstance(size_factor, bool) or not isinstance(size_factor, (int, np.integer)):
-        raise SceneError(f"balls: size factor must be an integer, got {size_factor!r}")
-    sf = int(size_factor)
-    if not 0 <= sf <= MAX_SIZE_FACTOR:
-        raise SceneError(f"balls: size factor must lie in 0..{MAX_SIZE_FACTOR}, got {sf}")
-    return sf
-
-
 def sphereflake_spheres(size_factor: int = DEFAULT_SIZE_FACTOR) -> Float[np.ndarray, "K 4"]:
     """The sphereflake's spheres as (K, 4) rows (cx, cy, cz, r), in SPD's pre-order."""
-    sf = _check_size_factor(size_factor)
+    sf = check_size_factor("balls", size_factor, MAX_SIZE_FACTOR)
     objset = canonical_directions()
     out = np.empty((sphereflake_count(sf), 4))
     centre = np.zeros((1, 3))

@@ -32,8 +32,8 @@ import math
 import numpy as np
 
 from .. import tessellate as tess
-from ..errors import SceneError
 from ..scene import Camera, Materials, Scene, face_normals
+from ._size import check_size_factor
 
 __all__ = ["tree", "tree_branches", "branch_count", "MAX_SIZE_FACTOR", "DEFAULT_SIZE_FACTOR",
            "CONE_SEGMENTS", "TRIANGLES_PER_BRANCH"]
@@ -72,15 +72,6 @@ def branch_count(size_factor: int) -> int:
     return 2 ** (size_factor + 1) - 1
 
 
-def _check_size_factor(size_factor) -> int:
-    if isinstance(size_factor, bool) or not isinstance(size_factor, (int, np.integer)):
-        raise SceneError(f"tree: size factor must be an integer, got {size_factor!r}")
-    sf = int(size_factor)
-    if not 0 <= sf <= MAX_SIZE_FACTOR:
-        raise SceneError(f"tree: size factor must lie in 0..{MAX_SIZE_FACTOR}, got {sf}")
-    return sf
-
-
 def tree_branches(size_factor: int = DEFAULT_SIZE_FACTOR) -> dict[str, np.ndarray]:
     """The untessellated branches in SPD's pre-order.
 
@@ -89,7 +80,7 @@ def tree_branches(size_factor: int = DEFAULT_SIZE_FACTOR) -> dict[str, np.ndarra
         (K,). Branch k is SPD's cone k (``c base base_radius apex apex_radius``) and its sphere
         k (``s apex apex_radius``).
     """
-    sf = _check_size_factor(size_factor)
+    sf = check_size_factor("tree", size_factor, MAX_SIZE_FACTOR)
     k = branch_count(sf)
     base = np.empty((k, 3))
     apex = np.empty((k, 3))
