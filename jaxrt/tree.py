@@ -33,13 +33,15 @@ __all__ = ["LEAF", "TreeArrays", "TreeStats", "FrozenTree", "freeze", "stack_dep
 LEAF = 3
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class TreeStats:
-    """Figures of a built tree (the paper's and Havran's usual ones).
+    """Figures of a built tree (the paper's and Havran's usual ones), made whole by the builder
+    at the end of the build (frozen: fields cannot be assigned afterwards).
 
     ``sah_cost`` is the expected cost of a random ray that hits the scene box under the SAH
     cost model with the builder's C_T and C_I: C_T * sum_interior SA(n)/SA(root) +
-    C_I * sum_leaves |l| * SA(l)/SA(root).
+    C_I * sum_leaves |l| * SA(l)/SA(root). ``build_seconds`` is the builder's wall time, from
+    the start of its call to the end; ``params`` its parameters, defaults filled in.
     """
 
     kind: str

@@ -1,6 +1,8 @@
-"""Tests of the NumPy tree builders (jaxrt.build): structure, overlap, completeness, stats."""
+"""Tests of the NumPy tree builders (jaxrt.builders): structure, overlap, completeness, stats."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -9,7 +11,8 @@ from hypothesis import strategies as st
 
 from jaxrt import Scene
 from jaxrt.builders import BSP_DEFAULTS, KD_DEFAULTS, build_bsp, build_kd
-from jaxrt.tree import LEAF
+from jaxrt.builders._level import SahCost
+from jaxrt.tree import LEAF, TreeStats
 
 BUILDERS = {"bsp": build_bsp, "kd": build_kd}
 
@@ -376,3 +379,67 @@ def test_bsp_reference_budget_bounds_duplication():
     assert capped.stats.references <= 2.0 * scene.num_primitives
     loose = build_bsp(scene, max_refs_per_prim=None, max_depth=16)
     assert loose.stats.references > 2.0 * scene.num_primitives
+
+
+@pytest.mark.parametrize("kind", ["bsp", "kd"])
+@pytest.mark.parametrize("empty", [False, True])
+def test_stats_complete_and_frozen(kind, empty):
+    scene = Scene.build(spheres=np.zeros((0, 4))) if empty else clustered_scene(4)
+    tree = BUILDERS[kind](scene, min_prims=3)
+    s = tree.stats
+    assert type(s) is TreeStats
+    assert s.kind == kind
+    defaults = BSP_DEFAULTS if kind == "bsp" else KD_DEFAULTS
+    # Every parameter, defaults filled in (max_depth None resolved to a depth).
+    assert set(s.params) == set(defaults)
+    assert s.params["min_prims"] == 3
+    assert all(s.params[k] == v for k, v in defaults.items() if k not in ("min_prims", "max_depth"))
+    assert isinstance(s.params["max_depth"], int) and s.params["max_depth"] >= s.depth
+    assert s.build_seconds > 0
+    assert s.primitives == scene.num_primitives and s.nodes == tree.num_nodes
+    d = s.as_dict()
+    assert d["kind"] == kind and d["build_seconds"] == s.build_seconds
+    assert d["references_per_primitive"] == s.references_per_primitive
+    # Built whole: no field can be patched afterwards.
+    for field in dataclasses.fields(TreeStats):
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(s, field.name, getattr(s, field.name))
+    assert tree.stats.kind == kind
+
+
+@pytest.mark.parametrize("kw", [{"empty_bonus": 0.0}, {"empty_bonus": 1.5},
+                                {"intersection_cost": 0.0}, {"traversal_cost": -1.0},
+                                {"traversal_cost": float("nan")}, {"bins": 1}])
+def test_kd_rejects_bad_cost_parameters(kw):
+    with pytest.raises(ValueError):
+        build_kd(clustered_scene(5), **kw)
+    with pytest.raises(ValueError):
+        build_kd(Scene.build(spheres=np.zeros((0, 4))), **kw)
+
+
+def test_sah_cost_model():
+    sah = SahCost(traversal_cost=15.0, intersection_cost=20.0, empty_bonus=0.8)
+    assert sah.leaf(3) == 60.0
+    s_node = 2.0 * (2 * 3 + 3 * 4 + 4 * 2)                 # a 2 x 3 x 4 box
+    half_l = np.array([3 * 4 + 0.5 * (3 + 4), 3 * 4 + 1.0 * (3 + 4)])   # cuts at x = 0.5, 1
+    half_r = np.array([3 * 4 + 1.5 * (3 + 4), 3 * 4 + 1.0 * (3 + 4)])
+    n_l, n_r = np.array([0.0, 2.0]), np.array([5.0, 4.0])
+    expect = 15.0 + 20.0 * (2 * half_l * n_l + 2 * half_r * n_r) / s_node
+    expect[0] *= 0.8                                        # one side empty
+    for form in ({"node_area": s_node}, {"inv_node_area": 1.0 / s_node},
+                 {"factor": sah.half_area_factor(s_node)}):
+        np.testing.assert_allclose(sah.split(half_l, n_l, half_r, n_r, **form), expect, rtol=1e-12)
+    # float32 in, float32 out, in place.
+    h32 = half_l.astype(np.float32)
+    out = sah.split(h32, n_l.astype(np.float32), half_r.astype(np.float32),
+                    n_r.astype(np.float32), factor=np.float32(sah.half_area_factor(s_node)), out=h32)
+    assert out is h32 and out.dtype == np.float32
+    np.testing.assert_allclose(out, expect, rtol=1e-6)
+    assert sah.tree(2.0, 3.0, 4.0) == (15.0 * 2.0 + 20.0 * 3.0) / 4.0
+    assert sah.tree(2.0, 3.0, 0.0) == 0.0
+    with pytest.raises(TypeError):
+        sah.split(half_l, n_l, half_r, n_r)
+    with pytest.raises(TypeError):
+        SahCost(True, 20.0)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        sah.empty_bonus = 1.0

@@ -1,7 +1,9 @@
 """Tree builders: level-at-a-time NumPy builds of midpoint BSP trees and SAH kd-trees.
 
-Both return a :class:`jaxrt.tree.TreeArrays`; see :mod:`jaxrt.builders.bsp` for the conventions
-they share (float32 split values, conservative classification, padded bounds).
+Both return a :class:`jaxrt.tree.TreeArrays` whose ``stats`` is a complete
+:class:`jaxrt.tree.TreeStats`. The machinery and conventions they share (float32 split values,
+conservative classification, padded bounds, the SAH cost model) live in the private module
+:mod:`jaxrt.builders._level`.
 """
 
 from .bsp import BSP_DEFAULTS, build_bsp

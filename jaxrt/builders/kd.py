@@ -1,8 +1,9 @@
 """SAH kd-trees, built one level at a time in NumPy (paper section 3.2).
 
-Split cost (Wald & Havran 2006 form): ``cost = lambda * (C_T + C_I (S_A/S_V N_A + S_B/S_V N_B))``
-where ``lambda = empty_bonus`` (0.8) when one side holds no primitive and 1 otherwise. A node
-becomes a leaf when its best split costs at least ``C_I * N`` (the cost of not splitting).
+Split cost (Wald & Havran 2006 form, :class:`~jaxrt.builders._level.SahCost`):
+``cost = lambda * (C_T + C_I (S_A/S_V N_A + S_B/S_V N_B))`` where ``lambda = empty_bonus`` (0.8)
+when one side holds no primitive and 1 otherwise. A node becomes a leaf when its best split
+costs at least ``C_I * N`` (the cost of not splitting).
 
 Candidate planes, per node, on all three axes:
 
@@ -18,20 +19,30 @@ Candidate planes, per node, on all three axes:
 
 Candidate positions are rounded to float32 before they are costed, and a candidate that rounds
 onto the node's boundary is discarded. Classification is conservative (``lo <= split`` goes left,
-``hi >= split`` goes right; see :mod:`jaxrt.builders.bsp`). With ``clip_triangles`` a triangle that
-straddles the plane is clipped to each half-space and its child bounds become the bounds of
-that part intersected with its previous bounds ("perfect splits", made incrementally, one plane
-per level); when the intersection is empty the triangle does not touch the child and is dropped.
-Spheres keep their box clipped to the node box.
+``hi >= split`` goes right; see :mod:`jaxrt.builders._level`). With ``clip_triangles`` a
+triangle that straddles the plane is clipped to each half-space and its child bounds become the
+bounds of that part intersected with its previous bounds ("perfect splits", made incrementally,
+one plane per level); when the intersection is empty the triangle does not touch the child and
+is dropped. Spheres keep their box clipped to the node box.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
 
-from .bsp import LevelBuilder, Prepared, check_kwargs, default_depth, empty_tree, to_f32
+from ..tree import TreeArrays
+from ._level import (
+    LevelBuilder,
+    Prepared,
+    SahCost,
+    check_kwargs,
+    default_depth,
+    empty_tree,
+    to_f32,
+)
 
 __all__ = ["build_kd", "KD_DEFAULTS"]
 
@@ -66,24 +77,6 @@ KD_DEFAULTS = dict(
 )
 
 
-def _sah_cost(b, a, planes, lo, hi, sa, nl, nr):
-    """Split costs of candidate planes on axis ``a``; planes, nl, nr: (K, C); boxes (3, K)."""
-    e = hi - lo
-    eb = e[(a + 1) % 3][:, None]
-    ec = e[(a + 2) % 3][:, None]
-    lo_a = lo[a][:, None]
-    hi_a = hi[a][:, None]
-    cross = eb * ec
-    side = eb + ec
-    sa_l = 2.0 * (cross + (planes - lo_a) * side)
-    sa_r = 2.0 * (cross + (hi_a - planes) * side)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cost = b.ct + b.ci * (sa_l * nl + sa_r * nr) / sa[:, None]
-    cost = np.where((nl == 0) | (nr == 0), cost * b.empty_bonus, cost)
-    valid = (planes > lo_a) & (planes < hi_a)
-    return np.where(valid, cost, np.inf)
-
-
 def _seg_argmin(cost, seg_start):
     """Per segment of ``cost`` (segments start at ``seg_start``, non-empty, in order): the
     minimum and the index of its first occurrence."""
@@ -93,14 +86,14 @@ def _seg_argmin(cost, seg_start):
     return seg_min, np.minimum.reduceat(idx, seg_start)
 
 
-def _choose_binned(b, nodes, nbk, nax, n, node_lo, node_hi, sa, r_lo, r_hi):
+def _choose_binned(sah: SahCost, nodes, nbk, nax, n, node_lo, node_hi, sa, r_lo, r_hi):
     """Min-max binned SAH for ``nodes`` (node i: ``nbk[i]`` bins on ``nax[i]`` axes: all
     three, or only its longest one when ``nax[i] == 1``).
 
     Everything is one ragged flat layout: a *segment* is one (node, axis) pair with
     ``nbk + 1`` count slots (the last one catches bounds at the node's upper face), so that one
-    ``bincount`` per bound and axis counts every bin of
-    the level. ``r_lo``/``r_hi``: the (3, R) float32 reference bounds.
+    ``bincount`` per bound and axis counts every bin of the level. ``r_lo``/``r_hi``: the
+    (3, R) float32 reference bounds. The costs are float32, computed in place.
     """
     f32 = np.float32
     k = nodes.size
@@ -162,12 +155,18 @@ def _choose_binned(b, nodes, nbk, nax, n, node_lo, node_hi, sa, r_lo, r_hi):
     e_c = ext[(seg_axis + 2) % 3, seg_node]
     cross = np.repeat((e_b * e_c).astype(f32), s_len)
     side = np.repeat((e_b + e_c).astype(f32), s_len)
-    wpos = frac * np.repeat(e_a.astype(f32), s_len)
-    cost = (cross + wpos * side) * nl
-    cost += (cross + (np.repeat(e_a.astype(f32), s_len) - wpos) * side) * nr
-    cost *= np.repeat((2.0 * b.ci / sa[nodes]).astype(f32)[seg_node], s_len)
-    cost += f32(b.ct)
-    cost[(nl == 0) | (nr == 0)] *= f32(b.empty_bonus)
+    e_a32 = np.repeat(e_a.astype(f32), s_len)
+    wpos = frac * e_a32
+    # Half areas of the children at each boundary, cross + position * side, in place (the
+    # right child's reuses e_a32: (e_a - wpos) * side + cross).
+    area_l = wpos * side
+    area_l += cross
+    area_r = e_a32
+    area_r -= wpos
+    area_r *= side
+    area_r += cross
+    factor = np.repeat(sah.half_area_factor(sa[nodes]).astype(f32)[seg_node], s_len)
+    cost = sah.split(area_l, nl, area_r, nr, factor=factor, out=area_l)
     bad = within >= np.repeat(s_nb - 1, s_len)
     bad |= np.repeat(e_a <= 0, s_len)
     cost[bad] = np.inf
@@ -182,7 +181,7 @@ def _choose_binned(b, nodes, nbk, nax, n, node_lo, node_hi, sa, r_lo, r_hi):
     return best, axis, split
 
 
-def _choose_dense(b, nodes, n, start, node_lo, node_hi, sa, box_lo, box_hi, p):
+def _choose_dense(sah: SahCost, nodes, n, start, node_lo, node_hi, sa, box_lo, box_hi, p):
     """Exact SAH over every bound of every reference (all three axes) for nodes with at most
     ``p`` references, in a dense (3, K, p) layout (padding: lower +inf, upper -inf)."""
     k = nodes.size
@@ -210,15 +209,15 @@ def _choose_dense(b, nodes, n, start, node_lo, node_hi, sa, box_lo, box_hi, p):
     ext = hi - lo
     c = cand.astype(np.float64)
     cost = np.empty((3, k, 2 * p))
+    node_sa = sa[nodes][:, None]
     for a in range(3):
         eb = ext[(a + 1) % 3][:, None]
         ec = ext[(a + 2) % 3][:, None]
         cross, side = eb * ec, eb + ec
         sa_l = cross + (c[a] - lo[a][:, None]) * side
         sa_r = cross + (hi[a][:, None] - c[a]) * side
-        with np.errstate(invalid="ignore"):
-            ca = b.ct + b.ci * 2.0 * (sa_l * nl[a] + sa_r * nr[a]) / sa[nodes][:, None]
-        ca = np.where((nl[a] == 0) | (nr[a] == 0), ca * b.empty_bonus, ca)
+        with np.errstate(invalid="ignore"):          # padding slots: inf * 0
+            ca = sah.split(sa_l, nl[a], sa_r, nr[a], node_area=node_sa, out=sa_l)
         ok = (c[a] > lo[a][:, None]) & (c[a] < hi[a][:, None])
         cost[a] = np.where(ok, ca, np.inf)
     flat = cost.transpose(1, 0, 2).reshape(k, 6 * p)
@@ -230,7 +229,9 @@ def _choose_dense(b, nodes, n, start, node_lo, node_hi, sa, box_lo, box_hi, p):
     return best, axis, np.where(np.isfinite(split), split, 0.0)
 
 
-def _choose_exact(b, nodes, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
+def _choose_exact(sah: SahCost, nodes, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
+    """Exact SAH over every bound of every reference (all three axes) for ``nodes``: the
+    segmented sort-based sweep (counts from ``searchsorted`` on sorted node + position keys)."""
     m = node_lo.shape[1]
     k = nodes.size
     local = np.full(m, -1, np.int64)
@@ -272,8 +273,7 @@ def _choose_exact(b, nodes, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
             nr = n_r - (np.searchsorted(sorted_hi, keys, "left") - st)
             sa_l = cross + (c - off) * side
             sa_r = cross + (top - c) * side
-            cost = b.ct + b.ci * 2.0 * (sa_l * nl + sa_r * nr) * inv_sa
-            cost = np.where((nl == 0) | (nr == 0), cost * b.empty_bonus, cost)
+            cost = sah.split(sa_l, nl, sa_r, nr, inv_node_area=inv_sa, out=sa_l)
             costs[:, col] = np.where((c > off) & (c < top), cost, np.inf)
             values[:, col] = c
     j = np.argmin(costs, axis=1)
@@ -286,49 +286,78 @@ def _choose_exact(b, nodes, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
     return node_min, j[pick] // 2, values[pick, j[pick]]
 
 
-def _choose_sah(b, cand, n, node_lo, node_hi, sa, r_node, r_lo, r_hi):
-    nc = n[cand]
-    start = np.cumsum(n) - n
-    box_lo = r_lo.reshape(-1)
-    box_hi = r_hi.reshape(-1)
-    best = np.full(cand.size, np.inf)
-    axis = np.zeros(cand.size, np.int64)
-    split = np.zeros(cand.size)
+@dataclasses.dataclass(frozen=True)
+class SahSplits:
+    """The kd-tree's split selection (a :data:`~jaxrt.builders._level.Chooser`).
 
-    def put(pos, res):
-        best[pos], axis[pos], split[pos] = res
+    Attributes:
+        sah: the cost model.
+        bins: most min-max bins per axis (at least 2).
+        exact_below: nodes with at most this many references get an exact sweep.
+        longest_axis_below: binned nodes with at most this many references bin their longest
+            axis only.
+    """
 
-    exact = nc <= b.exact_below
-    # Exact SAH: dense all-pairs counts for small nodes (padded to a power of two), the
-    # segmented sort-based sweep above DENSE_MAX references.
-    p = 2
-    while True:
-        pos = np.flatnonzero(exact & (nc <= p) & (nc > p // 2 if p > 2 else True))
+    sah: SahCost
+    bins: int
+    exact_below: int
+    longest_axis_below: int
+
+    def __post_init__(self):
+        for name in ("bins", "exact_below", "longest_axis_below"):
+            object.__setattr__(self, name, int(getattr(self, name)))
+        if self.bins < 2:
+            raise ValueError("bins must be at least 2")
+
+    def __call__(self, level, cand, sa):
+        n, node_lo, node_hi, r_node = level.n, level.lo, level.hi, level.r_node
+        r_lo, r_hi = level.r_lo, level.r_hi
+        nc = n[cand]
+        start = np.cumsum(n) - n
+        box_lo = r_lo.reshape(-1)
+        box_hi = r_hi.reshape(-1)
+        best = np.full(cand.size, np.inf)
+        axis = np.zeros(cand.size, np.int64)
+        split = np.zeros(cand.size)
+
+        def put(pos, res):
+            best[pos], axis[pos], split[pos] = res
+
+        exact = nc <= self.exact_below
+        # Exact SAH: dense all-pairs counts for small nodes (padded to a power of two), the
+        # segmented sort-based sweep above DENSE_MAX references.
+        p = 2
+        while True:
+            pos = np.flatnonzero(exact & (nc <= p) & (nc > p // 2 if p > 2 else True))
+            if pos.size:
+                # Chunks of at most ~2^22 (node, candidate, reference) triples per axis.
+                step = max(1, (1 << 22) // (2 * p * p))
+                for c0 in range(0, pos.size, step):
+                    q = pos[c0:c0 + step]
+                    put(q, _choose_dense(self.sah, cand[q], n, start, node_lo, node_hi, sa,
+                                         box_lo, box_hi, p))
+            if p >= DENSE_MAX:
+                break
+            p *= 2
+        pos = np.flatnonzero(exact & (nc > DENSE_MAX))
         if pos.size:
-            # Chunks of at most ~2^22 (node, candidate, reference) triples per axis.
-            step = max(1, (1 << 22) // (2 * p * p))
-            for c0 in range(0, pos.size, step):
-                q = pos[c0:c0 + step]
-                put(q, _choose_dense(b, cand[q], n, start, node_lo, node_hi, sa, box_lo, box_hi, p))
-        if p >= DENSE_MAX:
-            break
-        p *= 2
-    pos = np.flatnonzero(exact & (nc > DENSE_MAX))
-    if pos.size:
-        put(pos, _choose_exact(b, cand[pos], n, node_lo, node_hi, sa, r_node, r_lo, r_hi))
-    # Binned SAH above, with N / 2 bins (at least 4, at most ``bins``): the binned work scales
-    # with nodes x bins, so small nodes get few bins. Nodes with at most ``longest_axis_below``
-    # references bin only their longest axis.
-    pos = np.flatnonzero(~exact)
-    if pos.size:
-        nbk = np.minimum(b.bins, np.maximum(4, nc[pos] // 2))
-        nax = np.where(nc[pos] <= b.longest_axis_below, 1, 3)
-        put(pos, _choose_binned(b, cand[pos], nbk, nax, n, node_lo, node_hi, sa, r_lo, r_hi))
-    ok = best < b.ci * nc
-    return axis, split, ok
+            put(pos, _choose_exact(self.sah, cand[pos], n, node_lo, node_hi, sa, r_node,
+                                   r_lo, r_hi))
+        # Binned SAH above, with N / 2 bins (at least 4, at most ``bins``): the binned work
+        # scales with nodes x bins, so small nodes get few bins. Nodes with at most
+        # ``longest_axis_below`` references bin only their longest axis.
+        pos = np.flatnonzero(~exact)
+        if pos.size:
+            nbk = np.minimum(self.bins, np.maximum(4, nc[pos] // 2))
+            nax = np.where(nc[pos] <= self.longest_axis_below, 1, 3)
+            put(pos, _choose_binned(self.sah, cand[pos], nbk, nax, n, node_lo, node_hi, sa,
+                                    r_lo, r_hi))
+        # Split only where the best split is cheaper than the leaf.
+        ok = best < self.sah.leaf(nc)
+        return axis, split, ok
 
 
-def build_kd(scene, **kwargs):
+def build_kd(scene, **kwargs) -> TreeArrays:
     """Build an SAH kd-tree (paper 3.2) for ``scene``.
 
     Keyword arguments (defaults in :data:`KD_DEFAULTS`):
@@ -345,31 +374,30 @@ def build_kd(scene, **kwargs):
         clip_triangles: clip straddling triangles to the split plane ("perfect splits").
 
     Returns:
-        The :class:`~jaxrt.tree.TreeArrays` (stats.kind = "kd").
+        The :class:`~jaxrt.tree.TreeArrays` (``stats.kind == "kd"``).
 
     Raises:
         TypeError: for an unknown keyword.
+        ValueError: for ``bins < 2``, a negative or non-finite traversal_cost, an
+            intersection_cost that is not positive and finite, or an empty_bonus outside (0, 1].
     """
     t0 = time.perf_counter()
     params = check_kwargs("build_kd", kwargs, KD_DEFAULTS)
+    splits = SahSplits(
+        SahCost(params["traversal_cost"], params["intersection_cost"], params["empty_bonus"]),
+        bins=params["bins"], exact_below=params["exact_below"],
+        longest_axis_below=params["longest_axis_below"],
+    )
     prep = Prepared(scene)
     n = prep.num_prims
     if params["max_depth"] is None:
         params["max_depth"] = default_depth(n)
-    if params["bins"] < 2:
-        raise ValueError("bins must be at least 2")
     if n == 0:
-        return empty_tree(prep, "kd", params, t0)
-    builder = LevelBuilder(prep, max_depth=params["max_depth"], min_prims=params["min_prims"],
-                           clip_triangles=params["clip_triangles"], max_no_progress=None,
-                           traversal_cost=params["traversal_cost"],
-                           intersection_cost=params["intersection_cost"])
-    builder.empty_bonus = float(params["empty_bonus"])
-    builder.bins = int(params["bins"])
-    builder.exact_below = int(params["exact_below"])
-    builder.longest_axis_below = int(params["longest_axis_below"])
-    tree = builder.run(_choose_sah)
-    tree.stats.kind = "kd"
-    tree.stats.params = params
-    tree.stats.build_seconds = time.perf_counter() - t0
-    return tree
+        tree = empty_tree(prep)
+    else:
+        builder = LevelBuilder(
+            prep, splits, cost=splits.sah, max_depth=params["max_depth"],
+            min_prims=params["min_prims"], clip_triangles=params["clip_triangles"],
+        )
+        tree = builder.run()
+    return tree.finish(kind="kd", params=params, build_seconds=time.perf_counter() - t0)
