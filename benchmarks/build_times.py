@@ -16,13 +16,20 @@ import time
 
 from jaxrt.builders import build_bsp, build_kd
 
-PAPER_BUILD = {("ships", "bsp"): 0.01, ("ships", "kd"): 0.01, ("tree", "bsp"): 0.97,
-               ("tree", "kd"): 2.22, ("balls", "bsp"): 0.70, ("balls", "kd"): 4.58}
+PAPER_BUILD = {
+    ("ships", "bsp"): 0.01,
+    ("ships", "kd"): 0.01,
+    ("tree", "bsp"): 0.97,
+    ("tree", "kd"): 2.22,
+    ("balls", "bsp"): 0.70,
+    ("balls", "kd"): 4.58,
+}
 SCENE_LABEL = {"balls": "balls (SF6)", "tree": "tree (SF11)", "ships": "ships"}
 
 
 def load(name: str):
     import jaxrt.scenes as scenes
+
     return scenes.get(name)
 
 
@@ -33,10 +40,14 @@ def main(argv=None) -> None:
     ap.add_argument("--builders", nargs="+", default=["bsp", "kd"], choices=["bsp", "kd"])
     args = ap.parse_args(argv)
     builders = {"bsp": build_bsp, "kd": build_kd}
-    print(f"<!-- {platform.processor() or platform.machine()}, {time.strftime('%Y-%m-%d')}, "
-          f"median of {args.repeats} -->")
-    print("| scene | prims | tree | build s (median) | paper s | nodes | leaves | empty | depth "
-          "| refs/prim | SAH cost |")
+    print(
+        f"<!-- {platform.processor() or platform.machine()}, {time.strftime('%Y-%m-%d')}, "
+        f"median of {args.repeats} -->"
+    )
+    print(
+        "| scene | prims | tree | build s (median) | paper s | nodes | leaves | empty | depth "
+        "| refs/prim | SAH cost |"
+    )
     print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for name in args.scenes:
         scene = load(name)
@@ -47,10 +58,14 @@ def main(argv=None) -> None:
                 tree = builders[kind](scene)
                 times.append(time.perf_counter() - t0)
             s = tree.stats
-            print(f"| {SCENE_LABEL.get(name, name)} | {s.primitives} | {kind.upper()} "
-                  f"| {statistics.median(times):.2f} | {PAPER_BUILD.get((name, kind), float('nan')):.2f} "
-                  f"| {s.nodes} | {s.leaves} | {s.empty_leaves} | {s.depth} "
-                  f"| {s.references_per_primitive:.2f} | {s.sah_cost:.1f} |", flush=True)
+            print(
+                f"| {SCENE_LABEL.get(name, name)} | {s.primitives} | {kind.upper()} "
+                f"| {statistics.median(times):.2f} "
+                f"| {PAPER_BUILD.get((name, kind), float('nan')):.2f} "
+                f"| {s.nodes} | {s.leaves} | {s.empty_leaves} | {s.depth} "
+                f"| {s.references_per_primitive:.2f} | {s.sah_cost:.1f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

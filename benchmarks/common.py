@@ -28,12 +28,33 @@ import time
 
 # The paper's Table 2 (seconds). Hardware not stated, circa 2008-2010.
 PAPER_TABLE2 = {
-    "ships": dict(build_bsp=0.01, build_kd=0.01, render_bsp=4.58, render_kd=3.85,
-                  total_bsp=4.59, total_kd=3.86, none=120.35),
-    "tree": dict(build_bsp=0.97, build_kd=2.22, render_bsp=1.32, render_kd=0.82,
-                 total_bsp=2.29, total_kd=3.04, none=13 * 3600 + 46 * 60),
-    "balls": dict(build_bsp=0.70, build_kd=4.58, render_bsp=94.42, render_kd=12.13,
-                  total_bsp=95.12, total_kd=16.71, none=19 * 3600 + 52 * 60),
+    "ships": dict(
+        build_bsp=0.01,
+        build_kd=0.01,
+        render_bsp=4.58,
+        render_kd=3.85,
+        total_bsp=4.59,
+        total_kd=3.86,
+        none=120.35,
+    ),
+    "tree": dict(
+        build_bsp=0.97,
+        build_kd=2.22,
+        render_bsp=1.32,
+        render_kd=0.82,
+        total_bsp=2.29,
+        total_kd=3.04,
+        none=13 * 3600 + 46 * 60,
+    ),
+    "balls": dict(
+        build_bsp=0.70,
+        build_kd=4.58,
+        render_bsp=94.42,
+        render_kd=12.13,
+        total_bsp=95.12,
+        total_kd=16.71,
+        none=19 * 3600 + 52 * 60,
+    ),
 }
 PAPER_NONE_TEXT = {"ships": "120.35 s", "tree": "13 h 46 min", "balls": "19 h 52 min"}
 
@@ -61,19 +82,28 @@ def machine_info() -> dict:
         load = None
     import jaxrt
 
-    return dict(cpu=model, cores=cores, jax=jax.__version__, jaxrt=jaxrt.__version__,
-                jax_devices=len(jax.devices()), python=platform.python_version(),
-                date=time.strftime("%Y-%m-%d %H:%M:%S %Z"), load_average_at_start=load)
+    return dict(
+        cpu=model,
+        cores=cores,
+        jax=jax.__version__,
+        jaxrt=jaxrt.__version__,
+        jax_devices=len(jax.devices()),
+        python=platform.python_version(),
+        date=time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        load_average_at_start=load,
+    )
 
 
 def header_lines(info: dict) -> list[str]:
     load = info.get("load_average_at_start")
     load_txt = ", ".join(f"{x:.2f}" for x in load) if load else "n/a"
-    return [f"Machine: {info['cpu']}, {info['cores']} cores available "
-            f"({info['jax_devices']} JAX CPU devices), jax {info['jax']}, jaxrt {info['jaxrt']}, "
-            f"Python {info['python']}, {info['date']}.",
-            f"Load average at start: {load_txt}. Other work shares this CPU, so timings are noisy "
-            "(expect +-20 % or worse)."]
+    return [
+        f"Machine: {info['cpu']}, {info['cores']} cores available "
+        f"({info['jax_devices']} JAX CPU devices), jax {info['jax']}, jaxrt {info['jaxrt']}, "
+        f"Python {info['python']}, {info['date']}.",
+        f"Load average at start: {load_txt}. Other work shares this CPU, so timings are noisy "
+        "(expect +-20 % or worse).",
+    ]
 
 
 def enable_persistent_cache(path: str) -> None:
@@ -112,14 +142,41 @@ def ray_summary(result) -> dict:
 
 
 def tree_summary(stats) -> dict:
-    keys = ("kind", "nodes", "leaves", "empty_leaves", "depth", "references", "primitives",
-            "sah_cost", "build_seconds", "references_per_primitive")
-    return {k: (getattr(stats, k) if not isinstance(getattr(stats, k), float)
-                else float(getattr(stats, k))) for k in keys if hasattr(stats, k)}
+    keys = (
+        "kind",
+        "nodes",
+        "leaves",
+        "empty_leaves",
+        "depth",
+        "references",
+        "primitives",
+        "sah_cost",
+        "build_seconds",
+        "references_per_primitive",
+    )
+    return {
+        k: (
+            getattr(stats, k)
+            if not isinstance(getattr(stats, k), float)
+            else float(getattr(stats, k))
+        )
+        for k in keys
+        if hasattr(stats, k)
+    }
 
 
-def timed_render(scene, accel, width, height, *, repeats=3, max_seconds=None, max_depth=3,
-                 shadows=True, chunk_tiles=16384) -> dict:
+def timed_render(
+    scene,
+    accel,
+    width,
+    height,
+    *,
+    repeats=3,
+    max_seconds=None,
+    max_depth=3,
+    shadows=True,
+    chunk_tiles=16384,
+) -> dict:
     """One compiling render, then up to ``repeats`` timed renders (steady state).
 
     ``max_seconds``: cap on the time spent on the extra renders: the number of repeats is cut
@@ -128,8 +185,14 @@ def timed_render(scene, accel, width, height, *, repeats=3, max_seconds=None, ma
     """
     import jaxrt
 
-    kw = dict(width=width, height=height, max_depth=max_depth, shadows=shadows,
-              chunk_tiles=chunk_tiles, progress=False)
+    kw = dict(
+        width=width,
+        height=height,
+        max_depth=max_depth,
+        shadows=shadows,
+        chunk_tiles=chunk_tiles,
+        progress=False,
+    )
     first = jaxrt.render(scene, accel=accel, **kw)
     t = first.timings
     n = repeats
@@ -141,11 +204,20 @@ def timed_render(scene, accel, width, height, *, repeats=3, max_seconds=None, ma
         executes.append(last.timings["execute"])
     execute = median(executes) if executes else t["execute"]
     rays = int(last.stats["rays"])
-    return dict(width=width, height=height, compile=t["compile"], first_execute=t["execute"],
-                executes=executes, repeats=n, execute=execute, rays=rays,
-                mrays_per_s=rays / execute / 1e6 if execute > 0 else None,
-                per_kind=ray_summary(last), tree=tree_summary(last.tree_stats),
-                build_in_render=t["build"])
+    return dict(
+        width=width,
+        height=height,
+        compile=t["compile"],
+        first_execute=t["execute"],
+        executes=executes,
+        repeats=n,
+        execute=execute,
+        rays=rays,
+        mrays_per_s=rays / execute / 1e6 if execute > 0 else None,
+        per_kind=ray_summary(last),
+        tree=tree_summary(last.tree_stats),
+        build_in_render=t["build"],
+    )
 
 
 def subsample_size(width: int, height: int, fraction: float) -> tuple[int, int]:
@@ -159,9 +231,16 @@ def brute_force(scene, width, height, fraction, *, max_depth=3, shadows=True, re
     w, h = subsample_size(width, height, fraction)
     r = timed_render(scene, "none", w, h, repeats=repeats, max_depth=max_depth, shadows=shadows)
     scale = (width * height) / (w * h)
-    r.update(sub_width=w, sub_height=h, fraction=1.0 / scale, scale=scale,
-             sub_execute=r["execute"], execute=r["execute"] * scale,
-             sub_rays=r["rays"], rays_extrapolated=int(round(r["rays"] * scale)))
+    r.update(
+        sub_width=w,
+        sub_height=h,
+        fraction=1.0 / scale,
+        scale=scale,
+        sub_execute=r["execute"],
+        execute=r["execute"] * scale,
+        sub_rays=r["rays"],
+        rays_extrapolated=int(round(r["rays"] * scale)),
+    )
     r["width"], r["height"] = width, height
     return r
 
@@ -179,6 +258,7 @@ def build_times(scene, accel, repeats) -> tuple[list[float], object]:
 
 # ---- persistent-cache compile probe ---------------------------------------------------------
 
+
 def _probe(name, size_factor, width, height, accels, max_depth, shadows, cache_dir) -> dict:
     """In a fresh process: build, then time the render's compile alone
     (``jaxrt.prepare_render(...).compile()``, the interval of ``timings["compile"]``)."""
@@ -189,14 +269,22 @@ def _probe(name, size_factor, width, height, accels, max_depth, shadows, cache_d
     out = {}
     for accel in accels:
         tree = jaxrt.build(scene, accel)
-        job = jaxrt.prepare_render(scene, accel=tree, width=width, height=height,
-                                   max_depth=max_depth, shadows=shadows, progress=False)
+        job = jaxrt.prepare_render(
+            scene,
+            accel=tree,
+            width=width,
+            height=height,
+            max_depth=max_depth,
+            shadows=shadows,
+            progress=False,
+        )
         out[accel] = dict(compile=job.compile(), method="prepare_render().compile()")
     return out
 
 
-def compile_probe(name, size_factor, width, height, accels, *, max_depth=3, shadows=True,
-                  timeout=900) -> dict:
+def compile_probe(
+    name, size_factor, width, height, accels, *, max_depth=3, shadows=True, timeout=900
+) -> dict:
     """Cold and warm persistent-cache compile times, each in a fresh subprocess.
 
     Runs the probe twice with the same empty ``jax_compilation_cache_dir`` (a temp dir): the
@@ -208,24 +296,46 @@ def compile_probe(name, size_factor, width, height, accels, *, max_depth=3, shad
     with tempfile.TemporaryDirectory(prefix="jaxrt-cc-") as cache:
         runs = []
         for _ in range(2):
-            cmd = [sys.executable, "-m", "benchmarks.common", "probe", name,
-                   "none" if size_factor is None else str(size_factor), str(width), str(height),
-                   ",".join(accels), str(max_depth), str(int(bool(shadows))), cache]
+            cmd = [
+                sys.executable,
+                "-m",
+                "benchmarks.common",
+                "probe",
+                name,
+                "none" if size_factor is None else str(size_factor),
+                str(width),
+                str(height),
+                ",".join(accels),
+                str(max_depth),
+                str(int(bool(shadows))),
+                cache,
+            ]
             t0 = time.perf_counter()
-            p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
-                               cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+            p = subprocess.run(
+                cmd,
+                capture_output=True,
+                text=True,
+                timeout=timeout,
+                cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+            )
             wall = time.perf_counter() - t0
             if p.returncode != 0:
                 return dict(error=p.stderr[-2000:])
             line = [ln for ln in p.stdout.splitlines() if ln.startswith("{")][-1]
             runs.append((json.loads(line), wall))
     (cold, cold_wall), (warm, warm_wall) = runs
-    return {a: dict(cold_subprocess=cold[a]["compile"], warm_cache=warm[a]["compile"],
-                    method=warm[a]["method"]) for a in accels} | dict(
-        process_wall_cold=cold_wall, process_wall_warm=warm_wall)
+    return {
+        a: dict(
+            cold_subprocess=cold[a]["compile"],
+            warm_cache=warm[a]["compile"],
+            method=warm[a]["method"],
+        )
+        for a in accels
+    } | dict(process_wall_cold=cold_wall, process_wall_warm=warm_wall)
 
 
 # ---- output helpers -------------------------------------------------------------------------
+
 
 def fmt_s(x, digits=2) -> str:
     """Seconds as text: '4.58', '2 min 03 s', '13 h 46 min'."""
@@ -279,8 +389,16 @@ def _json_default(o):
 if __name__ == "__main__":
     if len(sys.argv) == 10 and sys.argv[1] == "probe":
         _, _, nm, sf, w, h, acc, depth, sh, cache = sys.argv
-        res = _probe(nm, None if sf == "none" else int(sf), int(w), int(h), acc.split(","),
-                     int(depth), bool(int(sh)), cache)
+        res = _probe(
+            nm,
+            None if sf == "none" else int(sf),
+            int(w),
+            int(h),
+            acc.split(","),
+            int(depth),
+            bool(int(sh)),
+            cache,
+        )
         print(json.dumps(res))
     else:
         sys.exit("usage: python -m benchmarks.common probe NAME SF W H ACCELS DEPTH SHADOWS CACHE")

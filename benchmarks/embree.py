@@ -24,8 +24,8 @@ through ``jaxrt.intersect`` with the KD tree, throughput and agreement.
 from __future__ import annotations
 
 import time
-from pathlib import Path
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
@@ -44,8 +44,9 @@ def triangles_only(scene):
     """The scene without its spheres (Embree is given triangles only)."""
     if scene.num_spheres == 0:
         return scene
-    return scene.replace(sph_center=np.zeros((3, 0)), sph_radius=np.zeros(0),
-                         sph_material=np.zeros(0, np.int32))
+    return scene.replace(
+        sph_center=np.zeros((3, 0)), sph_radius=np.zeros(0), sph_material=np.zeros(0, np.int32)
+    )
 
 
 def embree_scene(scene):
@@ -73,8 +74,11 @@ def primary_rays(scene, width, height):
     d = fwd[None] + fx[:, None] * right[None] + fy[:, None] * down[None]
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     o = np.broadcast_to(eye, d.shape)
-    return (np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32),
-            py * width + px)
+    return (
+        np.ascontiguousarray(o, np.float32),
+        np.ascontiguousarray(d, np.float32),
+        py * width + px,
+    )
 
 
 def run_embree(es, o, d, *, dists=None, query="INTERSECT", threads=1, output=None):
@@ -119,9 +123,15 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
     embree_build = time.perf_counter() - t0
     if tree is None or scene.num_spheres:
         tree = jaxrt.build(tri_scene, "kd")
-    out = dict(triangles=tri_scene.num_triangles, spheres_dropped=scene.num_spheres,
-               width=width, height=height, embree_setup_seconds=embree_build,
-               kd_build_seconds=float(tree.stats.build_seconds), rays={})
+    out = dict(
+        triangles=tri_scene.num_triangles,
+        spheres_dropped=scene.num_spheres,
+        width=width,
+        height=height,
+        embree_setup_seconds=embree_build,
+        kd_build_seconds=float(tree.stats.build_seconds),
+        rays={},
+    )
     del first
 
     # ---- primary
@@ -135,15 +145,23 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
     ehit, jhit = eprim >= 0, jprim >= 0
     both = ehit & jhit
     out["rays"]["primary"] = dict(
-        count=int(n), embree_hits=int(ehit.sum()), jaxrt_hits=int(jhit.sum()),
-        embree_1t_s=e1, embree_2t_s=e2, jaxrt_s=jx,
-        embree_1t_mrays=n / e1 / 1e6, embree_2t_mrays=n / e2 / 1e6, jaxrt_mrays=n / jx / 1e6,
-        jaxrt_over_embree_1t=e1 / jx, jaxrt_over_embree_2t=e2 / jx,
+        count=int(n),
+        embree_hits=int(ehit.sum()),
+        jaxrt_hits=int(jhit.sum()),
+        embree_1t_s=e1,
+        embree_2t_s=e2,
+        jaxrt_s=jx,
+        embree_1t_mrays=n / e1 / 1e6,
+        embree_2t_mrays=n / e2 / 1e6,
+        jaxrt_mrays=n / jx / 1e6,
+        jaxrt_over_embree_1t=e1 / jx,
+        jaxrt_over_embree_2t=e2 / jx,
         hit_miss_disagree=int((ehit != jhit).sum()),
         prim_disagree=int((both & (eprim != jprim)).sum()),
         threads_agree=int((np.asarray(eprim2) == eprim).sum()),
         jaxrt_mode="jaxrt.intersect, KD, packet_width=64, tile order",
-        times=dict(embree_1t=e1_all, embree_2t=e2_all, jaxrt=jx_all))
+        times=dict(embree_1t=e1_all, embree_2t=e2_all, jaxrt=jx_all),
+    )
 
     # ---- shadow rays from the lights to Embree's primary hit points
     full = es.run(o, d, output=1)
@@ -166,27 +184,36 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
     sm = np.ascontiguousarray(np.concatenate(sm), np.float32)
     ns = so.shape[0]
     if ns:
-        s1, s1_all, eocc = _time(lambda: run_embree(es, so, sd, dists=sm, query="OCCLUDED",
-                                                    threads=1), repeats)
-        s2, s2_all, _ = _time(lambda: run_embree(es, so, sd, dists=sm, query="OCCLUDED",
-                                                 threads=2), repeats)
+        s1, s1_all, eocc = _time(
+            lambda: run_embree(es, so, sd, dists=sm, query="OCCLUDED", threads=1), repeats
+        )
+        s2, s2_all, _ = _time(
+            lambda: run_embree(es, so, sd, dists=sm, query="OCCLUDED", threads=2), repeats
+        )
         kw = dict(any_hit=True, t_max=sm, packet_width=64)
         jaxrt.intersect(tree, so, sd, **kw)
         sj, sj_all, sres = _time(lambda: jaxrt.intersect(tree, so, sd, **kw), repeats)
         eo = np.asarray(eocc) >= 0
         jo = np.asarray(sres.prim) >= 0
         out["rays"]["shadow"] = dict(
-            count=int(ns), lights=int(tri_scene.num_lights),
-            embree_occluded=int(eo.sum()), jaxrt_occluded=int(jo.sum()),
-            embree_1t_s=s1, embree_2t_s=s2, jaxrt_s=sj,
-            embree_1t_mrays=ns / s1 / 1e6, embree_2t_mrays=ns / s2 / 1e6,
-            jaxrt_mrays=ns / sj / 1e6, jaxrt_over_embree_1t=s1 / sj,
-            jaxrt_over_embree_2t=s2 / sj, hit_miss_disagree=int((eo != jo).sum()),
+            count=int(ns),
+            lights=int(tri_scene.num_lights),
+            embree_occluded=int(eo.sum()),
+            jaxrt_occluded=int(jo.sum()),
+            embree_1t_s=s1,
+            embree_2t_s=s2,
+            jaxrt_s=sj,
+            embree_1t_mrays=ns / s1 / 1e6,
+            embree_2t_mrays=ns / s2 / 1e6,
+            jaxrt_mrays=ns / sj / 1e6,
+            jaxrt_over_embree_1t=s1 / sj,
+            jaxrt_over_embree_2t=s2 / sj,
+            hit_miss_disagree=int((eo != jo).sum()),
             prim_disagree=None,
             jaxrt_mode="jaxrt.intersect, KD, any_hit, packet_width=64, per light in tile order",
-            times=dict(embree_1t=s1_all, embree_2t=s2_all, jaxrt=sj_all))
+            times=dict(embree_1t=s1_all, embree_2t=s2_all, jaxrt=sj_all),
+        )
     return out
-
 
 
 def markdown(results) -> str:
@@ -200,15 +227,36 @@ def markdown(results) -> str:
             continue
         label = name + (f" ({e['triangles']} triangles only)" if e["spheres_dropped"] else "")
         for kind, d in e["rays"].items():
-            rows.append([label, kind, d["count"], f"{d['embree_1t_mrays']:.2f}",
-                         f"{d['embree_2t_mrays']:.2f}", f"{d['jaxrt_mrays']:.3f}",
-                         f"{d['jaxrt_over_embree_1t']:.3f}", f"{d['jaxrt_over_embree_2t']:.3f}",
-                         d["hit_miss_disagree"],
-                         "—" if d["prim_disagree"] is None else d["prim_disagree"]])
-    return md_table(["scene", "rays", "count", "Embree 1 thread Mrays/s",
-                     "Embree 2 threads Mrays/s", "jaxrt KD Mrays/s", "jaxrt/Embree 1t",
-                     "jaxrt/Embree 2t", "hit/miss disagree", "prim id disagree"], rows,
-                    ["---", "---"] + ["---:"] * 8)
+            rows.append(
+                [
+                    label,
+                    kind,
+                    d["count"],
+                    f"{d['embree_1t_mrays']:.2f}",
+                    f"{d['embree_2t_mrays']:.2f}",
+                    f"{d['jaxrt_mrays']:.3f}",
+                    f"{d['jaxrt_over_embree_1t']:.3f}",
+                    f"{d['jaxrt_over_embree_2t']:.3f}",
+                    d["hit_miss_disagree"],
+                    "—" if d["prim_disagree"] is None else d["prim_disagree"],
+                ]
+            )
+    return md_table(
+        [
+            "scene",
+            "rays",
+            "count",
+            "Embree 1 thread Mrays/s",
+            "Embree 2 threads Mrays/s",
+            "jaxrt KD Mrays/s",
+            "jaxrt/Embree 1t",
+            "jaxrt/Embree 2t",
+            "hit/miss disagree",
+            "prim id disagree",
+        ],
+        rows,
+        ["---", "---"] + ["---:"] * 8,
+    )
 
 
 def main(argv=None) -> int:
@@ -228,8 +276,10 @@ def main(argv=None) -> int:
     if not available():
         print("embreex is not installed (pip install '.[bench]')")
         return 1
-    results = {name: compare(jaxrt.scenes.get(name), args.size, args.size, repeats=args.repeats)
-               for name in args.scenes}
+    results = {
+        name: compare(jaxrt.scenes.get(name), args.size, args.size, repeats=args.repeats)
+        for name in args.scenes
+    }
     print(markdown(list(results.items())))
     if args.out:
         Path(args.out).mkdir(parents=True, exist_ok=True)

@@ -45,23 +45,44 @@ def parse(argv):
     ap.add_argument("--scenes", nargs="+", default=None, choices=["ships", "tree", "balls"])
     ap.add_argument("--size", type=int, default=None, help="image width = height (1024)")
     ap.add_argument("--repeats", type=int, default=None, help="builds and steady renders (3)")
-    ap.add_argument("--quick", action="store_true",
-                    help="smoke run: balls at size factor 1, 32x32, 1 repeat, no compile probe; "
-                         "Embree on tree at size factor 1")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="smoke run: balls at size factor 1, 32x32, 1 repeat, no compile probe; "
+        "Embree on tree at size factor 1",
+    )
     ap.add_argument("--out", default="bench_out")
     ap.add_argument("--no-embree", action="store_true")
-    ap.add_argument("--none-fraction", type=float, default=None,
-                    help="pixel fraction for brute force (default: from --none-budget)")
-    ap.add_argument("--none-budget", type=float, default=6e7,
-                    help="default brute-force subsample: about budget/primitives pixels "
-                         "(at least 8x8); 6e7 keeps each scene near a minute here")
-    ap.add_argument("--max-render-seconds", type=float, default=150.0,
-                    help="time allowed for the steady-state repeats of one (scene, accel)")
-    ap.add_argument("--no-cache-probe", action="store_true",
-                    help="skip the subprocess cold/warm persistent-cache compile figures")
-    ap.add_argument("--cache-dir", default=None,
-                    help="enable JAX's persistent cache in this process too (compile figures "
-                         "are then warm when the cache already holds them)")
+    ap.add_argument(
+        "--none-fraction",
+        type=float,
+        default=None,
+        help="pixel fraction for brute force (default: from --none-budget)",
+    )
+    ap.add_argument(
+        "--none-budget",
+        type=float,
+        default=6e7,
+        help="default brute-force subsample: about budget/primitives pixels "
+        "(at least 8x8); 6e7 keeps each scene near a minute here",
+    )
+    ap.add_argument(
+        "--max-render-seconds",
+        type=float,
+        default=150.0,
+        help="time allowed for the steady-state repeats of one (scene, accel)",
+    )
+    ap.add_argument(
+        "--no-cache-probe",
+        action="store_true",
+        help="skip the subprocess cold/warm persistent-cache compile figures",
+    )
+    ap.add_argument(
+        "--cache-dir",
+        default=None,
+        help="enable JAX's persistent cache in this process too (compile figures "
+        "are then warm when the cache already holds them)",
+    )
     ap.add_argument("--max-depth", type=int, default=3)
     args = ap.parse_args(argv)
     q = args.quick
@@ -80,35 +101,56 @@ def run_scene(name, args, log) -> dict:
     sf = args.size_factor if name != "ships" else None
     scene = common.get_scene(name, sf)
     W = H = args.size
-    rec = dict(scene=name, size_factor=sf, triangles=scene.num_triangles,
-               spheres=scene.num_spheres, lights=scene.num_lights,
-               primitives=scene.num_primitives, width=W, height=H, max_depth=args.max_depth,
-               shadows=True, accels={})
+    rec = dict(
+        scene=name,
+        size_factor=sf,
+        triangles=scene.num_triangles,
+        spheres=scene.num_spheres,
+        lights=scene.num_lights,
+        primitives=scene.num_primitives,
+        width=W,
+        height=H,
+        max_depth=args.max_depth,
+        shadows=True,
+        accels={},
+    )
     trees = {}
     for accel in ACCELS:
         times, tree = common.build_times(scene, accel, args.repeats)
         trees[accel] = tree
         log(f"  {name} {accel}: build {common.median(times):.3f} s (median of {len(times)})")
-        r = common.timed_render(scene, tree, W, H, repeats=args.repeats,
-                                max_seconds=args.max_render_seconds, max_depth=args.max_depth)
+        r = common.timed_render(
+            scene,
+            tree,
+            W,
+            H,
+            repeats=args.repeats,
+            max_seconds=args.max_render_seconds,
+            max_depth=args.max_depth,
+        )
         r["build_times"] = times
         r["build"] = common.median(times)
         r["total"] = r["build"] + r["execute"]
         r["tree"] = common.tree_summary(tree.stats)
         rec["accels"][accel] = r
-        log(f"  {name} {accel}: compile {r['compile']:.1f} s, execute {r['execute']:.2f} s "
-            f"(median of {r['repeats']}), {r['mrays_per_s']:.3f} Mrays/s")
+        log(
+            f"  {name} {accel}: compile {r['compile']:.1f} s, execute {r['execute']:.2f} s "
+            f"(median of {r['repeats']}), {r['mrays_per_s']:.3f} Mrays/s"
+        )
     fraction = args.none_fraction or min(1.0, args.none_budget / (scene.num_primitives * W * H))
     r = common.brute_force(scene, W, H, fraction, max_depth=args.max_depth)
     r["build"] = 0.0
     r["total"] = r["execute"]
     rec["accels"]["none"] = r
-    log(f"  {name} none: {r['sub_width']}x{r['sub_height']} pixels, execute "
-        f"{r['sub_execute']:.2f} s -> extrapolated {fmt_s(r['execute'])}")
+    log(
+        f"  {name} none: {r['sub_width']}x{r['sub_height']} pixels, execute "
+        f"{r['sub_execute']:.2f} s -> extrapolated {fmt_s(r['execute'])}"
+    )
     if not args.no_cache_probe:
         log(f"  {name}: persistent-cache compile probe (2 subprocesses)")
-        rec["compile_probe"] = common.compile_probe(name, sf, W, H, list(ACCELS),
-                                                    max_depth=args.max_depth)
+        rec["compile_probe"] = common.compile_probe(
+            name, sf, W, H, list(ACCELS), max_depth=args.max_depth
+        )
     # Embree sees triangles only: run it where they are most of the scene (tree, ships).
     mostly_triangles = scene.num_triangles >= 0.5 * scene.num_primitives
     if mostly_triangles and not args.no_embree and args.embree_ok and not args.quick:
@@ -131,30 +173,74 @@ def markdown(data) -> str:
     info = data["machine"]
     a = data["args"]
     out = ["# Table 2 on this machine", ""] + common.header_lines(info) + [""]
-    out.append(f"Images {a['size']}x{a['size']}, {a['max_depth']} reflection levels, shadow rays. "
-               f"Build: median of {a['repeats']} `jaxrt.build`. Render: median of the steady-state "
-               "renders' `execute` (after the compiling render; repeats per row below). "
-               "Total = build + render (compile excluded, as the paper has no compile). "
-               "No tree: brute force on a smaller image of the same camera "
-               f"({_none_size(data)}; a uniform subsample of the pixel directions), execute "
-               "time scaled by the pixel ratio.")
+    out.append(
+        f"Images {a['size']}x{a['size']}, {a['max_depth']} reflection levels, shadow rays. "
+        f"Build: median of {a['repeats']} `jaxrt.build`. Render: median of the steady-state "
+        "renders' `execute` (after the compiling render; repeats per row below). "
+        "Total = build + render (compile excluded, as the paper has no compile). "
+        "No tree: brute force on a smaller image of the same camera "
+        f"({_none_size(data)}; a uniform subsample of the pixel directions), execute "
+        "time scaled by the pixel ratio."
+    )
     out.append("")
     rows = []
     for s in data["scenes"]:
         A = s["accels"]
         p = s.get("paper") or {}
         label = s["scene"] + (f" (SF {s['size_factor']})" if s["size_factor"] else "")
-        ours = [A["bsp"]["build"], A["kd"]["build"], A["bsp"]["execute"], A["kd"]["execute"],
-                A["bsp"]["total"], A["kd"]["total"], A["none"]["execute"]]
-        paper = [p.get(k) for k in ("build_bsp", "build_kd", "render_bsp", "render_kd",
-                                    "total_bsp", "total_kd", "none")]
-        rows.append([f"{label}: ours", *(fmt_s(x) for x in ours[:6]), fmt_s(ours[6]) + " (extrap.)"])
+        ours = [
+            A["bsp"]["build"],
+            A["kd"]["build"],
+            A["bsp"]["execute"],
+            A["kd"]["execute"],
+            A["bsp"]["total"],
+            A["kd"]["total"],
+            A["none"]["execute"],
+        ]
+        paper = [
+            p.get(k)
+            for k in (
+                "build_bsp",
+                "build_kd",
+                "render_bsp",
+                "render_kd",
+                "total_bsp",
+                "total_kd",
+                "none",
+            )
+        ]
+        rows.append(
+            [f"{label}: ours", *(fmt_s(x) for x in ours[:6]), fmt_s(ours[6]) + " (extrap.)"]
+        )
         if p:
-            rows.append([f"{label}: paper", *(fmt_s(x) for x in paper[:6]),
-                         PAPER_NONE_TEXT.get(s["scene"], fmt_s(paper[6]))])
-            rows.append([f"{label}: ours/paper", *(fmt_ratio(x, y) for x, y in zip(ours, paper))])
-    out.append(md_table(["scene", "build BSP", "build KD", "render BSP", "render KD",
-                         "total BSP", "total KD", "no tree"], rows))
+            rows.append(
+                [
+                    f"{label}: paper",
+                    *(fmt_s(x) for x in paper[:6]),
+                    PAPER_NONE_TEXT.get(s["scene"], fmt_s(paper[6])),
+                ]
+            )
+            rows.append(
+                [
+                    f"{label}: ours/paper",
+                    *(fmt_ratio(x, y) for x, y in zip(ours, paper, strict=True)),
+                ]
+            )
+    out.append(
+        md_table(
+            [
+                "scene",
+                "build BSP",
+                "build KD",
+                "render BSP",
+                "render KD",
+                "total BSP",
+                "total KD",
+                "no tree",
+            ],
+            rows,
+        )
+    )
     out += ["", "## Compile and execute (seconds)", ""]
     rows = []
     for s in data["scenes"]:
@@ -163,18 +249,46 @@ def markdown(data) -> str:
             r = s["accels"][acc]
             pr = probe.get(acc, {})
             size = f"{r.get('sub_width', r['width'])}x{r.get('sub_height', r['height'])}"
-            rows.append([s["scene"], acc, size, fmt_s(r["compile"]),
-                         fmt_s(pr.get("cold_subprocess")), fmt_s(pr.get("warm_cache")),
-                         fmt_s(r["first_execute"]), fmt_s(r.get("sub_execute", r["execute"])),
-                         r["repeats"] or "1 (first)", f"{r['mrays_per_s']:.3f}"])
-    out.append(md_table(["scene", "accel", "image", "compile (cold, in process)",
-                         "compile (cold, subprocess)", "compile (warm persistent cache)",
-                         "first execute", "steady execute (median)", "repeats", "Mrays/s"], rows,
-                        ["---", "---", "---"] + ["---:"] * 7))
-    out += ["", "Warm cache: a fresh process whose `jax_compilation_cache_dir` already holds the "
-            "executable (the render's compile interval still includes tracing and lowering). "
-            "Brute force rows: image = the subsample actually rendered, execute not "
-            "extrapolated here.", ""]
+            rows.append(
+                [
+                    s["scene"],
+                    acc,
+                    size,
+                    fmt_s(r["compile"]),
+                    fmt_s(pr.get("cold_subprocess")),
+                    fmt_s(pr.get("warm_cache")),
+                    fmt_s(r["first_execute"]),
+                    fmt_s(r.get("sub_execute", r["execute"])),
+                    r["repeats"] or "1 (first)",
+                    f"{r['mrays_per_s']:.3f}",
+                ]
+            )
+    out.append(
+        md_table(
+            [
+                "scene",
+                "accel",
+                "image",
+                "compile (cold, in process)",
+                "compile (cold, subprocess)",
+                "compile (warm persistent cache)",
+                "first execute",
+                "steady execute (median)",
+                "repeats",
+                "Mrays/s",
+            ],
+            rows,
+            ["---", "---", "---"] + ["---:"] * 7,
+        )
+    )
+    out += [
+        "",
+        "Warm cache: a fresh process whose `jax_compilation_cache_dir` already holds the "
+        "executable (the render's compile interval still includes tracing and lowering). "
+        "Brute force rows: image = the subsample actually rendered, execute not "
+        "extrapolated here.",
+        "",
+    ]
     out += ["## Rays cast per kind and throughput", ""]
     kinds = ["primary"] + [f"reflection{k}" for k in range(1, a["max_depth"] + 1)] + ["shadow"]
     rows = []
@@ -183,10 +297,22 @@ def markdown(data) -> str:
             r = s["accels"][acc]
             pk = r["per_kind"]
             note = f" (of {r['sub_width']}x{r['sub_height']})" if acc == "none" else ""
-            rows.append([s["scene"], acc + note, *(pk.get(k, {}).get("rays", 0) for k in kinds),
-                         r.get("sub_rays", r["rays"]), f"{r['mrays_per_s']:.3f}"])
-    out.append(md_table(["scene", "accel", *kinds, "all rays", "Mrays/s"], rows,
-                        ["---", "---"] + ["---:"] * (len(kinds) + 2)))
+            rows.append(
+                [
+                    s["scene"],
+                    acc + note,
+                    *(pk.get(k, {}).get("rays", 0) for k in kinds),
+                    r.get("sub_rays", r["rays"]),
+                    f"{r['mrays_per_s']:.3f}",
+                ]
+            )
+    out.append(
+        md_table(
+            ["scene", "accel", *kinds, "all rays", "Mrays/s"],
+            rows,
+            ["---", "---"] + ["---:"] * (len(kinds) + 2),
+        )
+    )
     out += ["", "## Traversal statistics: mean per ray of each kind", ""]
     rows = []
     for s in data["scenes"]:
@@ -195,26 +321,78 @@ def markdown(data) -> str:
                 d = s["accels"][acc]["per_kind"].get(k)
                 if not d or not d["rays"]:
                     continue
-                rows.append([s["scene"], acc, k, d["rays"], f"{d['mean_interior']:.1f}",
-                             f"{d['mean_leaves']:.1f}", f"{d['mean_tests']:.1f}",
-                             f"{d['mean_iterations']:.1f}"])
-    out.append(md_table(["scene", "accel", "ray kind", "rays", "interior nodes", "leaves",
-                         "primitive tests", "iterations"], rows,
-                        ["---", "---", "---"] + ["---:"] * 5))
-    out += ["", "Shadow: one ray per light facing the surface, from every hit of every level; "
-            "counters summed over lights and levels. Brute force: tests = padded primitive "
-            "table rows per live ray.", ""]
+                rows.append(
+                    [
+                        s["scene"],
+                        acc,
+                        k,
+                        d["rays"],
+                        f"{d['mean_interior']:.1f}",
+                        f"{d['mean_leaves']:.1f}",
+                        f"{d['mean_tests']:.1f}",
+                        f"{d['mean_iterations']:.1f}",
+                    ]
+                )
+    out.append(
+        md_table(
+            [
+                "scene",
+                "accel",
+                "ray kind",
+                "rays",
+                "interior nodes",
+                "leaves",
+                "primitive tests",
+                "iterations",
+            ],
+            rows,
+            ["---", "---", "---"] + ["---:"] * 5,
+        )
+    )
+    out += [
+        "",
+        "Shadow: one ray per light facing the surface, from every hit of every level; "
+        "counters summed over lights and levels. Brute force: tests = padded primitive "
+        "table rows per live ray.",
+        "",
+    ]
     out += ["## Tree statistics", ""]
     rows = []
     for s in data["scenes"]:
         for acc in ACCELS:
             t = s["accels"][acc]["tree"]
-            rows.append([s["scene"], s["primitives"], acc, t["nodes"], t["leaves"],
-                         t["empty_leaves"], t["depth"], f"{t['references_per_primitive']:.2f}",
-                         f"{t['sah_cost']:.1f}", fmt_s(s["accels"][acc]["build"], 3)])
-    out.append(md_table(["scene", "prims", "tree", "nodes", "leaves", "empty leaves", "depth",
-                         "refs/prim", "SAH cost", "build s"], rows,
-                        ["---", "---:", "---"] + ["---:"] * 7))
+            rows.append(
+                [
+                    s["scene"],
+                    s["primitives"],
+                    acc,
+                    t["nodes"],
+                    t["leaves"],
+                    t["empty_leaves"],
+                    t["depth"],
+                    f"{t['references_per_primitive']:.2f}",
+                    f"{t['sah_cost']:.1f}",
+                    fmt_s(s["accels"][acc]["build"], 3),
+                ]
+            )
+    out.append(
+        md_table(
+            [
+                "scene",
+                "prims",
+                "tree",
+                "nodes",
+                "leaves",
+                "empty leaves",
+                "depth",
+                "refs/prim",
+                "SAH cost",
+                "build s",
+            ],
+            rows,
+            ["---", "---:", "---"] + ["---:"] * 7,
+        )
+    )
     em = [(s["scene"], s["embree"]) for s in data["scenes"] if "embree" in s]
     out += ["", "## Embree yardstick (embreex) on the same rays", ""]
     if not em:
@@ -223,11 +401,14 @@ def markdown(data) -> str:
         from .embree import markdown
 
         out.append(markdown(em))
-        out += ["", "Primary: every pixel, tile order; jaxrt = `jaxrt.intersect(kd, ..., "
-                "packet_width=64)` (host arrays in and out, compile excluded). Shadow: from each "
-                "light to Embree's primary hit points facing it, t_max = 0.9999 x distance, "
-                "any-hit; jaxrt `any_hit=True, packet_width=64`. Medians of "
-                f"{a['repeats']} runs. Ships: its triangles only (spheres dropped on both sides)."]
+        out += [
+            "",
+            "Primary: every pixel, tile order; jaxrt = `jaxrt.intersect(kd, ..., "
+            "packet_width=64)` (host arrays in and out, compile excluded). Shadow: from each "
+            "light to Embree's primary hit points facing it, t_max = 0.9999 x distance, "
+            "any-hit; jaxrt `any_hit=True, packet_width=64`. Medians of "
+            f"{a['repeats']} runs. Ships: its triangles only (spheres dropped on both sides).",
+        ]
     return "\n".join(out)
 
 
@@ -235,8 +416,9 @@ def _none_size(data):
     parts = []
     for s in data["scenes"]:
         r = s["accels"]["none"]
-        parts.append(f"{s['scene']}: {r['sub_width']}x{r['sub_height']}, fraction "
-                     f"{r['fraction']:.3g}")
+        parts.append(
+            f"{s['scene']}: {r['sub_width']}x{r['sub_height']}, fraction {r['fraction']:.3g}"
+        )
     return "; ".join(parts) or "?"
 
 
@@ -251,14 +433,22 @@ def plot(data, path):
     x = np.arange(len(names))
     fig, ax = plt.subplots(figsize=(7, 4.5))
     w = 0.27
-    for i, (acc, label) in enumerate([("bsp", "BSP"), ("kd", "KD"),
-                                      ("none", "no tree (extrapolated)")]):
+    for i, (acc, label) in enumerate(
+        [("bsp", "BSP"), ("kd", "KD"), ("none", "no tree (extrapolated)")]
+    ):
         vals = [s["accels"][acc]["execute"] for s in data["scenes"]]
         ax.bar(x + (i - 1) * w, vals, w, label=label, hatch="//" if acc == "none" else None)
     for i, key in enumerate(["render_bsp", "render_kd", "none"]):
         pv = [(s.get("paper") or {}).get(key) for s in data["scenes"]]
-        ax.scatter(x + (i - 1) * w, [v if v else np.nan for v in pv], marker="_", s=300,
-                   color="k", zorder=3, label="paper" if i == 0 else None)
+        ax.scatter(
+            x + (i - 1) * w,
+            [v if v else np.nan for v in pv],
+            marker="_",
+            s=300,
+            color="k",
+            zorder=3,
+            label="paper" if i == 0 else None,
+        )
     ax.set_yscale("log")
     ax.set_xticks(x, names)
     ax.set_ylabel("render time, s (log)")
@@ -305,12 +495,22 @@ def main(argv=None) -> dict:
 def _quick_embree_md(e):
     if "error" in e:
         return f"Embree (quick, tree SF 1): error {e['error']}"
-    rows = [[k, d["count"], f"{d['embree_1t_mrays']:.3f}", f"{d['embree_2t_mrays']:.3f}",
-             f"{d['jaxrt_mrays']:.4f}", d["hit_miss_disagree"], d["prim_disagree"]]
-            for k, d in e["rays"].items()]
+    rows = [
+        [
+            k,
+            d["count"],
+            f"{d['embree_1t_mrays']:.3f}",
+            f"{d['embree_2t_mrays']:.3f}",
+            f"{d['jaxrt_mrays']:.4f}",
+            d["hit_miss_disagree"],
+            d["prim_disagree"],
+        ]
+        for k, d in e["rays"].items()
+    ]
     return "Embree (quick, tree SF 1):\n\n" + md_table(
-        ["rays", "count", "Embree 1t", "Embree 2t", "jaxrt", "hit/miss disagree",
-         "prim disagree"], rows)
+        ["rays", "count", "Embree 1t", "Embree 2t", "jaxrt", "hit/miss disagree", "prim disagree"],
+        rows,
+    )
 
 
 if __name__ == "__main__":

@@ -48,17 +48,32 @@ print(json.dumps({"times": times, "compile": compile_s, "rays": r.stats["rays"],
 
 def devices_variants(size: int, repeats: int, factor: int) -> list[dict]:
     rows = []
-    for mode, label in (("one", "1 device, both cores"), ("pinned", "1 device, pinned to 1 core"),
-                        ("default", "1 device per core (default)")):
+    for mode, label in (
+        ("one", "1 device, both cores"),
+        ("pinned", "1 device, pinned to 1 core"),
+        ("default", "1 device per core (default)"),
+    ):
         env = dict(os.environ)
         env.pop("JAXRT_CPU_DEVICES", None)
-        out = subprocess.run([sys.executable, "-c", _CHILD, mode, str(size), str(repeats), str(factor)],
-                             capture_output=True, text=True, env=env, check=True)
+        out = subprocess.run(
+            [sys.executable, "-c", _CHILD, mode, str(size), str(repeats), str(factor)],
+            capture_output=True,
+            text=True,
+            env=env,
+            check=True,
+        )
         data = json.loads(out.stdout.strip().splitlines()[-1])
         med = statistics.median(data["times"])
-        rows.append(dict(variant=label, devices=data["devices"], seconds=med,
-                         mrays_per_s=data["rays"] / med / 1e6, compile=data["compile"],
-                         runs=data["times"]))
+        rows.append(
+            dict(
+                variant=label,
+                devices=data["devices"],
+                seconds=med,
+                mrays_per_s=data["rays"] / med / 1e6,
+                compile=data["compile"],
+                runs=data["times"],
+            )
+        )
     return rows
 
 
@@ -72,16 +87,33 @@ def reflection_variants(size: int, repeats: int, balls_factor: int) -> list[dict
         for packets in (False, True):
             times = []
             for i in range(repeats + 1):
-                r = jaxrt.render(scene, accel=tree, width=size, height=size,
-                                 reflection_packets=packets, progress=False)
+                r = jaxrt.render(
+                    scene,
+                    accel=tree,
+                    width=size,
+                    height=size,
+                    reflection_packets=packets,
+                    progress=False,
+                )
                 if i:
                     times.append(r.timings["execute"])
-            refl = sum(r.stats["totals"][k]["rays"] for k in r.stats["totals"] if k.startswith("reflection"))
+            refl = sum(
+                r.stats["totals"][k]["rays"]
+                for k in r.stats["totals"]
+                if k.startswith("reflection")
+            )
             med = statistics.median(times)
-            rows.append(dict(scene=f"{name}" + (f" SF{balls_factor}" if kwargs else ""),
-                             reflections="8x8 packets" if packets else "per ray",
-                             seconds=med, reflection_rays=refl, all_rays=r.stats["rays"],
-                             mrays_per_s=r.stats["rays"] / med / 1e6, runs=times))
+            rows.append(
+                dict(
+                    scene=f"{name}" + (f" SF{balls_factor}" if kwargs else ""),
+                    reflections="8x8 packets" if packets else "per ray",
+                    seconds=med,
+                    reflection_rays=refl,
+                    all_rays=r.stats["rays"],
+                    mrays_per_s=r.stats["rays"] / med / 1e6,
+                    runs=times,
+                )
+            )
     return rows
 
 
@@ -97,22 +129,38 @@ def main(argv=None) -> int:
         size, repeats, tree_sf, balls_sf = 32, 1, 3, 2
     dev = devices_variants(size, repeats, tree_sf)
     refl = reflection_variants(size, repeats, balls_sf)
-    lines = [f"### Devices: tree (SF {tree_sf}) primary rays, {size}x{size}, median of {repeats}", "",
-             "| variant | devices | render s | Mrays/s | compile s |", "|---|---:|---:|---:|---:|"]
-    lines += [f"| {r['variant']} | {r['devices']} | {r['seconds']:.3f} | {r['mrays_per_s']:.2f} | "
-              f"{r['compile']:.1f} |" for r in dev]
-    lines += ["", f"### Reflected rays: full render, {size}x{size}, median of {repeats}", "",
-              "| scene | reflected rays traced | render s | reflection rays | all rays | Mrays/s |",
-              "|---|---|---:|---:|---:|---:|"]
-    lines += [f"| {r['scene']} | {r['reflections']} | {r['seconds']:.2f} | {r['reflection_rays']:,} | "
-              f"{r['all_rays']:,} | {r['mrays_per_s']:.2f} |" for r in refl]
+    lines = [
+        f"### Devices: tree (SF {tree_sf}) primary rays, {size}x{size}, median of {repeats}",
+        "",
+        "| variant | devices | render s | Mrays/s | compile s |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    lines += [
+        f"| {r['variant']} | {r['devices']} | {r['seconds']:.3f} | {r['mrays_per_s']:.2f} | "
+        f"{r['compile']:.1f} |"
+        for r in dev
+    ]
+    lines += [
+        "",
+        f"### Reflected rays: full render, {size}x{size}, median of {repeats}",
+        "",
+        "| scene | reflected rays traced | render s | reflection rays | all rays | Mrays/s |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    lines += [
+        f"| {r['scene']} | {r['reflections']} | {r['seconds']:.2f} | {r['reflection_rays']:,} | "
+        f"{r['all_rays']:,} | {r['mrays_per_s']:.2f} |"
+        for r in refl
+    ]
     text = "\n".join(lines)
     print(text)
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "variants.md").write_text(text + "\n")
-        (out / "variants.json").write_text(json.dumps({"devices": dev, "reflections": refl}, indent=2))
+        (out / "variants.json").write_text(
+            json.dumps({"devices": dev, "reflections": refl}, indent=2)
+        )
     return 0
 
 

@@ -35,8 +35,12 @@ def main(argv=None):
             jaxrt.write_image(out / f"{name}.exr", result.image)
         rgb = (np.clip(srgb_encode(np.clip(result.image, 0, 1)), 0, 1) * 255 + 0.5).astype(np.uint8)
         Image.fromarray(rgb).resize((512, 512), Image.LANCZOS).save(out / f"{name}.jpg", quality=88)
-        print(name, json.dumps({"size": args.size, "timings": result.timings,
-                                "rays": result.stats["rays"]}))
+        print(
+            name,
+            json.dumps(
+                {"size": args.size, "timings": result.timings, "rays": result.stats["rays"]}
+            ),
+        )
 
 
 if __name__ == "__main__":

@@ -14,8 +14,8 @@ _devices.configure()  # one CPU device per core; must precede any JAX operation
 from . import scenes as scenes  # noqa: E402
 from .accel import ACCELS as ACCELS  # noqa: E402
 from .accel import Accel as Accel  # noqa: E402
-from .accel import build as build  # noqa: E402
 from .accel import Hits as Hits  # noqa: E402
+from .accel import build as build  # noqa: E402
 from .accel import intersect as intersect  # noqa: E402
 from .errors import JaxrtError as JaxrtError  # noqa: E402
 from .errors import SceneError as SceneError  # noqa: E402
@@ -30,16 +30,34 @@ from .scene import Scene as Scene  # noqa: E402
 from .scene import default_light_intensity as default_light_intensity  # noqa: E402
 from .traverse import COUNTERS as COUNTERS  # noqa: E402
 from .traverse import Counters as Counters  # noqa: E402
-from .whitted import RenderResult as RenderResult  # noqa: E402
 from .whitted import PreparedRender as PreparedRender  # noqa: E402
+from .whitted import RenderResult as RenderResult  # noqa: E402
 from .whitted import prepare_render as prepare_render  # noqa: E402
 from .whitted import render as render  # noqa: E402
 
 __all__ = [
-    "JaxrtError", "SceneError", "SceneFileError",
-    "Camera", "Materials", "Scene", "default_light_intensity",
-    "ACCELS", "Accel", "Hits", "Counters", "COUNTERS", "build", "intersect",
-    "load", "save", "write_image", "read_image",
-    "RenderResult", "PreparedRender", "render", "prepare_render", "scenes",
+    "JaxrtError",
+    "SceneError",
+    "SceneFileError",
+    "Camera",
+    "Materials",
+    "Scene",
+    "default_light_intensity",
+    "ACCELS",
+    "Accel",
+    "Hits",
+    "Counters",
+    "COUNTERS",
+    "build",
+    "intersect",
+    "load",
+    "save",
+    "write_image",
+    "read_image",
+    "RenderResult",
+    "PreparedRender",
+    "render",
+    "prepare_render",
+    "scenes",
 ]
 __version__ = "0.1.0"

@@ -67,9 +67,11 @@ class Accel:
 
     def __repr__(self):
         s = self.stats
-        return (f"Accel({self.kind}: {s.nodes} nodes, {s.leaves} leaves, depth {s.depth}, "
-                f"{s.references_per_primitive:.2f} refs/prim, SAH cost {s.sah_cost:.1f}, "
-                f"built in {s.build_seconds:.3f} s)")
+        return (
+            f"Accel({self.kind}: {s.nodes} nodes, {s.leaves} leaves, depth {s.depth}, "
+            f"{s.references_per_primitive:.2f} refs/prim, SAH cost {s.sah_cost:.1f}, "
+            f"built in {s.build_seconds:.3f} s)"
+        )
 
 
 def build(scene: Scene, accel: str = "kd", **params) -> Accel:
@@ -99,8 +101,16 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
     if accel == "none":
         if params:
             raise TypeError(f"accel 'none' takes no parameters, got {sorted(params)}")
-        stats = TreeStats(kind="none", nodes=1, leaves=1, empty_leaves=int(n == 0), depth=0,
-                          references=n, primitives=n, sah_cost=20.0 * n)
+        stats = TreeStats(
+            kind="none",
+            nodes=1,
+            leaves=1,
+            empty_leaves=int(n == 0),
+            depth=0,
+            references=n,
+            primitives=n,
+            sah_cost=20.0 * n,
+        )
         return Accel("none", prims, None, None, stats, TraceConfig(True, 0, tri > 0, n > tri))
     from .builders import build_bsp, build_kd
 
@@ -109,8 +119,16 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
     return Accel(accel, prims, freeze(arrays), arrays, arrays.stats, config)
 
 
-def cast(tree: FrozenTree | None, rows, rays: Rays, config: TraceConfig, *,
-         any_hit: bool = False, packet_width: int | None = None, slots: int = 64) -> TraceResult:
+def cast(
+    tree: FrozenTree | None,
+    rows,
+    rays: Rays,
+    config: TraceConfig,
+    *,
+    any_hit: bool = False,
+    packet_width: int | None = None,
+    slots: int = 64,
+) -> TraceResult:
     """Trace rays through a tree, or brute force when ``config.brute_force``; inside jit.
 
     Arguments:
@@ -138,17 +156,36 @@ def cast(tree: FrozenTree | None, rows, rays: Rays, config: TraceConfig, *,
         live = (flat.tmin < flat.tmax).astype(jnp.int32)
         n_rows = rows.shape[0]
         zero = jnp.zeros_like(live)
-        stats = Counters(interior=zero, leaves=zero, tests=live * n_rows,
-                         iterations=live * max(n_rows // BRUTE_FORCE_BLOCK, 1))
-        return TraceResult(t.reshape(shape), prim.reshape(shape),
-                           Counters(*(c.reshape(shape) for c in stats)),
-                           jnp.zeros((0,), jnp.int32), jnp.zeros((), jnp.int32))
+        stats = Counters(
+            interior=zero,
+            leaves=zero,
+            tests=live * n_rows,
+            iterations=live * max(n_rows // BRUTE_FORCE_BLOCK, 1),
+        )
+        return TraceResult(
+            t.reshape(shape),
+            prim.reshape(shape),
+            Counters(*(c.reshape(shape) for c in stats)),
+            jnp.zeros((0,), jnp.int32),
+            jnp.zeros((), jnp.int32),
+        )
     if width != shape[1]:
         rays = Rays(*(c.reshape(-1, width) for c in rays))
-    r = trace(tree, rows, rays, any_hit=any_hit, slots=slots, stack=config.stack,
-              triangles=config.triangles, spheres=config.spheres)
-    return r._replace(t=r.t.reshape(shape), prim=r.prim.reshape(shape),
-                      stats=Counters(*(c.reshape(shape) for c in r.stats)))
+    r = trace(
+        tree,
+        rows,
+        rays,
+        any_hit=any_hit,
+        slots=slots,
+        stack=config.stack,
+        triangles=config.triangles,
+        spheres=config.spheres,
+    )
+    return r._replace(
+        t=r.t.reshape(shape),
+        prim=r.prim.reshape(shape),
+        stats=Counters(*(c.reshape(shape) for c in r.stats)),
+    )
 
 
 class Hits(NamedTuple):
@@ -177,7 +214,9 @@ def _as_rays(origins, directions, t_min, t_max, width):
     origins = np.asarray(origins, np.float64).reshape(-1, 3)
     directions = np.asarray(directions, np.float64).reshape(-1, 3)
     if origins.shape != directions.shape:
-        raise SceneError(f"origins {origins.shape} and directions {directions.shape} differ in shape")
+        raise SceneError(
+            f"origins {origins.shape} and directions {directions.shape} differ in shape"
+        )
     if not (np.all(np.isfinite(origins)) and np.all(np.isfinite(directions))):
         raise SceneError("ray origins and directions must be finite")
     n = origins.shape[0]
@@ -193,13 +232,25 @@ def _as_rays(origins, directions, t_min, t_max, width):
         return out.reshape(packets, width)
 
     tmin_eff = np.where(zero_dir, np.inf, tmin)
-    return n, Rays(*(lanes(origins[:, k], 0.0) for k in range(3)),
-                   *(lanes(directions[:, k], 0.0) for k in range(3)),
-                   lanes(tmin_eff, np.inf), lanes(tmax, 0.0))
+    return n, Rays(
+        *(lanes(origins[:, k], 0.0) for k in range(3)),
+        *(lanes(directions[:, k], 0.0) for k in range(3)),
+        lanes(tmin_eff, np.inf),
+        lanes(tmax, 0.0),
+    )
 
 
-def intersect(accel: Accel, origins, directions, *, any_hit: bool = False, t_min=None,
-              t_max=None, packet_width: int = 1, slots: int | None = None) -> Hits:
+def intersect(
+    accel: Accel,
+    origins,
+    directions,
+    *,
+    any_hit: bool = False,
+    t_min=None,
+    t_max=None,
+    packet_width: int = 1,
+    slots: int | None = None,
+) -> Hits:
     """Intersect arbitrary rays with a scene through its acceleration structure.
 
     Arguments:
@@ -238,12 +289,18 @@ def intersect(accel: Accel, origins, directions, *, any_hit: bool = False, t_min
 
     t, prim = per_ray(r.t), per_ray(r.prim)
     u, v = _barycentrics(accel.prims, rays, t, prim, n)
-    return Hits(t=t, prim=prim, u=u, v=v, stats=Counters(*map(per_ray, r.stats)),
-                steps=devices.deinterleave(np.asarray(r.steps), n_dev)[: -(-n // packet_width)],
-                idle=int(np.sum(r.idle)))
+    return Hits(
+        t=t,
+        prim=prim,
+        u=u,
+        v=v,
+        stats=Counters(*map(per_ray, r.stats)),
+        steps=devices.deinterleave(np.asarray(r.steps), n_dev)[: -(-n // packet_width)],
+        idle=int(np.sum(r.idle)),
+    )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _sharded_cast(n_dev: int, config: TraceConfig, **statics):
     """:func:`cast` with the packets split over the devices."""
 
@@ -252,15 +309,22 @@ def _sharded_cast(n_dev: int, config: TraceConfig, **statics):
         return r._replace(idle=r.idle[None])
 
     rep, split = P(), P(devices.AXIS)
-    return jax.jit(jax.shard_map(body, mesh=devices.mesh(), in_specs=(rep, rep, split),
-                                 out_specs=split, check_vma=False))
+    return jax.jit(
+        jax.shard_map(
+            body, mesh=devices.mesh(), in_specs=(rep, rep, split), out_specs=split, check_vma=False
+        )
+    )
 
 
 def _barycentrics(prims: PrimTable, rays: Rays, t, prim, n):
     """u, v of each ray's hit (0 on a miss and for spheres), from one more test per ray."""
     flat = [np.asarray(c).reshape(-1)[:n] for c in rays[:6]]
-    s = _surface(prims, jnp.asarray(prim), *(jnp.asarray(c) for c in flat),
-                 jnp.asarray(np.where(np.isfinite(t), t, 0.0).astype(np.float32)))
+    s = _surface(
+        prims,
+        jnp.asarray(prim),
+        *(jnp.asarray(c) for c in flat),
+        jnp.asarray(np.where(np.isfinite(t), t, 0.0).astype(np.float32)),
+    )
     hit = prim >= 0
     return tuple(np.where(hit, np.asarray(c), 0.0).astype(np.float32) for c in (s.u, s.v))
 

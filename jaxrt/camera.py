@@ -44,6 +44,7 @@ def _morton(x: np.ndarray, y: np.ndarray) -> np.ndarray:
         v = (v | (v << 2)) & 0x33333333
         v = (v | (v << 1)) & 0x55555555
         return v
+
     return spread(x) | (spread(y) << np.uint64(1))
 
 

@@ -53,8 +53,10 @@ def _load_scene(spec: str | None, size_factor: int | None):
         raise SceneError("--size-factor applies to built-in scenes only")
     path = Path(spec)
     if not path.exists() and not path.suffix:
-        raise SceneError(f"unknown scene {spec!r}: not a file, and not a built-in scene "
-                         f"(known scenes: {', '.join(scenes.names())})")
+        raise SceneError(
+            f"unknown scene {spec!r}: not a file, and not a built-in scene "
+            f"(known scenes: {', '.join(scenes.names())})"
+        )
     return load(path), False
 
 
@@ -63,21 +65,38 @@ def _build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     r = sub.add_parser("render", help="render a scene file or a built-in scene to an image")
-    r.add_argument("scene", nargs="?", help="an .nff or mesh file, or a built-in scene name "
-                   "(ships, tree, balls, default); default: the small built-in 'default'")
-    r.add_argument("-o", "--output", help="output image, .png (sRGB) or .exr (linear float); "
-                   "default: SCENE.png in the current directory")
+    r.add_argument(
+        "scene",
+        nargs="?",
+        help="an .nff or mesh file, or a built-in scene name "
+        "(ships, tree, balls, default); default: the small built-in 'default'",
+    )
+    r.add_argument(
+        "-o",
+        "--output",
+        help="output image, .png (sRGB) or .exr (linear float); "
+        "default: SCENE.png in the current directory",
+    )
     r.add_argument("--accel", choices=ACCELS, default="kd")
-    r.add_argument("--size", type=_size, help="image size W or WxH; default: the scene's "
-                   "(1024x1024 for the paper's scenes)")
-    r.add_argument("--depth", type=int, default=3, help="reflection levels after the primary hit (default 3)")
+    r.add_argument(
+        "--size",
+        type=_size,
+        help="image size W or WxH; default: the scene's (1024x1024 for the paper's scenes)",
+    )
+    r.add_argument(
+        "--depth", type=int, default=3, help="reflection levels after the primary hit (default 3)"
+    )
     r.add_argument("--no-shadows", action="store_true", help="skip shadow rays")
     r.add_argument("--size-factor", type=int, help="SPD size factor for balls and tree")
     r.add_argument("--ambient", type=float, default=0.0, help="ambient term weight (default 0)")
     r.add_argument("--stats", action="store_true", help="print ray and traversal statistics")
-    r.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                   help="progress bar (default: on a terminal). Compiled code with a bar is not "
-                   "kept in the compile cache, so --no-progress makes repeated runs start faster")
+    r.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="progress bar (default: on a terminal). Compiled code with a bar is not "
+        "kept in the compile cache, so --no-progress makes repeated runs start faster",
+    )
 
     e = sub.add_parser("export", help="write a built-in scene (or a loaded file) as NFF")
     e.add_argument("scene")
@@ -101,7 +120,9 @@ def _enable_compile_cache() -> None:
 
     folder = os.environ.get("JAXRT_CACHE_DIR")
     if folder is None:
-        folder = str(Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "jaxrt" / "xla")
+        folder = str(
+            Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "jaxrt" / "xla"
+        )
     if folder:
         try:
             jax.config.update("jax_compilation_cache_dir", folder)
@@ -134,13 +155,23 @@ def _render(args) -> int:
 
         width, height = PAPER_RESOLUTION
     _enable_compile_cache()
-    result = render(scene, accel=args.accel, width=width, height=height, max_depth=args.depth,
-                    shadows=not args.no_shadows, ambient=args.ambient, progress=args.progress)
+    result = render(
+        scene,
+        accel=args.accel,
+        width=width,
+        height=height,
+        max_depth=args.depth,
+        shadows=not args.no_shadows,
+        ambient=args.ambient,
+        progress=args.progress,
+    )
     write_image(out, result.image)
     t = result.timings
     h, w = result.image.shape[:2]
-    print(f"{out}: {w}x{h}, {args.accel}: build {t['build']:.3f} s, compile {t['compile']:.2f} s, "
-          f"render {t['execute']:.2f} s, {result.stats['rays']:,} rays")
+    print(
+        f"{out}: {w}x{h}, {args.accel}: build {t['build']:.3f} s, compile {t['compile']:.2f} s, "
+        f"render {t['execute']:.2f} s, {result.stats['rays']:,} rays"
+    )
     if args.stats:
         from .traverse import COUNTERS
 
@@ -160,7 +191,10 @@ def _export(args) -> int:
         raise SceneError(f"export writes NFF: the output must end in .nff, got {str(out)!r}")
     scene, _ = _load_scene(args.scene, args.size_factor)
     save_nff(scene, out)
-    print(f"{out}: {scene.num_triangles} triangles, {scene.num_spheres} spheres, {scene.num_lights} lights")
+    print(
+        f"{out}: {scene.num_triangles} triangles, {scene.num_spheres} spheres, "
+        f"{scene.num_lights} lights"
+    )
     return 0
 
 

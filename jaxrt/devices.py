@@ -49,7 +49,7 @@ def count() -> int:
     return len(jax.devices())
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def mesh():
     """A one-axis mesh over all devices."""
     return jax.make_mesh((count(),), (AXIS,))

@@ -18,14 +18,22 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax import lax
 import numpy as np
+from jax import lax
 from jaxtyping import Array, Float
 
 from ._padding import bucket_size
 
-__all__ = ["ROW", "PrimTable", "pack_primitives", "hit_row", "Surface", "surface_at", "brute_force",
-           "BRUTE_FORCE_BLOCK"]
+__all__ = [
+    "ROW",
+    "PrimTable",
+    "pack_primitives",
+    "hit_row",
+    "Surface",
+    "surface_at",
+    "brute_force",
+    "BRUTE_FORCE_BLOCK",
+]
 
 ROW = 12
 KIND_TRIANGLE, KIND_SPHERE, KIND_PAD = 0.0, 1.0, 2.0
@@ -64,16 +72,18 @@ def pack_primitives(scene) -> PrimTable:
     rows[:t, 3:6] = (v[1] - v[0]).T
     rows[:t, 6:9] = (v[2] - v[0]).T
     rows[:t, 11] = KIND_TRIANGLE
-    rows[t:t + s, 0:3] = scene.sph_center.T
-    rows[t:t + s, 3] = scene.sph_radius
-    rows[t:t + s, 4] = scene.sph_radius ** 2
-    rows[t:t + s, 11] = KIND_SPHERE
+    rows[t : t + s, 0:3] = scene.sph_center.T
+    rows[t : t + s, 3] = scene.sph_radius
+    rows[t : t + s, 4] = scene.sph_radius**2
+    rows[t : t + s, 11] = KIND_SPHERE
     normals = np.zeros((3, 3, n), np.float32)
     normals[:, :, :t] = scene.tri_normals
     material = np.zeros(n, np.int32)
     material[:t] = scene.tri_material
-    material[t:t + s] = scene.sph_material
-    return PrimTable(jnp.asarray(rows.astype(np.float32)), jnp.asarray(normals), jnp.asarray(material))
+    material[t : t + s] = scene.sph_material
+    return PrimTable(
+        jnp.asarray(rows.astype(np.float32)), jnp.asarray(normals), jnp.asarray(material)
+    )
 
 
 def _cross(ax, ay, az, bx, by, bz):
@@ -104,13 +114,19 @@ def hit_row(row, ox, oy, oz, dx, dy, dz, tmin, tmax, *, triangles=True, spheres=
     qx, qy, qz = _cross(sx, sy, sz, e1x, e1y, e1z)
     v = (dx * qx + dy * qy + dz * qz) * inv
     t_tri = (e2x * qx + e2y * qy + e2z * qz) * inv
-    ok_tri = ((det != 0.0) & (u >= -BARY_EPS) & (v >= -BARY_EPS) & (u + v <= 1.0 + BARY_EPS)
-              & (t_tri > tmin) & (t_tri < tmax))
+    ok_tri = (
+        (det != 0.0)
+        & (u >= -BARY_EPS)
+        & (v >= -BARY_EPS)
+        & (u + v <= 1.0 + BARY_EPS)
+        & (t_tri > tmin)
+        & (t_tri < tmax)
+    )
     # Sphere, in the form that keeps precision for small spheres far from the origin:
     # the discriminant from the perpendicular offset of the centre to the ray's line.
     a = dx * dx + dy * dy + dz * dz
     inv_a = 1.0 / a
-    b = -(sx * dx + sy * dy + sz * dz) * inv_a      # t of the closest approach
+    b = -(sx * dx + sy * dy + sz * dz) * inv_a  # t of the closest approach
     lx, ly, lz = sx + b * dx, sy + b * dy, sz + b * dz
     h = row[4] - (lx * lx + ly * ly + lz * lz)
     half = jnp.sqrt(jnp.maximum(h, 0.0) * inv_a)
@@ -189,20 +205,46 @@ def surface_at(prims: PrimTable, prim, ox, oy, oz, dx, dy, dz, t) -> Surface:
     sz_ = jnp.where(is_sph, gz, sn[2])
     sl = jnp.sqrt(sx_ * sx_ + sy_ * sy_ + sz_ * sz_)
     bad = ~(sl > 0)
-    sx_, sy_, sz_ = (jnp.where(bad, gx, sx_ / sl), jnp.where(bad, gy, sy_ / sl),
-                     jnp.where(bad, gz, sz_ / sl))
+    sx_, sy_, sz_ = (
+        jnp.where(bad, gx, sx_ / sl),
+        jnp.where(bad, gy, sy_ / sl),
+        jnp.where(bad, gz, sz_ / sl),
+    )
     # Face both normals towards the incoming ray (triangles are two-sided).
     gflip = jnp.where(gx * dx + gy * dy + gz * dz > 0, -1.0, 1.0)
     gx, gy, gz = gx * gflip, gy * gflip, gz * gflip
     sflip = jnp.where(sx_ * gx + sy_ * gy + sz_ * gz < 0, -1.0, 1.0)
-    return Surface(px=px, py=py, pz=pz, gx=gx, gy=gy, gz=gz,
-                   nx=sx_ * sflip, ny=sy_ * sflip, nz=sz_ * sflip,
-                   material=prims.material[pid], u=u, v=v)
+    return Surface(
+        px=px,
+        py=py,
+        pz=pz,
+        gx=gx,
+        gy=gy,
+        gz=gz,
+        nx=sx_ * sflip,
+        ny=sy_ * sflip,
+        nz=sz_ * sflip,
+        material=prims.material[pid],
+        u=u,
+        v=v,
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("any_hit", "block"))
-def brute_force(rows, ox, oy, oz, dx, dy, dz, tmin, tmax, *, any_hit: bool = False,
-                block: int = BRUTE_FORCE_BLOCK):
+def brute_force(
+    rows,
+    ox,
+    oy,
+    oz,
+    dx,
+    dy,
+    dz,
+    tmin,
+    tmax,
+    *,
+    any_hit: bool = False,
+    block: int = BRUTE_FORCE_BLOCK,
+):
     """Test every ray against every primitive: the oracle, and the paper's "no tree".
 
     Arguments:
@@ -228,6 +270,7 @@ def brute_force(rows, ox, oy, oz, dx, dy, dz, tmin, tmax, *, any_hit: bool = Fal
         better = tb < best
         return jnp.where(better, tb, best), jnp.where(better, pb, prim)
 
-    best, prim = lax.fori_loop(0, num // block, body,
-                               (tmax.astype(jnp.float32), jnp.full(ox.shape, -1, jnp.int32)))
+    best, prim = lax.fori_loop(
+        0, num // block, body, (tmax.astype(jnp.float32), jnp.full(ox.shape, -1, jnp.int32))
+    )
     return jnp.where(prim >= 0, best, jnp.inf), prim

@@ -35,9 +35,9 @@ class Camera:
         hither: the near-plane distance, kept for NFF round trips only.
     """
 
-    eye: Float[np.ndarray, "3"]
-    at: Float[np.ndarray, "3"]
-    up: Float[np.ndarray, "3"]
+    eye: Float[np.ndarray, 3]
+    at: Float[np.ndarray, 3]
+    up: Float[np.ndarray, 3]
     fov: float = 45.0
     width: int = 512
     height: int = 512
@@ -60,7 +60,7 @@ class Camera:
         if np.linalg.norm(np.cross(forward, self.up)) == 0.0:
             raise SceneError("camera 'up' is parallel to the viewing direction")
 
-    def with_resolution(self, width: int, height: int) -> "Camera":
+    def with_resolution(self, width: int, height: int) -> Camera:
         """Return a copy of this camera with another resolution (same field of view)."""
         return dataclasses.replace(self, width=int(width), height=int(height))
 
@@ -101,11 +101,13 @@ class Materials:
         return Materials(np.reshape(color, (3, 1)), [kd], [ks], [shine], [transmittance], [ior])
 
     @staticmethod
-    def concat(parts: list["Materials"]) -> "Materials":
+    def concat(parts: list[Materials]) -> Materials:
         return Materials(
             np.concatenate([m.color for m in parts], axis=1),
-            *(np.concatenate([getattr(m, f) for m in parts])
-              for f in ("kd", "ks", "shine", "transmittance", "ior")),
+            *(
+                np.concatenate([getattr(m, f) for m in parts])
+                for f in ("kd", "ks", "shine", "transmittance", "ior")
+            ),
         )
 
 
@@ -146,7 +148,7 @@ class Scene:
     materials: Materials
     light_position: Float[np.ndarray, "3 L"]
     light_color: Float[np.ndarray, "3 L"]
-    background: Float[np.ndarray, "3"]
+    background: Float[np.ndarray, 3]
     camera: Camera
     name: str = "scene"
 
@@ -167,13 +169,20 @@ class Scene:
             object.__setattr__(self, name, np.asarray(getattr(self, name), dtype).reshape(shape))
         _check_finite(
             f"scene {self.name!r}",
-            triangle_vertices=self.tri_vertices, triangle_normals=self.tri_normals,
-            sphere_centers=self.sph_center, sphere_radii=self.sph_radius,
-            light_positions=self.light_position, light_colors=self.light_color,
+            triangle_vertices=self.tri_vertices,
+            triangle_normals=self.tri_normals,
+            sphere_centers=self.sph_center,
+            sphere_radii=self.sph_radius,
+            light_positions=self.light_position,
+            light_colors=self.light_color,
             background=self.background,
         )
         t, s = self.num_triangles, self.num_spheres
-        if self.tri_normals.shape[2] != t or self.tri_smooth.shape[0] != t or self.tri_material.shape[0] != t:
+        if (
+            self.tri_normals.shape[2] != t
+            or self.tri_smooth.shape[0] != t
+            or self.tri_material.shape[0] != t
+        ):
             raise SceneError("triangle arrays disagree in length")
         if self.sph_radius.shape[0] != s or self.sph_material.shape[0] != s:
             raise SceneError("sphere arrays disagree in length")
@@ -212,21 +221,23 @@ class Scene:
         sph_hi = self.sph_center + self.sph_radius
         return np.concatenate([tri_lo, sph_lo], axis=1), np.concatenate([tri_hi, sph_hi], axis=1)
 
-    def bounds(self) -> tuple[Float[np.ndarray, "3"], Float[np.ndarray, "3"]]:
+    def bounds(self) -> tuple[Float[np.ndarray, 3], Float[np.ndarray, 3]]:
         """The scene box (lo, hi), each (3,). An empty scene gives a unit box at the origin."""
         if self.num_primitives == 0:
             return np.full(3, -0.5), np.full(3, 0.5)
         lo, hi = self.primitive_bounds()
         return lo.min(axis=1), hi.max(axis=1)
 
-    def replace(self, **changes) -> "Scene":
+    def replace(self, **changes) -> Scene:
         """A copy with some fields changed (``dataclasses.replace``)."""
         return dataclasses.replace(self, **changes)
 
     def __repr__(self) -> str:
-        return (f"Scene({self.name!r}: {self.num_triangles} triangles, {self.num_spheres} spheres, "
-                f"{self.num_lights} lights, {self.materials.count} materials, "
-                f"{self.camera.width}x{self.camera.height})")
+        return (
+            f"Scene({self.name!r}: {self.num_triangles} triangles, {self.num_spheres} spheres, "
+            f"{self.num_lights} lights, {self.materials.count} materials, "
+            f"{self.camera.width}x{self.camera.height})"
+        )
 
     # Construction -------------------------------------------------------------------------
     @staticmethod
@@ -243,7 +254,7 @@ class Scene:
         background=(0.0, 0.0, 0.0),
         camera: Camera | None = None,
         name: str = "scene",
-    ) -> "Scene":
+    ) -> Scene:
         """Make a scene from the natural array-of-structures shapes users have at hand.
 
         Arguments:
@@ -263,16 +274,26 @@ class Scene:
             >>> s.num_spheres, s.num_lights
             (1, 1)
         """
-        tris = np.zeros((0, 3, 3)) if triangles is None else np.asarray(triangles, np.float64).reshape(-1, 3, 3)
-        sph = np.zeros((0, 4)) if spheres is None else np.asarray(spheres, np.float64).reshape(-1, 4)
-        lights = np.zeros((0, 3)) if lights is None else np.asarray(lights, np.float64).reshape(-1, 3)
+        tris = (
+            np.zeros((0, 3, 3))
+            if triangles is None
+            else np.asarray(triangles, np.float64).reshape(-1, 3, 3)
+        )
+        sph = (
+            np.zeros((0, 4)) if spheres is None else np.asarray(spheres, np.float64).reshape(-1, 4)
+        )
+        lights = (
+            np.zeros((0, 3)) if lights is None else np.asarray(lights, np.float64).reshape(-1, 3)
+        )
         tri_v = np.ascontiguousarray(tris.transpose(1, 2, 0))
         if triangle_normals is None:
             n = face_normals(tri_v)
             tri_n = np.broadcast_to(n[None], (3, 3, tris.shape[0])).copy()
             smooth = np.zeros(tris.shape[0], bool)
         else:
-            tri_n = normalize_rows(np.asarray(triangle_normals, np.float64).reshape(-1, 3, 3).transpose(1, 2, 0))
+            tri_n = normalize_rows(
+                np.asarray(triangle_normals, np.float64).reshape(-1, 3, 3).transpose(1, 2, 0)
+            )
             smooth = np.ones(tris.shape[0], bool)
         if light_colors is None:
             light_colors = np.full((lights.shape[0], 3), default_light_intensity(lights.shape[0]))
@@ -280,10 +301,14 @@ class Scene:
             tri_vertices=tri_v,
             tri_normals=tri_n,
             tri_smooth=smooth,
-            tri_material=np.zeros(tris.shape[0], np.int32) if triangle_material is None else triangle_material,
+            tri_material=np.zeros(tris.shape[0], np.int32)
+            if triangle_material is None
+            else triangle_material,
             sph_center=np.ascontiguousarray(sph[:, :3].T),
             sph_radius=sph[:, 3],
-            sph_material=np.zeros(sph.shape[0], np.int32) if sphere_material is None else sphere_material,
+            sph_material=np.zeros(sph.shape[0], np.int32)
+            if sphere_material is None
+            else sphere_material,
             materials=materials or Materials.single(),
             light_position=np.ascontiguousarray(lights.T),
             light_color=np.ascontiguousarray(np.asarray(light_colors, np.float64).reshape(-1, 3).T),
@@ -315,7 +340,7 @@ def normalize_rows(v: np.ndarray) -> np.ndarray:
     return v / np.where(length == 0, 1.0, length)
 
 
-def framing_camera(scene: "Scene", fov: float = 45.0, width: int = 512, height: int = 512) -> Camera:
+def framing_camera(scene: Scene, fov: float = 45.0, width: int = 512, height: int = 512) -> Camera:
     """A camera that looks at the scene box from the +x, -y, +z octant and frames all of it."""
     lo, hi = scene.bounds()
     centre = (lo + hi) / 2
@@ -324,11 +349,18 @@ def framing_camera(scene: "Scene", fov: float = 45.0, width: int = 512, height: 
     direction /= np.linalg.norm(direction)
     distance = radius / math.sin(math.radians(fov) / 2) * 1.05
     # Z is up in SPD scenes; fall back to +Y if the view is too steep (never with this direction).
-    return Camera(eye=centre + direction * distance, at=centre, up=[0, 0, 1], fov=fov,
-                  width=width, height=height, hither=radius * 1e-3)
+    return Camera(
+        eye=centre + direction * distance,
+        at=centre,
+        up=[0, 0, 1],
+        fov=fov,
+        width=width,
+        height=height,
+        hither=radius * 1e-3,
+    )
 
 
-def default_light_for(scene: "Scene") -> np.ndarray:
+def default_light_for(scene: Scene) -> np.ndarray:
     """One light above and behind the camera of a scene, shape (1, 3), for meshes without lights."""
     lo, hi = scene.bounds()
     cam = scene.camera

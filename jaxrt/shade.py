@@ -20,8 +20,18 @@ from jaxtyping import Array, Float
 from ._padding import bucket_size
 from .primitives import Surface
 
-__all__ = ["OFFSET", "MaterialTable", "LightTable", "ShadingPoint", "LightSample",
-           "offset_scale", "reflect", "shading_point", "sample_light", "direct_light"]
+__all__ = [
+    "OFFSET",
+    "MaterialTable",
+    "LightTable",
+    "ShadingPoint",
+    "LightSample",
+    "offset_scale",
+    "reflect",
+    "shading_point",
+    "sample_light",
+    "direct_light",
+]
 
 OFFSET = 3e-5
 
@@ -48,13 +58,21 @@ class MaterialTable(NamedTuple):
             out[..., : materials.count] = a
             return jnp.asarray(out)
 
-        return cls(color=column(materials.color, (3,)), kd=column(materials.kd),
-                   ks=column(materials.ks), shine=column(materials.shine))
+        return cls(
+            color=column(materials.color, (3,)),
+            kd=column(materials.kd),
+            ks=column(materials.ks),
+            shine=column(materials.shine),
+        )
 
     def at(self, index) -> MaterialTable:
         """The materials' values at hits: every field gets ``index``'s shape (colour: 3 x)."""
-        return MaterialTable(color=self.color[:, index], kd=self.kd[index], ks=self.ks[index],
-                             shine=self.shine[index])
+        return MaterialTable(
+            color=self.color[:, index],
+            kd=self.kd[index],
+            ks=self.ks[index],
+            shine=self.shine[index],
+        )
 
 
 class LightTable(NamedTuple):
@@ -84,18 +102,18 @@ class ShadingPoint(NamedTuple):
     """A ray's hit, ready for shading: see :func:`shading_point`."""
 
     surface: Surface
-    origin: tuple          # (x, y, z): the hit point pushed off the surface (secondary rays)
-    view: tuple            # (x, y, z): unit direction towards the viewer
+    origin: tuple  # (x, y, z): the hit point pushed off the surface (secondary rays)
+    view: tuple  # (x, y, z): unit direction towards the viewer
     material: MaterialTable  # the material's values at the hit
-    hit: Array             # bool: the ray hit something
+    hit: Array  # bool: the ray hit something
 
 
 class LightSample(NamedTuple):
     """One light seen from shading points: see :func:`sample_light`."""
 
-    direction: tuple       # (x, y, z): unit direction from the point to the light
-    ndotl: Array           # shading normal . direction
-    facing: Array          # bool: the light faces the surface and has some intensity
+    direction: tuple  # (x, y, z): unit direction from the point to the light
+    ndotl: Array  # shading normal . direction
+    facing: Array  # bool: the light faces the surface and has some intensity
 
 
 def offset_scale(px, py, pz, t):

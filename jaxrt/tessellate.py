@@ -51,7 +51,9 @@ def cones(
     axis = axis / length
     u, v = _frame(axis)
     angle = 2 * np.pi * np.arange(segments) / segments
-    ring = np.cos(angle)[None, :, None] * u[:, None, :] + np.sin(angle)[None, :, None] * v[:, None, :]  # K,S,3
+    ring = (
+        np.cos(angle)[None, :, None] * u[:, None, :] + np.sin(angle)[None, :, None] * v[:, None, :]
+    )  # K,S,3
     pb = base[:, None, :] + rb[:, None, None] * ring
     pa = apex[:, None, :] + ra[:, None, None] * ring
     # Surface normal of a cone: the radial direction tilted by the slope (rb - ra) / length.
@@ -60,29 +62,66 @@ def cones(
     normal /= np.linalg.norm(normal, axis=2, keepdims=True)
     nxt = np.roll(np.arange(segments), -1)
     # Quad (b_i, b_i+1, a_i+1, a_i), counter-clockwise seen from outside, as 2 triangles.
-    tri = np.stack([
-        np.stack([pb, pb[:, nxt], pa[:, nxt]], axis=2),
-        np.stack([pb, pa[:, nxt], pa], axis=2),
-    ], axis=2)  # K, S, 2, 3 corners, 3
-    nrm = np.stack([
-        np.stack([normal, normal[:, nxt], normal[:, nxt]], axis=2),
-        np.stack([normal, normal[:, nxt], normal], axis=2),
-    ], axis=2)
+    tri = np.stack(
+        [
+            np.stack([pb, pb[:, nxt], pa[:, nxt]], axis=2),
+            np.stack([pb, pa[:, nxt], pa], axis=2),
+        ],
+        axis=2,
+    )  # K, S, 2, 3 corners, 3
+    nrm = np.stack(
+        [
+            np.stack([normal, normal[:, nxt], normal[:, nxt]], axis=2),
+            np.stack([normal, normal[:, nxt], normal], axis=2),
+        ],
+        axis=2,
+    )
     k = base.shape[0]
     return tri.reshape(k * segments * 2, 3, 3), nrm.reshape(k * segments * 2, 3, 3)
 
 
-_PHI = (1 + 5 ** 0.5) / 2
+_PHI = (1 + 5**0.5) / 2
 ICOSAHEDRON_VERTICES = np.array(
-    [[-1, _PHI, 0], [1, _PHI, 0], [-1, -_PHI, 0], [1, -_PHI, 0],
-     [0, -1, _PHI], [0, 1, _PHI], [0, -1, -_PHI], [0, 1, -_PHI],
-     [_PHI, 0, -1], [_PHI, 0, 1], [-_PHI, 0, -1], [-_PHI, 0, 1]], np.float64
-) / np.sqrt(1 + _PHI ** 2)
+    [
+        [-1, _PHI, 0],
+        [1, _PHI, 0],
+        [-1, -_PHI, 0],
+        [1, -_PHI, 0],
+        [0, -1, _PHI],
+        [0, 1, _PHI],
+        [0, -1, -_PHI],
+        [0, 1, -_PHI],
+        [_PHI, 0, -1],
+        [_PHI, 0, 1],
+        [-_PHI, 0, -1],
+        [-_PHI, 0, 1],
+    ],
+    np.float64,
+) / np.sqrt(1 + _PHI**2)
 ICOSAHEDRON_FACES = np.array(
-    [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11],
-     [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
-     [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9],
-     [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], np.int64
+    [
+        [0, 11, 5],
+        [0, 5, 1],
+        [0, 1, 7],
+        [0, 7, 10],
+        [0, 10, 11],
+        [1, 5, 9],
+        [5, 11, 4],
+        [11, 10, 2],
+        [10, 7, 6],
+        [7, 1, 8],
+        [3, 9, 4],
+        [3, 4, 2],
+        [3, 2, 6],
+        [3, 6, 8],
+        [3, 8, 9],
+        [4, 9, 5],
+        [2, 4, 11],
+        [6, 2, 10],
+        [8, 6, 7],
+        [9, 8, 1],
+    ],
+    np.int64,
 )
 
 

@@ -92,21 +92,21 @@ class TraceResult(NamedTuple):
 class _Slots(NamedTuple):
     """The packets in flight: per-slot fields are (S,), per-lane fields (S, W)."""
 
-    pkt: jax.Array      # (S,) packet index, P when the slot holds none
-    ray: Rays           # (S, W) (origins (S, 1) when shared)
-    inv: tuple          # (S, W) x 3: reciprocal directions
-    node: jax.Array     # (S,) node to visit next, -1 when none
-    cur: jax.Array      # (S,) next primitive of the current leaf in leaf_prims
-    end: jax.Array      # (S,) end of the current leaf in leaf_prims
-    sp: jax.Array       # (S,) stack depth
-    stk: jax.Array      # (S, D) stacked far children
-    lo: jax.Array       # (S, W) each ray's interval in the current node
+    pkt: jax.Array  # (S,) packet index, P when the slot holds none
+    ray: Rays  # (S, W) (origins (S, 1) when shared)
+    inv: tuple  # (S, W) x 3: reciprocal directions
+    node: jax.Array  # (S,) node to visit next, -1 when none
+    cur: jax.Array  # (S,) next primitive of the current leaf in leaf_prims
+    end: jax.Array  # (S,) end of the current leaf in leaf_prims
+    sp: jax.Array  # (S,) stack depth
+    stk: jax.Array  # (S, D) stacked far children
+    lo: jax.Array  # (S, W) each ray's interval in the current node
     hi: jax.Array
-    best: jax.Array     # (S, W) nearest hit so far (tmax while none)
-    prim: jax.Array     # (S, W) its primitive, -1 while none
-    done: jax.Array     # (S,) the slot's packet is finished (or the slot is empty)
-    steps: jax.Array    # (S,) loop iterations since the packet was loaded
-    stats: Counters     # (S, W)
+    best: jax.Array  # (S, W) nearest hit so far (tmax while none)
+    prim: jax.Array  # (S, W) its primitive, -1 while none
+    done: jax.Array  # (S,) the slot's packet is finished (or the slot is empty)
+    steps: jax.Array  # (S,) loop iterations since the packet was loaded
+    stats: Counters  # (S, W)
 
 
 class _Outputs(NamedTuple):
@@ -122,8 +122,8 @@ class _Loop(NamedTuple):
     """The while loop's carry."""
 
     slots: _Slots
-    next: jax.Array     # position of the next packet in the queue
-    idle: jax.Array     # slot-iterations without a packet
+    next: jax.Array  # position of the next packet in the queue
+    idle: jax.Array  # slot-iterations without a packet
     out: _Outputs
 
 
@@ -134,7 +134,7 @@ def _inv(d):
 def _clip_box(box, o, d, inv, t0, t1):
     """Clip rays (S, W) to per-slot boxes (S, 6); returns the grown interval (lo, hi)."""
     for k in range(3):
-        blo, bhi = box[:, k:k + 1], box[:, 3 + k:4 + k]
+        blo, bhi = box[:, k : k + 1], box[:, 3 + k : 4 + k]
         a = (blo - o[k]) * inv[k]
         b = (bhi - o[k]) * inv[k]
         par = d[k] == 0.0
@@ -150,11 +150,21 @@ def _select_axis(ax, x, y, z):
     return jnp.where(ax == 0, x, jnp.where(ax == 1, y, z))
 
 
-@functools.partial(jax.jit, static_argnames=("any_hit", "slots", "stack", "refill", "triangles",
-                                             "spheres"))
-def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: int = 64,
-          stack: int = 32, refill: int = 8, triangles: bool = True,
-          spheres: bool = True) -> TraceResult:
+@functools.partial(
+    jax.jit, static_argnames=("any_hit", "slots", "stack", "refill", "triangles", "spheres")
+)
+def trace(
+    tree: FrozenTree,
+    rows,
+    rays: Rays,
+    *,
+    any_hit: bool = False,
+    slots: int = 64,
+    stack: int = 32,
+    refill: int = 8,
+    triangles: bool = True,
+    spheres: bool = True,
+) -> TraceResult:
     """Trace packets of rays through a frozen tree.
 
     Arguments:
@@ -194,10 +204,12 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
             return dst.at[out_at].set(value, mode="drop")
 
         o = loop.out
-        out = _Outputs(t=put(o.t, jnp.where(s.prim >= 0, s.best, jnp.inf)),
-                       prim=put(o.prim, s.prim),
-                       stats=Counters(*map(put, o.stats, s.stats)),
-                       steps=put(o.steps, s.steps))
+        out = _Outputs(
+            t=put(o.t, jnp.where(s.prim >= 0, s.best, jnp.inf)),
+            prim=put(o.prim, s.prim),
+            stats=Counters(*map(put, o.stats, s.stats)),
+            steps=put(o.steps, s.steps),
+        )
         # Assign the next packets of the queue in slot order.
         rank = jnp.cumsum(free.astype(i32)) - 1
         new = loop.next + rank
@@ -206,7 +218,7 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
         nxt = jnp.minimum(loop.next + jnp.sum(free.astype(i32)), queued)
         src = jnp.clip(pkt, 0, P - 1)
         g = gets[:, None]
-        ray = Rays(*(jnp.where(g, c[src], old) for c, old in zip(rays, s.ray)))
+        ray = Rays(*(jnp.where(g, c[src], old) for c, old in zip(rays, s.ray, strict=True)))
         ray = ray._replace(tmin=jnp.where(g | ~free[:, None], ray.tmin, jnp.inf))
         # Clip the new rays to the root box.
         o3, d3 = (ray.ox, ray.oy, ray.oz), (ray.dx, ray.dy, ray.dz)
@@ -214,11 +226,16 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
         lo0, hi0 = _clip_box(root_box, o3, d3, inv, ray.tmin, ray.tmax)
         zero = jnp.zeros(lanes, i32)
         slots_ = _Slots(
-            pkt=pkt, ray=ray, inv=inv,
+            pkt=pkt,
+            ray=ray,
+            inv=inv,
             node=jnp.where(gets, 0, s.node),
-            cur=jnp.where(gets, 0, s.cur), end=jnp.where(gets, 0, s.end),
-            sp=jnp.where(gets, 0, s.sp), stk=s.stk,
-            lo=jnp.where(g, lo0, s.lo), hi=jnp.where(g, hi0, s.hi),
+            cur=jnp.where(gets, 0, s.cur),
+            end=jnp.where(gets, 0, s.end),
+            sp=jnp.where(gets, 0, s.sp),
+            stk=s.stk,
+            lo=jnp.where(g, lo0, s.lo),
+            hi=jnp.where(g, hi0, s.hi),
             best=jnp.where(g, ray.tmax, s.best),
             prim=jnp.where(g, -1, s.prim),
             done=~gets & free,
@@ -286,7 +303,7 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
         in_leaf = active & (cur < end)
         pid = tree.leaf_prims[jnp.clip(cur, 0, tree.leaf_prims.shape[0] - 1)]
         row = rows[pid]
-        cols = [row[:, k:k + 1] for k in range(ROW)]
+        cols = [row[:, k : k + 1] for k in range(ROW)]
         th, _, _ = hit_row(cols, *o, *d, ray.tmin, best, triangles=triangles, spheres=spheres)
         testing = in_leaf[:, None] & live
         better = testing & (th < best)
@@ -312,13 +329,26 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
         # Statistics.
         i = lambda m: m.astype(i32)  # noqa: E731
         c = s.stats
-        stats = Counters(interior=c.interior + i(interior[:, None] & live),
-                         leaves=c.leaves + i(entering[:, None] & live),
-                         tests=c.tests + i(testing),
-                         iterations=c.iterations + i(live))
-        slots_ = s._replace(best=best, prim=prim, lo=lo, hi=hi, node=node, cur=cur, end=end,
-                            stk=stk, sp=sp, done=s.done | finished, steps=s.steps + i(active),
-                            stats=stats)
+        stats = Counters(
+            interior=c.interior + i(interior[:, None] & live),
+            leaves=c.leaves + i(entering[:, None] & live),
+            tests=c.tests + i(testing),
+            iterations=c.iterations + i(live),
+        )
+        slots_ = s._replace(
+            best=best,
+            prim=prim,
+            lo=lo,
+            hi=hi,
+            node=node,
+            cur=cur,
+            end=end,
+            stk=stk,
+            sp=sp,
+            done=s.done | finished,
+            steps=s.steps + i(active),
+            stats=stats,
+        )
         return loop._replace(slots=slots_, idle=loop.idle + jnp.sum(i(s.done)))
 
     zf = jnp.zeros(lanes, f32)
@@ -329,15 +359,28 @@ def trace(tree: FrozenTree, rows, rays: Rays, *, any_hit: bool = False, slots: i
         slots=_Slots(
             pkt=jnp.full((S,), P, i32),
             ray=Rays(*(jnp.zeros((S, c.shape[1]), f32) for c in rays)),
-            inv=(zf, zf, zf), node=zs, cur=zs, end=zs, sp=zs, stk=jnp.zeros((S, D), i32),
-            lo=zf, hi=zf, best=zf, prim=zi - 1, done=jnp.ones((S,), bool), steps=zs,
+            inv=(zf, zf, zf),
+            node=zs,
+            cur=zs,
+            end=zs,
+            sp=zs,
+            stk=jnp.zeros((S, D), i32),
+            lo=zf,
+            hi=zf,
+            best=zf,
+            prim=zi - 1,
+            done=jnp.ones((S,), bool),
+            steps=zs,
             stats=Counters(*(zi for _ in COUNTERS)),
         ),
         next=jnp.asarray(0, i32),
         idle=jnp.asarray(0, i32),
-        out=_Outputs(t=per_packet(jnp.inf, f32), prim=per_packet(-1, i32),
-                     stats=Counters(*(per_packet(0, i32) for _ in COUNTERS)),
-                     steps=jnp.zeros((P,), i32)),
+        out=_Outputs(
+            t=per_packet(jnp.inf, f32),
+            prim=per_packet(-1, i32),
+            stats=Counters(*(per_packet(0, i32) for _ in COUNTERS)),
+            steps=jnp.zeros((P,), i32),
+        ),
     )
 
     def cond(loop: _Loop):

@@ -74,8 +74,8 @@ class TreeArrays:
     child: Int[np.ndarray, " N"]
     count: Int[np.ndarray, " N"]
     leaf_prims: Int[np.ndarray, " R"]
-    lo: Float[np.ndarray, "3"]
-    hi: Float[np.ndarray, "3"]
+    lo: Float[np.ndarray, 3]
+    hi: Float[np.ndarray, 3]
     stats: TreeStats
 
     @property
@@ -94,8 +94,8 @@ class FrozenTree(NamedTuple):
     child: Int[Array, " N"]
     count: Int[Array, " N"]
     leaf_prims: Int[Array, " R"]
-    lo: Float[Array, "3"]
-    hi: Float[Array, "3"]
+    lo: Float[Array, 3]
+    hi: Float[Array, 3]
     box: Float[Array, "N 6"]
 
 
@@ -154,4 +154,3 @@ def node_boxes(tree: TreeArrays) -> Float[np.ndarray, "N 6"]:
         boxes[right, ax] = np.maximum(boxes[right, ax], split)
         frontier = np.concatenate([left, right])
     return boxes
-

@@ -42,8 +42,15 @@ from .camera import TILE, camera_basis, primary_rays, tile_order
 from .errors import SceneError
 from .primitives import PrimTable, surface_at
 from .scene import Scene
-from .shade import (LightTable, MaterialTable, ShadingPoint, direct_light, reflect, sample_light,
-                    shading_point)
+from .shade import (
+    LightTable,
+    MaterialTable,
+    ShadingPoint,
+    direct_light,
+    reflect,
+    sample_light,
+    shading_point,
+)
 from .traverse import COUNTERS, Counters, Rays
 from .tree import FrozenTree, TreeStats
 
@@ -87,10 +94,10 @@ class RenderSettings(NamedTuple):
     trace: TraceConfig
     depth: int
     shadows: bool
-    reflection_width: int   # packet width of reflected rays (64 or 1)
-    shadow_width: int       # packet width of shadow rays (64 or 1)
-    slots: int              # packets of 64 rays in flight
-    progress: bool          # tick the progress bar from the compiled code
+    reflection_width: int  # packet width of reflected rays (64 or 1)
+    shadow_width: int  # packet width of shadow rays (64 or 1)
+    slots: int  # packets of 64 rays in flight
+    progress: bool  # tick the progress bar from the compiled code
 
 
 class _Frame(NamedTuple):
@@ -101,8 +108,8 @@ class _Frame(NamedTuple):
     materials: MaterialTable
     lights: LightTable
     background: jax.Array
-    basis: jax.Array        # the camera (:func:`jaxrt.camera.camera_basis`)
-    size: jax.Array         # (width, height)
+    basis: jax.Array  # the camera (:func:`jaxrt.camera.camera_basis`)
+    size: jax.Array  # (width, height)
     ambient: jax.Array
 
 
@@ -120,8 +127,8 @@ class _Level(NamedTuple):
     """The hits of one level of the recursion (primary: level 0)."""
 
     point: ShadingPoint
-    active: jax.Array       # the level's ray was cast
-    weight: jax.Array       # product of the Ks of the reflections that led here
+    active: jax.Array  # the level's ray was cast
+    weight: jax.Array  # product of the Ks of the reflections that led here
 
 
 class _ProgressSink:
@@ -136,11 +143,19 @@ class _ProgressSink:
             self.bar.update(1)
 
 
-def _trace_pass(frame: _Frame, rays: Rays, settings: RenderSettings, sink, *, any_hit: bool,
-                width: int) -> _Pass:
+def _trace_pass(
+    frame: _Frame, rays: Rays, settings: RenderSettings, sink, *, any_hit: bool, width: int
+) -> _Pass:
     """Cast (P, 64)-laid rays; ``width`` 64 keeps the tiles as packets, 1 traces per ray."""
-    r = cast(frame.tree, frame.prims.rows, rays, settings.trace, any_hit=any_hit,
-             packet_width=width, slots=settings.slots * PACKET // width)
+    r = cast(
+        frame.tree,
+        frame.prims.rows,
+        rays,
+        settings.trace,
+        any_hit=any_hit,
+        packet_width=width,
+        slots=settings.slots * PACKET // width,
+    )
     packets = jnp.stack([jnp.sum((r.steps > 0).astype(jnp.int32)), jnp.sum(r.steps), r.idle])
     if settings.progress:  # a host callback after the trace (it depends on the trace's result)
         jax.debug.callback(sink.pass_done, packets[0])
@@ -186,8 +201,7 @@ def _trace_levels(frame: _Frame, tiles, settings: RenderSettings, sink):
         o = point.origin
         d = reflect(*d, surf.nx, surf.ny, surf.nz)
         rays = Rays(*o, *d, jnp.where(active, 0.0, jnp.inf), inf)
-        r = _trace_pass(frame, rays, settings, sink, any_hit=False,
-                        width=settings.reflection_width)
+        r = _trace_pass(frame, rays, settings, sink, any_hit=False, width=settings.reflection_width)
         kinds[f"reflection{level + 1}"] = _kind_stats(r.stats, active)
         packets[f"reflection{level + 1}"] = r.packets
     return levels, kinds, packets
@@ -214,21 +228,25 @@ def _light_levels(frame: _Frame, points: ShadingPoint, settings: RenderSettings,
             # Shadow rays from the light to the offset points, for the facing ones.
             at_light = [jnp.broadcast_to(lp[k], (stacked[0], 1)) for k in range(3)]
             d = tuple(points.origin[k] - lp[k] for k in range(3))
-            rays = Rays(*at_light, *d, jnp.where(light.facing, 0.0, jnp.inf),
-                        jnp.full(stacked, 1.0 - 1e-6, jnp.float32))
-            r = _trace_pass(frame, rays, settings, sink, any_hit=True,
-                            width=settings.shadow_width)
+            rays = Rays(
+                *at_light,
+                *d,
+                jnp.where(light.facing, 0.0, jnp.inf),
+                jnp.full(stacked, 1.0 - 1e-6, jnp.float32),
+            )
+            r = _trace_pass(frame, rays, settings, sink, any_hit=True, width=settings.shadow_width)
             visible = light.facing & (r.prim < 0)
             found = _kind_stats(r.stats, light.facing)
             stats = {k: stats[k] + found[k] for k in stats}
             packets = packets + r.packets
         contrib = direct_light(points, light, lc, visible)
-        return tuple(a + b for a, b in zip(rgb, contrib)), stats, packets
+        return tuple(a + b for a, b in zip(rgb, contrib, strict=True)), stats, packets
 
     zero = jnp.zeros(stacked, jnp.float32)
     stats = {k: jnp.zeros(stacked, jnp.int32) for k in (*COUNTERS, "rays")}
-    return lax.fori_loop(0, frame.lights.count, light_step,
-                         ((zero, zero, zero), stats, jnp.zeros(3, jnp.int32)))
+    return lax.fori_loop(
+        0, frame.lights.count, light_step, ((zero, zero, zero), stats, jnp.zeros(3, jnp.int32))
+    )
 
 
 def _composite(frame: _Frame, levels: list[_Level], points: ShadingPoint, direct):
@@ -238,11 +256,12 @@ def _composite(frame: _Frame, levels: list[_Level], points: ShadingPoint, direct
     mat = points.material
     color = []
     for k in range(3):
-        local = jnp.where(points.hit, direct[k] + frame.ambient * mat.kd * mat.color[k],
-                          frame.background[k])
+        local = jnp.where(
+            points.hit, direct[k] + frame.ambient * mat.kd * mat.color[k], frame.background[k]
+        )
         c = jnp.zeros(shape, jnp.float32)
         for level, lv in enumerate(levels):
-            part = local[level * shape[0]:(level + 1) * shape[0]]
+            part = local[level * shape[0] : (level + 1) * shape[0]]
             c = c + jnp.where(lv.active, lv.weight * part, 0.0)
         color.append(c)
     return jnp.stack(color)
@@ -261,7 +280,7 @@ def _render_chunk(frame: _Frame, tiles, *, settings: RenderSettings, sink: _Prog
     return color, kinds, {k: v[None] for k, v in packets.items()}
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _chunk_program(settings: RenderSettings, n_devices: int):
     """The jitted chunk renderer for these settings, split over the devices (each device
     traces its share of the chunk's tiles, dealt out in turn, on its own core), and the
@@ -269,8 +288,15 @@ def _chunk_program(settings: RenderSettings, n_devices: int):
     sink = _ProgressSink()
     body = functools.partial(_render_chunk, settings=settings, sink=sink)
     rep, split = P(), P(devices.AXIS)
-    fn = jax.jit(jax.shard_map(body, mesh=devices.mesh(), in_specs=(rep, split),
-                               out_specs=(P(None, devices.AXIS), split, split), check_vma=False))
+    fn = jax.jit(
+        jax.shard_map(
+            body,
+            mesh=devices.mesh(),
+            in_specs=(rep, split),
+            out_specs=(P(None, devices.AXIS), split, split),
+            check_vma=False,
+        )
+    )
     return fn, sink
 
 
@@ -297,8 +323,10 @@ def _plan_chunks(width: int, height: int, chunk_tiles: int, n_dev: int) -> list[
     n_chunks = -(-tiles.shape[0] // per_call)
     padded = np.full((n_chunks * per_call, 2), -1, np.int32)
     padded[: tiles.shape[0]] = tiles
-    return [devices.interleave(padded[c * per_call:(c + 1) * per_call], n_dev)
-            for c in range(n_chunks)]
+    return [
+        devices.interleave(padded[c * per_call : (c + 1) * per_call], n_dev)
+        for c in range(n_chunks)
+    ]
 
 
 class PreparedRender:
@@ -314,18 +342,32 @@ class PreparedRender:
             ``compile`` seconds.
     """
 
-    def __init__(self, scene: Scene, accel: Accel, build_seconds: float, width: int,
-                 height: int, settings: RenderSettings, ambient: float, chunk_tiles: int):
+    def __init__(
+        self,
+        scene: Scene,
+        accel: Accel,
+        build_seconds: float,
+        width: int,
+        height: int,
+        settings: RenderSettings,
+        ambient: float,
+        chunk_tiles: int,
+    ):
         self.accel, self.width, self.height, self.settings = accel, width, height, settings
         self.timings = {"build": build_seconds}
         self._n_dev = devices.count()
         self._host_chunks = _plan_chunks(width, height, chunk_tiles, self._n_dev)
         self._chunks = [devices.split(jnp.asarray(c)) for c in self._host_chunks]
-        frame = _Frame(accel.tree, accel.prims, MaterialTable.from_materials(scene.materials),
-                       LightTable.from_scene(scene),
-                       jnp.asarray(scene.background.astype(np.float32)),
-                       jnp.asarray(camera_basis(scene.camera, width, height)),
-                       jnp.asarray([width, height], jnp.int32), jnp.float32(ambient))
+        frame = _Frame(
+            accel.tree,
+            accel.prims,
+            MaterialTable.from_materials(scene.materials),
+            LightTable.from_scene(scene),
+            jnp.asarray(scene.background.astype(np.float32)),
+            jnp.asarray(camera_basis(scene.camera, width, height)),
+            jnp.asarray([width, height], jnp.int32),
+            jnp.float32(ambient),
+        )
         self._frame = devices.replicate(frame)
         self._compiled = None
         self._sink = None
@@ -339,9 +381,12 @@ class PreparedRender:
         start = time.perf_counter()
         if self._compiled is None:
             args = (self._frame, self._chunks[0])
-            key = (jax.tree_util.tree_structure(args),
-                   tuple((a.shape, a.dtype) for a in jax.tree_util.tree_leaves(args)),
-                   self.settings, self._n_dev)
+            key = (
+                jax.tree_util.tree_structure(args),
+                tuple((a.shape, a.dtype) for a in jax.tree_util.tree_leaves(args)),
+                self.settings,
+                self._n_dev,
+            )
             entry = _COMPILED.get(key)
             if entry is None:
                 fn, sink = _chunk_program(self.settings, self._n_dev)
@@ -357,15 +402,16 @@ class PreparedRender:
         image = np.zeros((3, height, width), np.float32)
         kinds = ray_kinds(self.settings.depth)
         packet_counts = {k: np.zeros(3, np.int64) for k in kinds}
-        stats = {k: {s: np.zeros((height, width), np.int64) for s in (*COUNTERS, "rays")}
-                 for k in kinds}
+        stats = {
+            k: {s: np.zeros((height, width), np.int64) for s in (*COUNTERS, "rays")} for k in kinds
+        }
         start = time.perf_counter()
         with self._progress_bar() as bar:
             self._sink.bar = None if bar.disable else bar
             try:
                 # Chunk c + 1 is queued before chunk c's results are copied out.
                 pending = None
-                for host, chunk in zip(self._host_chunks, self._chunks):
+                for host, chunk in zip(self._host_chunks, self._chunks, strict=True):
                     out = self._compiled(self._frame, chunk)
                     if pending is not None:
                         _scatter(image, stats, packet_counts, *pending, width, height)
@@ -380,8 +426,9 @@ class PreparedRender:
             totals[k].update(packets=int(n_packets), packet_steps=int(steps), idle=int(idle))
         stats["totals"] = totals
         stats["rays"] = sum(d["rays"] for d in totals.values())
-        return RenderResult(np.ascontiguousarray(image.transpose(1, 2, 0)), timings, stats,
-                            self.accel.stats)
+        return RenderResult(
+            np.ascontiguousarray(image.transpose(1, 2, 0)), timings, stats, self.accel.stats
+        )
 
     def _progress_bar(self):
         from tqdm import tqdm
@@ -390,17 +437,31 @@ class PreparedRender:
         # shadow rays of each light (all levels at once).
         s = self.settings
         passes = (1 + s.depth) + self._frame.lights.count * bool(s.shadows)
-        return tqdm(total=len(self._chunks) * passes * self._n_dev, unit="pass",
-                    disable=not s.progress, leave=False,
-                    desc=f"render {self.accel.kind} {self.width}x{self.height}",
-                    bar_format="{l_bar}{bar}| {elapsed}<{remaining}")
+        return tqdm(
+            total=len(self._chunks) * passes * self._n_dev,
+            unit="pass",
+            disable=not s.progress,
+            leave=False,
+            desc=f"render {self.accel.kind} {self.width}x{self.height}",
+            bar_format="{l_bar}{bar}| {elapsed}<{remaining}",
+        )
 
 
-def prepare_render(scene: Scene, *, accel="kd", width: int | None = None,
-                   height: int | None = None, max_depth: int = 3, shadows: bool = True,
-                   ambient: float = 0.0, chunk_tiles: int = 16384,
-                   reflection_packets: bool = False, shadow_packets: bool = False,
-                   slots: int = 64, progress: bool | None = None) -> PreparedRender:
+def prepare_render(
+    scene: Scene,
+    *,
+    accel="kd",
+    width: int | None = None,
+    height: int | None = None,
+    max_depth: int = 3,
+    shadows: bool = True,
+    ambient: float = 0.0,
+    chunk_tiles: int = 16384,
+    reflection_packets: bool = False,
+    shadow_packets: bool = False,
+    slots: int = 64,
+    progress: bool | None = None,
+) -> PreparedRender:
     """Check the arguments, build the accel if named, and plan the render (nothing compiles
     yet): the arguments are :func:`render`'s.
 
@@ -424,19 +485,34 @@ def prepare_render(scene: Scene, *, accel="kd", width: int | None = None,
     acc = _resolve_accel(scene, accel)
     build_seconds = acc.stats.build_seconds if isinstance(accel, str) else 0.0
     settings = RenderSettings(
-        trace=acc.config, depth=int(max_depth), shadows=bool(shadows),
+        trace=acc.config,
+        depth=int(max_depth),
+        shadows=bool(shadows),
         reflection_width=PACKET if reflection_packets else 1,
-        shadow_width=PACKET if shadow_packets else 1, slots=int(slots),
-        progress=bool(sys.stderr.isatty() if progress is None else progress))
-    return PreparedRender(scene, acc, build_seconds, width, height, settings, ambient,
-                          int(chunk_tiles))
+        shadow_width=PACKET if shadow_packets else 1,
+        slots=int(slots),
+        progress=bool(sys.stderr.isatty() if progress is None else progress),
+    )
+    return PreparedRender(
+        scene, acc, build_seconds, width, height, settings, ambient, int(chunk_tiles)
+    )
 
 
-def render(scene: Scene, *, accel="kd", width: int | None = None, height: int | None = None,
-           max_depth: int = 3, shadows: bool = True, ambient: float = 0.0,
-           chunk_tiles: int = 16384, reflection_packets: bool = False,
-           shadow_packets: bool = False, slots: int = 64,
-           progress: bool | None = None) -> RenderResult:
+def render(
+    scene: Scene,
+    *,
+    accel="kd",
+    width: int | None = None,
+    height: int | None = None,
+    max_depth: int = 3,
+    shadows: bool = True,
+    ambient: float = 0.0,
+    chunk_tiles: int = 16384,
+    reflection_packets: bool = False,
+    shadow_packets: bool = False,
+    slots: int = 64,
+    progress: bool | None = None,
+) -> RenderResult:
     """Render a scene with Whitted ray tracing (``prepare_render(...).run()``).
 
     Arguments:
@@ -468,10 +544,20 @@ def render(scene: Scene, *, accel="kd", width: int | None = None, height: int | 
         >>> jaxrt.render(scene, width=16, height=16).image.shape
         (16, 16, 3)
     """
-    return prepare_render(scene, accel=accel, width=width, height=height, max_depth=max_depth,
-                          shadows=shadows, ambient=ambient, chunk_tiles=chunk_tiles,
-                          reflection_packets=reflection_packets, shadow_packets=shadow_packets,
-                          slots=slots, progress=progress).run()
+    return prepare_render(
+        scene,
+        accel=accel,
+        width=width,
+        height=height,
+        max_depth=max_depth,
+        shadows=shadows,
+        ambient=ambient,
+        chunk_tiles=chunk_tiles,
+        reflection_packets=reflection_packets,
+        shadow_packets=shadow_packets,
+        slots=slots,
+        progress=progress,
+    ).run()
 
 
 def _scatter(image, stats, packet_counts, chunk, out, width, height):

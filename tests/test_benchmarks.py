@@ -49,8 +49,9 @@ def test_table2_quick(tmp_path, cache_dir):
             assert _positive(r["rays"]) and _positive(r["mrays_per_s"])
             assert {"primary", "shadow"} <= set(r["per_kind"])
             assert r["per_kind"]["primary"]["rays"] == s["width"] * s["height"]
-            assert {"nodes", "leaves", "depth", "references_per_primitive",
-                    "sah_cost"} <= set(r["tree"])
+            assert {"nodes", "leaves", "depth", "references_per_primitive", "sah_cost"} <= set(
+                r["tree"]
+            )
         none = s["accels"]["none"]
         assert _positive(none["execute"]) and 0 < none["fraction"] <= 1
         assert none["execute"] >= none["sub_execute"]

@@ -25,9 +25,9 @@ def random_scene(seed: int, n_tri: int, n_sph: int, style: str) -> Scene:
     tris = np.zeros((0, 3, 3))
     sph = np.zeros((0, 4))
     if n_tri:
-        if style == "grid":          # coordinates on a coarse float32-exact grid: coincident,
-            tris = rng.integers(0, 5, (n_tri, 3, 3)) / 4.0   # axis-aligned, degenerate ones
-        elif style == "flat":        # axis-aligned triangles lying in grid planes
+        if style == "grid":  # coordinates on a coarse float32-exact grid: coincident,
+            tris = rng.integers(0, 5, (n_tri, 3, 3)) / 4.0  # axis-aligned, degenerate ones
+        elif style == "flat":  # axis-aligned triangles lying in grid planes
             tris = rng.random((n_tri, 3, 3))
             ax = rng.integers(0, 3, n_tri)
             tris[np.arange(n_tri), :, ax] = (rng.integers(0, 9, n_tri) / 8.0)[:, None]
@@ -37,7 +37,7 @@ def random_scene(seed: int, n_tri: int, n_sph: int, style: str) -> Scene:
         else:
             tris = rng.random((n_tri, 3, 3))
         if style in ("grid", "small") and n_tri > 2:
-            tris[1] = tris[0]        # coincident pair
+            tris[1] = tris[0]  # coincident pair
             tris[2] = tris[0][[0, 0, 1]]  # degenerate (segment)
     if n_sph:
         if style == "grid":
@@ -129,7 +129,7 @@ def sample_points(scene: Scene, per_prim: int, rng) -> tuple[np.ndarray, np.ndar
         flip = u.sum(axis=0) > 1
         u[:, flip] = 1 - u[:, flip]
         v = scene.tri_vertices
-        p = (v[0][:, :, None] + u[0] * (v[1] - v[0])[:, :, None] + u[1] * (v[2] - v[0])[:, :, None])
+        p = v[0][:, :, None] + u[0] * (v[1] - v[0])[:, :, None] + u[1] * (v[2] - v[0])[:, :, None]
         pts.append(p.reshape(3, -1))
         ids.append(np.repeat(np.arange(t), per_prim))
         # Corners too (extreme points).
@@ -157,9 +157,9 @@ def plane_points(scene: Scene, tree, rng, max_pairs: int = 2000):
     tris = rng.integers(0, t, max_pairs)
     a = tree.axis[nodes].astype(np.int64)
     s = tree.split[nodes].astype(np.float64)
-    v = scene.tri_vertices[:, :, tris]                          # (3, 3, K)
+    v = scene.tri_vertices[:, :, tris]  # (3, 3, K)
     cols = np.arange(max_pairs)
-    d = v[:, a, cols] - s                                       # (3, K)
+    d = v[:, a, cols] - s  # (3, K)
     pts, ids = [], []
     for i, j in ((0, 1), (1, 2), (2, 0)):
         ok = d[i] * d[j] <= 0
@@ -191,7 +191,9 @@ def check_tree(scene: Scene, tree, kind: str, params: dict | None = None, seed: 
     leaves = np.flatnonzero(~interior)
     assert np.all(count[interior] == 0)
     assert np.all(count[leaves] >= 0)
-    assert np.all(child[leaves] >= 0) and np.all(child[leaves] + count[leaves] <= tree.leaf_prims.size)
+    assert np.all(child[leaves] >= 0) and np.all(
+        child[leaves] + count[leaves] <= tree.leaf_prims.size
+    )
     nonempty = leaves[count[leaves] > 0]
     order = np.argsort(child[nonempty])
     ends = (child[nonempty] + count[nonempty])[order]
@@ -218,11 +220,17 @@ def check_tree(scene: Scene, tree, kind: str, params: dict | None = None, seed: 
     plo, phi = scene.primitive_bounds()
     assert np.all(tree.lo[:, None] <= plo) and np.all(phi <= tree.hi[:, None])
     # SAH cost from the walked boxes.
-    sa = lambda l, h: 2 * ((h - l)[0] * (h - l)[1] + (h - l)[1] * (h - l)[2] + (h - l)[2] * (h - l)[0])
+    sa = lambda lo, h: (
+        2 * ((h - lo)[0] * (h - lo)[1] + (h - lo)[1] * (h - lo)[2] + (h - lo)[2] * (h - lo)[0])
+    )
     node_sa = sa(lo, hi)
     ct, ci = st_.params["traversal_cost"], st_.params["intersection_cost"]
     root = node_sa[0]
-    expect = (ct * node_sa[interior].sum() + ci * (count * node_sa)[leaves].sum()) / root if root > 0 else 0.0
+    expect = (
+        (ct * node_sa[interior].sum() + ci * (count * node_sa)[leaves].sum()) / root
+        if root > 0
+        else 0.0
+    )
     assert st_.sah_cost == pytest.approx(expect, rel=1e-6, abs=1e-9)
     # Every listed primitive overlaps its leaf (up to the builders' tiny padding).
     leaf_id, prim = leaf_pairs(tree)
@@ -250,8 +258,12 @@ STYLES = ["random", "grid", "flat", "small"]
 
 @pytest.mark.parametrize("kind", ["bsp", "kd"])
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(seed=st.integers(0, 2**31), n_tri=st.integers(0, 40), n_sph=st.integers(0, 40),
-       style=st.sampled_from(STYLES))
+@given(
+    seed=st.integers(0, 2**31),
+    n_tri=st.integers(0, 40),
+    n_sph=st.integers(0, 40),
+    style=st.sampled_from(STYLES),
+)
 def test_random_scenes(kind, seed, n_tri, n_sph, style):
     scene = random_scene(seed, n_tri, n_sph, style)
     tree = BUILDERS[kind](scene)
@@ -330,15 +342,25 @@ def test_termination_parameters(kind):
 
 def test_kd_parameters():
     scene = clustered_scene(2)
-    for kw in ({"bins": 8}, {"exact_below": 0}, {"exact_below": 10**6}, {"clip_triangles": False},
-               {"empty_bonus": 1.0}, {"traversal_cost": 1.0, "intersection_cost": 80.0}):
+    for kw in (
+        {"bins": 8},
+        {"exact_below": 0},
+        {"exact_below": 10**6},
+        {"clip_triangles": False},
+        {"empty_bonus": 1.0},
+        {"traversal_cost": 1.0, "intersection_cost": 80.0},
+    ):
         tree = build_kd(scene, **kw)
         check_tree(scene, tree, "kd", kw)
 
 
 def test_bsp_parameters():
     scene = clustered_scene(3)
-    for kw in ({"max_no_progress": None, "max_depth": 12}, {"max_no_progress": 0}, {"min_prims": 0}):
+    for kw in (
+        {"max_no_progress": None, "max_depth": 12},
+        {"max_no_progress": 0},
+        {"min_prims": 0},
+    ):
         tree = build_bsp(scene, **kw)
         check_tree(scene, tree, "bsp", kw)
 
@@ -358,7 +380,7 @@ def test_clipping_reduces_references():
 
 def test_split_values_are_float32_and_inside_boxes():
     scene = random_scene(11, 300, 300, "random")
-    for kind, build in BUILDERS.items():
+    for build in BUILDERS.values():
         tree = build(scene)
         lo, hi, _, _ = walk(tree)
         inner = np.flatnonzero(tree.axis != LEAF)
@@ -407,9 +429,17 @@ def test_stats_complete_and_frozen(kind, empty):
     assert tree.stats.kind == kind
 
 
-@pytest.mark.parametrize("kw", [{"empty_bonus": 0.0}, {"empty_bonus": 1.5},
-                                {"intersection_cost": 0.0}, {"traversal_cost": -1.0},
-                                {"traversal_cost": float("nan")}, {"bins": 1}])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"empty_bonus": 0.0},
+        {"empty_bonus": 1.5},
+        {"intersection_cost": 0.0},
+        {"traversal_cost": -1.0},
+        {"traversal_cost": float("nan")},
+        {"bins": 1},
+    ],
+)
 def test_kd_rejects_bad_cost_parameters(kw):
     with pytest.raises(ValueError):
         build_kd(clustered_scene(5), **kw)
@@ -420,19 +450,28 @@ def test_kd_rejects_bad_cost_parameters(kw):
 def test_sah_cost_model():
     sah = SahCost(traversal_cost=15.0, intersection_cost=20.0, empty_bonus=0.8)
     assert sah.leaf(3) == 60.0
-    s_node = 2.0 * (2 * 3 + 3 * 4 + 4 * 2)                 # a 2 x 3 x 4 box
-    half_l = np.array([3 * 4 + 0.5 * (3 + 4), 3 * 4 + 1.0 * (3 + 4)])   # cuts at x = 0.5, 1
+    s_node = 2.0 * (2 * 3 + 3 * 4 + 4 * 2)  # a 2 x 3 x 4 box
+    half_l = np.array([3 * 4 + 0.5 * (3 + 4), 3 * 4 + 1.0 * (3 + 4)])  # cuts at x = 0.5, 1
     half_r = np.array([3 * 4 + 1.5 * (3 + 4), 3 * 4 + 1.0 * (3 + 4)])
     n_l, n_r = np.array([0.0, 2.0]), np.array([5.0, 4.0])
     expect = 15.0 + 20.0 * (2 * half_l * n_l + 2 * half_r * n_r) / s_node
-    expect[0] *= 0.8                                        # one side empty
-    for form in ({"node_area": s_node}, {"inv_node_area": 1.0 / s_node},
-                 {"factor": sah.half_area_factor(s_node)}):
+    expect[0] *= 0.8  # one side empty
+    for form in (
+        {"node_area": s_node},
+        {"inv_node_area": 1.0 / s_node},
+        {"factor": sah.half_area_factor(s_node)},
+    ):
         np.testing.assert_allclose(sah.split(half_l, n_l, half_r, n_r, **form), expect, rtol=1e-12)
     # float32 in, float32 out, in place.
     h32 = half_l.astype(np.float32)
-    out = sah.split(h32, n_l.astype(np.float32), half_r.astype(np.float32),
-                    n_r.astype(np.float32), factor=np.float32(sah.half_area_factor(s_node)), out=h32)
+    out = sah.split(
+        h32,
+        n_l.astype(np.float32),
+        half_r.astype(np.float32),
+        n_r.astype(np.float32),
+        factor=np.float32(sah.half_area_factor(s_node)),
+        out=h32,
+    )
     assert out is h32 and out.dtype == np.float32
     np.testing.assert_allclose(out, expect, rtol=1e-6)
     assert sah.tree(2.0, 3.0, 4.0) == (15.0 * 2.0 + 20.0 * 3.0) / 4.0

@@ -23,11 +23,28 @@ def test_default_render_writes_a_non_empty_image(tmp_path, capsys, monkeypatch):
 
 def test_render_file_to_exr_with_options(tmp_path, capsys):
     scene = tmp_path / "s.nff"
-    scene.write_text("v\nfrom 0 0 5\nat 0 0 0\nup 0 1 0\nangle 30\nhither 0.1\nresolution 64 64\n"
-                     "b 0.1 0.2 0.3\nl 0 0 10\nf 1 0 0 1 0 1 0 1\ns 0 0 0 1\n")
+    scene.write_text(
+        "v\nfrom 0 0 5\nat 0 0 0\nup 0 1 0\nangle 30\nhither 0.1\nresolution 64 64\n"
+        "b 0.1 0.2 0.3\nl 0 0 10\nf 1 0 0 1 0 1 0 1\ns 0 0 0 1\n"
+    )
     out = tmp_path / "s.exr"
-    assert main(["render", str(scene), "-o", str(out), "--size", "33x33", "--depth", "1",
-                 "--no-shadows", "--stats"]) == 0
+    assert (
+        main(
+            [
+                "render",
+                str(scene),
+                "-o",
+                str(out),
+                "--size",
+                "33x33",
+                "--depth",
+                "1",
+                "--no-shadows",
+                "--stats",
+            ]
+        )
+        == 0
+    )
     img = jaxrt.read_image(out)
     assert img.shape == (33, 33, 3)
     np.testing.assert_allclose(img[0, 0], [0.1, 0.2, 0.3], rtol=1e-6)
@@ -67,16 +84,19 @@ def test_bad_file_gives_one_line_and_no_output(tmp_path, capsys, case):
     assert not out.exists()
 
 
-@pytest.mark.parametrize("argv, needle", [
-    (["render", "no/such/file.nff"], "no such file"),
-    (["render", "nosuchscene"], "known scenes: ships, tree, balls, default"),
-    (["render", "--size", "-5"], "must be positive"),
-    (["render", "--size", "0x10"], "must be positive"),
-    (["render", "-o", "x.jpg"], ".png or .exr"),
-    (["render", "ships", "--size-factor", "2"], "no size factor"),
-    (["render", "--depth", "-1"], "non-negative"),
-    (["export", "ships", "-o", "x.obj"], ".nff"),
-])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["render", "no/such/file.nff"], "no such file"),
+        (["render", "nosuchscene"], "known scenes: ships, tree, balls, default"),
+        (["render", "--size", "-5"], "must be positive"),
+        (["render", "--size", "0x10"], "must be positive"),
+        (["render", "-o", "x.jpg"], ".png or .exr"),
+        (["render", "ships", "--size-factor", "2"], "no size factor"),
+        (["render", "--depth", "-1"], "non-negative"),
+        (["export", "ships", "-o", "x.obj"], ".nff"),
+    ],
+)
 def test_bad_arguments_give_one_line(tmp_path, capsys, monkeypatch, argv, needle):
     monkeypatch.chdir(tmp_path)
     assert main(argv) == 2
@@ -88,8 +108,12 @@ def test_bad_arguments_give_one_line(tmp_path, capsys, monkeypatch, argv, needle
 def test_python_dash_m_prints_no_traceback(tmp_path):
     bad = tmp_path / "bad.nff"
     bad.write_text("s 0 0\n")
-    proc = subprocess.run([sys.executable, "-m", "jaxrt", "render", str(bad), "-o", str(tmp_path / "o.png")],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxrt", "render", str(bad), "-o", str(tmp_path / "o.png")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and proc.stderr.count("\n") == 1
     assert "bad.nff:" in proc.stderr

@@ -6,11 +6,12 @@ import os
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from jaxrt.errors import SceneError, SceneFileError
-from jaxrt.io import read_image, write_image
 from jaxrt.io import image as image_mod
+from jaxrt.io import read_image, write_image
 from jaxrt.io.image import srgb_decode, srgb_encode
 
 
@@ -37,6 +38,7 @@ def test_png_round_trip_within_one_step(tmp_path, img):
     # within half an 8-bit step (so surely within 1/255) in the sRGB-encoded domain
     assert np.max(np.abs(srgb_encode(back) - srgb_encode(img))) <= 0.5 / 255 + 1e-6
     from PIL import Image
+
     with Image.open(tmp_path / "a.png") as im:
         assert im.mode == "RGB" and im.size == (11, 7)
         px = np.asarray(im)
@@ -46,13 +48,17 @@ def test_png_round_trip_within_one_step(tmp_path, img):
 def test_png_clamps(tmp_path):
     write_image(tmp_path / "c.png", np.array([[[-1.0, 0.0, 5.0]]]))
     from PIL import Image
+
     with Image.open(tmp_path / "c.png") as im:
         assert tuple(np.asarray(im)[0, 0]) == (0, 0, 255)
 
 
 def test_srgb_transfer_function_values():
-    np.testing.assert_allclose(srgb_encode([0.0, 0.0031308, 0.18, 1.0]),
-                               [0.0, 0.04045, 0.46135612950044164, 1.0], rtol=1e-5)
+    np.testing.assert_allclose(
+        srgb_encode([0.0, 0.0031308, 0.18, 1.0]),
+        [0.0, 0.04045, 0.46135612950044164, 1.0],
+        rtol=1e-5,
+    )
     assert srgb_encode(0.001) == pytest.approx(0.01292)
 
 

@@ -52,8 +52,11 @@ def test_triangle_hits_at_barycentric_targets(seed, scale):
 
 
 @settings(max_examples=30, deadline=None)
-@given(seed=st.integers(0, 2**31), radius=st.sampled_from([6.9e-4, 0.05, 1.0, 30.0]),
-       far=st.sampled_from([1.0, 10.0]))
+@given(
+    seed=st.integers(0, 2**31),
+    radius=st.sampled_from([6.9e-4, 0.05, 1.0, 30.0]),
+    far=st.sampled_from([1.0, 10.0]),
+)
 def test_sphere_hits_match_float64(seed, radius, far):
     rng = np.random.default_rng(seed)
     c = rng.uniform(-far, far, (N, 3))
@@ -66,7 +69,7 @@ def test_sphere_hits_match_float64(seed, radius, far):
     oc = o - c
     b = np.sum(oc * d, 1)
     miss_dist = np.linalg.norm(oc - b[:, None] * d, axis=1)
-    disc = r * r - miss_dist ** 2
+    disc = r * r - miss_dist**2
     t_true = np.where(disc > 0, -b - np.sqrt(np.maximum(disc, 0)), np.inf)
     t_true = np.where((disc > 0) & (t_true <= 0), -b + np.sqrt(np.maximum(disc, 0)), t_true)
     clear = np.abs(miss_dist - r) > 1e-3 * r  # not tangent
@@ -82,15 +85,25 @@ def test_sphere_hits_match_float64(seed, radius, far):
 
 
 def test_surface_normals_face_the_ray_and_sphere_points_lie_on_the_sphere():
-    scene = jaxrt.Scene.build(triangles=[[[-1, -1, 0], [1, -1, 0], [0, 1, 0]]],
-                              spheres=[[5, 0, 0, 0.001]], lights=[[0, 0, 5]])
+    scene = jaxrt.Scene.build(
+        triangles=[[[-1, -1, 0], [1, -1, 0], [0, 1, 0]]],
+        spheres=[[5, 0, 0, 0.001]],
+        lights=[[0, 0, 5]],
+    )
     prims = pack_primitives(scene)
     o = np.array([[0, 0, 3], [0, 0, -3], [5, 0, 4]], np.float32)
     d = np.array([[0, 0, -1], [0, 0, 1], [0, 0, -1]], np.float32)
     t = np.array([3, 3, 4 - 0.001], np.float32)
-    s = jax.jit(surface_at)(prims, jnp.array([0, 0, 1]), *(f32(o[:, k]) for k in range(3)),
-                            *(f32(d[:, k]) for k in range(3)), f32(t))
+    s = jax.jit(surface_at)(
+        prims,
+        jnp.array([0, 0, 1]),
+        *(f32(o[:, k]) for k in range(3)),
+        *(f32(d[:, k]) for k in range(3)),
+        f32(t),
+    )
     np.testing.assert_allclose(np.asarray(s.gz), [1, -1, 1], atol=1e-6)
     np.testing.assert_allclose(np.asarray(s.nz), [1, -1, 1], atol=1e-6)
-    dist = np.sqrt((np.asarray(s.px[2]) - 5) ** 2 + np.asarray(s.py[2]) ** 2 + np.asarray(s.pz[2]) ** 2)
+    dist = np.sqrt(
+        (np.asarray(s.px[2]) - 5) ** 2 + np.asarray(s.py[2]) ** 2 + np.asarray(s.pz[2]) ** 2
+    )
     np.testing.assert_allclose(dist, 0.001, rtol=1e-4)

@@ -13,10 +13,30 @@ import jaxrt
 import jaxrt.scenes
 
 PUBLIC_FUNCTIONS = {
-    jaxrt: ("build", "intersect", "render", "prepare_render", "load", "save", "read_image", "write_image",
-            "default_light_intensity"),
-    jaxrt.scenes: ("balls", "tree", "ships", "default", "get", "names", "paper_resolution",
-                   "table1", "format_table1", "sphereflake_spheres", "tree_branches"),
+    jaxrt: (
+        "build",
+        "intersect",
+        "render",
+        "prepare_render",
+        "load",
+        "save",
+        "read_image",
+        "write_image",
+        "default_light_intensity",
+    ),
+    jaxrt.scenes: (
+        "balls",
+        "tree",
+        "ships",
+        "default",
+        "get",
+        "names",
+        "paper_resolution",
+        "table1",
+        "format_table1",
+        "sphereflake_spheres",
+        "tree_branches",
+    ),
 }
 
 

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings, strategies as st
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from jaxrt.errors import SceneError, SceneFileError
 from jaxrt.io import format_nff, load, load_nff, parse_nff, save, save_nff
@@ -37,6 +38,7 @@ def corners(scene):  # (T, 3 corners, 3 axes)
 
 
 # Entities -------------------------------------------------------------------------------
+
 
 def test_view_block():
     s = parse_nff(VIEW + "s 0 0 0 1\n")
@@ -80,8 +82,10 @@ def test_no_lights_gets_default_light_and_no_view_gets_framing_camera():
 
 
 def test_materials_fields_and_default_material():
-    s = parse_nff(VIEW + "s 0 0 0 1\nf 1 0.5 0.25 0.7 0.3 20 0.1 1.5\ns 3 0 0 1\n"
-                  "f 0 1 0 1 0 1 0 1\np 3 0 0 0 1 0 0 0 1 0\n")
+    s = parse_nff(
+        VIEW + "s 0 0 0 1\nf 1 0.5 0.25 0.7 0.3 20 0.1 1.5\ns 3 0 0 1\n"
+        "f 0 1 0 1 0 1 0 1\np 3 0 0 0 1 0 0 0 1 0\n"
+    )
     m = s.materials
     assert m.count == 3
     # default material: white, Kd 1, Ks 0, Shine 1, T 0, ior 1
@@ -138,10 +142,12 @@ def test_cone_inside_only_faces_inwards():
     s = parse_nff(VIEW + "c 0 0 0 -1 0 0 2 -1\n", cone_segments=6)
     v = corners(s).reshape(-1, 3)
     n = s.tri_normals.transpose(2, 0, 1).reshape(-1, 3)
-    radial = v.copy(); radial[:, 2] = 0
+    radial = v.copy()
+    radial[:, 2] = 0
     assert np.all((n * radial).sum(axis=1) < 0)
     geo = np.cross(corners(s)[:, 1] - corners(s)[:, 0], corners(s)[:, 2] - corners(s)[:, 0])
-    centre = corners(s).mean(axis=1); centre[:, 2] = 0
+    centre = corners(s).mean(axis=1)
+    centre[:, 2] = 0
     assert np.all((geo * centre).sum(axis=1) < 0)
 
 
@@ -179,8 +185,23 @@ def test_concave_polygon_area_and_normals(shape, plane):
     pts2 = {
         "L": np.array([[0, 0], [2, 0], [2, 1], [1, 1], [1, 2], [0, 2]], float),
         "star": np.roll(star(), 1, axis=0),  # vertex 1 is a tip: a convex corner
-        "comb": np.array([[0, 0], [5, 0], [5, 3], [4, 3], [4, 1], [3, 1], [3, 3], [2, 3], [2, 1],
-                          [1, 1], [1, 3], [0, 3]], float),
+        "comb": np.array(
+            [
+                [0, 0],
+                [5, 0],
+                [5, 3],
+                [4, 3],
+                [4, 1],
+                [3, 1],
+                [3, 3],
+                [2, 3],
+                [2, 1],
+                [1, 1],
+                [1, 3],
+                [0, 3],
+            ],
+            float,
+        ),
     }[shape]
     zeros = np.zeros(len(pts2))
     pts = {
@@ -213,7 +234,9 @@ def test_large_concave_gear_like_polygon():
 def test_patch_smooth_with_normals():
     s = parse_nff(VIEW + "pp 3\n0 0 0 0 0 1\n1 0 0 0 0 2\n0 1 0 0 1 1\n")
     assert s.num_triangles == 1 and s.tri_smooth[0]
-    np.testing.assert_allclose(s.tri_normals[:, :, 0], [[0, 0, 1], [0, 0, 1], [0, 2 ** -0.5, 2 ** -0.5]])
+    np.testing.assert_allclose(
+        s.tri_normals[:, :, 0], [[0, 0, 1], [0, 0, 1], [0, 2**-0.5, 2**-0.5]]
+    )
 
 
 def test_patch_quad_triangulated_with_matching_normals():
@@ -227,8 +250,10 @@ def test_patch_quad_triangulated_with_matching_normals():
 
 
 def test_mixed_flat_and_smooth_order_kept():
-    s = parse_nff(VIEW + "p 3 0 0 0 1 0 0 0 1 0\npp 3 0 0 1 0 0 1 1 0 1 0 0 1 0 1 1 0 0 1\n"
-                  "p 3 0 0 2 1 0 2 0 1 2\n")
+    s = parse_nff(
+        VIEW + "p 3 0 0 0 1 0 0 0 1 0\npp 3 0 0 1 0 0 1 1 0 1 0 0 1 0 1 1 0 0 1\n"
+        "p 3 0 0 2 1 0 2 0 1 2\n"
+    )
     np.testing.assert_array_equal(s.tri_smooth, [False, True, False])
     np.testing.assert_array_equal(s.tri_vertices[0, 2], [0, 1, 2])
 
@@ -236,23 +261,34 @@ def test_mixed_flat_and_smooth_order_kept():
 def test_batched_triangles_match_single():
     rng = np.random.default_rng(2)
     tris = rng.normal(size=(20, 3, 3))
-    many = parse_nff("".join("p 3\n" + "%r %r %r\n" * 3 % tuple(np.ravel(t).tolist()) for t in tris.tolist()))
+    many = parse_nff(
+        "".join("p 3\n" + "%r %r %r\n" * 3 % tuple(np.ravel(t).tolist()) for t in tris.tolist())
+    )
     np.testing.assert_array_equal(corners(many), tris)
     nrm = rng.normal(size=(20, 3, 3))
     rows = np.concatenate([tris, nrm], axis=2)
-    pp = parse_nff("".join("pp 3\n" + "%r %r %r %r %r %r\n" * 3 % tuple(np.ravel(t).tolist()) for t in rows.tolist()))
+    pp = parse_nff(
+        "".join(
+            "pp 3\n" + "%r %r %r %r %r %r\n" * 3 % tuple(np.ravel(t).tolist())
+            for t in rows.tolist()
+        )
+    )
     np.testing.assert_array_equal(corners(pp), tris)
-    np.testing.assert_allclose(pp.tri_normals.transpose(2, 0, 1), nrm / np.linalg.norm(nrm, axis=2, keepdims=True))
+    np.testing.assert_allclose(
+        pp.tri_normals.transpose(2, 0, 1), nrm / np.linalg.norm(nrm, axis=2, keepdims=True)
+    )
 
 
 # Lexical matters ----------------------------------------------------------------------------
 
+
 def test_comments_crlf_tabs_scientific():
-    text = ("# a comment line\r\n" + VIEW.replace("\n", "  \r\n") +
-            "b 0 0 0 # trailing comment\r\n"
-            "#s 9 9 9 9\r\n"
-            "s\t1.11022e-16  -2.5E+01\t3e0 1.0e-1   \r\n"
-            "\r\n")
+    text = (
+        "# a comment line\r\n" + VIEW.replace("\n", "  \r\n") + "b 0 0 0 # trailing comment\r\n"
+        "#s 9 9 9 9\r\n"
+        "s\t1.11022e-16  -2.5E+01\t3e0 1.0e-1   \r\n"
+        "\r\n"
+    )
     s = parse_nff(text)
     assert s.num_spheres == 1
     np.testing.assert_array_equal(s.sph_center[:, 0], [1.11022e-16, -25.0, 3.0])
@@ -269,34 +305,54 @@ def test_error_line_numbers_with_crlf_and_comments():
 
 # Errors ---------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("text, line, words", [
-    ("v\nfrom 0 0 abc\nat 0 0 0\n", 2, ["expected 3 numbers after 'from'", "'abc'"]),
-    ("v\nfrom 0 0 1\nup 0 0 1\n", 3, ["expected 'at'", "'up'"]),
-    ("v\nfrom 0 -1 0\nat 0 0 0\nup 0 0 1\nangle 45\nhither 1\nresolution 0 10\n", 7, ["resolution"]),
-    ("v\nfrom 0 -1 0\nat 0 0 0\nup 0 0 1\nangle 45\nhither 1\nresolution 10 -5\n", 7, ["resolution"]),
-    ("v\nfrom 0 -1 0\nat 0 0 0\nup 0 0 1\nangle 200\nhither 1\nresolution 10 10\n", 5, ["angle"]),
-    ("v\nfrom 0 0 0\nat 0 0 0\nup 0 0 1\nangle 45\nhither 1\nresolution 10 10\n", 1, ["view"]),
-    ("s 0 0 0 1\nq 1 2 3\n", 2, ["unknown entity 'q'"]),
-    ("s 0 0 0 1\n\n\n7\n", 4, ["unexpected number '7'"]),
-    ("p 4\n0 0 0\n1 0 0\n", 3, ["unexpected end of file in polygon", "expected 4 vertices, got 2"]),
-    ("p 4\n0 0 0\n1 0 0\ns 0 0 0 1\n", 4, ["vertex 3", "'s'"]),
-    ("p x\n", 1, ["vertex count"]),
-    ("p 2\n0 0 0\n1 0 0\n", 1, ["at least 3"]),
-    ("pp 3\n0 0 0 0 0 1\n1 0 0 0 0 1\n0 1 0 0 0\n", 4, ["end of file", "got 2"]),
-    ("s 0 0 nan 1\n", 1, ["non-finite number"]),
-    ("s 1 2 3 4\ns 0 0 inf 1\ns 1 1 1 1\n", 2, ["non-finite number"]),
-    ("s 0 0 0 1\ns 0 1e400 0 1\n", 2, ["non-finite"]),
-    ("s 0 0 0 1\ns 0 0 0 0\ns 1 1 1 1\n", 2, ["radius"]),
-    ("s 0 0 0\n", 1, ["end of file", "sphere"]),
-    ("s 0 0 0 1\ns 0 0 0\ns 1 1 1 1\n", 3, ["expected 4 numbers after 's'", "'s'"]),
-    ("c\n0 0 0 1\n0 0 0 0.5\n", 1, ["degenerate cone"]),
-    ("c\n0 0 0 1\n0 0 1\n", 3, ["cone"]),
-    ("f 1 1 1 1 0 1 0\ns 0 0 0 1\n", 2, ["expected 8 numbers after 'f'", "'s'"]),
-    ("l 1 2\n", 1, ["end of file"]),
-    ("l 1 2 3 0.5 0.5\ns 0 0 0 1\n", 2, ["'s'"]),
-    ("b 0 0 zz\n", 1, ["'zz'"]),
-    (VIEW + VIEW, 8, ["second 'v'"]),
-])
+
+@pytest.mark.parametrize(
+    "text, line, words",
+    [
+        ("v\nfrom 0 0 abc\nat 0 0 0\n", 2, ["expected 3 numbers after 'from'", "'abc'"]),
+        ("v\nfrom 0 0 1\nup 0 0 1\n", 3, ["expected 'at'", "'up'"]),
+        (
+            "v\nfrom 0 -1 0\nat 0 0 0\nup 0 0 1\nangle 45\nhither 1\nresolution 0 10\n",
+            7,
+            ["resolution"],
+        ),
+        (
+            "v\nfrom 0 -1 0\nat 0 0 0\nup 0 0 1\nangle 45\nhither 1\nresolution 10 -5\n",
+            7,
+            ["resolution"],
+        ),
+        (
+            "v\nfrom 0 -1 0\nat 0 0 0\nup 0 0 1\nangle 200\nhither 1\nresolution 10 10\n",
+            5,
+            ["angle"],
+        ),
+        ("v\nfrom 0 0 0\nat 0 0 0\nup 0 0 1\nangle 45\nhither 1\nresolution 10 10\n", 1, ["view"]),
+        ("s 0 0 0 1\nq 1 2 3\n", 2, ["unknown entity 'q'"]),
+        ("s 0 0 0 1\n\n\n7\n", 4, ["unexpected number '7'"]),
+        (
+            "p 4\n0 0 0\n1 0 0\n",
+            3,
+            ["unexpected end of file in polygon", "expected 4 vertices, got 2"],
+        ),
+        ("p 4\n0 0 0\n1 0 0\ns 0 0 0 1\n", 4, ["vertex 3", "'s'"]),
+        ("p x\n", 1, ["vertex count"]),
+        ("p 2\n0 0 0\n1 0 0\n", 1, ["at least 3"]),
+        ("pp 3\n0 0 0 0 0 1\n1 0 0 0 0 1\n0 1 0 0 0\n", 4, ["end of file", "got 2"]),
+        ("s 0 0 nan 1\n", 1, ["non-finite number"]),
+        ("s 1 2 3 4\ns 0 0 inf 1\ns 1 1 1 1\n", 2, ["non-finite number"]),
+        ("s 0 0 0 1\ns 0 1e400 0 1\n", 2, ["non-finite"]),
+        ("s 0 0 0 1\ns 0 0 0 0\ns 1 1 1 1\n", 2, ["radius"]),
+        ("s 0 0 0\n", 1, ["end of file", "sphere"]),
+        ("s 0 0 0 1\ns 0 0 0\ns 1 1 1 1\n", 3, ["expected 4 numbers after 's'", "'s'"]),
+        ("c\n0 0 0 1\n0 0 0 0.5\n", 1, ["degenerate cone"]),
+        ("c\n0 0 0 1\n0 0 1\n", 3, ["cone"]),
+        ("f 1 1 1 1 0 1 0\ns 0 0 0 1\n", 2, ["expected 8 numbers after 'f'", "'s'"]),
+        ("l 1 2\n", 1, ["end of file"]),
+        ("l 1 2 3 0.5 0.5\ns 0 0 0 1\n", 2, ["'s'"]),
+        ("b 0 0 zz\n", 1, ["'zz'"]),
+        (VIEW + VIEW, 8, ["second 'v'"]),
+    ],
+)
 def test_malformed_input_raises_with_line(text, line, words):
     with pytest.raises(SceneFileError) as err:
         parse_nff(text, path="bad.nff")
@@ -342,7 +398,9 @@ def test_load_names_scene_after_file(tmp_path):
 
 # Round trips ------------------------------------------------------------------------------
 
-MIXED = VIEW + """b 0.1 0.2 0.3
+MIXED = (
+    VIEW
+    + """b 0.1 0.2 0.3
 l 1 2 3
 l -1 -2 5 0.3 0.4 0.5
 s 0 0 0 1
@@ -362,16 +420,29 @@ pp 3
 0 1 0 0.3 0 1
 s 5 5 5 0.5
 """
+)
 
 
 def assert_same_scene(a: Scene, b: Scene):
-    for field in ("tri_vertices", "tri_normals", "tri_smooth", "sph_center", "sph_radius",
-                  "light_position", "light_color", "background"):
+    for field in (
+        "tri_vertices",
+        "tri_normals",
+        "tri_smooth",
+        "sph_center",
+        "sph_radius",
+        "light_position",
+        "light_color",
+        "background",
+    ):
         np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
     for field in ("color", "kd", "ks", "shine", "transmittance", "ior"):
         va, vb = getattr(a.materials, field), getattr(b.materials, field)
-        np.testing.assert_array_equal(va[..., a.tri_material], vb[..., b.tri_material], err_msg=field)
-        np.testing.assert_array_equal(va[..., a.sph_material], vb[..., b.sph_material], err_msg=field)
+        np.testing.assert_array_equal(
+            va[..., a.tri_material], vb[..., b.tri_material], err_msg=field
+        )
+        np.testing.assert_array_equal(
+            va[..., a.sph_material], vb[..., b.sph_material], err_msg=field
+        )
     for field in ("eye", "at", "up"):
         np.testing.assert_array_equal(getattr(a.camera, field), getattr(b.camera, field))
     for field in ("fov", "width", "height", "hither"):
@@ -392,14 +463,27 @@ def test_round_trip_built_scene_with_awkward_numbers(tmp_path):
     rng = np.random.default_rng(3)
     tris = rng.normal(size=(30, 3, 3)) * 10.0 ** rng.integers(-20, 20, size=(30, 1, 1))
     spheres = np.column_stack([rng.normal(size=(40, 3)) / 3, rng.uniform(1e-9, 1, 40)])
-    mats = Materials(rng.uniform(size=(3, 3)), [1, 0.5, 0.2], [0, 0.5, 0.8], [1, 10, 100],
-                     [0, 0, 0.5], [1, 1.3, 1.5])
-    a = Scene.build(triangles=tris, triangle_normals=rng.normal(size=(30, 3, 3)),
-                    triangle_material=rng.integers(0, 3, 30), spheres=spheres,
-                    sphere_material=rng.integers(0, 3, 40), materials=mats,
-                    lights=[[1, 2, 3], [0.1, 1e-300, -7]], background=(0.1, 0.2, 0.3),
-                    camera=Camera(eye=[1 / 3, 2, 3], at=[0, 0, 0], up=[0, 0, 1], fov=33.3,
-                                  width=17, height=9, hither=1e-7))
+    mats = Materials(
+        rng.uniform(size=(3, 3)),
+        [1, 0.5, 0.2],
+        [0, 0.5, 0.8],
+        [1, 10, 100],
+        [0, 0, 0.5],
+        [1, 1.3, 1.5],
+    )
+    a = Scene.build(
+        triangles=tris,
+        triangle_normals=rng.normal(size=(30, 3, 3)),
+        triangle_material=rng.integers(0, 3, 30),
+        spheres=spheres,
+        sphere_material=rng.integers(0, 3, 40),
+        materials=mats,
+        lights=[[1, 2, 3], [0.1, 1e-300, -7]],
+        background=(0.1, 0.2, 0.3),
+        camera=Camera(
+            eye=[1 / 3, 2, 3], at=[0, 0, 0], up=[0, 0, 1], fov=33.3, width=17, height=9, hither=1e-7
+        ),
+    )
     save_nff(a, tmp_path / "a.nff")
     assert_same_scene(a, load_nff(tmp_path / "a.nff"))
 
@@ -428,14 +512,21 @@ unit_ish = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infin
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.lists(coord, min_size=9, max_size=9), st.lists(unit_ish, min_size=9, max_size=9),
-       st.booleans())
+@given(
+    st.lists(coord, min_size=9, max_size=9),
+    st.lists(unit_ish, min_size=9, max_size=9),
+    st.booleans(),
+)
 def test_triangle_numbers_round_trip_exactly(xs, ns, smooth):
     normals = np.reshape(ns, (1, 3, 3))
     assume(np.all(np.linalg.norm(normals, axis=2) > 1e-6))
     cam = Camera(eye=[0, -5, 0], at=[0, 0, 0], up=[0, 0, 1])
-    a = Scene.build(triangles=np.reshape(xs, (1, 3, 3)), triangle_normals=normals if smooth else None,
-                    lights=[[1, 1, 1]], camera=cam)
+    a = Scene.build(
+        triangles=np.reshape(xs, (1, 3, 3)),
+        triangle_normals=normals if smooth else None,
+        lights=[[1, 1, 1]],
+        camera=cam,
+    )
     b = parse_nff(format_nff(a))
     np.testing.assert_array_equal(b.tri_vertices, a.tri_vertices)
     np.testing.assert_array_equal(b.tri_normals, a.tri_normals)
@@ -444,8 +535,10 @@ def test_triangle_numbers_round_trip_exactly(xs, ns, smooth):
 
 # Example scenes and speed --------------------------------------------------------------------
 
-@pytest.mark.parametrize("path", sorted(glob.glob(str(REPO / "scenes" / "*.nff"))),
-                         ids=os.path.basename)
+
+@pytest.mark.parametrize(
+    "path", sorted(glob.glob(str(REPO / "scenes" / "*.nff"))), ids=os.path.basename
+)
 def test_example_scenes_load(path):
     s = load(path)
     assert s.num_primitives > 0 and s.num_lights > 0
@@ -462,7 +555,9 @@ def test_big_sphere_file_loads_fast(tmp_path):
     rows = rng.uniform(-1, 1, size=(n, 4))
     rows[:, 3] = np.abs(rows[:, 3]) + 1e-3
     path = tmp_path / "big.nff"
-    path.write_text("l 5 5 5\nf 1 1 1 1 0 1 0 1\n" + ("s %.6g %.6g %.6g %.6g\n" * n) % tuple(rows.ravel()))
+    path.write_text(
+        "l 5 5 5\nf 1 1 1 1 0 1 0 1\n" + ("s %.6g %.6g %.6g %.6g\n" * n) % tuple(rows.ravel())
+    )
     t = time.perf_counter()
     s = load(path)
     elapsed = time.perf_counter() - t

@@ -35,9 +35,14 @@ def quad(z, half, up=True):
 @pytest.fixture(scope="module")
 def lambert_scene():
     mats = Materials.single(color=(0.8, 0.6, 0.4), kd=0.9, ks=0.0, shine=1.0)
-    return Scene.build(spheres=[[0, 0, 0, 1]], materials=mats, lights=[[2, 3, 10]],
-                       light_colors=[[1.0, 0.5, 0.25]], background=(0.1, 0.2, 0.3),
-                       camera=camera([0, 0, 5], [0, 0, 0]))
+    return Scene.build(
+        spheres=[[0, 0, 0, 1]],
+        materials=mats,
+        lights=[[2, 3, 10]],
+        light_colors=[[1.0, 0.5, 0.25]],
+        background=(0.1, 0.2, 0.3),
+        camera=camera([0, 0, 5], [0, 0, 0]),
+    )
 
 
 @pytest.mark.parametrize("accel", ["none", "kd", "bsp"])
@@ -53,9 +58,11 @@ def test_lit_sphere_pixels_equal_lambert(lambert_scene, accel):
         assert disc > 0
         p = o + (-b - math.sqrt(disc)) * d
         n = p / np.linalg.norm(p)
-        l = light - p
-        l /= np.linalg.norm(l)
-        expected = 0.9 * np.array([0.8, 0.6, 0.4]) * np.array([1.0, 0.5, 0.25]) * max(n @ l, 0.0)
+        to_light = light - p
+        to_light /= np.linalg.norm(to_light)
+        expected = (
+            0.9 * np.array([0.8, 0.6, 0.4]) * np.array([1.0, 0.5, 0.25]) * max(n @ to_light, 0.0)
+        )
         np.testing.assert_allclose(img[j, i], expected, rtol=2e-4, atol=2e-5)
         checked += 1
     assert checked == 5
@@ -69,11 +76,19 @@ def test_miss_equals_background(lambert_scene):
 
 @pytest.fixture(scope="module")
 def shadow_scene():
-    mats = Materials.concat([Materials.single((1, 1, 1), kd=1.0), Materials.single((0.5, 0.5, 0.5), kd=1.0)])
-    return Scene.build(triangles=quad(0.0, 10), triangle_material=[0, 0], spheres=[[0, 0, 1, 0.5]],
-                       sphere_material=[1], materials=mats,
-                       lights=[[0, 0, 10], [8, 0, 6]], light_colors=[[0.7] * 3, [0.2] * 3],
-                       camera=camera([0, -5, 5], [0, 0, 0], up=(0, 0, 1)))
+    mats = Materials.concat(
+        [Materials.single((1, 1, 1), kd=1.0), Materials.single((0.5, 0.5, 0.5), kd=1.0)]
+    )
+    return Scene.build(
+        triangles=quad(0.0, 10),
+        triangle_material=[0, 0],
+        spheres=[[0, 0, 1, 0.5]],
+        sphere_material=[1],
+        materials=mats,
+        lights=[[0, 0, 10], [8, 0, 6]],
+        light_colors=[[0.7] * 3, [0.2] * 3],
+        camera=camera([0, -5, 5], [0, 0, 0], up=(0, 0, 1)),
+    )
 
 
 def test_shadowed_pixel_has_no_diffuse_from_the_blocked_light(shadow_scene):
@@ -95,14 +110,25 @@ def test_shadowed_pixel_has_no_diffuse_from_the_blocked_light(shadow_scene):
 
 @pytest.fixture(scope="module")
 def mirror_scene():
-    mats = Materials.concat([
-        Materials.single((1, 1, 1), kd=0.0, ks=0.8, shine=50.0),      # the mirror
-        Materials.single((1.0, 0.2, 0.1), kd=0.5, ks=0.0, shine=1.0),  # a matte ball behind the eye
-    ])
-    return Scene.build(triangles=quad(0.0, 10), triangle_material=[0, 0], spheres=[[0, 0, 10, 1]],
-                       sphere_material=[1], materials=mats, lights=[[0, 0, 7]],
-                       light_colors=[[1.0, 1.0, 1.0]], background=(0.3, 0.3, 0.9),
-                       camera=camera([0, 0, 5], [0, 0, 0]))
+    mats = Materials.concat(
+        [
+            Materials.single((1, 1, 1), kd=0.0, ks=0.8, shine=50.0),  # the mirror
+            Materials.single(
+                (1.0, 0.2, 0.1), kd=0.5, ks=0.0, shine=1.0
+            ),  # a matte ball behind the eye
+        ]
+    )
+    return Scene.build(
+        triangles=quad(0.0, 10),
+        triangle_material=[0, 0],
+        spheres=[[0, 0, 10, 1]],
+        sphere_material=[1],
+        materials=mats,
+        lights=[[0, 0, 7]],
+        light_colors=[[1.0, 1.0, 1.0]],
+        background=(0.3, 0.3, 0.9),
+        camera=camera([0, 0, 5], [0, 0, 0]),
+    )
 
 
 def test_mirror_shows_the_ball_behind_the_camera(mirror_scene):
@@ -122,11 +148,13 @@ def test_reflected_miss_returns_weighted_background(mirror_scene):
     img = jaxrt.render(mirror_scene, accel="kd", max_depth=1).image
     o, d = pixel_ray(mirror_scene.camera, 2, 2)
     p = o + (-o[2] / d[2]) * d
-    l = mirror_scene.light_position[:, 0] - p
-    l /= np.linalg.norm(l)
-    r = -l + 2 * l[2] * np.array([0, 0, 1.0])
+    to_light = mirror_scene.light_position[:, 0] - p
+    to_light /= np.linalg.norm(to_light)
+    r = -to_light + 2 * to_light[2] * np.array([0, 0, 1.0])
     spec = 0.8 * max(r @ -d, 0) ** 50
-    np.testing.assert_allclose(img[2, 2], 0.8 * np.array([0.3, 0.3, 0.9]) + spec, rtol=2e-4, atol=1e-6)
+    np.testing.assert_allclose(
+        img[2, 2], 0.8 * np.array([0.3, 0.3, 0.9]) + spec, rtol=2e-4, atol=1e-6
+    )
 
 
 def test_result_fields_and_statistics(shadow_scene):
@@ -134,7 +162,11 @@ def test_result_fields_and_statistics(shadow_scene):
     assert r.image.shape == (SIZE, SIZE, 3) and r.image.dtype == np.float32
     assert set(r.timings) >= {"build", "compile", "execute", "total"}
     assert list(k for k in r.stats if k not in ("totals", "rays")) == [
-        "primary", "reflection1", "reflection2", "shadow"]
+        "primary",
+        "reflection1",
+        "reflection2",
+        "shadow",
+    ]
     prim = r.stats["primary"]
     assert prim["rays"].shape == (SIZE, SIZE) and prim["rays"].sum() == SIZE * SIZE
     assert prim["leaves"].sum() >= SIZE * SIZE and prim["tests"].sum() > 0

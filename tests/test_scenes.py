@@ -10,8 +10,8 @@ from jaxrt.errors import SceneError
 from jaxrt.scenes._balls import canonical_directions, sphereflake_count
 from jaxrt.scenes._tree import TRIANGLES_PER_BRANCH, branch_count
 
-
 # --- balls ---------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("sf", [0, 1, 2, 3])
 def test_balls_counts(sf):
@@ -25,7 +25,7 @@ def test_balls_full_size():
     scene = scenes.balls(6)
     assert scene.num_spheres == 597871
     assert (scene.num_triangles, scene.num_lights) == (2, 3)
-    assert np.isclose(scene.sph_radius.min(), 0.5 / 3 ** 6)
+    assert np.isclose(scene.sph_radius.min(), 0.5 / 3**6)
     lo = (scene.sph_center - scene.sph_radius).min(axis=1)
     hi = (scene.sph_center + scene.sph_radius).max(axis=1)
     np.testing.assert_allclose(lo, [-0.942, -0.942, -0.5], atol=1e-3)
@@ -33,11 +33,19 @@ def test_balls_full_size():
 
 
 def test_canonical_directions_match_spec():
-    expected = np.array([
-        [0.408248, 0.408248, 0.816497], [0.965926, 0.258819, 0], [0.258819, 0.965926, 0],
-        [-0.557678, 0.149429, 0.816497], [-0.707107, 0.707107, 0], [-0.965926, -0.258819, 0],
-        [0.149429, -0.557678, 0.816497], [-0.258819, -0.965926, 0], [0.707107, -0.707107, 0],
-    ])
+    expected = np.array(
+        [
+            [0.408248, 0.408248, 0.816497],
+            [0.965926, 0.258819, 0],
+            [0.258819, 0.965926, 0],
+            [-0.557678, 0.149429, 0.816497],
+            [-0.707107, 0.707107, 0],
+            [-0.965926, -0.258819, 0],
+            [0.149429, -0.557678, 0.816497],
+            [-0.258819, -0.965926, 0],
+            [0.707107, -0.707107, 0],
+        ]
+    )
     np.testing.assert_allclose(canonical_directions(), expected, atol=1e-6)
 
 
@@ -100,6 +108,7 @@ def test_balls_scene_setup():
 
 
 # --- tree ----------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("sf", [1, 2, 3])
 def test_tree_counts(sf):
@@ -183,6 +192,7 @@ def test_tree_scene_setup():
 
 # --- ships ---------------------------------------------------------------------------------
 
+
 def test_ships_counts_and_materials():
     scene = scenes.ships()
     assert (scene.num_triangles, scene.num_spheres, scene.num_lights) == (1004, 13, 2)
@@ -209,8 +219,9 @@ def test_ships_in_view():
     f = cam.at - cam.eye
     f /= np.linalg.norm(f)
     # Everything but the sea lies in front of the camera, within the field of view.
-    pts = np.concatenate([scene.tri_vertices[:, :, 2:].transpose(0, 2, 1).reshape(-1, 3),
-                          scene.sph_center.T])
+    pts = np.concatenate(
+        [scene.tri_vertices[:, :, 2:].transpose(0, 2, 1).reshape(-1, 3), scene.sph_center.T]
+    )
     d = pts - cam.eye
     depth = d @ f
     assert depth.min() > 0
@@ -219,6 +230,7 @@ def test_ships_in_view():
 
 
 # --- registry and table --------------------------------------------------------------------
+
 
 def test_registry_names_and_get():
     assert set(scenes.names()) == {"ships", "tree", "balls", "default"}
@@ -230,16 +242,19 @@ def test_registry_names_and_get():
     assert (d.camera.width, d.camera.height) == (256, 256)
 
 
-@pytest.mark.parametrize("name,kwargs", [
-    ("nope", {}),
-    ("ships", {"size_factor": 1}),
-    ("default", {"size_factor": 2}),
-    ("balls", {"size_factor": -1}),
-    ("balls", {"size_factor": 100}),
-    ("tree", {"size_factor": 1000}),
-    ("tree", {"size_factor": 2.5}),
-    ("balls", {"size_factor": True}),
-])
+@pytest.mark.parametrize(
+    "name,kwargs",
+    [
+        ("nope", {}),
+        ("ships", {"size_factor": 1}),
+        ("default", {"size_factor": 2}),
+        ("balls", {"size_factor": -1}),
+        ("balls", {"size_factor": 100}),
+        ("tree", {"size_factor": 1000}),
+        ("tree", {"size_factor": 2.5}),
+        ("balls", {"size_factor": True}),
+    ],
+)
 def test_registry_errors(name, kwargs):
     with pytest.raises(SceneError) as info:
         scenes.get(name, **kwargs)
@@ -274,15 +289,27 @@ def test_table1():
 
 # --- NFF round trip ------------------------------------------------------------------------
 
+
 def _resolved_materials(scene, kind):
     ids = scene.tri_material if kind == "tri" else scene.sph_material
     m = scene.materials
-    return np.concatenate([m.color[:, ids], m.kd[None, ids], m.ks[None, ids], m.shine[None, ids],
-                           m.transmittance[None, ids], m.ior[None, ids]])
+    return np.concatenate(
+        [
+            m.color[:, ids],
+            m.kd[None, ids],
+            m.ks[None, ids],
+            m.shine[None, ids],
+            m.transmittance[None, ids],
+            m.ior[None, ids],
+        ]
+    )
 
 
-@pytest.mark.parametrize("make", [scenes.ships, lambda: scenes.balls(2), lambda: scenes.tree(1)],
-                         ids=["ships", "balls2", "tree1"])
+@pytest.mark.parametrize(
+    "make",
+    [scenes.ships, lambda: scenes.balls(2), lambda: scenes.tree(1)],
+    ids=["ships", "balls2", "tree1"],
+)
 def test_nff_round_trip(make, tmp_path):
     io = pytest.importorskip("jaxrt.io")
     scene = make()
@@ -290,13 +317,26 @@ def test_nff_round_trip(make, tmp_path):
     io.save_nff(scene, path)
     back = io.load_nff(path)
     assert (back.num_triangles, back.num_spheres, back.num_lights) == (
-        scene.num_triangles, scene.num_spheres, scene.num_lights)
-    for field in ("tri_vertices", "tri_normals", "sph_center", "sph_radius", "light_position",
-                  "light_color", "background"):
-        np.testing.assert_allclose(getattr(back, field), getattr(scene, field), rtol=1e-12,
-                                   atol=1e-12, err_msg=field)
+        scene.num_triangles,
+        scene.num_spheres,
+        scene.num_lights,
+    )
+    for field in (
+        "tri_vertices",
+        "tri_normals",
+        "sph_center",
+        "sph_radius",
+        "light_position",
+        "light_color",
+        "background",
+    ):
+        np.testing.assert_allclose(
+            getattr(back, field), getattr(scene, field), rtol=1e-12, atol=1e-12, err_msg=field
+        )
     np.testing.assert_array_equal(back.tri_smooth, scene.tri_smooth)
     for kind in ("tri", "sph"):
-        np.testing.assert_allclose(_resolved_materials(back, kind), _resolved_materials(scene, kind))
+        np.testing.assert_allclose(
+            _resolved_materials(back, kind), _resolved_materials(scene, kind)
+        )
     for field in ("eye", "at", "up", "fov", "width", "height", "hither"):
         np.testing.assert_allclose(getattr(back.camera, field), getattr(scene.camera, field))

@@ -16,8 +16,11 @@ from hypothesis import strategies as st
 import jaxrt
 
 N_RAYS = 512  # one ray count for every example: one compile per mode
-SETTINGS = settings(max_examples=20, deadline=None,
-                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+SETTINGS = settings(
+    max_examples=20,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 
 
 def t_close(a, b, cos=1.0):
@@ -61,7 +64,7 @@ def scenes(draw):
         ring = rng.uniform(-1, 1, (9, 3))
         k = min(8, n_tri)
         tris[:k, 0] = ring[0]
-        tris[:k, 1] = ring[1:k + 1]
+        tris[:k, 1] = ring[1 : k + 1]
         tris[:k, 2] = np.roll(ring[1:9], -1, axis=0)[:k]
     sph = np.concatenate([rng.uniform(-1, 1, (n_sph, 3)), rng.uniform(0.02, 0.4, (n_sph, 1))], 1)
     if draw(st.booleans()):  # coincident duplicates
@@ -88,14 +91,16 @@ def make_rays(scene, tree, seed):
     if scene.num_triangles:
         v = scene.tri_vertices
         idx = rng.integers(0, scene.num_triangles, k)
-        target = np.where(rng.random((k, 1)) < 0.5, v[0][:, idx].T, (v[0][:, idx].T + v[1][:, idx].T) / 2)
-        d[k:2 * k] = target - o[k:2 * k]
+        target = np.where(
+            rng.random((k, 1)) < 0.5, v[0][:, idx].T, (v[0][:, idx].T + v[1][:, idx].T) / 2
+        )
+        d[k : 2 * k] = target - o[k : 2 * k]
     # Rays starting exactly on split planes.
     if tree.arrays is not None:
         inner = np.flatnonzero(tree.arrays.axis < 3)
         if inner.size:
             pick = rng.choice(inner, k)
-            o[2 * k:3 * k, tree.arrays.axis[pick]] = tree.arrays.split[pick]
+            o[2 * k : 3 * k, tree.arrays.axis[pick]] = tree.arrays.split[pick]
     bad = ~np.any(d != 0, axis=1)
     d[bad] = [0, 0, 1]
     return o, d
@@ -165,7 +170,8 @@ def test_intersect_under_the_public_api_returns_numpy_per_ray():
 
 def test_renders_with_none_bsp_and_kd_agree():
     scene = jaxrt.scenes.get("balls", size_factor=1).replace(
-        camera=jaxrt.scenes.get("balls", size_factor=1).camera.with_resolution(33, 33))
+        camera=jaxrt.scenes.get("balls", size_factor=1).camera.with_resolution(33, 33)
+    )
     results = {a: jaxrt.render(scene, accel=a) for a in ("none", "bsp", "kd")}
     images = {a: r.image for a, r in results.items()}
     # Statistics tell the trees from brute force: nodes visited, and fewer tests per ray.

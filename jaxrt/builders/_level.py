@@ -101,9 +101,11 @@ class SahCost:
     empty_bonus: float = 1.0
 
     def __post_init__(self):
-        for name, ok, what in (("traversal_cost", lambda v: v >= 0, ">= 0"),
-                               ("intersection_cost", lambda v: v > 0, "> 0"),
-                               ("empty_bonus", lambda v: 0 < v <= 1, "in (0, 1]")):
+        for name, ok, what in (
+            ("traversal_cost", lambda v: v >= 0, ">= 0"),
+            ("intersection_cost", lambda v: v > 0, "> 0"),
+            ("empty_bonus", lambda v: 0 < v <= 1, "in (0, 1]"),
+        ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, numbers.Real):
                 raise TypeError(f"{name} must be a real number, got {value!r}")
@@ -120,8 +122,9 @@ class SahCost:
         """``2 C_I / S``: turns the children's half surface areas into their share of the cost."""
         return 2.0 * self.intersection_cost / node_area
 
-    def split(self, half_l, n_l, half_r, n_r, *, node_area=None, inv_node_area=None,
-              factor=None, out=None):
+    def split(
+        self, half_l, n_l, half_r, n_r, *, node_area=None, inv_node_area=None, factor=None, out=None
+    ):
         """Costs of splits: ``lambda * (C_T + C_I (S_L N_L + S_R N_R) / S)``.
 
         ``half_l``, ``half_r``: the children's half surface areas ``S_L / 2``, ``S_R / 2``;
@@ -153,8 +156,9 @@ class SahCost:
         """Expected cost of a tree: ``(C_T sum_interior S + C_I sum_leaves N S) / S_root``
         (no empty bonus; 0 for a root of zero area)."""
         inv_root = 1.0 / root_area if root_area > 0 else 0.0
-        return (self.traversal_cost * interior_area
-                + self.intersection_cost * leaf_area_refs) * inv_root
+        return (
+            self.traversal_cost * interior_area + self.intersection_cost * leaf_area_refs
+        ) * inv_root
 
 
 # ----------------------------------------------------------------------------------------------
@@ -178,7 +182,7 @@ class Prepared:
         slo, shi = plo.min(axis=1), phi.max(axis=1)
         extent = float(np.max(shi - slo))
         magnitude = float(max(np.max(np.abs(slo)), np.max(np.abs(shi))))
-        self.eps = eps = PAD_RELATIVE * extent + 2.0 ** -22 * magnitude + 1e-30
+        self.eps = eps = PAD_RELATIVE * extent + 2.0**-22 * magnitude + 1e-30
         self.prim_lo = plo - eps
         self.prim_hi = phi + eps
         self.lo, self.hi = round_out_f32(slo - 2 * eps, shi + 2 * eps)
@@ -193,23 +197,25 @@ def clip_triangles_to_plane(v, axis, s, eps):
     """
     k = v.shape[2]
     cols = np.arange(k)
-    d = v[:, axis, cols] - s                                   # (3 corners, K)
+    d = v[:, axis, cols] - s  # (3 corners, K)
     inf = np.inf
     # Candidate points: 3 corners and 3 edge/plane intersections.
     i0 = np.array([0, 1, 2])
     i1 = np.array([1, 2, 0])
-    da, db = d[i0], d[i1]                                      # (3 edges, K)
+    da, db = d[i0], d[i1]  # (3 edges, K)
     crosses = (da * db) < 0
     denom = np.where(crosses, da - db, 1.0)
-    t = np.where(crosses, da / denom, 0.0)                     # (3 edges, K)
-    p = v[i0] + t[:, None, :] * (v[i1] - v[i0])                # (3 edges, 3 axes, K)
-    p[:, axis, cols] = s                                       # exactly on the plane
+    t = np.where(crosses, da / denom, 0.0)  # (3 edges, K)
+    p = v[i0] + t[:, None, :] * (v[i1] - v[i0])  # (3 edges, 3 axes, K)
+    p[:, axis, cols] = s  # exactly on the plane
     out = []
     for keep in (d <= 0, d >= 0):
         mask_c = keep[:, None, :]
         mask_e = crosses[:, None, :]
         lo = np.minimum(np.where(mask_c, v, inf).min(axis=0), np.where(mask_e, p, inf).min(axis=0))
-        hi = np.maximum(np.where(mask_c, v, -inf).max(axis=0), np.where(mask_e, p, -inf).max(axis=0))
+        hi = np.maximum(
+            np.where(mask_c, v, -inf).max(axis=0), np.where(mask_e, p, -inf).max(axis=0)
+        )
         out += [lo - eps, hi + eps]
     return tuple(out)
 
@@ -230,13 +236,13 @@ class Level:
     with ``np.repeat`` over the node counts ``n`` (sequential, cheaper than gathers).
     """
 
-    lo: np.ndarray                 # (3, M) node boxes (float32 values as float64)
+    lo: np.ndarray  # (3, M) node boxes (float32 values as float64)
     hi: np.ndarray
-    n: np.ndarray                  # (M,) references per node
-    r_node: np.ndarray             # (R,) local node index of each reference (non-decreasing)
-    r_prim: np.ndarray             # (R,) primitive id of each reference
-    box: np.ndarray | None         # (6, R) float32 bounds (rows 0-2 lower, 3-5 upper), if carried
-    bad: np.ndarray                # (M,) "no progress" splits on each node's path
+    n: np.ndarray  # (M,) references per node
+    r_node: np.ndarray  # (R,) local node index of each reference (non-decreasing)
+    r_prim: np.ndarray  # (R,) primitive id of each reference
+    box: np.ndarray | None  # (6, R) float32 bounds (rows 0-2 lower, 3-5 upper), if carried
+    bad: np.ndarray  # (M,) "no progress" splits on each node's path
 
     @property
     def r_lo(self) -> np.ndarray | None:
@@ -251,14 +257,14 @@ class Level:
 class _Classified:
     """The references of a level's split nodes (``sp``), classified against their planes."""
 
-    sp: np.ndarray                 # (K,) split nodes, in order
-    ns: np.ndarray                 # (K,) their reference counts
-    s_sp: np.ndarray               # (K,) their planes, float32
-    idx: np.ndarray                # (T,) positions of their references in the level
-    s_i: np.ndarray                # (T,) each reference's plane, float32
-    go_l: np.ndarray               # (T,) reference goes left / right
+    sp: np.ndarray  # (K,) split nodes, in order
+    ns: np.ndarray  # (K,) their reference counts
+    s_sp: np.ndarray  # (K,) their planes, float32
+    idx: np.ndarray  # (T,) positions of their references in the level
+    s_i: np.ndarray  # (T,) each reference's plane, float32
+    go_l: np.ndarray  # (T,) reference goes left / right
     go_r: np.ndarray
-    nl_k: np.ndarray               # (K,) references per left / right child
+    nl_k: np.ndarray  # (K,) references per left / right child
     nr_k: np.ndarray
 
 
@@ -283,13 +289,27 @@ class LevelTree:
     def finish(self, *, kind: str, params: dict, build_seconds: float) -> TreeArrays:
         """The :class:`~jaxrt.tree.TreeArrays` with its complete :class:`~jaxrt.tree.TreeStats`."""
         stats = TreeStats(
-            kind=kind, nodes=int(self.axis.shape[0]), leaves=self.leaves,
-            empty_leaves=self.empty_leaves, depth=self.depth,
-            references=int(self.leaf_prims.shape[0]), primitives=self.primitives,
-            sah_cost=self.sah_cost, build_seconds=build_seconds, params=params,
+            kind=kind,
+            nodes=int(self.axis.shape[0]),
+            leaves=self.leaves,
+            empty_leaves=self.empty_leaves,
+            depth=self.depth,
+            references=int(self.leaf_prims.shape[0]),
+            primitives=self.primitives,
+            sah_cost=self.sah_cost,
+            build_seconds=build_seconds,
+            params=params,
         )
-        return TreeArrays(axis=self.axis, split=self.split, child=self.child, count=self.count,
-                          leaf_prims=self.leaf_prims, lo=self.lo, hi=self.hi, stats=stats)
+        return TreeArrays(
+            axis=self.axis,
+            split=self.split,
+            child=self.child,
+            count=self.count,
+            leaf_prims=self.leaf_prims,
+            lo=self.lo,
+            hi=self.hi,
+            stats=stats,
+        )
 
 
 class _Output:
@@ -297,8 +317,8 @@ class _Output:
 
     def __init__(self):
         self.axis, self.split, self.child, self.count, self.leaf_prims = [], [], [], [], []
-        self.base = 0           # global index of the current level's first node
-        self.references = 0     # entries of leaf_prims so far (next free offset)
+        self.base = 0  # global index of the current level's first node
+        self.references = 0  # entries of leaf_prims so far (next free offset)
         self.leaves = 0
         self.empty_leaves = 0
         self.sah_interior = 0.0
@@ -356,10 +376,19 @@ class LevelBuilder:
             chooser then gets ``level.box = None``).
     """
 
-    def __init__(self, prep: Prepared, choose: Chooser, *, cost: SahCost, max_depth: int,
-                 min_prims: int, max_no_progress: int | None = None,
-                 max_references: int | None = None, clip_triangles: bool = False,
-                 carry_bounds: bool = True):
+    def __init__(
+        self,
+        prep: Prepared,
+        choose: Chooser,
+        *,
+        cost: SahCost,
+        max_depth: int,
+        min_prims: int,
+        max_no_progress: int | None = None,
+        max_references: int | None = None,
+        clip_triangles: bool = False,
+        carry_bounds: bool = True,
+    ):
         if clip_triangles and not carry_bounds:
             raise ValueError("clip_triangles needs carry_bounds")
         self.prep = prep
@@ -395,11 +424,17 @@ class LevelBuilder:
             level = self._partition(level, axis, split, cls)
 
         return LevelTree(
-            axis=np.concatenate(out.axis), split=np.concatenate(out.split),
-            child=np.concatenate(out.child), count=np.concatenate(out.count),
+            axis=np.concatenate(out.axis),
+            split=np.concatenate(out.split),
+            child=np.concatenate(out.child),
+            count=np.concatenate(out.count),
             leaf_prims=np.concatenate(out.leaf_prims).astype(np.int32),
-            lo=prep.lo.copy(), hi=prep.hi.copy(), leaves=out.leaves,
-            empty_leaves=out.empty_leaves, depth=depth, primitives=prep.num_prims,
+            lo=prep.lo.copy(),
+            hi=prep.hi.copy(),
+            leaves=out.leaves,
+            empty_leaves=out.empty_leaves,
+            depth=depth,
+            primitives=prep.num_prims,
             sah_cost=self.cost.tree(out.sah_interior, out.sah_leaves, root_sa),
         )
 
@@ -416,10 +451,15 @@ class LevelBuilder:
         if not self.carry_bounds:
             gbox = box.reshape(-1)
             box = None
-        level = Level(lo=node_lo, hi=node_hi, n=np.array([n_prims], np.int64),
-                      r_node=np.zeros(n_prims, np.int64),
-                      r_prim=np.arange(n_prims, dtype=np.int64), box=box,
-                      bad=np.zeros(1, np.int64))
+        level = Level(
+            lo=node_lo,
+            hi=node_hi,
+            n=np.array([n_prims], np.int64),
+            r_node=np.zeros(n_prims, np.int64),
+            r_prim=np.arange(n_prims, dtype=np.int64),
+            box=box,
+            bad=np.zeros(1, np.int64),
+        )
         return level, gbox
 
     def _choose_splits(self, level: Level, sa, depth):
@@ -465,11 +505,13 @@ class LevelBuilder:
         del where_l
         nl_k = np.bincount(ref_rank[go_l], minlength=sp.size)
         nr_k = np.bincount(ref_rank[go_r], minlength=sp.size)
-        return _Classified(sp=sp, ns=ns, s_sp=s_sp, idx=idx, s_i=s_i, go_l=go_l, go_r=go_r,
-                           nl_k=nl_k, nr_k=nr_k)
+        return _Classified(
+            sp=sp, ns=ns, s_sp=s_sp, idx=idx, s_i=s_i, go_l=go_l, go_r=go_r, nl_k=nl_k, nr_k=nr_k
+        )
 
-    def _stop_splits(self, level: Level, axis, split, leaf, cls: _Classified,
-                     references: int) -> _Classified:
+    def _stop_splits(
+        self, level: Level, axis, split, leaf, cls: _Classified, references: int
+    ) -> _Classified:
         """Apply the stopping rules that need the classification (no progress, reference
         budget): the stopped nodes become leaves in ``axis``/``split``/``leaf`` (in place) and
         leave ``cls``. Updates ``level.bad`` for the split nodes."""
@@ -495,15 +537,30 @@ class LevelBuilder:
         leaf[sp[stop_k]] = True
         keep = ~np.repeat(stop_k, ns)
         go = ~stop_k
-        return _Classified(sp=sp[go], ns=ns[go], s_sp=cls.s_sp[go], idx=cls.idx[keep],
-                           s_i=cls.s_i[keep], go_l=cls.go_l[keep], go_r=cls.go_r[keep],
-                           nl_k=nl_k[go], nr_k=nr_k[go])
+        return _Classified(
+            sp=sp[go],
+            ns=ns[go],
+            s_sp=cls.s_sp[go],
+            idx=cls.idx[keep],
+            s_i=cls.s_i[keep],
+            go_l=cls.go_l[keep],
+            go_r=cls.go_r[keep],
+            nl_k=nl_k[go],
+            nr_k=nr_k[go],
+        )
 
     def _partition(self, level: Level, axis, split, cls: _Classified) -> Level:
         """The next level: the children of the split nodes (interleaved left, right) and their
         references, with bounds clipped to the child."""
-        sp, ns, nl_k, nr_k, idx, go_l, go_r = (cls.sp, cls.ns, cls.nl_k, cls.nr_k, cls.idx,
-                                               cls.go_l, cls.go_r)
+        sp, ns, nl_k, nr_k, idx, go_l, go_r = (
+            cls.sp,
+            cls.ns,
+            cls.nl_k,
+            cls.nr_k,
+            cls.idx,
+            cls.go_l,
+            cls.go_r,
+        )
         n_split = sp.size
         r_prim = level.r_prim
         # Children boxes, interleaved (left, right).
@@ -548,14 +605,22 @@ class LevelBuilder:
                     d_l = dest_l[(np.cumsum(go_l) - 1)[b]]
                     d_r = dest_r[(np.cumsum(go_r) - 1)[b]]
                     ax_b = np.repeat(a_sp, ns)[b]
-                    valid = self._clip(r_prim[idx[b]], ax_b, cls.s_i[b].astype(np.float64),
-                                       d_l, d_r, new_box)
+                    valid = self._clip(
+                        r_prim[idx[b]], ax_b, cls.s_i[b].astype(np.float64), d_l, d_r, new_box
+                    )
                     if valid is not None:
                         new_box, new_prim = new_box[:, valid], new_prim[valid]
                         new_node = new_node[valid]
                         counts = np.bincount(new_node, minlength=2 * n_split)
-        return Level(lo=new_lo, hi=new_hi, n=counts, r_node=new_node, r_prim=new_prim,
-                     box=new_box, bad=np.repeat(level.bad[sp], 2))
+        return Level(
+            lo=new_lo,
+            hi=new_hi,
+            n=counts,
+            r_node=new_node,
+            r_prim=new_prim,
+            box=new_box,
+            bad=np.repeat(level.bad[sp], 2),
+        )
 
     def _clip(self, tri, ax, s, d_l, d_r, new_box):
         """Tighten the child bounds of triangles straddling their node's plane.
@@ -602,7 +667,17 @@ def check_kwargs(name: str, given: dict, defaults: dict) -> dict:
 
 def empty_tree(prep: Prepared) -> LevelTree:
     """The tree of a scene without primitives: one empty leaf."""
-    return LevelTree(axis=np.array([LEAF], np.int32), split=np.zeros(1, np.float32),
-                     child=np.zeros(1, np.int32), count=np.zeros(1, np.int32),
-                     leaf_prims=np.zeros(0, np.int32), lo=prep.lo, hi=prep.hi, leaves=1,
-                     empty_leaves=1, depth=0, primitives=0, sah_cost=0.0)
+    return LevelTree(
+        axis=np.array([LEAF], np.int32),
+        split=np.zeros(1, np.float32),
+        child=np.zeros(1, np.int32),
+        count=np.zeros(1, np.int32),
+        leaf_prims=np.zeros(0, np.int32),
+        lo=prep.lo,
+        hi=prep.hi,
+        leaves=1,
+        empty_leaves=1,
+        depth=0,
+        primitives=0,
+        sah_cost=0.0,
+    )

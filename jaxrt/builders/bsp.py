@@ -115,10 +115,15 @@ def build_bsp(scene, **kwargs) -> TreeArrays:
     else:
         budget = params["max_refs_per_prim"]
         builder = LevelBuilder(
-            prep, _choose_midpoint, cost=cost, max_depth=params["max_depth"],
-            min_prims=params["min_prims"], max_no_progress=params["max_no_progress"],
+            prep,
+            _choose_midpoint,
+            cost=cost,
+            max_depth=params["max_depth"],
+            min_prims=params["min_prims"],
+            max_no_progress=params["max_no_progress"],
             max_references=None if budget is None else int(budget * n),
-            clip_triangles=False, carry_bounds=False,
+            clip_triangles=False,
+            carry_bounds=False,
         )
         tree = builder.run()
     return tree.finish(kind="bsp", params=params, build_seconds=time.perf_counter() - t0)

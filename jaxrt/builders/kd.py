@@ -197,13 +197,13 @@ def _choose_dense(sah: SahCost, nodes, n, start, node_lo, node_hi, sa, box_lo, b
         dhi[a, loc] = box_hi[a * r + ref]
     dlo = dlo.reshape(3, k, p)
     dhi = dhi.reshape(3, k, p)
-    cand = np.concatenate([dlo, dhi], axis=2)                       # (3, K, 2p)
+    cand = np.concatenate([dlo, dhi], axis=2)  # (3, K, 2p)
     # Counts by a loop over the p slots (a reduction over a short last axis is slow).
     nl = np.zeros(cand.shape, np.int16)
     nr = np.zeros(cand.shape, np.int16)
     for j in range(p):
-        nl += dlo[:, :, j:j + 1] <= cand
-        nr += dhi[:, :, j:j + 1] >= cand
+        nl += dlo[:, :, j : j + 1] <= cand
+        nr += dhi[:, :, j : j + 1] >= cand
     lo = node_lo[:, nodes]
     hi = node_hi[:, nodes]
     ext = hi - lo
@@ -216,7 +216,7 @@ def _choose_dense(sah: SahCost, nodes, n, start, node_lo, node_hi, sa, box_lo, b
         cross, side = eb * ec, eb + ec
         sa_l = cross + (c[a] - lo[a][:, None]) * side
         sa_r = cross + (hi[a][:, None] - c[a]) * side
-        with np.errstate(invalid="ignore"):          # padding slots: inf * 0
+        with np.errstate(invalid="ignore"):  # padding slots: inf * 0
             ca = sah.split(sa_l, nl[a], sa_r, nr[a], node_area=node_sa, out=sa_l)
         ok = (c[a] > lo[a][:, None]) & (c[a] < hi[a][:, None])
         cost[a] = np.where(ok, ca, np.inf)
@@ -238,7 +238,7 @@ def _choose_exact(sah: SahCost, nodes, n, node_lo, node_hi, sa, r_node, r_lo, r_
     local[nodes] = np.arange(k)
     ln_all = local[r_node]
     rsel = np.flatnonzero(ln_all >= 0)
-    ln = ln_all[rsel]                      # non-decreasing: refs are sorted by node
+    ln = ln_all[rsel]  # non-decreasing: refs are sorted by node
     cnt = n[nodes]
     start = np.cumsum(cnt) - cnt
     lo = node_lo[:, nodes]
@@ -333,16 +333,21 @@ class SahSplits:
                 # Chunks of at most ~2^22 (node, candidate, reference) triples per axis.
                 step = max(1, (1 << 22) // (2 * p * p))
                 for c0 in range(0, pos.size, step):
-                    q = pos[c0:c0 + step]
-                    put(q, _choose_dense(self.sah, cand[q], n, start, node_lo, node_hi, sa,
-                                         box_lo, box_hi, p))
+                    q = pos[c0 : c0 + step]
+                    put(
+                        q,
+                        _choose_dense(
+                            self.sah, cand[q], n, start, node_lo, node_hi, sa, box_lo, box_hi, p
+                        ),
+                    )
             if p >= DENSE_MAX:
                 break
             p *= 2
         pos = np.flatnonzero(exact & (nc > DENSE_MAX))
         if pos.size:
-            put(pos, _choose_exact(self.sah, cand[pos], n, node_lo, node_hi, sa, r_node,
-                                   r_lo, r_hi))
+            put(
+                pos, _choose_exact(self.sah, cand[pos], n, node_lo, node_hi, sa, r_node, r_lo, r_hi)
+            )
         # Binned SAH above, with N / 2 bins (at least 4, at most ``bins``): the binned work
         # scales with nodes x bins, so small nodes get few bins. Nodes with at most
         # ``longest_axis_below`` references bin only their longest axis.
@@ -350,8 +355,10 @@ class SahSplits:
         if pos.size:
             nbk = np.minimum(self.bins, np.maximum(4, nc[pos] // 2))
             nax = np.where(nc[pos] <= self.longest_axis_below, 1, 3)
-            put(pos, _choose_binned(self.sah, cand[pos], nbk, nax, n, node_lo, node_hi, sa,
-                                    r_lo, r_hi))
+            put(
+                pos,
+                _choose_binned(self.sah, cand[pos], nbk, nax, n, node_lo, node_hi, sa, r_lo, r_hi),
+            )
         # Split only where the best split is cheaper than the leaf.
         ok = best < self.sah.leaf(nc)
         return axis, split, ok
@@ -385,7 +392,8 @@ def build_kd(scene, **kwargs) -> TreeArrays:
     params = check_kwargs("build_kd", kwargs, KD_DEFAULTS)
     splits = SahSplits(
         SahCost(params["traversal_cost"], params["intersection_cost"], params["empty_bonus"]),
-        bins=params["bins"], exact_below=params["exact_below"],
+        bins=params["bins"],
+        exact_below=params["exact_below"],
         longest_axis_below=params["longest_axis_below"],
     )
     prep = Prepared(scene)
@@ -396,8 +404,12 @@ def build_kd(scene, **kwargs) -> TreeArrays:
         tree = empty_tree(prep)
     else:
         builder = LevelBuilder(
-            prep, splits, cost=splits.sah, max_depth=params["max_depth"],
-            min_prims=params["min_prims"], clip_triangles=params["clip_triangles"],
+            prep,
+            splits,
+            cost=splits.sah,
+            max_depth=params["max_depth"],
+            min_prims=params["min_prims"],
+            clip_triangles=params["clip_triangles"],
         )
         tree = builder.run()
     return tree.finish(kind="kd", params=params, build_seconds=time.perf_counter() - t0)

@@ -10,8 +10,18 @@ from .image import read_image, write_image
 from .mesh import load_mesh
 from .nff import format_nff, load_nff, parse_nff, save_nff
 
-__all__ = ["load", "save", "load_nff", "save_nff", "parse_nff", "format_nff", "load_mesh",
-           "write_image", "read_image", "mesh_extensions"]
+__all__ = [
+    "load",
+    "save",
+    "load_nff",
+    "save_nff",
+    "parse_nff",
+    "format_nff",
+    "load_mesh",
+    "write_image",
+    "read_image",
+    "mesh_extensions",
+]
 
 
 def mesh_extensions() -> set[str]:
@@ -43,8 +53,11 @@ def load(path, *, cone_segments: int = 12) -> Scene:
     if ext and (ext in mesh_extensions() or double in mesh_extensions()):
         return load_mesh(path)
     known = ", ".join(sorted({"nff"} | mesh_extensions()))
-    raise SceneFileError(path, None, f"unknown scene format {'.' + ext if ext else '(no extension)'!r}; "
-                                     f"known: {known}")
+    raise SceneFileError(
+        path,
+        None,
+        f"unknown scene format {'.' + ext if ext else '(no extension)'!r}; known: {known}",
+    )
 
 
 def save(scene: Scene, path) -> None:
@@ -55,6 +68,7 @@ def save(scene: Scene, path) -> None:
     """
     path = Path(path)
     if path.suffix.lower() != ".nff":
-        raise SceneError(f"cannot save a scene as {path.suffix or '(no extension)'!r}: "
-                         f"only .nff is supported")
+        raise SceneError(
+            f"cannot save a scene as {path.suffix or '(no extension)'!r}: only .nff is supported"
+        )
     save_nff(scene, path)

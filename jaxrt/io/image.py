@@ -33,8 +33,10 @@ def srgb_decode(encoded: np.ndarray) -> np.ndarray:
 def _suffix(path: Path) -> str:
     suffix = path.suffix.lower()
     if suffix not in _FORMATS:
-        raise SceneError(f"cannot write image {str(path)!r}: unknown format {suffix or '(none)'!r}; "
-                         f"use .exr (linear float) or .png (sRGB 8-bit)")
+        raise SceneError(
+            f"cannot write image {str(path)!r}: unknown format {suffix or '(none)'!r}; "
+            f"use .exr (linear float) or .png (sRGB 8-bit)"
+        )
     return suffix
 
 
@@ -61,6 +63,7 @@ def write_image(path, image) -> None:
         raise SceneError(f"an image must hold numbers, got dtype {img.dtype}") from None
     if not np.isfinite(img).all():
         raise SceneError("the image contains NaN or infinite values")
+
     def write(tmp):
         if suffix == ".exr":
             _write_exr(tmp, np.ascontiguousarray(img.astype(np.float32)))

@@ -57,18 +57,25 @@ def load_mesh(path) -> Scene:
     normals = np.broadcast_to(face_normals(tri)[None], tri.shape).copy()
     try:
         scene = Scene(
-            tri_vertices=tri, tri_normals=normals, tri_smooth=np.zeros(count, bool),
+            tri_vertices=tri,
+            tri_normals=normals,
+            tri_smooth=np.zeros(count, bool),
             tri_material=np.zeros(count, np.int32),
-            sph_center=np.zeros((3, 0)), sph_radius=np.zeros(0), sph_material=np.zeros(0, np.int32),
+            sph_center=np.zeros((3, 0)),
+            sph_radius=np.zeros(0),
+            sph_material=np.zeros(0, np.int32),
             materials=Materials.single(color=MESH_COLOR, kd=MESH_KD),
-            light_position=np.zeros((3, 0)), light_color=np.zeros((3, 0)),
+            light_position=np.zeros((3, 0)),
+            light_color=np.zeros((3, 0)),
             background=MESH_BACKGROUND,
             camera=Camera(eye=[0.0, 0.0, 1.0], at=[0.0, 0.0, 0.0], up=[0.0, 1.0, 0.0]),
             name=path.stem,
         )
         scene = scene.replace(camera=framing_camera(scene))
-        scene = scene.replace(light_position=default_light_for(scene).T,
-                              light_color=np.full((3, 1), MESH_LIGHT_INTENSITY))
+        scene = scene.replace(
+            light_position=default_light_for(scene).T,
+            light_color=np.full((3, 1), MESH_LIGHT_INTENSITY),
+        )
     except SceneError as exc:
         raise SceneFileError(path, None, str(exc)) from None
     return scene

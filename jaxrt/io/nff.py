@@ -69,7 +69,7 @@ def load_nff(path, *, cone_segments: int = 12) -> Scene:
     """
     path = Path(path)
     try:
-        with open(path, "r", encoding="utf-8", errors="replace", newline="") as fh:
+        with open(path, encoding="utf-8", errors="replace", newline="") as fh:
             text = fh.read()
     except FileNotFoundError:
         raise SceneFileError(path, None, "no such file") from None
@@ -78,8 +78,9 @@ def load_nff(path, *, cone_segments: int = 12) -> Scene:
     return parse_nff(text, path=str(path), cone_segments=cone_segments, name=path.stem)
 
 
-def parse_nff(text: str, path: str = "<string>", *, cone_segments: int = 12,
-              name: str | None = None) -> Scene:
+def parse_nff(
+    text: str, path: str = "<string>", *, cone_segments: int = 12, name: str | None = None
+) -> Scene:
     """Parse NFF text into a :class:`~jaxrt.scene.Scene`.
 
     Arguments:
@@ -143,12 +144,17 @@ class _Parser:
         for k in range(i, i + n):
             if k >= len(toks):
                 where = f" in {context}" if context else ""
-                raise self.error(k, f"unexpected end of file{where}: expected {n} numbers "
-                                    f"after '{after}', got {k - i}")
+                raise self.error(
+                    k,
+                    f"unexpected end of file{where}: expected {n} numbers "
+                    f"after '{after}', got {k - i}",
+                )
             try:
                 x = float(toks[k])
             except ValueError:
-                raise self.error(k, f"expected {n} numbers after '{after}', got '{toks[k]}'") from None
+                raise self.error(
+                    k, f"expected {n} numbers after '{after}', got '{toks[k]}'"
+                ) from None
             if not math.isfinite(x):
                 raise self.error(k, f"non-finite number '{toks[k]}' after '{after}'")
             out.append(x)
@@ -173,45 +179,66 @@ class _Parser:
         n = len(toks)
         i = 0
         handlers = {
-            "v": self.view, "b": self.background_, "l": self.light, "f": self.material_,
-            "c": self.cone, "s": self.sphere, "p": self.polygon, "pp": self.patch,
+            "v": self.view,
+            "b": self.background_,
+            "l": self.light,
+            "f": self.material_,
+            "c": self.cone,
+            "s": self.sphere,
+            "p": self.polygon,
+            "pp": self.patch,
         }
         while i < n:
             tok = toks[i]
             handler = handlers.get(tok)
             if handler is None:
                 if _is_number(tok):
-                    raise self.error(i, f"unexpected number '{tok}': expected an entity "
-                                        f"({', '.join(_KEYWORDS)})")
+                    raise self.error(
+                        i, f"unexpected number '{tok}': expected an entity ({', '.join(_KEYWORDS)})"
+                    )
                 raise self.error(i, f"unknown entity '{tok}'")
             i = handler(i)
         return self.finish(name)
 
     def view(self, i: int) -> int:
         if self.camera_args is not None:
-            raise self.error(i, f"second 'v' block (the first is on line "
-                                f"{self.line_of(self.view_token)})")
+            raise self.error(
+                i, f"second 'v' block (the first is on line {self.line_of(self.view_token)})"
+            )
         start = i
         self.view_token = i
         block = "view block"
         i += 1
         values = {}
-        for word, count in (("from", 3), ("at", 3), ("up", 3), ("angle", 1), ("hither", 1),
-                            ("resolution", 2)):
+        for word, count in (
+            ("from", 3),
+            ("at", 3),
+            ("up", 3),
+            ("angle", 1),
+            ("hither", 1),
+            ("resolution", 2),
+        ):
             self.keyword(i, word, block)
             values[word] = self.numbers(i + 1, count, word, block)
             if word == "resolution":
                 for k, r in enumerate(values[word]):
                     if r <= 0 or r != int(r):
-                        raise self.error(i + 1 + k, f"resolution must be positive integers, "
-                                                    f"got '{self.tokens[i + 1 + k]}'")
+                        raise self.error(
+                            i + 1 + k,
+                            f"resolution must be positive integers, got '{self.tokens[i + 1 + k]}'",
+                        )
             if word == "angle" and not 0.0 < values[word][0] < 180.0:
-                raise self.error(i + 1, f"angle must lie in (0, 180) degrees, "
-                                        f"got '{self.tokens[i + 1]}'")
+                raise self.error(
+                    i + 1, f"angle must lie in (0, 180) degrees, got '{self.tokens[i + 1]}'"
+                )
             i += 1 + count
         self.camera_args = dict(
-            eye=values["from"], at=values["at"], up=values["up"], fov=values["angle"][0],
-            hither=values["hither"][0], width=int(values["resolution"][0]),
+            eye=values["from"],
+            at=values["at"],
+            up=values["up"],
+            fov=values["angle"][0],
+            hither=values["hither"][0],
+            width=int(values["resolution"][0]),
             height=int(values["resolution"][1]),
         )
         try:
@@ -312,13 +339,17 @@ class _Parser:
             k0 = i + v * width
             for k in range(k0, k0 + width):
                 if k >= len(toks):
-                    raise self.error(k, f"unexpected end of file in {what}: expected {count} "
-                                        f"vertices, got {v}")
+                    raise self.error(
+                        k, f"unexpected end of file in {what}: expected {count} vertices, got {v}"
+                    )
                 try:
                     x = float(toks[k])
                 except ValueError:
-                    raise self.error(k, f"expected {width} numbers for vertex {v + 1} of {what} "
-                                        f"({count} vertices), got '{toks[k]}'") from None
+                    raise self.error(
+                        k,
+                        f"expected {width} numbers for vertex {v + 1} of {what} "
+                        f"({count} vertices), got '{toks[k]}'",
+                    ) from None
                 if not math.isfinite(x):
                     raise self.error(k, f"non-finite number '{toks[k]}' in {what}")
         raise AssertionError("unreachable")  # pragma: no cover
@@ -335,7 +366,7 @@ class _Parser:
     def _batch(self, i: int, j: int, stride: int) -> np.ndarray | None:
         nums = self.tokens[i:j]
         del nums[::stride]
-        del nums[::stride - 1]
+        del nums[:: stride - 1]
         try:
             arr = np.fromiter(map(float, nums), np.float64, len(nums))
         except ValueError:
@@ -393,7 +424,9 @@ class _Parser:
                 flat = face_normals(np.ascontiguousarray(tri[:, :, ~smooth]))
                 nrm[:, :, ~smooth] = flat[None]
             if smooth.any():
-                given = np.concatenate([c[1] for c in chunks if c[1] is not None]).transpose(1, 2, 0)
+                given = np.concatenate([c[1] for c in chunks if c[1] is not None]).transpose(
+                    1, 2, 0
+                )
                 nrm[:, :, smooth] = _unit_normals(given, np.ascontiguousarray(tri[:, :, smooth]))
         else:
             tri = nrm = np.zeros((3, 3, 0))
@@ -406,19 +439,26 @@ class _Parser:
             sph = np.zeros((0, 4))
             sph_mat = np.zeros(0, np.int32)
         mats = np.array(self.materials or [_DEFAULT_MATERIAL], np.float64).reshape(-1, 8)
-        materials = Materials(mats[:, :3].T, mats[:, 3], mats[:, 4], mats[:, 5], mats[:, 6], mats[:, 7])
+        materials = Materials(
+            mats[:, :3].T, mats[:, 3], mats[:, 4], mats[:, 5], mats[:, 6], mats[:, 7]
+        )
         num_lights = len(self.lights)
         fallback = default_light_intensity(num_lights)
         light_pos = np.array(self.lights, np.float64).reshape(-1, 3)
-        light_col = np.array([rgb if rgb is not None else (fallback,) * 3 for rgb in self.light_rgb],
-                             np.float64).reshape(-1, 3)
+        light_col = np.array(
+            [rgb if rgb is not None else (fallback,) * 3 for rgb in self.light_rgb], np.float64
+        ).reshape(-1, 3)
         placeholder = Camera(eye=[0.0, 0.0, 1.0], at=[0.0, 0.0, 0.0], up=[0.0, 1.0, 0.0])
         try:
             scene = Scene(
-                tri_vertices=np.ascontiguousarray(tri), tri_normals=np.ascontiguousarray(nrm),
-                tri_smooth=smooth, tri_material=tri_mat,
-                sph_center=np.ascontiguousarray(sph[:, :3].T), sph_radius=sph[:, 3].copy(),
-                sph_material=sph_mat, materials=materials,
+                tri_vertices=np.ascontiguousarray(tri),
+                tri_normals=np.ascontiguousarray(nrm),
+                tri_smooth=smooth,
+                tri_material=tri_mat,
+                sph_center=np.ascontiguousarray(sph[:, :3].T),
+                sph_radius=sph[:, 3].copy(),
+                sph_material=sph_mat,
+                materials=materials,
                 light_position=np.ascontiguousarray(light_pos.T),
                 light_color=np.ascontiguousarray(light_col.T),
                 background=self.background,
@@ -471,11 +511,13 @@ def _triangulate(pts: np.ndarray) -> np.ndarray:
 
     n = len(pts)
     nxt = np.roll(pts, -1, axis=0)
-    normal = np.array([
-        ((pts[:, 1] - nxt[:, 1]) * (pts[:, 2] + nxt[:, 2])).sum(),
-        ((pts[:, 2] - nxt[:, 2]) * (pts[:, 0] + nxt[:, 0])).sum(),
-        ((pts[:, 0] - nxt[:, 0]) * (pts[:, 1] + nxt[:, 1])).sum(),
-    ])
+    normal = np.array(
+        [
+            ((pts[:, 1] - nxt[:, 1]) * (pts[:, 2] + nxt[:, 2])).sum(),
+            ((pts[:, 2] - nxt[:, 2]) * (pts[:, 0] + nxt[:, 0])).sum(),
+            ((pts[:, 0] - nxt[:, 0]) * (pts[:, 1] + nxt[:, 1])).sum(),
+        ]
+    )
     fan = np.stack([np.zeros(n - 2, np.int64), np.arange(1, n - 1), np.arange(2, n)], axis=1)
     if not np.any(normal):
         return fan
@@ -494,6 +536,7 @@ def _triangulate(pts: np.ndarray) -> np.ndarray:
 
 
 # Writing --------------------------------------------------------------------------------------
+
 
 def format_nff(scene: Scene) -> str:
     """The NFF text of a scene; floats are written in shortest round-trip form.
@@ -518,8 +561,9 @@ def format_nff(scene: Scene) -> str:
         rows = np.concatenate([scene.light_position, scene.light_color]).T
         out.append(("l %r %r %r %r %r %r\n" * len(rows)) % tuple(rows.ravel().tolist()))
     m = scene.materials
-    mat_rows = np.concatenate([m.color, m.kd[None], m.ks[None], m.shine[None],
-                               m.transmittance[None], m.ior[None]]).T
+    mat_rows = np.concatenate(
+        [m.color, m.kd[None], m.ks[None], m.shine[None], m.transmittance[None], m.ior[None]]
+    ).T
     current = [-1]
 
     def material_line(k: int) -> None:
@@ -537,10 +581,13 @@ def format_nff(scene: Scene) -> str:
             count = b - a
             if scene.tri_smooth[a]:
                 rows = np.concatenate([verts[a:b], norms[a:b]], axis=2)
-                out.append(("pp 3\n" + "%r %r %r %r %r %r\n" * 3) * count
-                           % tuple(rows.ravel().tolist()))
+                out.append(
+                    ("pp 3\n" + "%r %r %r %r %r %r\n" * 3) * count % tuple(rows.ravel().tolist())
+                )
             else:
-                out.append(("p 3\n" + "%r %r %r\n" * 3) * count % tuple(verts[a:b].ravel().tolist()))
+                out.append(
+                    ("p 3\n" + "%r %r %r\n" * 3) * count % tuple(verts[a:b].ravel().tolist())
+                )
     if scene.num_spheres:
         rows = np.concatenate([scene.sph_center, scene.sph_radius[None]]).T
         for a, b in _runs(scene.sph_material):
@@ -556,7 +603,7 @@ def _runs(values: np.ndarray) -> list[tuple[int, int]]:
         return []
     cuts = np.flatnonzero(values[1:] != values[:-1]) + 1
     edges = np.concatenate([[0], cuts, [values.size]])
-    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
 
 
 def save_nff(scene: Scene, path) -> None:

@@ -21,7 +21,7 @@ Example:
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 from ..errors import SceneError
 from ..scene import Scene
@@ -32,9 +32,22 @@ from ._size import check_size_factor
 from ._table import PAPER_TABLE1, format_table1, table1
 from ._tree import tree, tree_branches
 
-__all__ = ["names", "get", "paper_resolution", "PAPER_SCENES", "PAPER_RESOLUTION",
-           "balls", "tree", "ships", "default", "table1", "format_table1", "PAPER_TABLE1",
-           "sphereflake_spheres", "tree_branches"]
+__all__ = [
+    "names",
+    "get",
+    "paper_resolution",
+    "PAPER_SCENES",
+    "PAPER_RESOLUTION",
+    "balls",
+    "tree",
+    "ships",
+    "default",
+    "table1",
+    "format_table1",
+    "PAPER_TABLE1",
+    "sphereflake_spheres",
+    "tree_branches",
+]
 
 #: The paper's test scenes, in Table 1's order.
 PAPER_SCENES = ("ships", "tree", "balls")
@@ -87,8 +100,10 @@ def get(name: str, *, size_factor: int | None = None) -> Scene:
     if size_factor is None:
         return make()
     if largest is None:
-        raise SceneError(f"scene {name!r} has no size factor (scenes with one: "
-                         f"{', '.join(n for n, (_, lim) in _REGISTRY.items() if lim is not None)})")
+        raise SceneError(
+            f"scene {name!r} has no size factor (scenes with one: "
+            f"{', '.join(n for n, (_, lim) in _REGISTRY.items() if lim is not None)})"
+        )
     return make(check_size_factor(name, size_factor, largest))
 
 

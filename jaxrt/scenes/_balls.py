@@ -27,8 +27,14 @@ from jaxtyping import Float
 from ..scene import Camera, Materials, Scene
 from ._size import check_size_factor
 
-__all__ = ["balls", "sphereflake_spheres", "sphereflake_count", "canonical_directions",
-           "MAX_SIZE_FACTOR", "DEFAULT_SIZE_FACTOR"]
+__all__ = [
+    "balls",
+    "sphereflake_spheres",
+    "sphereflake_count",
+    "canonical_directions",
+    "MAX_SIZE_FACTOR",
+    "DEFAULT_SIZE_FACTOR",
+]
 
 DEFAULT_SIZE_FACTOR = 6
 #: Size factor 7 already has 5.4 million spheres; 8 would need ~48 million.
@@ -36,7 +42,9 @@ MAX_SIZE_FACTOR = 7
 
 BACKGROUND = (0.078, 0.361, 0.753)  # SPD's "UNC sky blue"
 LIGHTS = np.array([[4.0, 3.0, 2.0], [1.0, -4.0, 4.0], [-3.0, 1.0, 5.0]])
-FLOOR = np.array([[12.0, 12.0, -0.5], [-12.0, 12.0, -0.5], [-12.0, -12.0, -0.5], [12.0, -12.0, -0.5]])
+FLOOR = np.array(
+    [[12.0, 12.0, -0.5], [-12.0, 12.0, -0.5], [-12.0, -12.0, -0.5], [12.0, -12.0, -0.5]]
+)
 
 
 def _rotate(v: np.ndarray, axis: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
@@ -122,12 +130,25 @@ def balls(size_factor: int = DEFAULT_SIZE_FACTOR) -> Scene:
     """
     spheres = sphereflake_spheres(size_factor)
     floor = np.stack([FLOOR[[0, 1, 2]], FLOOR[[0, 2, 3]]])
-    materials = Materials.concat([
-        Materials.single(color=(1.0, 0.75, 0.33), kd=0.8, ks=0.0, shine=100000.0, transmittance=0.0, ior=1.0),
-        Materials.single(color=(1.0, 0.9, 0.7), kd=0.5, ks=0.5, shine=3.0827, transmittance=0.0, ior=1.0),
-    ])
-    camera = Camera(eye=[2.1, 1.3, 1.7], at=[0.0, 0.0, 0.0], up=[0.0, 0.0, 1.0], fov=45.0,
-                    width=512, height=512, hither=0.01)
+    materials = Materials.concat(
+        [
+            Materials.single(
+                color=(1.0, 0.75, 0.33), kd=0.8, ks=0.0, shine=100000.0, transmittance=0.0, ior=1.0
+            ),
+            Materials.single(
+                color=(1.0, 0.9, 0.7), kd=0.5, ks=0.5, shine=3.0827, transmittance=0.0, ior=1.0
+            ),
+        ]
+    )
+    camera = Camera(
+        eye=[2.1, 1.3, 1.7],
+        at=[0.0, 0.0, 0.0],
+        up=[0.0, 0.0, 1.0],
+        fov=45.0,
+        width=512,
+        height=512,
+        hither=0.01,
+    )
     return Scene.build(
         triangles=floor,
         triangle_material=np.zeros(2, np.int32),

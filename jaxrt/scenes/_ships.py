@@ -1,4 +1,4 @@
-""""ships": our own substitute for the paper's third test scene.
+""" "ships": our own substitute for the paper's third test scene.
 
 The paper's Table 1 lists a scene "ships" with 1004 triangles, 13 spheres and 2 lights, but no
 public source for it was found (it is neither an SPD nor a BART scene). This scene is **our own
@@ -48,18 +48,20 @@ SEA, HULL, DECK, SPAR, SAIL, FLAG_RED, FLAG_BLUE, GOLD, CHROME, BUOY = range(10)
 def _materials() -> Materials:
     rows = [
         # colour, kd, ks, shine
-        ((0.08, 0.28, 0.45), 0.6, 0.3, 80.0),    # sea
-        ((0.40, 0.22, 0.10), 0.7, 0.2, 30.0),    # hull, polished dark wood
-        ((0.72, 0.58, 0.38), 0.9, 0.0, 10.0),    # deck
-        ((0.30, 0.18, 0.08), 0.9, 0.05, 10.0),   # masts and spars
-        ((0.96, 0.93, 0.84), 0.9, 0.0, 1.0),     # sails
-        ((0.85, 0.10, 0.08), 0.9, 0.0, 1.0),     # flagship pennants
-        ((0.10, 0.20, 0.70), 0.9, 0.0, 1.0),     # escort pennants
-        ((1.00, 0.80, 0.30), 0.4, 0.6, 80.0),    # gilded mastheads
+        ((0.08, 0.28, 0.45), 0.6, 0.3, 80.0),  # sea
+        ((0.40, 0.22, 0.10), 0.7, 0.2, 30.0),  # hull, polished dark wood
+        ((0.72, 0.58, 0.38), 0.9, 0.0, 10.0),  # deck
+        ((0.30, 0.18, 0.08), 0.9, 0.05, 10.0),  # masts and spars
+        ((0.96, 0.93, 0.84), 0.9, 0.0, 1.0),  # sails
+        ((0.85, 0.10, 0.08), 0.9, 0.0, 1.0),  # flagship pennants
+        ((0.10, 0.20, 0.70), 0.9, 0.0, 1.0),  # escort pennants
+        ((1.00, 0.80, 0.30), 0.4, 0.6, 80.0),  # gilded mastheads
         ((0.92, 0.92, 0.95), 0.08, 0.9, 300.0),  # mirror spheres
-        ((0.95, 0.35, 0.08), 0.7, 0.25, 40.0),   # buoys
+        ((0.95, 0.35, 0.08), 0.7, 0.25, 40.0),  # buoys
     ]
-    return Materials.concat([Materials.single(color=c, kd=kd, ks=ks, shine=sh) for c, kd, ks, sh in rows])
+    return Materials.concat(
+        [Materials.single(color=c, kd=kd, ks=ks, shine=sh) for c, kd, ks, sh in rows]
+    )
 
 
 class _Parts:
@@ -102,15 +104,20 @@ def _grid_quads(parts: _Parts, grid: np.ndarray, material: int) -> int:
     """Split a (R, C, 3) grid of points into (R-1)(C-1) quads."""
     a, b = grid[:-1, :-1], grid[1:, :-1]
     c, d = grid[1:, 1:], grid[:-1, 1:]
-    return parts.quads(a.reshape(-1, 3), b.reshape(-1, 3), c.reshape(-1, 3), d.reshape(-1, 3), material)
+    return parts.quads(
+        a.reshape(-1, 3), b.reshape(-1, 3), c.reshape(-1, 3), d.reshape(-1, 3), material
+    )
 
 
-def _ship(parts: _Parts, *, length, beam, depth, draught, stations, points, masts, position,
-          heading, flag) -> int:
+def _ship(
+    parts: _Parts, *, length, beam, depth, draught, stations, points, masts, position, heading, flag
+) -> int:
     """Add one ship; return its triangle count. Ship frame: bow +x, port +y, waterline z = 0."""
     start = sum(t.shape[0] for t in parts.tris)
     h = math.radians(heading)
-    rot = np.array([[math.cos(h), -math.sin(h), 0.0], [math.sin(h), math.cos(h), 0.0], [0.0, 0.0, 1.0]])
+    rot = np.array(
+        [[math.cos(h), -math.sin(h), 0.0], [math.sin(h), math.cos(h), 0.0], [0.0, 0.0, 1.0]]
+    )
     pos = np.array([position[0], position[1], 0.0])
 
     def world(p):
@@ -137,8 +144,12 @@ def _ship(parts: _Parts, *, length, beam, depth, draught, stations, points, mast
     hull = world(np.stack([x, y, z], axis=-1))
     _grid_quads(parts, hull, HULL)
     fan = np.arange(1, points - 1)
-    transom = np.stack([np.broadcast_to(hull[0, 0], (points - 2, 3)), hull[0, fan + 1], hull[0, fan]], 1)
-    bow = np.stack([np.broadcast_to(hull[-1, 0], (points - 2, 3)), hull[-1, fan], hull[-1, fan + 1]], 1)
+    transom = np.stack(
+        [np.broadcast_to(hull[0, 0], (points - 2, 3)), hull[0, fan + 1], hull[0, fan]], 1
+    )
+    bow = np.stack(
+        [np.broadcast_to(hull[-1, 0], (points - 2, 3)), hull[-1, fan], hull[-1, fan + 1]], 1
+    )
     parts.add(transom, HULL)
     parts.add(bow, HULL)
     parts.quads(hull[:-1, 0], hull[:-1, -1], hull[1:, -1], hull[1:, 0], DECK)
@@ -149,32 +160,52 @@ def _ship(parts: _Parts, *, length, beam, depth, draught, stations, points, mast
     w = 0.8 * float(half_beam(np.array(0.1)))
     x0, x1 = -L / 2 + t0 * L, -L / 2 + t1 * L
     box = lambda xx, yy, zz: world([xx, yy, zz])  # noqa: E731
-    c = {(i, j, k): box((x0, x1)[i], (-w, w)[j], (zb, zt)[k]) for i in (0, 1) for j in (0, 1) for k in (0, 1)}
-    parts.quads(c[0, 0, 1], c[1, 0, 1], c[1, 1, 1], c[0, 1, 1], HULL)   # top (+z)
-    parts.quads(c[1, 0, 0], c[1, 1, 0], c[1, 1, 1], c[1, 0, 1], HULL)   # front (+x)
-    parts.quads(c[0, 1, 0], c[0, 0, 0], c[0, 0, 1], c[0, 1, 1], HULL)   # back (-x)
-    parts.quads(c[0, 0, 0], c[1, 0, 0], c[1, 0, 1], c[0, 0, 1], HULL)   # starboard (-y)
-    parts.quads(c[1, 1, 0], c[0, 1, 0], c[0, 1, 1], c[1, 1, 1], HULL)   # port (+y)
+    c = {
+        (i, j, k): box((x0, x1)[i], (-w, w)[j], (zb, zt)[k])
+        for i in (0, 1)
+        for j in (0, 1)
+        for k in (0, 1)
+    }
+    parts.quads(c[0, 0, 1], c[1, 0, 1], c[1, 1, 1], c[0, 1, 1], HULL)  # top (+z)
+    parts.quads(c[1, 0, 0], c[1, 1, 0], c[1, 1, 1], c[1, 0, 1], HULL)  # front (+x)
+    parts.quads(c[0, 1, 0], c[0, 0, 0], c[0, 0, 1], c[0, 1, 1], HULL)  # back (-x)
+    parts.quads(c[0, 0, 0], c[1, 0, 0], c[1, 0, 1], c[0, 0, 1], HULL)  # starboard (-y)
+    parts.quads(c[1, 1, 0], c[0, 1, 0], c[0, 1, 1], c[1, 1, 1], HULL)  # port (+y)
 
     # Masts, from aft to fore; the middle (or foremost of two) is the tallest.
     positions = {3: (0.28, 0.52, 0.74), 2: (0.38, 0.66)}[masts]
     heights = {3: (0.72, 0.92, 0.8), 2: (0.9, 0.8)}[masts]
     fore = None
-    for tm, hm in zip(positions, heights):
+    for tm, hm in zip(positions, heights, strict=True):
         hm *= L
         xm = -L / 2 + tm * L
         zd = float(deck_z(np.array(tm)))
         top = zd + hm
-        parts.cone(world([xm, 0, zd - 0.1 * depth]), 0.014 * L, world([xm, 0, top]), 0.008 * L, 8, SPAR)
+        parts.cone(
+            world([xm, 0, zd - 0.1 * depth]), 0.014 * L, world([xm, 0, top]), 0.008 * L, 8, SPAR
+        )
         parts.sphere(world([xm, 0, top + 0.018 * L]), 0.02 * L, GOLD)
         # Pennant streaming forward (the wind blows from astern).
-        parts.quads(world([xm, 0, top - 0.01 * L]), world([xm + 0.1 * L, 0, top - 0.03 * L]),
-                    world([xm + 0.1 * L, 0, top - 0.045 * L]), world([xm, 0, top - 0.07 * L]), flag)
+        parts.quads(
+            world([xm, 0, top - 0.01 * L]),
+            world([xm + 0.1 * L, 0, top - 0.03 * L]),
+            world([xm + 0.1 * L, 0, top - 0.045 * L]),
+            world([xm, 0, top - 0.07 * L]),
+            flag,
+        )
         levels = (zd + 0.12 * hm, zd + 0.5 * hm, zd + 0.84 * hm)
-        for k, (z_lo, z_hi) in enumerate(((levels[0], levels[1]), (levels[1] + 0.02 * hm, levels[2]))):
+        for k, (z_lo, z_hi) in enumerate(
+            ((levels[0], levels[1]), (levels[1] + 0.02 * hm, levels[2]))
+        ):
             half = (0.26, 0.19)[k] * L * (hm / (0.92 * L)) ** 0.5
-            parts.cone(world([xm + 0.012 * L, -half, z_hi]), 0.006 * L,
-                       world([xm + 0.012 * L, half, z_hi]), 0.006 * L, 4, SPAR)
+            parts.cone(
+                world([xm + 0.012 * L, -half, z_hi]),
+                0.006 * L,
+                world([xm + 0.012 * L, half, z_hi]),
+                0.006 * L,
+                4,
+                SPAR,
+            )
             # The sail: 4 x 3 points (across, down), slightly wider at the foot, bulging forward.
             u = np.linspace(-1.0, 1.0, 4)[None, :]
             v = np.linspace(0.0, 1.0, 3)[:, None]  # 0 at the yard, 1 at the foot
@@ -182,8 +213,16 @@ def _ship(parts: _Parts, *, length, beam, depth, draught, stations, points, mast
             sy = u * width
             sz = z_hi - 0.01 * L - v * (z_hi - 0.01 * L - z_lo)
             sx = xm + 0.03 * L + 0.1 * half * np.cos(u * math.pi / 2) * (0.4 + np.sin(v * math.pi))
-            sail = world(np.stack([np.broadcast_to(sx, (3, 4)), np.broadcast_to(sy, (3, 4)),
-                                   np.broadcast_to(sz, (3, 4))], axis=-1))
+            sail = world(
+                np.stack(
+                    [
+                        np.broadcast_to(sx, (3, 4)),
+                        np.broadcast_to(sy, (3, 4)),
+                        np.broadcast_to(sz, (3, 4)),
+                    ],
+                    axis=-1,
+                )
+            )
             _grid_quads(parts, sail, SAIL)
         fore = (xm, zd, hm)
 
@@ -211,12 +250,34 @@ def ships() -> Scene:
     parts = _Parts()
     r = 400.0
     parts.quads([r, -r, 0], [r, r, 0], [-r, r, 0], [-r, -r, 0], SEA)  # normal +z
-    n = _ship(parts, length=12.0, beam=3.2, depth=1.2, draught=1.0, stations=11, points=11, masts=3,
-              position=(0.0, 2.0), heading=-25.0, flag=FLAG_RED)
+    n = _ship(
+        parts,
+        length=12.0,
+        beam=3.2,
+        depth=1.2,
+        draught=1.0,
+        stations=11,
+        points=11,
+        masts=3,
+        position=(0.0, 2.0),
+        heading=-25.0,
+        flag=FLAG_RED,
+    )
     assert n == 438, n
     for pos, hd in (((-15.0, 13.0), -10.0), ((13.0, 16.0), -35.0)):
-        n = _ship(parts, length=8.5, beam=2.3, depth=0.9, draught=0.75, stations=8, points=9,
-                  masts=2, position=pos, heading=hd, flag=FLAG_BLUE)
+        n = _ship(
+            parts,
+            length=8.5,
+            beam=2.3,
+            depth=0.9,
+            draught=0.75,
+            stations=8,
+            points=9,
+            masts=2,
+            position=pos,
+            heading=hd,
+            flag=FLAG_BLUE,
+        )
         assert n == 282, n
     # Two mirror spheres side by side in the foreground, floating with their centres 0.6 r up.
     for cx, cy, rad in ((-7.5, -9.0, 2.4), (-2.4, -12.5, 1.6)):
@@ -229,8 +290,15 @@ def ships() -> Scene:
     smooth = np.concatenate(parts.smooth)
     lights = np.array([[80.0, -90.0, 120.0], [-90.0, -20.0, 45.0]])
     light_colors = np.array([[0.75, 0.72, 0.62], [0.22, 0.25, 0.30]])
-    camera = Camera(eye=[5.0, -36.0, 10.0], at=[-0.5, 4.0, 4.0], up=[0.0, 0.0, 1.0], fov=45.0,
-                    width=1024, height=1024, hither=0.01)
+    camera = Camera(
+        eye=[5.0, -36.0, 10.0],
+        at=[-0.5, 4.0, 4.0],
+        up=[0.0, 0.0, 1.0],
+        fov=45.0,
+        width=1024,
+        height=1024,
+        hither=0.01,
+    )
     scene = Scene.build(
         triangles=triangles,
         triangle_normals=normals,
@@ -245,5 +313,8 @@ def ships() -> Scene:
         name="ships",
     ).replace(tri_smooth=smooth)
     assert (scene.num_triangles, scene.num_spheres, scene.num_lights) == (
-        NUM_TRIANGLES, NUM_SPHERES, NUM_LIGHTS), scene
+        NUM_TRIANGLES,
+        NUM_SPHERES,
+        NUM_LIGHTS,
+    ), scene
     return scene

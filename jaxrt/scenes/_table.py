@@ -43,7 +43,8 @@ def format_table1(rows: list[dict] | None = None) -> str:
     """Table 1 as a markdown table: our counts and the paper's, per scene."""
     rows = table1() if rows is None else rows
     lines = [
-        "| scene | triangles | spheres | lights | paper triangles | paper spheres | paper lights | match |",
+        "| scene | triangles | spheres | lights "
+        "| paper triangles | paper spheres | paper lights | match |",
         "|---|---:|---:|---:|---:|---:|---:|:---:|",
     ]
     for r in rows:

@@ -35,8 +35,15 @@ from .. import tessellate as tess
 from ..scene import Camera, Materials, Scene, face_normals
 from ._size import check_size_factor
 
-__all__ = ["tree", "tree_branches", "branch_count", "MAX_SIZE_FACTOR", "DEFAULT_SIZE_FACTOR",
-           "CONE_SEGMENTS", "TRIANGLES_PER_BRANCH"]
+__all__ = [
+    "tree",
+    "tree_branches",
+    "branch_count",
+    "MAX_SIZE_FACTOR",
+    "DEFAULT_SIZE_FACTOR",
+    "CONE_SEGMENTS",
+    "TRIANGLES_PER_BRANCH",
+]
 
 DEFAULT_SIZE_FACTOR = 11
 #: 2^17 - 1 branches (5.8 million triangles) is plenty; larger trees would need gigabytes.
@@ -45,8 +52,17 @@ CONE_SEGMENTS = 12
 TRIANGLES_PER_BRANCH = 2 * CONE_SEGMENTS + 20
 
 BACKGROUND = (0.078, 0.361, 0.753)
-LIGHTS = np.array([[-5.0, 5.0, 50.0], [30.0, -30.0, 30.0], [-40.0, -30.0, 20.0], [10.0, 30.0, 40.0],
-                   [-30.0, 40.0, 10.0], [50.0, 25.0, 20.0], [-10.0, -60.0, 30.0]])
+LIGHTS = np.array(
+    [
+        [-5.0, 5.0, 50.0],
+        [30.0, -30.0, 30.0],
+        [-40.0, -30.0, 20.0],
+        [10.0, 30.0, 40.0],
+        [-30.0, 40.0, 10.0],
+        [50.0, 25.0, 20.0],
+        [-10.0, -60.0, 30.0],
+    ]
+)
 GROUND = np.array([[50.0, 50.0, 0.0], [-50.0, 50.0, 0.0], [-50.0, -50.0, 0.0], [50.0, -50.0, 0.0]])
 
 _WIDTH_HEIGHT = 0.15
@@ -95,12 +111,16 @@ def tree_branches(size_factor: int = DEFAULT_SIZE_FACTOR) -> dict[str, np.ndarra
             frames = np.einsum("cij,njk->ncik", branch, frames).reshape(-1, 4, 4)
             stride = branch_count(sf - depth)
             pre = (pre[:, None] + 1 + stride * np.arange(2)[None, :]).reshape(-1)
-        base[pre] = frames[:, 3, :3]                      # (0, 0, 0, 1) . M
-        apex[pre] = frames[:, 2, :3] + frames[:, 3, :3]   # (0, 0, 1, 1) . M
+        base[pre] = frames[:, 3, :3]  # (0, 0, 0, 1) . M
+        apex[pre] = frames[:, 2, :3] + frames[:, 3, :3]  # (0, 0, 1, 1) . M
         base_radius[pre] = _WIDTH_HEIGHT * scale
         scale *= _BR_DIAMETER
-    return {"base": base, "base_radius": base_radius, "apex": apex,
-            "apex_radius": base_radius * _BR_DIAMETER}
+    return {
+        "base": base,
+        "base_radius": base_radius,
+        "apex": apex,
+        "apex_radius": base_radius * _BR_DIAMETER,
+    }
 
 
 def tree(size_factor: int = DEFAULT_SIZE_FACTOR, *, tessellate: bool = True) -> Scene:
@@ -119,7 +139,9 @@ def tree(size_factor: int = DEFAULT_SIZE_FACTOR, *, tessellate: bool = True) -> 
     """
     b = tree_branches(size_factor)
     k = b["base"].shape[0]
-    cone_t, cone_n = tess.cones(b["base"], b["base_radius"], b["apex"], b["apex_radius"], CONE_SEGMENTS)
+    cone_t, cone_n = tess.cones(
+        b["base"], b["base_radius"], b["apex"], b["apex_radius"], CONE_SEGMENTS
+    )
     cone_t = cone_t.reshape(k, 2 * CONE_SEGMENTS, 3, 3)
     cone_n = cone_n.reshape(k, 2 * CONE_SEGMENTS, 3, 3)
     if tessellate:
@@ -136,14 +158,27 @@ def tree(size_factor: int = DEFAULT_SIZE_FACTOR, *, tessellate: bool = True) -> 
     triangles = np.concatenate([ground, branch_t])
     normals = np.concatenate([ground_n, branch_n])
     n_tri = triangles.shape[0]
-    materials = Materials.concat([
-        Materials.single(color=(0.2, 0.7, 0.2), kd=1.0, ks=0.0, shine=100000.0, transmittance=0.0, ior=0.0),
-        Materials.single(color=(0.55, 0.4, 0.2), kd=1.0, ks=0.0, shine=100000.0, transmittance=0.0, ior=0.0),
-    ])
+    materials = Materials.concat(
+        [
+            Materials.single(
+                color=(0.2, 0.7, 0.2), kd=1.0, ks=0.0, shine=100000.0, transmittance=0.0, ior=0.0
+            ),
+            Materials.single(
+                color=(0.55, 0.4, 0.2), kd=1.0, ks=0.0, shine=100000.0, transmittance=0.0, ior=0.0
+            ),
+        ]
+    )
     tri_material = np.ones(n_tri, np.int32)
     tri_material[:2] = 0
-    camera = Camera(eye=[4.5, 0.4, 2.0], at=[0.0, 0.0, 1.5], up=[0.0, 0.0, 1.0], fov=45.0,
-                    width=512, height=512, hither=1.0)
+    camera = Camera(
+        eye=[4.5, 0.4, 2.0],
+        at=[0.0, 0.0, 1.5],
+        up=[0.0, 0.0, 1.0],
+        fov=45.0,
+        width=512,
+        height=512,
+        hither=1.0,
+    )
     scene = Scene.build(
         triangles=triangles,
         triangle_normals=normals,
