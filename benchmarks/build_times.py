@@ -16,6 +16,8 @@ import time
 
 from jaxrt.builders import build_bsp, build_kd
 
+from . import common
+
 PAPER_BUILD = {
     ("ships", "bsp"): 0.01,
     ("ships", "kd"): 0.01,
@@ -40,9 +42,11 @@ def main(argv=None) -> None:
     ap.add_argument("--builders", nargs="+", default=["bsp", "kd"], choices=["bsp", "kd"])
     args = ap.parse_args(argv)
     builders = {"bsp": build_bsp, "kd": build_kd}
+    info = common.git_commit()
     print(
-        f"<!-- {platform.processor() or platform.machine()}, {time.strftime('%Y-%m-%d')}, "
-        f"median of {args.repeats} -->"
+        f"<!-- {platform.processor() or platform.machine()}, "
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {info['commit']}"
+        f"{' (dirty)' if info['dirty'] else ''}, median of {args.repeats} -->"
     )
     print(
         "| scene | prims | tree | build s (median) | paper s | nodes | leaves | empty | depth "

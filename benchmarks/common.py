@@ -59,8 +59,25 @@ PAPER_TABLE2 = {
 PAPER_NONE_TEXT = {"ships": "120.35 s", "tree": "13 h 46 min", "balls": "19 h 52 min"}
 
 
+def git_commit() -> dict:
+    """The jaxrt checkout's commit, and whether its working tree had changes (``dirty``)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+    def git(*args):
+        out = subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, timeout=30)
+        return out.stdout.strip() if out.returncode == 0 else None
+
+    try:
+        commit = git("rev-parse", "HEAD")
+        status = git("status", "--porcelain", "--untracked-files=no")
+    except (OSError, subprocess.SubprocessError):
+        commit = status = None
+    return dict(commit=commit, dirty=bool(status) if status is not None else None)
+
+
 def machine_info() -> dict:
-    """CPU model, cores available to this process, versions, date, load."""
+    """Provenance of a measurement: CPU model, cores available to this process, versions, the
+    git commit measured, date (UTC), load."""
     import jax
 
     model = platform.processor() or platform.machine()
@@ -89,8 +106,9 @@ def machine_info() -> dict:
         jaxrt=jaxrt.__version__,
         jax_devices=len(jax.devices()),
         python=platform.python_version(),
-        date=time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        date=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
         load_average_at_start=load,
+        **git_commit(),
     )
 
 
@@ -100,7 +118,8 @@ def header_lines(info: dict) -> list[str]:
     return [
         f"Machine: {info['cpu']}, {info['cores']} cores available "
         f"({info['jax_devices']} JAX CPU devices), jax {info['jax']}, jaxrt {info['jaxrt']}, "
-        f"Python {info['python']}, {info['date']}.",
+        f"Python {info['python']}, {info['date']}, commit {info.get('commit') or 'unknown'}"
+        f"{' (with uncommitted changes)' if info.get('dirty') else ''}.",
         f"Load average at start: {load_txt}. Other work shares this CPU, so timings are noisy "
         "(expect +-20 % or worse).",
     ]
@@ -367,6 +386,9 @@ def md_table(header: list[str], rows: list[list], align=None) -> str:
 
 
 def write_outputs(out_dir, stem, markdown: str, data: dict) -> None:
+    """Write ``stem.md`` and ``stem.json``; the JSON always carries ``machine`` (provenance:
+    :func:`machine_info`)."""
+    data = data if "machine" in data else {"machine": machine_info(), **data}
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, f"{stem}.md"), "w") as f:
         f.write(markdown + "\n")

@@ -25,10 +25,10 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import numpy as np
 
+from . import common
 from .common import median
 
 
@@ -263,7 +263,6 @@ def main(argv=None) -> int:
     """``python -m benchmarks.embree [--scenes ships tree] [--size 1024] [--repeats 3]``:
     the Embree comparison of :mod:`benchmarks.table2` on its own."""
     import argparse
-    import json
 
     import jaxrt
 
@@ -282,8 +281,7 @@ def main(argv=None) -> int:
     }
     print(markdown(list(results.items())))
     if args.out:
-        Path(args.out).mkdir(parents=True, exist_ok=True)
-        (Path(args.out) / "embree.json").write_text(json.dumps(results, indent=2, default=float))
+        common.write_outputs(args.out, "embree", markdown(list(results.items())), results)
     return 0
 
 

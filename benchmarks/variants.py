@@ -6,9 +6,10 @@
    CPU device spanning both cores, one device pinned to one core, and one device per core
    (jaxrt's default). Each variant runs in its own process, because the device count and the
    CPU affinity must be fixed before JAX starts.
-2. **Reflected rays**: the full Whitted render of the ships and the sphereflake (balls) with
-   reflected rays traced one by one (the default) or in 8x8 packets
-   (``reflection_packets=True``).
+2. **Secondary rays per ray or in packets**: the full Whitted render (KD tree) of ships, the
+   sphereflake (balls) and the tree with reflected and shadow rays traced one by one (the
+   default), reflected rays in 8x8 packets (``reflection_packets=True``), or shadow rays in 8x8
+   packets (``shadow_packets=True``).
 
 Times are medians of ``--repeats`` steady-state runs (compile excluded and reported apart).
 """
@@ -22,6 +23,8 @@ import statistics
 import subprocess
 import sys
 from pathlib import Path
+
+from . import common
 
 _CHILD = r"""
 import json, os, sys
@@ -77,40 +80,44 @@ def devices_variants(size: int, repeats: int, factor: int) -> list[dict]:
     return rows
 
 
-def reflection_variants(size: int, repeats: int, balls_factor: int) -> list[dict]:
+#: Secondary-ray modes measured by :func:`packet_variants`: label -> render() keywords.
+PACKET_MODES = {
+    "per ray (default)": {},
+    "reflections in 8x8 packets": {"reflection_packets": True},
+    "shadows in 8x8 packets": {"shadow_packets": True},
+}
+
+
+def packet_variants(size: int, repeats: int, scenes) -> list[dict]:
+    """Full Whitted renders with secondary rays per ray or in packets, for each (scene name,
+    size factor or None) of ``scenes``."""
     import jaxrt
 
     rows = []
-    for name, kwargs in (("ships", {}), ("balls", {"size_factor": balls_factor})):
-        scene = jaxrt.scenes.get(name, **kwargs)
+    for name, factor in scenes:
+        scene = jaxrt.scenes.get(name, size_factor=factor)
         tree = jaxrt.build(scene, "kd")
-        for packets in (False, True):
+        for label, kwargs in PACKET_MODES.items():
             times = []
             for i in range(repeats + 1):
                 r = jaxrt.render(
-                    scene,
-                    accel=tree,
-                    width=size,
-                    height=size,
-                    reflection_packets=packets,
-                    progress=False,
+                    scene, accel=tree, width=size, height=size, progress=False, **kwargs
                 )
                 if i:
                     times.append(r.timings["execute"])
-            refl = sum(
-                r.stats["totals"][k]["rays"]
-                for k in r.stats["totals"]
-                if k.startswith("reflection")
-            )
+            totals = r.stats["totals"]
+            refl = sum(d["rays"] for k, d in totals.items() if k.startswith("reflection"))
             med = statistics.median(times)
             rows.append(
                 dict(
-                    scene=f"{name}" + (f" SF{balls_factor}" if kwargs else ""),
-                    reflections="8x8 packets" if packets else "per ray",
+                    scene=name + (f" SF{factor}" if factor is not None else ""),
+                    mode=label,
                     seconds=med,
                     reflection_rays=refl,
+                    shadow_rays=totals["shadow"]["rays"],
                     all_rays=r.stats["rays"],
                     mrays_per_s=r.stats["rays"] / med / 1e6,
+                    compile=r.timings["compile"],
                     runs=times,
                 )
             )
@@ -128,7 +135,10 @@ def main(argv=None) -> int:
     if args.quick:
         size, repeats, tree_sf, balls_sf = 32, 1, 3, 2
     dev = devices_variants(size, repeats, tree_sf)
-    refl = reflection_variants(size, repeats, balls_sf)
+    scenes = [("ships", None), ("balls", balls_sf), ("tree", tree_sf)]
+    if args.quick:  # one scene with reflections and shadows: three compiles, not nine
+        scenes = [("balls", balls_sf)]
+    refl = packet_variants(size, repeats, scenes)
     lines = [
         f"### Devices: tree (SF {tree_sf}) primary rays, {size}x{size}, median of {repeats}",
         "",
@@ -142,14 +152,16 @@ def main(argv=None) -> int:
     ]
     lines += [
         "",
-        f"### Reflected rays: full render, {size}x{size}, median of {repeats}",
+        f"### Secondary rays per ray or in packets: full render (KD), {size}x{size}, "
+        f"median of {repeats}",
         "",
-        "| scene | reflected rays traced | render s | reflection rays | all rays | Mrays/s |",
-        "|---|---|---:|---:|---:|---:|",
+        "| scene | secondary rays traced | render s | reflection rays | shadow rays | all rays "
+        "| Mrays/s |",
+        "|---|---|---:|---:|---:|---:|---:|",
     ]
     lines += [
-        f"| {r['scene']} | {r['reflections']} | {r['seconds']:.2f} | {r['reflection_rays']:,} | "
-        f"{r['all_rays']:,} | {r['mrays_per_s']:.2f} |"
+        f"| {r['scene']} | {r['mode']} | {r['seconds']:.2f} | {r['reflection_rays']:,} | "
+        f"{r['shadow_rays']:,} | {r['all_rays']:,} | {r['mrays_per_s']:.2f} |"
         for r in refl
     ]
     text = "\n".join(lines)
@@ -157,10 +169,7 @@ def main(argv=None) -> int:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "variants.md").write_text(text + "\n")
-        (out / "variants.json").write_text(
-            json.dumps({"devices": dev, "reflections": refl}, indent=2)
-        )
+        common.write_outputs(out, "variants", text, {"devices": dev, "secondary": refl})
     return 0
 
 

@@ -90,16 +90,25 @@ def test_subsample_keeps_aspect_and_fraction():
 
 
 def test_variants_quick(tmp_path):
+    from benchmarks.variants import PACKET_MODES
+
     cmd = [sys.executable, "-m", "benchmarks.variants", "--quick", "--out", str(tmp_path)]
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, p.stderr[-3000:]
     data = json.loads((tmp_path / "variants.json").read_text())
+    assert data["machine"]["commit"] and data["machine"]["date"]  # provenance
     assert [r["devices"] for r in data["devices"]] == [1, 1, len(os.sched_getaffinity(0))]
     assert all(_positive(r["mrays_per_s"]) for r in data["devices"])
-    refl = data["reflections"]
-    assert {r["reflections"] for r in refl} == {"per ray", "8x8 packets"}
-    # Both ways trace the same reflected rays.
+    rows = data["secondary"]
     by_scene = {}
-    for r in refl:
-        by_scene.setdefault(r["scene"], set()).add(r["reflection_rays"])
-    assert all(len(v) == 1 and v.pop() > 0 for v in by_scene.values())
+    for r in rows:
+        by_scene.setdefault(r["scene"], []).append(r)
+    assert len(by_scene) == 1  # --quick measures one scene
+    for scene_rows in by_scene.values():
+        assert {r["mode"] for r in scene_rows} == set(PACKET_MODES)
+        # Every mode traces the same rays: only how they are grouped differs.
+        assert (
+            len({(r["reflection_rays"], r["shadow_rays"], r["all_rays"]) for r in scene_rows}) == 1
+        )
+        assert scene_rows[0]["shadow_rays"] > 0 and all(_positive(r["seconds"]) for r in scene_rows)
+    assert any(r["reflection_rays"] > 0 for r in rows)
