@@ -34,10 +34,14 @@ import os
 import sys
 import time
 
+from jaxrt import COUNTERS
+
 from . import common
 from .common import PAPER_NONE_TEXT, PAPER_TABLE2, fmt_ratio, fmt_s, md_table
 
 ACCELS = ("bsp", "kd")
+#: Column headings of the traversal counters (jaxrt.COUNTERS) where the name alone is terse.
+COUNTER_LABELS = {"interior": "interior nodes", "tests": "primitive tests"}
 
 
 def parse(argv):
@@ -327,10 +331,7 @@ def markdown(data) -> str:
                         acc,
                         k,
                         d["rays"],
-                        f"{d['mean_interior']:.1f}",
-                        f"{d['mean_leaves']:.1f}",
-                        f"{d['mean_tests']:.1f}",
-                        f"{d['mean_iterations']:.1f}",
+                        *(f"{d[f'mean_{c}']:.1f}" for c in COUNTERS),
                     ]
                 )
     out.append(
@@ -340,13 +341,10 @@ def markdown(data) -> str:
                 "accel",
                 "ray kind",
                 "rays",
-                "interior nodes",
-                "leaves",
-                "primitive tests",
-                "iterations",
+                *(COUNTER_LABELS.get(c, c) for c in COUNTERS),
             ],
             rows,
-            ["---", "---", "---"] + ["---:"] * 5,
+            ["---", "---", "---"] + ["---:"] * (1 + len(COUNTERS)),
         )
     )
     out += [

@@ -58,6 +58,15 @@ def test_every_submodule_imports_and_no_public_function_is_shadowed():
             assert not inspect.ismodule(obj)
 
 
+def test_no_public_name_is_a_module_after_every_import():
+    """Whatever was imported, every name in ``__all__`` is still what it was exported as."""
+    _all_submodules()
+    for package in (jaxrt, jaxrt.scenes):
+        for name in package.__all__:
+            obj = getattr(package, name)
+            assert name == "scenes" or not inspect.ismodule(obj), f"{package.__name__}.{name}"
+
+
 def test_no_submodule_name_equals_a_public_name():
     """A public attribute of a package is never also the name of one of its submodules."""
     for package in (jaxrt, jaxrt.scenes):
