@@ -7,7 +7,13 @@ line can catch one type. :class:`SceneFileError` carries the file and line numbe
 
 from __future__ import annotations
 
-__all__ = ["JaxrtError", "SceneError", "SceneFileError"]
+__all__ = ["JaxrtError", "SceneError", "SceneFileError", "MAX_IMAGE_SIDE"]
+
+#: The largest image width or height, in pixels, that jaxrt accepts (an NFF ``resolution``,
+#: ``render(width=, height=)``, ``jaxrt render --size``). Larger sides are refused with a
+#: :class:`SceneError` before anything is allocated; renders below it are still checked
+#: against the machine's memory (see :func:`jaxrt.prepare_render`).
+MAX_IMAGE_SIDE = 65536
 
 
 class JaxrtError(Exception):

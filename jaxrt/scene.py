@@ -6,19 +6,147 @@ costs ~70x on XLA-CPU; see ``docs/design.md``).
 
 Primitive ids are global: triangles first, ``0 .. num_triangles-1``, then spheres,
 ``num_triangles .. num_triangles+num_spheres-1``. Trees and intersection results use them.
+
+Supported range. Scenes are float64 here, but they are traced and shaded in float32, so every
+constructor (:class:`Camera`, :class:`Materials`, :class:`Scene`, hence ``Scene.build`` and the
+loaders) refuses values float32 cannot carry through a render, with a :class:`SceneError` that
+names the entity (the NFF reader adds the line):
+
+* geometry: every triangle vertex coordinate and every sphere's ``centre +- radius`` within
+  ``+-MAX_COORDINATE`` (1e9: the squared normal of the largest triangle in that box is
+  48 * 1e36; float32 holds it up to a box of about +-1.6e9, beyond which triangles lose their
+  lighting, and beyond 1e13 vanish); light positions and the camera's ``from``/``at`` within
+  ``+-MAX_POSITION`` (1e10; framing cameras and default lights of in-range scenes lie within
+  it); shading normals within ``+-MAX_COORDINATE``; the camera's ``up`` of length within
+  [1e-10, 1e10];
+* material colour, Kd, Ks, light intensities and the background within ``+-MAX_COLOR`` (1e4):
+  a pixel sums (depth + 1) levels of up to Ks^level * I * (Kd * colour + Ks), at most about
+  4e24 per light at the default depth 3, far below float32's 3.4e38;
+* Shine (the Phong exponent) within [0, ``MAX_SHINE``] (1e9: a negative one blows highlights up
+  to inf; beyond 1e9 a float32 highlight is one point whatever the exponent); T and ior finite.
+
+Within these bounds a scene renders the same picture at any scale (tests/test_scene_range.py
+checks 1e-1 .. 1e6 and the bound), as long as its details are large against the secondary-ray
+offset (about 3e-5 of the distances from the origin and the camera) and its lights are not so
+far away that the shadow rays' 1e-6 relative stop gap hides occluders:
+:meth:`Scene.check_precision` warns (:class:`SceneRangeWarning`) about scenes outside that
+relative window.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import numpy as np
 from jaxtyping import Bool, Float, Int
 
 from .errors import SceneError
 
-__all__ = ["Camera", "Materials", "Scene", "default_light_intensity"]
+__all__ = [
+    "Camera",
+    "Materials",
+    "Scene",
+    "SceneRangeWarning",
+    "default_light_intensity",
+    "MAX_COORDINATE",
+    "MAX_POSITION",
+    "MAX_COLOR",
+    "MAX_SHINE",
+    "range_message",
+    "sphere_range_message",
+]
+
+#: Largest |coordinate| of a triangle vertex or of a sphere's box (centre +- radius).
+MAX_COORDINATE = 1e9
+#: Largest |coordinate| of a light position or of the camera's ``from`` and ``at``.
+MAX_POSITION = 1e10
+#: Largest |value| of a material colour, Kd, Ks, a light intensity or the background.
+MAX_COLOR = 1e4
+#: Largest Phong exponent (Shine); the smallest is 0.
+MAX_SHINE = 1e9
+
+# kind: (lowest, highest, why); see the module docstring.
+_TRACING = "rays are traced in float32, which overflows beyond it: scale the scene down"
+_RANGES = {
+    "coordinate": (-MAX_COORDINATE, MAX_COORDINATE, _TRACING),
+    "position": (-MAX_POSITION, MAX_POSITION, _TRACING),
+    "colour": (
+        -MAX_COLOR,
+        MAX_COLOR,
+        "shading multiplies colours, Kd, Ks and intensities in float32",
+    ),
+    "shine": (0.0, MAX_SHINE, "the Phong exponent: negative ones blow highlights up to inf"),
+}
+
+# Mirrors of the renderer's constants that the relative window depends on (scene.py is upstream
+# of the renderer and does not import it; tests/test_scene_range.py checks that they agree).
+_OFFSET = 3e-5  # jaxrt.shade.OFFSET: secondary rays start OFFSET * (1 + max|p| + t) off surfaces
+_SHADOW_GAP = 1e-6  # shadow rays stop this fraction of their length short (jaxrt.whitted)
+_MAX_OFFSET = 1e-3  # check_precision: largest offset, as a fraction of the scene's size
+_MAX_SHADOW_GAP = 1e-2  # check_precision: largest shadow-ray gap, as a fraction of it
+_MIN_SIZE = 1e-8  # check_precision: smallest scene size (triangles vanish below ~1e-10)
+
+
+class SceneRangeWarning(UserWarning):
+    """A scene within the supported range whose picture float32 cannot resolve: see
+    :meth:`Scene.check_precision`."""
+
+
+def range_message(what: str, value: float, kind: str) -> str | None:
+    """Why ``value`` is outside the supported range of its ``kind``, or None if it is inside.
+
+    Arguments:
+        what: the value's name in the message ("sphere radius", "light colour", ...).
+        value: the number. kind: "coordinate", "position", "colour" or "shine" (see the module
+            docstring).
+    """
+    lo, hi, why = _RANGES[kind]
+    if lo <= value <= hi:
+        return None
+    return f"{what} {value:g} is outside the supported range [{lo:g}, {hi:g}] ({why})"
+
+
+def _first_outside(values, kind: str) -> int | None:
+    """Flat index of the first value outside the range of ``kind``, or None."""
+    lo, hi, _ = _RANGES[kind]
+    flat = np.asarray(values, np.float64).reshape(-1)
+    bad = (flat < lo) | (flat > hi)
+    return int(np.argmax(bad)) if bad.any() else None
+
+
+def _check_range(what: str, kind: str, entity: str | None = None, **arrays) -> None:
+    """Raise a SceneError for the first value outside the range of ``kind``. With ``entity``
+    (e.g. "material"), the arrays' last axis indexes entities and the message names the one."""
+    for name, value in arrays.items():
+        value = np.asarray(value, np.float64)
+        k = _first_outside(value, kind)
+        if k is None:
+            continue
+        msg = range_message(name.replace("_", " "), float(value.reshape(-1)[k]), kind)
+        if entity is not None:
+            count = value.shape[-1]
+            msg = f"{entity} {k % count + 1} of {count}: {msg}"
+        raise SceneError(f"{what}: {msg}")
+
+
+def sphere_range_message(center, radius: float, what: str = "sphere") -> tuple[int, str] | None:
+    """Why a ball (a sphere, a cone's end disc) reaches outside ``+-MAX_COORDINATE``: (which
+    number is to blame: 0-2 a centre coordinate, 3 the radius; the message), or None."""
+    center = np.asarray(center, np.float64).reshape(3)
+    radius = abs(float(radius))
+    msg = range_message(f"{what} radius", radius, "coordinate")
+    if msg is not None:
+        return 3, msg
+    k = _first_outside(center, "coordinate")
+    if k is not None:
+        return k, range_message(f"{what} centre coordinate", float(center[k]), "coordinate")
+    k = int(np.argmax(np.abs(center)))
+    reach = abs(float(center[k])) + radius
+    if reach > MAX_COORDINATE:
+        return 3, range_message(f"{what} |centre| + radius", reach, "coordinate")
+    return None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,6 +185,18 @@ class Camera:
         forward = self.at - self.eye
         if np.linalg.norm(forward) == 0.0:
             raise SceneError("camera 'from' and 'at' coincide")
+        for label, value in (("'from'", self.eye), ("'at'", self.at)):
+            k = _first_outside(value, "position")
+            if k is not None:
+                msg = range_message(f"{label} coordinate", float(value[k]), "position")
+                raise SceneError(f"camera: {msg}")
+        peak = float(np.abs(self.up).max())
+        if peak > 0.0:  # (a zero 'up' is parallel to every direction, below)
+            length = peak * float(np.linalg.norm(self.up / peak))
+            if not 1e-10 <= length <= 1e10:  # camera_basis squares it in float64
+                raise SceneError(
+                    f"camera: 'up' length {length:g} is outside the supported range [1e-10, 1e+10]"
+                )
         if np.linalg.norm(np.cross(forward, self.up)) == 0.0:
             raise SceneError("camera 'up' is parallel to the viewing direction")
 
@@ -89,7 +229,17 @@ class Materials:
         object.__setattr__(self, "color", np.asarray(self.color, np.float64).reshape(3, -1))
         for name in ("kd", "ks", "shine", "transmittance", "ior"):
             object.__setattr__(self, name, np.asarray(getattr(self, name), np.float64).reshape(-1))
-        _check_finite("material", color=self.color, kd=self.kd, ks=self.ks, shine=self.shine)
+        _check_finite(
+            "material",
+            color=self.color,
+            kd=self.kd,
+            ks=self.ks,
+            shine=self.shine,
+            transmittance=self.transmittance,
+            ior=self.ior,
+        )
+        _check_range("materials", "colour", "material", colour=self.color, Kd=self.kd, Ks=self.ks)
+        _check_range("materials", "shine", "material", shine=self.shine)
 
     @property
     def count(self) -> int:
@@ -194,6 +344,27 @@ class Scene:
         for kind, ids in (("triangle", self.tri_material), ("sphere", self.sph_material)):
             if ids.size and (ids.min() < 0 or ids.max() >= m):
                 raise SceneError(f"{kind} material index out of range (have {m} materials)")
+        self._check_ranges()
+
+    def _check_ranges(self) -> None:
+        """The supported range (module docstring), entity by entity."""
+        what = f"scene {self.name!r}"
+        _check_range(
+            what,
+            "coordinate",
+            "triangle",
+            vertex_coordinate=self.tri_vertices,
+            shading_normal_component=self.tri_normals,
+        )
+        if self.num_spheres:
+            bad = np.abs(self.sph_center).max(axis=0) + self.sph_radius > MAX_COORDINATE
+            if bad.any():
+                k = int(np.argmax(bad))
+                _, msg = sphere_range_message(self.sph_center[:, k], self.sph_radius[k])
+                raise SceneError(f"{what}: sphere {k + 1} of {self.num_spheres}: {msg}")
+        _check_range(what, "position", "light", position_coordinate=self.light_position)
+        _check_range(what, "colour", "light", colour=self.light_color)
+        _check_range(what, "colour", background_colour=self.background)
 
     # Counts ------------------------------------------------------------------------------
     @property
@@ -227,6 +398,63 @@ class Scene:
             return np.full(3, -0.5), np.full(3, 0.5)
         lo, hi = self.primitive_bounds()
         return lo.min(axis=1), hi.max(axis=1)
+
+    def check_precision(self, *, stacklevel: int = 2) -> str | None:
+        """Warn if float32 cannot resolve this scene's shadows and reflections (the relative
+        window of the supported range); return the warning's text, or None if there is none.
+
+        Two figures of the renderer set that window: a secondary ray starts about
+        ``3e-5 * (1 + max|p| + t)`` off the surface (``jaxrt.shade.offset_scale``; p the hit
+        point, t the ray's length), and a shadow ray stops ``1e-6`` of its length short of the
+        point. This warns (:class:`SceneRangeWarning`) where the first, taken at the scene box's
+        largest coordinate (or the camera's) and its farthest corner from the camera, exceeds
+        1/1000 of the scene's size (its box's diagonal), where the second, for the farthest
+        light, exceeds 1/100 of it, or where the size is below 1e-8 (float32 squares of edge
+        lengths underflow: triangles vanish below about 1e-10). Measured on spheres resting on a
+        floor at 48x48: an offset of 4e-4 of the size changes 1 % of the pixels (near the
+        contacts), 3.5e-3 of it 5 % (visible speckles); lights 1e5 sizes away lose an eighth of
+        the shadows, 1e6 away all of them. Details much smaller than the scene (small spheres in
+        a big room) are not looked at.
+        """
+        lo, hi = self.bounds()
+        extent = hi - lo
+        peak = float(extent.max())
+        if not peak > 0.0:  # a single point
+            return None
+        size = peak * float(np.linalg.norm(extent / peak))  # no underflow for tiny scenes
+        corners = np.array(np.meshgrid(*zip(lo, hi, strict=True), indexing="ij")).reshape(3, -1)
+        eye = self.camera.eye
+        far = float(np.linalg.norm(corners - eye[:, None], axis=0).max())
+        magnitude = max(float(np.abs(corners).max()), float(np.abs(eye).max()))
+        offset = _OFFSET * (1.0 + magnitude + far)
+        problems = []
+        if size < _MIN_SIZE:
+            problems.append(
+                f"its size {size:.3g} is below {_MIN_SIZE:g}, where float32 squares of its "
+                "lengths underflow (scale the scene up)"
+            )
+        if offset > _MAX_OFFSET * size:
+            problems.append(
+                f"secondary rays start {offset:.3g} off surfaces, more than 1/1000 of its size "
+                f"{size:.3g} (move the scene nearer the origin, the camera nearer the scene, or "
+                "scale the scene up)"
+            )
+        if self.num_lights:
+            lights = self.light_position[:, None, :]
+            gap = _SHADOW_GAP * float(np.linalg.norm(corners[:, :, None] - lights, axis=0).max())
+            if gap > _MAX_SHADOW_GAP * size:
+                problems.append(
+                    f"shadow rays stop {gap:.3g} short of the points they test, more than 1/100 "
+                    f"of its size {size:.3g} (move the lights nearer)"
+                )
+        if not problems:
+            return None
+        message = (
+            f"scene {self.name!r}: float32 cannot resolve its shadows and reflections: "
+            + "; ".join(problems)
+        )
+        warnings.warn(message, SceneRangeWarning, stacklevel=stacklevel)
+        return message
 
     def replace(self, **changes) -> Scene:
         """A copy with some fields changed (``dataclasses.replace``)."""
@@ -268,6 +496,11 @@ class Scene:
 
         Returns:
             The :class:`Scene`, in structure-of-arrays layout.
+
+        Raises:
+            SceneError: non-finite values, or values outside the supported range (module
+                docstring), naming the entity. A scene float32 cannot resolve gets a
+                :class:`SceneRangeWarning` (:meth:`Scene.check_precision`).
 
         Example:
             >>> s = Scene.build(spheres=[[0, 0, 0, 1]], lights=[[5, 5, 5]])
@@ -318,6 +551,7 @@ class Scene:
         )
         if camera is None:
             scene = scene.replace(camera=framing_camera(scene))
+        scene.check_precision(stacklevel=3)
         return scene
 
 
@@ -366,7 +600,8 @@ def default_light_for(scene: Scene) -> np.ndarray:
     cam = scene.camera
     size = float(np.linalg.norm(hi - lo))
     up = cam.up / np.linalg.norm(cam.up)
-    return (cam.eye + up * size * 0.5)[None, :]
+    # Within the supported range: a camera near MAX_POSITION could push it past.
+    return np.clip(cam.eye + up * size * 0.5, -MAX_POSITION, MAX_POSITION)[None, :]
 
 
 def _check_finite(what: str, **arrays) -> None:

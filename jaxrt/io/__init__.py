@@ -6,6 +6,7 @@ from pathlib import Path
 
 from ..errors import SceneError, SceneFileError
 from ..scene import Scene
+from ._files import check_file
 from .image import read_image, write_image
 from .mesh import load_mesh
 from .nff import format_nff, load_nff, parse_nff, save_nff
@@ -31,27 +32,30 @@ def mesh_extensions() -> set[str]:
     return {e.lower() for e in trimesh.available_formats()}
 
 
-def load(path, *, cone_segments: int = 12) -> Scene:
+def load(path, *, cone_segments: int = 12, max_bytes: int | None = None) -> Scene:
     """Load a scene file, chosen by extension: ``.nff`` or any mesh format trimesh reads.
+
+    Only regular files are read (links are followed): a FIFO, a device, a socket or a directory
+    is refused before it is opened. Files larger than ``max_bytes`` are refused too.
 
     Arguments:
         path: the file (``.nff``, ``.obj``, ``.ply``, ``.stl``, ``.glb``, ``.gltf``, ``.off``...).
         cone_segments: tessellation of NFF cones (see :func:`load_nff`).
+        max_bytes: the largest file read, in bytes. Default: the environment variable
+            ``JAXRT_MAX_FILE_BYTES`` if set, else 2 GiB.
 
     Raises:
-        SceneFileError: the file is missing, its extension is unknown, or it is malformed.
+        SceneFileError: the file is missing, not a regular file, too large, its extension is
+            unknown, or it is malformed.
     """
     path = Path(path)
-    if not path.exists():
-        raise SceneFileError(path, None, "no such file")
-    if path.is_dir():
-        raise SceneFileError(path, None, "is a directory, not a scene file")
+    check_file(path, max_bytes)
     ext = path.suffix.lower().lstrip(".")
     if ext == "nff":
-        return load_nff(path, cone_segments=cone_segments)
+        return load_nff(path, cone_segments=cone_segments, max_bytes=max_bytes)
     double = "".join(path.suffixes[-2:]).lower().lstrip(".")  # tar.gz, tar.bz2
     if ext and (ext in mesh_extensions() or double in mesh_extensions()):
-        return load_mesh(path)
+        return load_mesh(path, max_bytes=max_bytes)
     known = ", ".join(sorted({"nff"} | mesh_extensions()))
     raise SceneFileError(
         path,

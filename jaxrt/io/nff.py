@@ -33,8 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import SceneError, SceneFileError
+from ..errors import MAX_IMAGE_SIDE, SceneError, SceneFileError
 from ..scene import (
+    MAX_COORDINATE,
     Camera,
     Materials,
     Scene,
@@ -42,39 +43,44 @@ from ..scene import (
     default_light_intensity,
     face_normals,
     framing_camera,
+    range_message,
+    sphere_range_message,
 )
 from ..tessellate import cones
 from ._atomic import write_atomically
+from ._files import read_file
 
 __all__ = ["load_nff", "parse_nff", "save_nff", "format_nff"]
 
 _KEYWORDS = ("v", "b", "l", "f", "c", "s", "p", "pp")
 _COMMENT = re.compile(r"#[^\n]*")
 _DEFAULT_MATERIAL = (1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 0.0, 1.0)  # r g b Kd Ks Shine T ior
+_QUOTE_CHARS = 40  # input echoed in error messages is cut to this many characters
 
 
-def load_nff(path, *, cone_segments: int = 12) -> Scene:
+def load_nff(path, *, cone_segments: int = 12, max_bytes: int | None = None) -> Scene:
     """Read an NFF file.
+
+    Only a regular file is read (a FIFO, device or directory is refused without opening it), as
+    UTF-8 (a leading byte-order mark is skipped; undecodable bytes become U+FFFD and are then
+    reported as bad tokens).
 
     Arguments:
         path: the ``.nff`` file.
         cone_segments: quads around the axis of each tessellated cone (``2 * cone_segments``
             triangles per ``c``).
+        max_bytes: the largest file read, in bytes; default ``$JAXRT_MAX_FILE_BYTES`` or else
+            2 GiB (``jaxrt.io._files.DEFAULT_MAX_FILE_BYTES``).
 
     Returns:
         The :class:`~jaxrt.scene.Scene`, named after the file's stem.
 
     Raises:
-        SceneFileError: the file is missing, unreadable or malformed (with the line number).
+        SceneFileError: the file is missing, not a regular file, larger than ``max_bytes``,
+            unreadable or malformed (with the line number).
     """
     path = Path(path)
-    try:
-        with open(path, encoding="utf-8", errors="replace", newline="") as fh:
-            text = fh.read()
-    except FileNotFoundError:
-        raise SceneFileError(path, None, "no such file") from None
-    except OSError as exc:
-        raise SceneFileError(path, None, f"cannot read file: {exc.strerror or exc}") from None
+    text = read_file(path, max_bytes).decode("utf-8", errors="replace")
     return parse_nff(text, path=str(path), cone_segments=cone_segments, name=path.stem)
 
 
@@ -101,6 +107,8 @@ def parse_nff(
 
 class _Parser:
     def __init__(self, text: str, path: str, cone_segments: int):
+        if text.startswith("\ufeff"):  # a UTF-8 byte-order mark (Windows editors write one)
+            text = text[1:]
         if "\r" in text:
             text = text.replace("\r\n", "\n").replace("\r", "\n")
         if "#" in text:
@@ -134,7 +142,20 @@ class _Parser:
         return int(np.searchsorted(self._line_ends, index, side="right")) + 1
 
     def error(self, index: int, message: str) -> SceneFileError:
+        """The error at token ``index``. A message that quotes that token whole, when it is long
+        or not printable, gets the short form of :func:`_quote` instead (a safety net: messages
+        should quote with :meth:`quote`)."""
+        if index < len(self.tokens):
+            tok = self.tokens[index]
+            if (len(tok) > _QUOTE_CHARS or not tok.isprintable()) and f"'{tok}'" in message:
+                message = message.replace(f"'{tok}'", _quote(tok))
+            elif len(tok) > _QUOTE_CHARS and tok in message:
+                message = message.replace(tok, _quote(tok))
         return SceneFileError(self.path, self.line_of(index), message)
+
+    def quote(self, index: int) -> str:
+        """Token ``index`` quoted for an error message (see :func:`_quote`)."""
+        return _quote(self.tokens[index])
 
     # Token readers ------------------------------------------------------------------------
     def numbers(self, i: int, n: int, after: str, context: str | None = None) -> list[float]:
@@ -153,10 +174,10 @@ class _Parser:
                 x = float(toks[k])
             except ValueError:
                 raise self.error(
-                    k, f"expected {n} numbers after '{after}', got '{toks[k]}'"
+                    k, f"expected {n} numbers after '{after}', got {self.quote(k)}"
                 ) from None
             if not math.isfinite(x):
-                raise self.error(k, f"non-finite number '{toks[k]}' after '{after}'")
+                raise self.error(k, f"non-finite number {self.quote(k)} after '{after}'")
             out.append(x)
         return out
 
@@ -165,7 +186,7 @@ class _Parser:
         if i >= len(toks):
             raise self.error(i, f"unexpected end of file in {block}: expected '{word}'")
         if toks[i] != word:
-            raise self.error(i, f"expected '{word}' in {block}, got '{toks[i]}'")
+            raise self.error(i, f"expected '{word}' in {block}, got {self.quote(i)}")
 
     def material(self) -> int:
         if self.current < 0:
@@ -194,9 +215,11 @@ class _Parser:
             if handler is None:
                 if _is_number(tok):
                     raise self.error(
-                        i, f"unexpected number '{tok}': expected an entity ({', '.join(_KEYWORDS)})"
+                        i,
+                        f"unexpected number {self.quote(i)}: "
+                        f"expected an entity ({', '.join(_KEYWORDS)})",
                     )
-                raise self.error(i, f"unknown entity '{tok}'")
+                raise self.error(i, f"unknown entity {self.quote(i)}")
             i = handler(i)
         return self.finish(name)
 
@@ -225,12 +248,20 @@ class _Parser:
                     if r <= 0 or r != int(r):
                         raise self.error(
                             i + 1 + k,
-                            f"resolution must be positive integers, got '{self.tokens[i + 1 + k]}'",
+                            f"resolution must be positive integers, got {self.quote(i + 1 + k)}",
+                        )
+                    if r > MAX_IMAGE_SIDE:
+                        raise self.error(
+                            i + 1 + k,
+                            f"resolution must be at most {MAX_IMAGE_SIDE} pixels per side, "
+                            f"got {self.quote(i + 1 + k)}",
                         )
             if word == "angle" and not 0.0 < values[word][0] < 180.0:
                 raise self.error(
-                    i + 1, f"angle must lie in (0, 180) degrees, got '{self.tokens[i + 1]}'"
+                    i + 1, f"angle must lie in (0, 180) degrees, got {self.quote(i + 1)}"
                 )
+            if word in ("from", "at"):
+                self.check_range(i + 1, values[word], "position", f"view '{word}' coordinate")
             i += 1 + count
         self.camera_args = dict(
             eye=values["from"],
@@ -249,27 +280,46 @@ class _Parser:
 
     def background_(self, i: int) -> int:
         self.background = tuple(self.numbers(i + 1, 3, "b"))
+        self.check_range(i + 1, self.background, "colour", "background colour")
         return i + 4
 
     def light(self, i: int) -> int:
         pos = self.numbers(i + 1, 3, "l")
+        self.check_range(i + 1, pos, "position", "light position coordinate")
         i += 4
         rgb = None
         if i < len(self.tokens) and _is_number(self.tokens[i]):
             rgb = tuple(self.numbers(i, 3, "l x y z"))
+            self.check_range(i, rgb, "colour", "light colour")
             i += 3
         self.lights.append(tuple(pos))
         self.light_rgb.append(rgb)
         return i
 
     def material_(self, i: int) -> int:
-        self.materials.append(tuple(self.numbers(i + 1, 8, "f")))
+        vals = self.numbers(i + 1, 8, "f")
+        for k, what in enumerate(("colour (red)", "colour (green)", "colour (blue)", "Kd", "Ks")):
+            self.check_range(i + 1 + k, vals[k : k + 1], "colour", f"material {what}")
+        self.check_range(i + 6, vals[5:6], "shine", "material Shine")
+        self.materials.append(tuple(vals))
         self.current = len(self.materials) - 1
         return i + 9
+
+    def check_range(self, i: int, values, kind: str, what: str) -> None:
+        """Refuse the first of ``values`` (read from tokens ``i, i + 1, ...``) outside the
+        supported range of ``kind`` (see :mod:`jaxrt.scene`), at its token's line."""
+        for k, x in enumerate(values):
+            msg = range_message(what, x, kind)
+            if msg is not None:
+                raise self.error(i + k, msg)
 
     def cone(self, i: int) -> int:
         vals = self.numbers(i + 1, 8, "c", "cone")
         base, rb, apex, ra = np.array(vals[:3]), vals[3], np.array(vals[4:7]), vals[7]
+        for first, what in ((0, "cone base"), (4, "cone apex")):  # the end discs lie in balls
+            found = sphere_range_message(vals[first : first + 3], vals[first + 3], what)
+            if found is not None:
+                raise self.error(i + 1 + first + found[0], found[1])
         if np.array_equal(base, apex):
             raise self.error(i, "degenerate cone: base and apex coincide")
         try:
@@ -296,7 +346,12 @@ class _Parser:
                 arr = np.fromiter(map(float, nums), np.float64, len(nums)).reshape(count, 4)
             except ValueError:
                 arr = None
-            if arr is not None and np.isfinite(arr).all() and (arr[:, 3] != 0).all():
+            if (
+                arr is not None
+                and np.isfinite(arr).all()
+                and (arr[:, 3] != 0).all()
+                and (np.abs(arr[:, :3]).max(axis=1) + np.abs(arr[:, 3]) <= MAX_COORDINATE).all()
+            ):
                 arr[:, 3] = np.abs(arr[:, 3])
                 self.sph_chunks.append((arr, self.material()))
                 return j
@@ -307,6 +362,9 @@ class _Parser:
             vals = self.numbers(at + 1, 4, "s", "sphere")
             if vals[3] == 0.0:
                 raise self.error(at + 4, "sphere radius must not be zero")
+            found = sphere_range_message(vals[:3], vals[3])
+            if found is not None:
+                raise self.error(at + 1 + found[0], found[1])
             vals[3] = abs(vals[3])
             rows.append(vals)
         self.sph_chunks.append((np.array(rows), self.material()))
@@ -319,7 +377,9 @@ class _Parser:
         try:
             n = int(toks[i])
         except ValueError:
-            raise self.error(i, f"expected a vertex count after '{kw}', got '{toks[i]}'") from None
+            raise self.error(
+                i, f"expected a vertex count after '{kw}', got {self.quote(i)}"
+            ) from None
         if n < 3:
             raise self.error(i, f"a polygon needs at least 3 vertices, got {n}")
         return n
@@ -332,7 +392,9 @@ class _Parser:
             try:
                 arr = np.array([float(t) for t in toks[i:end]])
                 if np.isfinite(arr).all():
-                    return arr.reshape(count, width)
+                    arr = arr.reshape(count, width)
+                    if np.abs(arr[:, :3]).max() <= MAX_COORDINATE:  # positions; then normals
+                        return arr
             except ValueError:
                 pass
         for v in range(count):  # find the exact problem
@@ -352,6 +414,10 @@ class _Parser:
                     ) from None
                 if not math.isfinite(x):
                     raise self.error(k, f"non-finite number '{toks[k]}' in {what}")
+                if k - k0 < 3:  # a position (patches go on with a normal)
+                    msg = range_message(f"{what} vertex {v + 1} coordinate", x, "coordinate")
+                    if msg is not None:
+                        raise self.error(k, msg)
         raise AssertionError("unreachable")  # pragma: no cover
 
     def _run(self, i: int, kw: str, stride: int) -> int:
@@ -371,7 +437,8 @@ class _Parser:
             arr = np.fromiter(map(float, nums), np.float64, len(nums))
         except ValueError:
             return None
-        return arr if np.isfinite(arr).all() else None
+        # Out of range (normals of patches too, the slow path tells which): the slow path.
+        return arr if np.isfinite(arr).all() and np.abs(arr).max() <= MAX_COORDINATE else None
 
     def polygon(self, i: int) -> int:
         j = self._run(i, "p", 11)
@@ -474,7 +541,18 @@ class _Parser:
                 )
         except SceneError as exc:
             raise SceneFileError(self.path, None, str(exc)) from None
+        scene.check_precision()  # a SceneRangeWarning where float32 cannot resolve it
         return scene
+
+
+def _quote(tok: str) -> str:
+    """A token as error messages quote it: ``'tok'``, cut to its first 40 characters and
+    followed by ``... (N characters)`` when longer; characters that are not printable (control
+    characters, a stray byte-order mark) are shown as escapes."""
+    shown = "".join(c if c.isprintable() else ascii(c)[1:-1] for c in tok[:_QUOTE_CHARS])
+    if len(tok) <= _QUOTE_CHARS:
+        return f"'{shown}'"
+    return f"'{shown}...' ({len(tok)} characters)"
 
 
 def _is_number(tok: str) -> bool:
