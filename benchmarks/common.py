@@ -147,15 +147,13 @@ def median(xs):
 
 def ray_summary(result) -> dict:
     """Per ray kind: rays cast and mean traversal counters per ray (totals / rays)."""
-    from jaxrt import COUNTERS
-
     out = {}
-    for kind, tot in result.stats["totals"].items():
-        rays = int(tot["rays"])
-        d = {"rays": rays}
-        for s in COUNTERS:
-            d[f"total_{s}"] = int(tot[s])
-            d[f"mean_{s}"] = tot[s] / rays if rays else 0.0
+    for kind, st in result.stats.kinds(per_light=False).items():
+        totals = st.totals
+        d = {"rays": totals.rays}
+        for c, mean in totals.per_ray().items():
+            d[f"total_{c}"] = getattr(totals, c)
+            d[f"mean_{c}"] = mean
         out[kind] = d
     return out
 
@@ -222,7 +220,7 @@ def timed_render(
         last = jaxrt.render(scene, accel=accel, **kw)
         executes.append(last.timings["execute"])
     execute = median(executes) if executes else t["execute"]
-    rays = int(last.stats["rays"])
+    rays = last.stats.rays
     return dict(
         width=width,
         height=height,

@@ -44,7 +44,7 @@ for i in range(repeats + 1):
         compile_s = r.timings["compile"]
     else:
         times.append(r.timings["execute"])
-print(json.dumps({"times": times, "compile": compile_s, "rays": r.stats["rays"],
+print(json.dumps({"times": times, "compile": compile_s, "rays": r.stats.rays,
                   "devices": jaxrt.devices.count()}))
 """
 
@@ -105,8 +105,7 @@ def packet_variants(size: int, repeats: int, scenes) -> list[dict]:
                 )
                 if i:
                     times.append(r.timings["execute"])
-            totals = r.stats["totals"]
-            refl = sum(d["rays"] for k, d in totals.items() if k.startswith("reflection"))
+            refl = sum(k.totals.rays for k in r.stats.reflections)
             med = statistics.median(times)
             rows.append(
                 dict(
@@ -114,9 +113,9 @@ def packet_variants(size: int, repeats: int, scenes) -> list[dict]:
                     mode=label,
                     seconds=med,
                     reflection_rays=refl,
-                    shadow_rays=totals["shadow"]["rays"],
-                    all_rays=r.stats["rays"],
-                    mrays_per_s=r.stats["rays"] / med / 1e6,
+                    shadow_rays=r.stats.shadow.totals.rays,
+                    all_rays=r.stats.rays,
+                    mrays_per_s=r.stats.rays / med / 1e6,
                     compile=r.timings["compile"],
                     runs=times,
                 )

@@ -1,4 +1,4 @@
-"""The ``jaxrt`` command line: render, export, table1, info.
+"""The ``jaxrt`` command line: render, stats, export, table1, info.
 
 Errors in the input (a malformed file, an unknown scene, a bad option) print one line,
 ``jaxrt: error: ...``, and exit with status 2; no output file is left behind.
@@ -28,15 +28,42 @@ class _UsageError(Exception):
     pass
 
 
+_SIZE = re.compile(r"\s*([-+]?[0-9]+)\s*(?:[xX]\s*([-+]?[0-9]+))?\s*")
+_NUMBER = re.compile(r"\s*[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][-+]?[0-9]+)?\s*")
+
+
+def _shown(text: str) -> str:
+    """An argument echoed in an error message: repr, cut to 40 characters."""
+    return repr(text) if len(text) <= 40 else f"{text[:40]!r}... ({len(text)} characters)"
+
+
 def _size(text: str) -> tuple[int, int | None]:
-    m = re.fullmatch(r"\s*(-?\d+)\s*(?:[xX]\s*(-?\d+))?\s*", text)
+    """``W`` or ``WxH``: whole numbers of pixels, 1 to MAX_IMAGE_SIDE each."""
+    from .errors import MAX_IMAGE_SIDE
+
+    m = _SIZE.fullmatch(text)
     if not m:
-        raise argparse.ArgumentTypeError(f"expected W or WxH (e.g. 512 or 640x480), got {text!r}")
-    w = int(m.group(1))
-    h = int(m.group(2)) if m.group(2) is not None else None
-    if w <= 0 or (h is not None and h <= 0):
-        raise argparse.ArgumentTypeError(f"image size must be positive, got {text!r}")
-    return w, h
+        if all(_NUMBER.fullmatch(part) for part in re.split("[xX]", text, maxsplit=1)):
+            raise argparse.ArgumentTypeError(
+                f"image size must be whole numbers of pixels (W or WxH, e.g. 512 or 640x480), "
+                f"got {_shown(text)}"
+            )
+        raise argparse.ArgumentTypeError(
+            f"expected W or WxH (e.g. 512 or 640x480), got {_shown(text)}"
+        )
+    sides = []
+    for group in m.groups():
+        if group is None:
+            continue
+        digits = group.lstrip("+-").lstrip("0")
+        if not digits or group.startswith("-"):
+            raise argparse.ArgumentTypeError(f"image size must be positive, got {_shown(text)}")
+        if len(digits) > len(str(MAX_IMAGE_SIDE)) or int(digits) > MAX_IMAGE_SIDE:
+            raise argparse.ArgumentTypeError(
+                f"image size must be at most {MAX_IMAGE_SIDE} pixels per side, got {_shown(text)}"
+            )
+        sides.append(int(digits))
+    return sides[0], sides[1] if len(sides) > 1 else None
 
 
 def _load_scene(spec: str | None, size_factor: int | None):
@@ -89,7 +116,14 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-shadows", action="store_true", help="skip shadow rays")
     r.add_argument("--size-factor", type=int, help="SPD size factor for balls and tree")
     r.add_argument("--ambient", type=float, default=0.0, help="ambient term weight (default 0)")
-    r.add_argument("--stats", action="store_true", help="print ray and traversal statistics")
+    r.add_argument(
+        "--stats",
+        nargs="?",
+        const=True,
+        metavar="FILE.exr",
+        help="print ray and traversal statistics; with FILE.exr also write the image and every "
+        "per-pixel counter as named EXR channels (primary.tests, shadow.light0.rays, ...)",
+    )
     r.add_argument(
         "--progress",
         action=argparse.BooleanOptionalAction,
@@ -97,6 +131,26 @@ def _build_parser() -> argparse.ArgumentParser:
         help="progress bar (default: on a terminal). Compiled code with a bar is not "
         "kept in the compile cache, so --no-progress makes repeated runs start faster",
     )
+
+    st = sub.add_parser(
+        "stats",
+        help="render with BSP and/or KD and show why one tree beats the other: per-ray "
+        "statistics, tree figures, a per-depth profile, heatmaps",
+    )
+    st.add_argument("scene", help="an .nff or mesh file, or a built-in scene name")
+    st.add_argument("--accel", choices=("bsp", "kd", "both"), default="both")
+    st.add_argument("--size", type=_size, help="image size W or WxH (default 256)")
+    st.add_argument("--size-factor", type=int, help="SPD size factor for balls and tree")
+    st.add_argument("--depth", type=int, default=3, help="reflection levels (default 3)")
+    st.add_argument(
+        "-o",
+        "--output",
+        metavar="DIR",
+        help="folder for the images, heatmaps (PNG; needs matplotlib), depth profile plot and "
+        "stats.json",
+    )
+    st.add_argument("--json", action="store_true", help="print the figures as JSON instead")
+    st.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None)
 
     e = sub.add_parser("export", help="write a built-in scene (or a loaded file) as NFF")
     e.add_argument("scene")
@@ -138,6 +192,13 @@ def _render(args) -> int:
     out = Path(args.output) if args.output else None
     if out is not None and out.suffix.lower() not in IMAGE_EXTENSIONS:
         raise SceneError(f"output must end in .png or .exr, got {str(out)!r}")
+    stats_exr = Path(args.stats) if isinstance(args.stats, str) else None
+    if stats_exr is not None and stats_exr.suffix.lower() != ".exr":
+        raise SceneError(
+            f"--stats writes EXR channels: the file must end in .exr, got {args.stats!r}"
+        )
+    if stats_exr is not None and stats_exr.parent != Path("") and not stats_exr.parent.is_dir():
+        raise SceneError(f"output directory {str(stats_exr.parent)!r} does not exist")
     if args.depth < 0:
         raise SceneError(f"--depth must be non-negative, got {args.depth}")
     scene, paper = _load_scene(args.scene, args.size_factor)
@@ -166,20 +227,147 @@ def _render(args) -> int:
         progress=args.progress,
     )
     write_image(out, result.image)
+    if stats_exr is not None:
+        write_image(stats_exr, result.image, channels=result.stats.channels())
     t = result.timings
     h, w = result.image.shape[:2]
     print(
         f"{out}: {w}x{h}, {args.accel}: build {t['build']:.3f} s, compile {t['compile']:.2f} s, "
-        f"render {t['execute']:.2f} s, {result.stats['rays']:,} rays"
+        f"render {t['execute']:.2f} s, {result.stats.rays:,} rays"
     )
     if args.stats:
-        from .traverse import COUNTERS
-
-        for kind, d in result.stats["totals"].items():
-            n = max(d["rays"], 1)
-            per_ray = ", ".join(f"{d[c] / n:6.1f} {c}" for c in COUNTERS)
-            print(f"  {kind:12s} {d['rays']:>10,} rays  per ray: {per_ray}")
+        for kind, st in result.stats.kinds().items():
+            totals = st.totals
+            per_ray = ", ".join(f"{v:6.1f} {c}" for c, v in totals.per_ray().items())
+            print(f"  {kind:14s} {totals.rays:>10,} rays  per ray: {per_ray}")
+        if stats_exr is not None:
+            print(f"{stats_exr}: RGB and {len(result.stats.channels())} statistics channels")
     return 0
+
+
+def _stats(args) -> int:
+    """``jaxrt stats``: render with each tree, then print (or write) what the statistics say."""
+    import json
+
+    from .errors import SceneError
+    from .stats import PER_RAY
+    from .tree_profile import depth_profile, format_depth_profiles
+    from .whitted import render
+
+    if args.depth < 0:
+        raise SceneError(f"--depth must be non-negative, got {args.depth}")
+    folder = Path(args.output) if args.output else None
+    if folder is not None and folder.exists() and not folder.is_dir():
+        raise SceneError(f"-o must name a folder, got the file {str(folder)!r}")
+    accels = ("bsp", "kd") if args.accel == "both" else (args.accel,)
+    scene, _ = _load_scene(args.scene, args.size_factor)
+    width, height = args.size if args.size is not None else (256, None)
+    height = width if height is None else height
+    _enable_compile_cache()
+    from .accel import build
+
+    results, trees, report = {}, {}, {"scene": scene.name, "size": [width, height]}
+    for accel in accels:
+        tree = build(scene, accel)
+        r = render(
+            scene,
+            accel=tree,
+            width=width,
+            height=height,
+            max_depth=args.depth,
+            progress=args.progress,
+        )
+        results[accel], trees[accel] = r, tree
+        report[accel] = {
+            "tree": tree.stats.as_dict(),
+            "timings": r.timings,
+            "rays": {k: s.totals._asdict() for k, s in r.stats.kinds().items()},
+            "per_ray": {
+                k: {name: d._asdict() for name, d in s.per_ray().items()}
+                for k, s in r.stats.kinds(per_light=False).items()
+            },
+            "depth_profile": [lv._asdict() for lv in depth_profile(tree.arrays)],
+        }
+    profiles = {a: depth_profile(trees[a].arrays) for a in accels}
+    if args.json:
+        print(json.dumps(report, indent=1, default=_json_number))
+    else:
+        for accel in accels:
+            _print_accel_stats(accel, trees[accel], results[accel], PER_RAY)
+        print("\nTree profile by depth:")
+        print(format_depth_profiles(profiles))
+    if folder is not None:
+        written = _write_stats_files(folder, results, profiles, report)
+        if not args.json:
+            print(f"\n{folder}: {written} files (images, heatmaps, depth profile, stats.json)")
+    return 0
+
+
+def _json_number(x):
+    import numpy as np
+
+    if isinstance(x, np.integer | np.floating):
+        return x.item()
+    raise TypeError(f"not JSON: {type(x).__name__}")
+
+
+def _print_accel_stats(accel, tree, result, names) -> None:
+    s, t = tree.stats, result.timings
+    print(
+        f"\n{accel.upper()}: {s.nodes:,} nodes, {s.leaves:,} leaves ({s.empty_leaves:,} empty), "
+        f"depth {s.depth}, {s.references_per_primitive:.2f} references per primitive, "
+        f"SAH cost {s.sah_cost:.1f}, built in {s.build_seconds:.3f} s; render {t['execute']:.2f} s"
+    )
+    print(
+        f"  {'ray kind':14s} {'rays':>10s}  "
+        + "  ".join(f"{n + ' mean/med/p99/max':>28s}" for n in names)
+    )
+    for kind, st in result.stats.kinds(per_light=False).items():
+        per_ray = st.per_ray()
+        cells = "  ".join(
+            f"{d.mean:7.1f} {d.median:6.1f} {d.p99:6.1f} {d.max:6.0f}".rjust(28)
+            for d in (per_ray[n] for n in names)
+        )
+        print(f"  {kind:14s} {st.totals.rays:>10,}  {cells}")
+
+
+def _write_stats_files(folder: Path, results, profiles, report) -> int:
+    """The rendered images, each counter's heatmaps, side-by-side comparisons on one scale,
+    the depth-profile plot and stats.json; returns how many files were written."""
+    import json
+
+    from .heatmaps import STATISTICS, compare_heatmaps, save_heatmaps
+    from .io import write_image
+    from .io._atomic import write_atomically
+    from .tree_profile import plot_depth_profiles
+
+    folder.mkdir(parents=True, exist_ok=True)
+    files = []
+    kinds = tuple(next(iter(results.values())).stats.kinds(per_light=False))
+    for accel, r in results.items():
+        write_image(folder / f"{accel}.png", r.image)
+        files.append(folder / f"{accel}.png")
+        files += save_heatmaps(r.stats, folder, accel, kinds=kinds)
+    if len(results) > 1:
+        for kind in kinds:
+            for counter in STATISTICS:
+                fig = compare_heatmaps(results, counter=counter, kind=kind)
+                files.append(_save_figure(fig, folder / f"compare.{kind}.{counter}.png"))
+    files.append(_save_figure(plot_depth_profiles(profiles), folder / "depth_profile.png"))
+    text = json.dumps(report, indent=1, default=_json_number)
+
+    def write_json(tmp):
+        Path(tmp).write_text(text)
+
+    write_atomically(folder / "stats.json", write_json)
+    return len(files) + 1
+
+
+def _save_figure(fig, path: Path) -> Path:
+    from .io._atomic import write_atomically
+
+    write_atomically(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
+    return path
 
 
 def _export(args) -> int:
@@ -216,6 +404,8 @@ def main(argv: list[str] | None = None) -> int:
         args = _build_parser().parse_args(argv)
         if args.command == "render":
             return _render(args)
+        if args.command == "stats":
+            return _stats(args)
         if args.command == "export":
             return _export(args)
         if args.command == "table1":
@@ -225,9 +415,14 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.command == "info":
             return _info(args)
-    except (JaxrtError, _UsageError, OSError) as e:
-        msg = str(e) if not isinstance(e, OSError) else f"{e.filename or ''}: {e.strerror or e}"
-        print(f"jaxrt: error: {msg}", file=sys.stderr)
+    except (JaxrtError, _UsageError, OSError, MemoryError) as e:
+        if isinstance(e, OSError):
+            msg = f"{e.filename or ''}: {e.strerror or e}"
+        elif isinstance(e, MemoryError):  # the estimate in prepare_render missed it
+            msg = "out of memory; try a smaller --size or --depth"
+        else:
+            msg = str(e)
+        print(f"jaxrt: error: {' '.join(msg.split())}", file=sys.stderr)  # always one line
         return 2
     except KeyboardInterrupt:
         print("jaxrt: interrupted", file=sys.stderr)

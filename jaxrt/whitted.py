@@ -39,7 +39,7 @@ from . import devices
 from ._padding import bucket_size
 from .accel import ACCELS, Accel, TraceConfig, build, cast
 from .camera import TILE, camera_basis, primary_rays, tile_order
-from .errors import SceneError
+from .errors import MAX_IMAGE_SIDE, SceneError
 from .primitives import PrimTable, surface_at
 from .scene import Scene
 from .shade import (
@@ -51,17 +51,13 @@ from .shade import (
     sample_light,
     shading_point,
 )
+from .stats import KindStats, PacketCounts, RenderStats
 from .traverse import COUNTERS, Counters, Rays
 from .tree import FrozenTree, TreeStats
 
-__all__ = ["RenderResult", "PreparedRender", "render", "prepare_render", "ray_kinds"]
+__all__ = ["RenderResult", "PreparedRender", "render", "prepare_render"]
 
 PACKET = TILE * TILE
-
-
-def ray_kinds(max_depth: int) -> list[str]:
-    """Names of the ray kinds a render with this depth reports statistics for."""
-    return ["primary"] + [f"reflection{k}" for k in range(1, max_depth + 1)] + ["shadow"]
 
 
 @dataclasses.dataclass
@@ -72,20 +68,31 @@ class RenderResult:
         image: linear RGB, float32, shape (H, W, 3).
         timings: seconds: ``build`` (tree), ``compile`` (jit lowering and compilation, 0 when the
             compiled function was cached), ``execute`` (tracing and shading), ``total``.
-        stats: per ray kind ("primary", "reflection1".., "shadow"): a dict of (H, W) int arrays
-            ``interior``, ``leaves``, ``tests``, ``iterations`` (shadow: summed over lights and
-            levels) and ``rays`` (rays of that kind cast at the pixel); plus ``"totals"``: per kind
-            the summed counters and ray counts, with the packet-level ``packets`` (packets
-            traced; per-ray tracing counts each ray as a packet), ``packet_steps`` (their loop
-            iterations) and ``idle`` (slot-iterations without a packet); and ``"rays"`` (all
-            rays).
+        stats: the traversal statistics per ray kind (:class:`~jaxrt.stats.RenderStats`:
+            ``primary``, ``reflections[k]``, ``shadow``, ``shadow_per_light[i]``, each with
+            (H, W) counter arrays, rays per pixel, totals and packet counters).
         tree_stats: the acceleration structure's :class:`~jaxrt.tree.TreeStats`.
+
+    In Jupyter a result shows as its image (sRGB).
     """
 
     image: np.ndarray
     timings: dict
-    stats: dict
+    stats: RenderStats
     tree_stats: TreeStats
+
+    def _repr_png_(self) -> bytes:
+        """The image as PNG bytes (sRGB, 8 bits), for notebooks."""
+        import io
+
+        from PIL import Image
+
+        from .io.image import srgb_encode
+
+        pixels = np.clip(np.round(srgb_encode(self.image) * 255.0), 0, 255).astype(np.uint8)
+        buffer = io.BytesIO()
+        Image.fromarray(pixels, "RGB").save(buffer, format="PNG")
+        return buffer.getvalue()
 
 
 class RenderSettings(NamedTuple):
@@ -162,15 +169,33 @@ def _trace_pass(
     return _Pass(r.t, r.prim, r.stats, packets)
 
 
-def _kind_stats(stats: Counters, rays) -> dict:
-    return dict(stats._asdict(), rays=rays.astype(jnp.int32))
+class _KindOut(NamedTuple):
+    """One ray kind's statistics from a chunk: per-ray counters and rays cast, (P, 64) (shadow
+    rays: (L, P, 64), one row per light), and the packet counters, (1, 3) (shadow: (1, L, 3)),
+    with a leading axis of one so that the devices' rows stack up."""
+
+    stats: Counters
+    rays: jax.Array
+    packets: jax.Array
+
+
+class _ChunkOut(NamedTuple):
+    """What the chunk program returns."""
+
+    color: jax.Array  # (3, P, 64)
+    traced: tuple  # _KindOut of the primary rays, then each reflection level
+    shadow: _KindOut  # per light
+
+
+def _kind_out(r: _Pass, cast) -> _KindOut:
+    return _KindOut(r.stats, cast.astype(jnp.int32), r.packets[None])
 
 
 def _trace_levels(frame: _Frame, tiles, settings: RenderSettings, sink):
     """Primary rays and up to ``depth`` reflections, level by level (unrolled).
 
-    Returns the levels' hits (:class:`_Level`), and per ray kind the counters and the packet
-    counters.
+    Returns the levels' hits (:class:`_Level`), and the statistics of the primary rays and of
+    each reflection level (:class:`_KindOut`).
     """
     width, height = frame.size[0], frame.size[1]
     ox, oy, oz, dx, dy, dz, valid, _, _ = primary_rays(frame.basis, tiles, width, height)
@@ -178,8 +203,7 @@ def _trace_levels(frame: _Frame, tiles, settings: RenderSettings, sink):
     inf = jnp.full(shape, jnp.inf, jnp.float32)
     rays = Rays(ox, oy, oz, dx, dy, dz, jnp.where(valid, 0.0, jnp.inf), inf)
     r = _trace_pass(frame, rays, settings, sink, any_hit=False, width=PACKET)
-    kinds = {"primary": _kind_stats(r.stats, valid)}
-    packets = {"primary": r.packets}
+    traced = [_kind_out(r, valid)]
     o = tuple(jnp.broadcast_to(c, shape) for c in (ox, oy, oz))
     d = (dx, dy, dz)
     weight = jnp.where(valid, 1.0, 0.0).astype(jnp.float32)
@@ -202,9 +226,8 @@ def _trace_levels(frame: _Frame, tiles, settings: RenderSettings, sink):
         d = reflect(*d, surf.nx, surf.ny, surf.nz)
         rays = Rays(*o, *d, jnp.where(active, 0.0, jnp.inf), inf)
         r = _trace_pass(frame, rays, settings, sink, any_hit=False, width=settings.reflection_width)
-        kinds[f"reflection{level + 1}"] = _kind_stats(r.stats, active)
-        packets[f"reflection{level + 1}"] = r.packets
-    return levels, kinds, packets
+        traced.append(_kind_out(r, active))
+    return levels, tuple(traced)
 
 
 def _light_levels(frame: _Frame, points: ShadingPoint, settings: RenderSettings, sink):
@@ -214,13 +237,17 @@ def _light_levels(frame: _Frame, points: ShadingPoint, settings: RenderSettings,
     along the packet axis and each light's shadow rays for all of them are traced in one pass
     (one traversal loop in the program per light loop, not one per level).
 
-    Returns ((r, g, b) direct light, the shadow rays' counters summed over the lights as a
-    dict like :func:`_kind_stats`'s, and their packet counters).
+    Returns ((r, g, b) direct light, and the shadow rays' statistics per light, summed over the
+    levels: a :class:`_KindOut` whose arrays have a leading light axis).
     """
     stacked = points.hit.shape
+    n_levels = stacked[0] // (settings.depth + 1)
+
+    def per_pixel(a):  # (levels x P, 64) -> (P, 64): sum over the levels
+        return a.reshape(settings.depth + 1, n_levels, *stacked[1:]).sum(axis=0)
 
     def light_step(i, carry):
-        rgb, stats, packets = carry
+        rgb, stats, rays_cast, packets = carry
         lp, lc = frame.lights.position[:, i], frame.lights.color[:, i]
         light = sample_light(points, lp, lc)
         visible = light.facing
@@ -236,17 +263,25 @@ def _light_levels(frame: _Frame, points: ShadingPoint, settings: RenderSettings,
             )
             r = _trace_pass(frame, rays, settings, sink, any_hit=True, width=settings.shadow_width)
             visible = light.facing & (r.prim < 0)
-            found = _kind_stats(r.stats, light.facing)
-            stats = {k: stats[k] + found[k] for k in stats}
-            packets = packets + r.packets
+            # This light's row of the statistics.
+            stats = Counters(
+                *(a.at[i].set(per_pixel(c)) for a, c in zip(stats, r.stats, strict=True))
+            )
+            rays_cast = rays_cast.at[i].set(per_pixel(light.facing.astype(jnp.int32)))
+            packets = packets.at[i].set(r.packets)
         contrib = direct_light(points, light, lc, visible)
-        return tuple(a + b for a, b in zip(rgb, contrib, strict=True)), stats, packets
+        return tuple(a + b for a, b in zip(rgb, contrib, strict=True)), stats, rays_cast, packets
 
     zero = jnp.zeros(stacked, jnp.float32)
-    stats = {k: jnp.zeros(stacked, jnp.int32) for k in (*COUNTERS, "rays")}
-    return lax.fori_loop(
-        0, frame.lights.count, light_step, ((zero, zero, zero), stats, jnp.zeros(3, jnp.int32))
+    per_light = jnp.zeros((frame.lights.count, n_levels, *stacked[1:]), jnp.int32)
+    carry = (
+        (zero, zero, zero),
+        Counters(*(per_light for _ in COUNTERS)),
+        per_light,
+        jnp.zeros((frame.lights.count, 3), jnp.int32),
     )
+    direct, stats, rays_cast, packets = lax.fori_loop(0, frame.lights.count, light_step, carry)
+    return direct, _KindOut(stats, rays_cast, packets[None])
 
 
 def _composite(frame: _Frame, levels: list[_Level], points: ShadingPoint, direct):
@@ -268,16 +303,12 @@ def _composite(frame: _Frame, levels: list[_Level], points: ShadingPoint, direct
 
 
 def _render_chunk(frame: _Frame, tiles, *, settings: RenderSettings, sink: _ProgressSink):
-    """One chunk of tiles (P, 2) on one device: colour (3, P, 64), per-kind statistics, and
-    per-kind packet counters (1, 3) (so that the devices' rows stack up)."""
-    levels, kinds, packets = _trace_levels(frame, tiles, settings, sink)
+    """One chunk of tiles (P, 2) on one device: a :class:`_ChunkOut`."""
+    levels, traced = _trace_levels(frame, tiles, settings, sink)
     # Stack the levels' hits along the packet axis (the second-to-last of every field).
     points = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=-2), *[lv.point for lv in levels])
-    direct, shadow, packets["shadow"] = _light_levels(frame, points, settings, sink)
-    shape = levels[0].active.shape
-    kinds["shadow"] = {k: v.reshape(len(levels), *shape).sum(axis=0) for k, v in shadow.items()}
-    color = _composite(frame, levels, points, direct)
-    return color, kinds, {k: v[None] for k, v in packets.items()}
+    direct, shadow = _light_levels(frame, points, settings, sink)
+    return _ChunkOut(_composite(frame, levels, points, direct), traced, shadow)
 
 
 @functools.cache
@@ -288,13 +319,11 @@ def _chunk_program(settings: RenderSettings, n_devices: int):
     sink = _ProgressSink()
     body = functools.partial(_render_chunk, settings=settings, sink=sink)
     rep, split = P(), P(devices.AXIS)
+    per_light = P(None, devices.AXIS)  # (L, P, 64): split along the packets
+    out_specs = _ChunkOut(per_light, split, _KindOut(per_light, per_light, split))
     fn = jax.jit(
         jax.shard_map(
-            body,
-            mesh=devices.mesh(),
-            in_specs=(rep, split),
-            out_specs=(P(None, devices.AXIS), split, split),
-            check_vma=False,
+            body, mesh=devices.mesh(), in_specs=(rep, split), out_specs=out_specs, check_vma=False
         )
     )
     return fn, sink
@@ -354,6 +383,7 @@ class PreparedRender:
         chunk_tiles: int,
     ):
         self.accel, self.width, self.height, self.settings = accel, width, height, settings
+        self._num_lights = scene.num_lights
         self.timings = {"build": build_seconds}
         self._n_dev = devices.count()
         self._host_chunks = _plan_chunks(width, height, chunk_tiles, self._n_dev)
@@ -400,11 +430,8 @@ class PreparedRender:
         self.compile()
         width, height = self.width, self.height
         image = np.zeros((3, height, width), np.float32)
-        kinds = ray_kinds(self.settings.depth)
-        packet_counts = {k: np.zeros(3, np.int64) for k in kinds}
-        stats = {
-            k: {s: np.zeros((height, width), np.int64) for s in (*COUNTERS, "rays")} for k in kinds
-        }
+        traced = [_HostKind.zeros((height, width)) for _ in range(1 + self.settings.depth)]
+        shadow = _HostKind.zeros((self._num_lights, height, width))
         start = time.perf_counter()
         with self._progress_bar() as bar:
             self._sink.bar = None if bar.disable else bar
@@ -414,18 +441,20 @@ class PreparedRender:
                 for host, chunk in zip(self._host_chunks, self._chunks, strict=True):
                     out = self._compiled(self._frame, chunk)
                     if pending is not None:
-                        _scatter(image, stats, packet_counts, *pending, width, height)
+                        _scatter(image, traced, shadow, *pending, width, height)
                     pending = (host, out)
-                _scatter(image, stats, packet_counts, *pending, width, height)
+                _scatter(image, traced, shadow, *pending, width, height)
             finally:
                 self._sink.bar = None
         timings = dict(self.timings, execute=time.perf_counter() - start)
         timings["total"] = timings["build"] + timings["compile"] + timings["execute"]
-        totals = {k: {s: int(v.sum()) for s, v in d.items()} for k, d in stats.items()}
-        for k, (n_packets, steps, idle) in packet_counts.items():
-            totals[k].update(packets=int(n_packets), packet_steps=int(steps), idle=int(idle))
-        stats["totals"] = totals
-        stats["rays"] = sum(d["rays"] for d in totals.values())
+        per_light = tuple(shadow.kind(i) for i in range(self._num_lights))
+        stats = RenderStats(
+            primary=traced[0].kind(),
+            reflections=tuple(k.kind() for k in traced[1:]),
+            shadow=shadow.total(),
+            shadow_per_light=per_light,
+        )
         return RenderResult(
             np.ascontiguousarray(image.transpose(1, 2, 0)), timings, stats, self.accel.stats
         )
@@ -465,9 +494,19 @@ def prepare_render(
     """Check the arguments, build the accel if named, and plan the render (nothing compiles
     yet): the arguments are :func:`render`'s.
 
+    Limits: an image side above :data:`jaxrt.errors.MAX_IMAGE_SIDE` (65536 pixels) is refused,
+    and so is a render whose estimated host memory (:func:`_render_memory`: the image and the
+    per-pixel ray statistics, which grow with ``max_depth``, and the chunk buffers) exceeds the
+    machine's physical memory (or a container's cgroup limit), before anything image-sized is
+    allocated. Render smaller (``width``/``height``, ``jaxrt render --size``) or with fewer
+    reflection levels (``max_depth``, ``--depth``) to go on.
+
     Returns:
         A :class:`PreparedRender`: ``.compile()`` returns the compile seconds, ``.run()`` the
         :class:`RenderResult`.
+
+    Raises:
+        SceneError: a bad argument, a side over the limit, or not enough memory.
 
     Example:
         >>> import jaxrt
@@ -482,6 +521,7 @@ def prepare_render(
         raise SceneError(f"max_depth must be a non-negative integer, got {max_depth!r}")
     if not np.isfinite(ambient):
         raise SceneError("ambient must be finite")
+    _check_memory(width, height, int(max_depth), scene.num_lights, int(chunk_tiles))
     acc = _resolve_accel(scene, accel)
     build_seconds = acc.stats.build_seconds if isinstance(accel, str) else 0.0
     settings = RenderSettings(
@@ -560,22 +600,60 @@ def render(
     ).run()
 
 
-def _scatter(image, stats, packet_counts, chunk, out, width, height):
+class _HostKind(NamedTuple):
+    """Host arrays of one ray kind, filled chunk by chunk: counters and rays (..., H, W) int32,
+    packet counters (..., 3) int64 (shadow rays: a leading light axis)."""
+
+    stats: Counters
+    rays: np.ndarray
+    packets: np.ndarray
+
+    @classmethod
+    def zeros(cls, shape) -> _HostKind:
+        return cls(
+            Counters(*(np.zeros(shape, np.int32) for _ in COUNTERS)),
+            np.zeros(shape, np.int32),
+            np.zeros((*shape[:-2], 3), np.int64),
+        )
+
+    def kind(self, *index) -> KindStats:
+        """The :class:`KindStats` (of light ``index`` for shadow rays)."""
+        return KindStats(
+            Counters(*(a[index] for a in self.stats)),
+            self.rays[index],
+            PacketCounts(*(int(x) for x in self.packets[index])),
+        )
+
+    def total(self) -> KindStats:
+        """Shadow rays: the sum over the lights."""
+        return KindStats(
+            Counters(*(a.sum(axis=0, dtype=np.int32) for a in self.stats)),
+            self.rays.sum(axis=0, dtype=np.int32),
+            PacketCounts(*(int(x) for x in self.packets.sum(axis=0))),
+        )
+
+
+def _scatter(image, traced, shadow, chunk, out, width, height):
     """Copy a chunk's per-tile results into the image and the statistics arrays."""
-    color, kinds, packets = jax.device_get(out)
-    for k, v in packets.items():
-        packet_counts[k] += np.asarray(v, np.int64).sum(axis=0)
-    color = np.asarray(color)
+    out = jax.device_get(out)
     lane = np.arange(PACKET)
     px = chunk[:, :1] * TILE + lane[None] % TILE
     py = chunk[:, 1:2] * TILE + lane[None] // TILE
     ok = (chunk[:, :1] >= 0) & (px < width) & (py < height)
     px, py = px[ok], py[ok]
+    color = np.asarray(out.color)
     for k in range(3):
         image[k, py, px] = color[k][ok]
-    for kind, d in kinds.items():
-        for s, v in d.items():
-            stats[kind][s][py, px] = np.asarray(v)[ok]
+    for host, got in zip(traced, out.traced, strict=True):
+        for dst, src in zip((*host.stats, host.rays), (*got.stats, got.rays), strict=True):
+            dst[py, px] = np.asarray(src)[ok]
+        host.packets[...] += np.asarray(got.packets, np.int64).sum(axis=0)
+    # Shadow rays: the scene's lights only (the rest is padding).
+    n = shadow.rays.shape[0]
+    got = out.shadow
+    for dst, src in zip((*shadow.stats, shadow.rays), (*got.stats, got.rays), strict=True):
+        dst[:, py, px] = np.asarray(src)[:n][:, ok]
+    shadow.packets[...] += np.asarray(got.packets, np.int64).sum(axis=0)[:n]
 
 
 def _resolve_size(scene: Scene, width, height) -> tuple[int, int]:
@@ -583,10 +661,73 @@ def _resolve_size(scene: Scene, width, height) -> tuple[int, int]:
     for name, v in (("width", width), ("height", height)):
         if v is not None and (not isinstance(v, (int, np.integer)) or v <= 0):
             raise SceneError(f"image {name} must be a positive integer, got {v!r}")
+        if v is not None and v > MAX_IMAGE_SIDE:
+            shown = v if v < 10**12 else "more than 10**12"
+            raise SceneError(f"image {name} must be at most {MAX_IMAGE_SIDE} pixels, got {shown}")
     if width is None and height is None:
-        return cam.width, cam.height
-    if height is None:
-        return int(width), max(1, round(width * cam.height / cam.width))
-    if width is None:
-        return max(1, round(height * cam.width / cam.height)), int(height)
-    return int(width), int(height)
+        size, what = (cam.width, cam.height), "the camera's resolution"
+    elif height is None:
+        size, what = (int(width), max(1, round(width * cam.height / cam.width))), "the image size"
+    elif width is None:
+        size, what = (max(1, round(height * cam.width / cam.height)), int(height)), "the image size"
+    else:
+        size, what = (int(width), int(height)), "the image size"
+    if max(size) > MAX_IMAGE_SIDE:
+        raise SceneError(
+            f"{what} {size[0]}x{size[1]} exceeds the limit of {MAX_IMAGE_SIDE} pixels per side"
+        )
+    return size
+
+
+def _render_memory(
+    width: int, height: int, max_depth: int, num_lights: int = 1, chunk_tiles: int = 16384
+) -> int:
+    """Estimated host memory, in bytes, of rendering a ``width`` x ``height`` image: the float32
+    image (and its final copy), the int32 statistics arrays (5 per ray kind per pixel; the
+    kinds are primary, one per reflection level, each light's shadow rays and their sum), the
+    tile lists and the chunk buffers (two chunks in flight, on the device and copied to the
+    host). The tree and the compiled program come on top; they do not grow with the image."""
+    pixels = width * height
+    tiles = -(-width // TILE) * -(-height // TILE)
+    kinds = 1 + max_depth + num_lights + 1
+    per_pixel = 2 * 3 * 4 + kinds * (len(COUNTERS) + 1) * 4
+    chunk_pixels = max(1, min(chunk_tiles, tiles)) * PACKET
+    per_chunk_pixel = 3 * 4 + kinds * (len(COUNTERS) + 1) * 4
+    return pixels * per_pixel + tiles * 96 + 4 * chunk_pixels * per_chunk_pixel
+
+
+def _machine_memory() -> int | None:
+    """Physical memory in bytes, or a smaller cgroup (container) limit; None if unknown."""
+    import os
+
+    limits = []
+    try:
+        limits.append(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, ValueError, OSError):
+        pass
+    for name in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            with open(name) as fh:
+                text = fh.read(64).strip()
+        except OSError:
+            continue
+        if text.isdigit():
+            limits.append(int(text))
+    limits = [m for m in limits if m > 0]
+    return min(limits) if limits else None
+
+
+def _check_memory(
+    width: int, height: int, max_depth: int, num_lights: int, chunk_tiles: int
+) -> None:
+    """Refuse a render whose :func:`_render_memory` exceeds :func:`_machine_memory`."""
+    need = _render_memory(width, height, max_depth, num_lights, chunk_tiles)
+    have = _machine_memory()
+    if have is not None and need > have:
+        gib = 1024**3
+        raise SceneError(
+            f"a {width}x{height} render with max_depth {max_depth} needs about "
+            f"{need / gib:.1f} GiB of memory (image and per-pixel ray statistics), more than "
+            f"this machine's {have / gib:.1f} GiB; render smaller (--size, or width=/height=) "
+            f"or with fewer reflection levels (--depth, max_depth=)"
+        )

@@ -102,8 +102,8 @@ def test_failed_write_leaves_no_file_and_keeps_old_one(tmp_path, img, monkeypatc
     before = target.read_bytes()
     real = getattr(image_mod, writer)
 
-    def half_then_fail(tmp, data):
-        real(tmp, data)
+    def half_then_fail(tmp, *data):
+        real(tmp, *data)
         with open(tmp, "r+b") as fh:  # leave a truncated file behind, then fail
             fh.truncate(10)
         raise RuntimeError("disk on fire")

@@ -161,24 +161,35 @@ def test_result_fields_and_statistics(shadow_scene):
     r = jaxrt.render(shadow_scene, accel="kd", max_depth=2)
     assert r.image.shape == (SIZE, SIZE, 3) and r.image.dtype == np.float32
     assert set(r.timings) >= {"build", "compile", "execute", "total"}
-    assert list(k for k in r.stats if k not in ("totals", "rays")) == [
+    st = r.stats
+    assert list(st.kinds()) == [
         "primary",
         "reflection1",
         "reflection2",
         "shadow",
+        "shadow.light0",
+        "shadow.light1",
     ]
-    prim = r.stats["primary"]
-    assert prim["rays"].shape == (SIZE, SIZE) and prim["rays"].sum() == SIZE * SIZE
-    assert prim["leaves"].sum() >= SIZE * SIZE and prim["tests"].sum() > 0
-    assert np.all(prim["iterations"] >= prim["leaves"])
+    prim = st.primary
+    assert prim.rays.shape == (SIZE, SIZE) and prim.rays.sum() == SIZE * SIZE
+    assert prim.counters.leaves.sum() >= SIZE * SIZE and prim.counters.tests.sum() > 0
+    assert np.all(prim.counters.iterations >= prim.counters.leaves)
     # Matte scene: no reflected rays; every lit floor pixel casts shadow rays.
-    assert r.stats["totals"]["reflection1"]["rays"] == 0
-    assert r.stats["totals"]["shadow"]["rays"] > SIZE * SIZE
-    assert r.stats["rays"] == sum(d["rays"] for d in r.stats["totals"].values())
+    assert st.reflections[0].totals.rays == 0
+    assert st.shadow.totals.rays > SIZE * SIZE
+    assert st.rays == sum(k.totals.rays for k in st.kinds(per_light=False).values())
+    # Totals are the sums of the arrays; the lights' shadow arrays sum to the shadow arrays.
+    for kind in st.kinds().values():
+        assert kind.totals == (*(int(a.sum()) for a in kind.counters), int(kind.rays.sum()))
+    for name in (*st.primary.counters._fields, "rays"):
+        per_light = sum(s.array(name) for s in st.shadow_per_light)
+        np.testing.assert_array_equal(per_light, st.shadow.array(name))
+    assert sum(s.packets.packets for s in st.shadow_per_light) == st.shadow.packets.packets
+    # Both lights are seen from the floor; the sphere blocks light 0 at the centre only.
+    assert all(s.totals.rays > 0 for s in st.shadow_per_light)
     # Packet level: the 33x33 image is 25 tiles of 8x8 (5 x 5), each traced as one packet.
-    totals = r.stats["totals"]["primary"]
-    assert totals["packets"] == 25 and totals["packet_steps"] >= 25
-    assert r.stats["totals"]["reflection1"]["packets"] == 0
+    assert prim.packets.packets == 25 and prim.packets.steps >= 25
+    assert st.reflections[0].packets.packets == 0
 
 
 def test_size_defaults_and_aspect(lambert_scene):
@@ -188,3 +199,272 @@ def test_size_defaults_and_aspect(lambert_scene):
         jaxrt.render(lambert_scene, width=-4)
     with pytest.raises(jaxrt.SceneError, match="unknown accel"):
         jaxrt.render(lambert_scene, accel="octree")
+
+
+# Reflections to depth 2 and 3 -------------------------------------------------------------
+
+OFFSET = 3e-5  # README: secondary rays start 3e-5 * (1 + max|p| + t) off the surface
+
+
+def lambert_phong(p, n, view, light, rgb, kd, color, ks, shine):
+    """The model's direct light at p (unit normal n facing the viewer, unit view direction
+    towards the viewer) from one visible light: Kd colour I N.L + Ks I max(0, R.V)^shine."""
+    to_light = light - p
+    to_light /= np.linalg.norm(to_light)
+    r = -to_light + 2 * (to_light @ n) * n
+    return np.asarray(rgb) * (
+        kd * np.asarray(color) * max(n @ to_light, 0.0) + ks * max(r @ view, 0.0) ** shine
+    )
+
+
+@pytest.fixture(scope="module")
+def mirror_chain():
+    """Two facing mirrors, A (z = 0, Ks 0.5) and B (z = 1, facing down, Ks 0.8), both with
+    Kd 0, and a matte ball. The centre pixel's ray, from (-1, 0, 1) down at 45 degrees, hits A
+    at (0, 0, 0), B at (1, 0, 1), A at (2, 0, 0), and passes beyond B's end to the ball
+    (centre (3.5, 0, 1.5)) at normal incidence: the ball is the third bounce. One light, at
+    (2.5, 0, 0.5), between the mirrors, gives each mirror hit a Phong highlight (the third
+    hit's at R.V = 1) and the ball N.L = 1; nothing shadows any of them."""
+    mats = Materials.concat(
+        [
+            Materials.single((1, 1, 1), kd=0.0, ks=0.5, shine=4.0),  # A
+            Materials.single((1, 1, 1), kd=0.0, ks=0.8, shine=4.0),  # B
+            Materials.single((1.0, 0.5, 0.25), kd=0.9, ks=0.0, shine=1.0),  # the ball
+        ]
+    )
+    a = [[-0.5, -1, 0], [2.5, -1, 0], [2.5, 1, 0], [-0.5, 1, 0]]
+    b = [[0.5, -1, 1], [1.5, -1, 1], [1.5, 1, 1], [0.5, 1, 1]]
+    return Scene.build(
+        triangles=[[a[0], a[1], a[2]], [a[0], a[2], a[3]], [b[0], b[1], b[2]], [b[0], b[2], b[3]]],
+        triangle_material=[0, 0, 1, 1],
+        spheres=[[3.5, 0, 1.5, 0.5]],
+        sphere_material=[2],
+        materials=mats,
+        lights=[[2.5, 0, 0.5]],
+        light_colors=[[1.0, 0.8, 0.6]],
+        background=(0.2, 0.3, 0.4),
+        camera=camera([-1, 0, 1], [0, 0, 0], up=(0, 0, 1)),
+    )
+
+
+def mirror_chain_levels(scene):
+    """The centre pixel's chain worked by hand in float64 (offsets included): per level the
+    local colour and the reflection weight that multiplies it."""
+    light, rgb = scene.light_position[:, 0], scene.light_color[:, 0]
+    o, d = pixel_ray(scene.camera, SIZE // 2, SIZE // 2)
+    np.testing.assert_allclose(d, np.array([1, 0, -1]) / math.sqrt(2), atol=1e-12)
+    up, down = np.array([0.0, 0, 1]), np.array([0.0, 0, -1])
+    locals_, weights, weight = [], [], 1.0
+    for plane_z, normal, ks in ((0.0, up, 0.5), (1.0, down, 0.8), (0.0, up, 0.5)):
+        t = (plane_z - o[2]) / d[2]
+        p = o + t * d
+        locals_.append(lambert_phong(p, normal, -d, light, rgb, 0.0, (1, 1, 1), ks, 4.0))
+        weights.append(weight)
+        weight *= ks
+        o = p + OFFSET * (1 + np.abs(p).max() + t) * normal
+        d = d - 2 * (d @ normal) * normal
+    # The ball: the ray passes through its centre.
+    centre = np.array([3.5, 0, 1.5])
+    t = (centre - o) @ d - 0.5
+    p = o + t * d
+    n = (p - centre) / 0.5
+    np.testing.assert_allclose(n, -d, atol=1e-3)  # off by the offsets only
+    locals_.append(lambert_phong(p, n, -d, light, rgb, 0.9, (1.0, 0.5, 0.25), 0.0, 1.0))
+    weights.append(weight)
+    return np.array(locals_), np.array(weights)
+
+
+def test_mirror_chain_weights_multiply_at_depths_2_and_3(mirror_chain):
+    local, weight = mirror_chain_levels(mirror_chain)
+    np.testing.assert_allclose(weight, [1.0, 0.5, 0.4, 0.2])  # Ks_A, Ks_A Ks_B, Ks_A Ks_B Ks_A
+    assert np.all(local[2] > 0.25) and np.all(local[3] > 0.1)  # both terms are large
+    c = SIZE // 2
+    seen = []
+    for depth in (1, 2, 3):
+        img = jaxrt.render(mirror_chain, accel="none", max_depth=depth).image
+        expected = (weight[: depth + 1, None] * local[: depth + 1]).sum(axis=0)
+        np.testing.assert_allclose(img[c, c], expected, rtol=1e-5, atol=1e-6)
+        seen.append(img[c, c])
+    # Each depth adds a visible term.
+    assert np.abs(seen[1] - seen[0]).min() > 0.05 and np.abs(seen[2] - seen[1]).min() > 0.01
+    # A tree gives the same chain (at the default depth, 3).
+    img = jaxrt.render(mirror_chain, accel="kd").image
+    np.testing.assert_allclose(img[c, c], seen[2], atol=1e-5)
+
+
+# Shadow rays in packets ------------------------------------------------------------------
+
+
+def floor_and_balls_by_hand(scene, i, j):
+    """Pixel (i, j) of a matte scene of a floor in z = 0 (triangles) and spheres, in float64:
+    Lambert from every light whose segment to the point no sphere blocks. None where the
+    answer is within rounding of a silhouette or a shadow edge."""
+    o, d = pixel_ray(scene.camera, i, j)
+    mats = scene.materials
+    best, p, n, mat = -o[2] / d[2], None, np.array([0.0, 0, 1]), scene.tri_material[0]
+    own = -1
+    for k in range(scene.num_spheres):
+        c, r = scene.sph_center[:, k], scene.sph_radius[k]
+        b = (o - c) @ d
+        disc = b * b - ((o - c) @ (o - c) - r**2)
+        if abs(disc) < 1e-3 * r:
+            return None
+        if disc > 0 and -b - math.sqrt(disc) < best:
+            best, own, mat = -b - math.sqrt(disc), k, scene.sph_material[k]
+    p = o + best * d
+    if own >= 0:
+        n = (p - scene.sph_center[:, own]) / scene.sph_radius[own]
+    total = np.zeros(3)
+    for k in range(scene.num_lights):
+        seg = scene.light_position[:, k] - p
+        to_light = seg / np.linalg.norm(seg)
+        if n @ to_light <= 0:
+            continue
+        # Blocked if the segment from the point to the light passes through another sphere.
+        blocked = False
+        for m in range(scene.num_spheres):
+            if m == own:
+                continue
+            c, r = scene.sph_center[:, m], scene.sph_radius[m]
+            s_ = np.clip((c - p) @ seg / (seg @ seg), 0, 1)
+            gap = np.linalg.norm(p + s_ * seg - c) - r
+            if abs(gap) < 2e-3:
+                return None
+            blocked |= gap < 0
+        if not blocked:
+            total += scene.light_color[:, k] * mats.kd[mat] * mats.color[:, mat] * (n @ to_light)
+    return total
+
+
+@pytest.fixture(scope="module")
+def many_shadows_scene(shadow_scene):
+    """The shadow fixture with five more balls: shadows of several occluders, on the floor
+    and on balls (the top ball shades the centre one from the overhead light), fall into the
+    same 8x8 tiles, so packets of shadow rays hit different occluders in different leaves."""
+    extra = [
+        [-1.2, 0.5, 1.5, 0.4],
+        [1.0, -0.8, 0.8, 0.3],
+        [0.8, 1.2, 2.0, 0.35],
+        [-0.9, -1.0, 0.6, 0.25],
+        [0.0, 0.0, 2.2, 0.3],
+    ]
+    spheres = np.concatenate(
+        [np.column_stack([shadow_scene.sph_center.T, shadow_scene.sph_radius]), extra]
+    )
+    return Scene.build(
+        triangles=quad(0.0, 10),
+        triangle_material=[0, 0],
+        spheres=spheres,
+        sphere_material=[1] * len(spheres),
+        materials=shadow_scene.materials,
+        lights=shadow_scene.light_position.T,
+        light_colors=shadow_scene.light_color.T,
+        camera=shadow_scene.camera,
+    )
+
+
+@pytest.mark.parametrize("name", ["shadow_scene", "many_shadows_scene"])
+def test_shadow_and_reflection_packets_match_per_ray_and_hand_values(name, request):
+    scene = request.getfixturevalue(name)
+    per_ray = jaxrt.render(scene, accel="kd").image
+    packets = jaxrt.render(scene, accel="kd", shadow_packets=True, reflection_packets=True).image
+    checked = 0
+    for j in range(0, SIZE, 2):
+        for i in range(0, SIZE, 2):
+            want = floor_and_balls_by_hand(scene, i, j)
+            if want is None:
+                continue
+            np.testing.assert_allclose(packets[j, i], want, rtol=2e-4, atol=2e-5)
+            checked += 1
+    np.testing.assert_allclose(packets, per_ray, atol=1e-5)
+    # Shadows are in the picture; the centre lost the overhead light.
+    c = SIZE // 2
+    l2 = scene.light_position[:, 1] / np.linalg.norm(scene.light_position[:, 1])
+    np.testing.assert_allclose(packets[c, c], [0.2 * l2[2]] * 3, rtol=2e-4)
+    shadowed = np.sum(packets[..., 0] < 0.5 * per_ray[..., 0].max())
+    assert checked > 200 and shadowed > 5
+
+
+# Ambient ---------------------------------------------------------------------------------
+
+
+def test_ambient_adds_kd_colour_on_surfaces_and_not_on_the_background(lambert_scene):
+    scene = lambert_scene
+    plain = jaxrt.render(scene, accel="none").image
+    lit = jaxrt.render(scene, accel="none", ambient=0.2).image
+    term = 0.2 * 0.9 * np.array([0.8, 0.6, 0.4])
+    on_sphere = np.zeros((SIZE, SIZE), bool)
+    for j in range(SIZE):
+        for i in range(SIZE):
+            o, d = pixel_ray(scene.camera, i, j)
+            b = o @ d
+            disc = b * b - (o @ o - 1.0)
+            if abs(disc) < 1e-3:
+                continue
+            on_sphere[j, i] = disc > 0
+            want = plain[j, i] + term if disc > 0 else scene.background
+            np.testing.assert_allclose(lit[j, i], want, rtol=1e-5, atol=1e-6)
+    assert 200 < on_sphere.sum() < SIZE * SIZE - 200
+
+
+def test_ambient_reaches_shadowed_points(shadow_scene):
+    c = SIZE // 2
+    base = jaxrt.render(shadow_scene, accel="kd").image
+    lit = jaxrt.render(shadow_scene, accel="kd", ambient=0.2).image
+    np.testing.assert_allclose(lit[c, c], base[c, c] + 0.2 * 1.0 * 1.0, rtol=1e-5)
+
+
+# Smooth (pp) normals ---------------------------------------------------------------------
+
+PP_NFF = """v
+from 0 0 5
+at 0 0 0
+up 0 1 0
+angle 30
+hither 0.01
+resolution 33 33
+b 0.1 0.2 0.3
+l 2 3 10 1 0.5 0.25
+f 0.8 0.6 0.4 0.9 0 1 0 1
+pp 3
+-2 -2 0 -0.5 -0.5 1
+2 -2 0 0.6 0 1
+0 2 0 0 0.7 1
+"""
+
+
+def test_smooth_patch_is_lit_with_interpolated_normals():
+    scene = jaxrt.io.parse_nff(PP_NFF)
+    assert scene.tri_smooth.all() and scene.camera.width == SIZE
+    img = jaxrt.render(scene, accel="none").image
+    corners = np.array([[-2, -2, 0], [2, -2, 0], [0, 2, 0]], float)
+    normals = np.array([[-0.5, -0.5, 1], [0.6, 0, 1], [0, 0.7, 1]])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    light, rgb, kd_color = (
+        np.array([2, 3, 10.0]),
+        np.array([1, 0.5, 0.25]),
+        0.9 * np.array([0.8, 0.6, 0.4]),
+    )
+    e1, e2 = corners[1] - corners[0], corners[2] - corners[0]
+    checked = 0
+    for j in range(0, SIZE, 3):
+        for i in range(0, SIZE, 3):
+            o, d = pixel_ray(scene.camera, i, j)
+            p = o + (-o[2] / d[2]) * d
+            # Barycentrics of p in the triangle (it lies in z = 0).
+            m = np.array([e1[:2], e2[:2]]).T
+            u, v = np.linalg.solve(m, (p - corners[0])[:2])
+            w = 1 - u - v
+            if min(u, v, w) < -1e-3:
+                np.testing.assert_allclose(img[j, i], [0.1, 0.2, 0.3], rtol=1e-6)
+                continue
+            if min(u, v, w) < 1e-3:
+                continue  # on an edge
+            n = w * normals[0] + u * normals[1] + v * normals[2]
+            n /= np.linalg.norm(n)
+            to_light = (light - p) / np.linalg.norm(light - p)
+            want = kd_color * rgb * max(n @ to_light, 0.0)
+            flat = kd_color * rgb * max(to_light[2], 0.0)
+            np.testing.assert_allclose(img[j, i], want, rtol=2e-4, atol=2e-5)
+            checked += np.abs(want - flat).max() > 0.02  # differs from flat shading
+    assert checked > 30

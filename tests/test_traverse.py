@@ -1,17 +1,21 @@
-"""Every tree returns the hits brute force returns (property-based, through jaxrt.intersect).
+"""Every tree returns the hits an independent float64 oracle (tests/oracle64.py) finds, and
+the float32 brute force agrees (property-based, through jaxrt.intersect).
 
-Tolerance: t agrees to 1e-5 * (1 + t) / max(|cos i|, 0.01), where i is the angle between the
-ray and the surface normal at the hit: a float32 hit at grazing incidence is ill-conditioned
-(an error e in the hit point moves t by about e / |cos i|; seen: a ray at cos i = 0.007 gave
-t = 1.00004 by brute force and 1.00002 through the tree, for a true 1.0). Primitive ids may
-differ only where two primitives are hit at the same t (coincident primitives, shared edges
-and vertices).
+Ids, t, u and v are checked each on its own against the oracle; a primitive id other than the
+oracle's is accepted only at a true tie (two primitives hit at the same t within tolerance:
+coincident primitives, shared edges and vertices), where the id's own float64 hit must be the
+nearest. Tolerance (tree against brute force; the oracle's is in tests/oracle64.py): t agrees
+to 1e-5 * (1 + t) / max(|cos i|, 0.01), where i is the angle between the ray and the surface
+normal at the hit: a float32 hit at grazing incidence is ill-conditioned (an error e in the
+hit point moves t by about e / |cos i|; seen: a ray at cos i = 0.007 gave t = 1.00004 by brute
+force and 1.00002 through the tree, for a true 1.0).
 """
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from oracle64 import check_any_hit, check_closest
 
 import jaxrt
 
@@ -95,58 +99,61 @@ def make_rays(scene, tree, seed):
             rng.random((k, 1)) < 0.5, v[0][:, idx].T, (v[0][:, idx].T + v[1][:, idx].T) / 2
         )
         d[k : 2 * k] = target - o[k : 2 * k]
-    # Rays starting exactly on split planes.
+    # Rays starting exactly on split planes; half of them parallel to their plane.
     if tree.arrays is not None:
         inner = np.flatnonzero(tree.arrays.axis < 3)
         if inner.size:
-            pick = rng.choice(inner, k)
-            o[2 * k : 3 * k, tree.arrays.axis[pick]] = tree.arrays.split[pick]
+            pick = rng.choice(inner, 2 * k)
+            axis = tree.arrays.axis[pick]
+            rows = np.arange(2 * k, 4 * k)
+            o[rows, axis] = tree.arrays.split[pick]
+            d[rows[k:], axis[k:]] = 0.0
+    # Rays starting inside spheres (the far hit, or a nearer primitive, is the answer).
+    if scene.num_spheres:
+        idx = rng.integers(0, scene.num_spheres, k)
+        inside = rng.normal(size=(k, 3))
+        inside *= rng.uniform(0, 0.9, (k, 1)) / np.linalg.norm(inside, axis=1, keepdims=True)
+        o[4 * k : 5 * k] = scene.sph_center[:, idx].T + inside * scene.sph_radius[idx, None]
     bad = ~np.any(d != 0, axis=1)
     d[bad] = [0, 0, 1]
     return o, d
 
 
-@pytest.mark.parametrize("accel", ["kd", "bsp"])
-@pytest.mark.parametrize("width", [1, 64])
+@pytest.mark.parametrize(
+    ("accel", "width"), [("kd", 1), ("kd", 64), ("bsp", 1), ("bsp", 64), ("none", 1)]
+)
 @SETTINGS
 @given(scene=scenes(), seed=st.integers(0, 2**31))
-def test_closest_hit_matches_brute_force(accel, width, scene, seed):
+def test_closest_hit_matches_float64_oracle(accel, width, scene, seed):
+    """prim, t, u and v each against the float64 oracle: a wrong id is caught on its own
+    (an id other than the oracle's only at a true tie, where the tree's own primitive must be
+    hit at the nearest t)."""
     tree = jaxrt.build(scene, accel)
-    oracle = jaxrt.build(scene, "none")
     o, d = make_rays(scene, tree, seed)
     got = jaxrt.intersect(tree, o, d, packet_width=width)
-    want = jaxrt.intersect(oracle, o, d)
-    cos = incidence(scene, want.prim, o, d, want.t)
-    close = t_close(got.t, want.t, cos)
-    assert np.all(close), np.flatnonzero(~close)[:5]
-    same_t = np.isfinite(want.t)
-    assert np.all((got.prim >= 0) == same_t)
-    # Ids differ only at ties: the tree's primitive must be hit at the same t by itself.
-    differ = got.prim != want.prim
-    if differ.any():
-        alone = jaxrt.intersect(oracle, o[differ], d[differ])
-        assert np.all(t_close(alone.t, got.t[differ], cos[differ]))
+    check_closest(scene, o, d, got)
+    # The float32 brute force agrees with the tree (same t within the grazing-angle rule).
+    if accel != "none":
+        want = jaxrt.intersect(jaxrt.build(scene, "none"), o, d)
+        cos = incidence(scene, want.prim, o, d, want.t)
+        close = t_close(got.t, want.t, cos)
+        assert np.all(close), np.flatnonzero(~close)[:5]
 
 
 @pytest.mark.parametrize("accel", ["kd", "bsp"])
 @SETTINGS
 @given(scene=scenes(), seed=st.integers(0, 2**31), frac=st.floats(0.05, 1.5))
-def test_shadow_answers_match_brute_force(accel, scene, seed, frac):
+def test_shadow_answers_match_float64_oracle(accel, scene, seed, frac):
     tree = jaxrt.build(scene, accel)
-    oracle = jaxrt.build(scene, "none")
     o, d = make_rays(scene, tree, seed)
     t_max = np.full(N_RAYS, frac * 2.0)
-    near = jaxrt.intersect(oracle, o, d)
-    closest = near.t
-    # Skip rays whose nearest hit is at t_max within tolerance (either answer is right).
-    clear = ~t_close(closest, t_max, incidence(scene, near.prim, o, d, closest))
-    assume(clear.sum() > N_RAYS // 2)
     got = jaxrt.intersect(tree, o, d, any_hit=True, t_max=t_max, packet_width=64)
-    occluded = closest < t_max
-    assert np.array_equal((got.prim >= 0)[clear], occluded[clear])
-    # An any-hit answer is a real hit inside the range.
+    # A hit is a real hit of the primitive it names, inside the range; a miss only where
+    # nothing is surely hit inside the range.
+    check_any_hit(scene, o, d, got, t_max=t_max)
     hit = got.prim >= 0
     assert np.all(got.t[hit] < t_max[hit])
+    assert np.all(np.isinf(got.t[~hit]))
 
 
 def test_intersect_under_the_public_api_returns_numpy_per_ray():
@@ -175,9 +182,9 @@ def test_renders_with_none_bsp_and_kd_agree():
     results = {a: jaxrt.render(scene, accel=a) for a in ("none", "bsp", "kd")}
     images = {a: r.image for a, r in results.items()}
     # Statistics tell the trees from brute force: nodes visited, and fewer tests per ray.
-    none, kd = results["none"].stats["totals"]["primary"], results["kd"].stats["totals"]["primary"]
-    assert none["interior"] == 0 and kd["interior"] > 0
-    assert kd["tests"] < none["tests"] and none["tests"] == none["rays"] * 128
+    none, kd = results["none"].stats.primary.totals, results["kd"].stats.primary.totals
+    assert none.interior == 0 and kd.interior > 0
+    assert kd.tests < none.tests and none.tests == none.rays * 128
     np.testing.assert_allclose(images["bsp"], images["none"], atol=1e-5)
     np.testing.assert_allclose(images["kd"], images["none"], atol=1e-5)
     # Packets or single rays for the secondary rays: the same picture.
