@@ -1,0 +1,77 @@
+"""Traversal statistics: counts worked out by hand, and the statistics' outputs (jaxrt stats,
+EXR channels) end to end."""
+
+import json
+
+import numpy as np
+import pytest
+
+import jaxrt
+from jaxrt.cli import main
+
+
+@pytest.fixture(scope="module")
+def two_leaf_bsp():
+    """Two unit spheres at x = 0 and x = 10: the midpoint BSP (min_prims=1) splits the root once
+    across x, and each sphere gets a leaf of its own."""
+    scene = jaxrt.Scene.build(spheres=[[0, 0, 0, 1], [10, 0, 0, 1]], lights=[[5, 5, 5]])
+    accel = jaxrt.build(scene, "bsp", min_prims=1)
+    a = accel.arrays
+    assert a.axis.tolist() == [0, 3, 3] and a.count.tolist() == [0, 1, 1]
+    assert a.leaf_prims[a.child[1] : a.child[1] + 1].tolist() == [0]  # left leaf: sphere 0
+    return accel
+
+
+@pytest.mark.parametrize("packet_width", [1, 64])
+def test_counters_of_rays_through_a_two_leaf_tree(two_leaf_bsp, packet_width):
+    origins = [[-5, 0, 0], [15, 0, 0], [-5, 0.9, 0.9], [-5, 5, 0]]
+    directions = [[1, 0, 0], [-1, 0, 0], [1, 0, 0], [1, 0, 0]]
+    hits = jaxrt.intersect(two_leaf_bsp, origins, directions, packet_width=packet_width)
+    if packet_width == 64:  # rays in one packet walk together: only check what is per ray
+        assert hits.prim.tolist() == [0, 1, -1, -1]
+        return
+    # Ray 0 hits sphere 0 in the near leaf; the far leaf lies beyond the hit: 1 node, 1 leaf,
+    # 1 test. Ray 1 likewise from the other side. Ray 2 passes both spheres inside the scene
+    # box: both leaves, a test in each. Ray 3 misses the scene box: nothing.
+    assert hits.prim.tolist() == [0, 1, -1, -1]
+    assert hits.stats.interior.tolist() == [1, 1, 1, 0]
+    assert hits.stats.leaves.tolist() == [1, 1, 2, 0]
+    assert hits.stats.tests.tolist() == [1, 1, 2, 0]
+    assert np.all(hits.stats.iterations >= hits.stats.leaves + hits.stats.interior)
+
+
+def test_stats_command_writes_heatmaps_profiles_and_json(tmp_path, capsys):
+    out = tmp_path / "st"
+    args = ["stats", "balls", "--size-factor", "1", "--size", "16", "--depth", "1"]
+    assert main([*args, "-o", str(out), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "BSP:" in text and "KD:" in text and "Tree profile by depth" in text
+    names = {p.name for p in out.iterdir()}
+    assert {"bsp.png", "kd.png", "depth_profile.png", "stats.json"} <= names
+    assert {"kd.primary.tests.png", "bsp.shadow.leaves.png", "compare.primary.tests.png"} <= names
+    report = json.loads((out / "stats.json").read_text())
+    for accel in ("bsp", "kd"):
+        r = report[accel]
+        assert r["tree"]["kind"] == accel and r["rays"]["primary"]["rays"] == 16 * 16
+        assert set(r["per_ray"]["primary"]) == {"nodes", *jaxrt.COUNTERS}
+        assert sum(lv["nodes"] for lv in r["depth_profile"]) == r["tree"]["nodes"]
+    # --json prints the same report.
+    assert main([*args, "--accel", "kd", "--json", "--no-progress"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["kd"]["rays"] == report["kd"]["rays"]
+
+
+def test_render_stats_exr_channels_round_trip(tmp_path):
+    png, exr = tmp_path / "a.png", tmp_path / "a.exr"
+    args = ["render", "balls", "--size-factor", "1", "--size", "16", "--depth", "1"]
+    assert main([*args, "-o", str(png), "--stats", str(exr), "--no-progress"]) == 0
+    channels = jaxrt.read_image(exr, channels=True)
+    scene = jaxrt.scenes.get("balls", size_factor=1)
+    want = jaxrt.render(scene, width=16, height=16, max_depth=1, progress=False)
+    np.testing.assert_allclose(channels["RGB"], want.image, rtol=1e-6)
+    expected = want.stats.channels()
+    assert set(expected) <= set(channels)
+    assert "primary.tests" in expected and "shadow.light2.rays" in expected
+    for name, array in expected.items():
+        np.testing.assert_array_equal(channels[name], array, err_msg=name)
+    assert main([*args, "-o", str(png), "--stats", str(tmp_path / "a.png")]) == 2
