@@ -82,7 +82,8 @@ _RANGES = {
 
 # Mirrors of the renderer's constants that the relative window depends on (scene.py is upstream
 # of the renderer and does not import it; tests/test_scene_range.py checks that they agree).
-_OFFSET = 3e-5  # jaxrt.shade.OFFSET: secondary rays start OFFSET * (1 + max|p| + t) off surfaces
+_OFFSET = 3e-5  # jaxrt.shade.OFFSET: rays start OFFSET * (FLOOR * size + max|p| + t) off surfaces
+_OFFSET_FLOOR = 1e-3  # jaxrt.shade.OFFSET_FLOOR
 _SHADOW_GAP = 1e-6  # shadow rays stop this fraction of their length short (jaxrt.whitted)
 _MAX_OFFSET = 1e-3  # check_precision: largest offset, as a fraction of the scene's size
 _MAX_SHADOW_GAP = 1e-2  # check_precision: largest shadow-ray gap, as a fraction of it
@@ -399,12 +400,19 @@ class Scene:
         lo, hi = self.primitive_bounds()
         return lo.min(axis=1), hi.max(axis=1)
 
+    def size(self) -> float:
+        """The scene's size: the diagonal of :meth:`bounds` (computed without underflow)."""
+        lo, hi = self.bounds()
+        extent = hi - lo
+        peak = float(extent.max())
+        return peak * float(np.linalg.norm(extent / peak)) if peak > 0.0 else 0.0
+
     def check_precision(self, *, stacklevel: int = 2) -> str | None:
         """Warn if float32 cannot resolve this scene's shadows and reflections (the relative
         window of the supported range); return the warning's text, or None if there is none.
 
         Two figures of the renderer set that window: a secondary ray starts about
-        ``3e-5 * (1 + max|p| + t)`` off the surface (``jaxrt.shade.offset_scale``; p the hit
+        ``3e-5 * (1e-3 size + max|p| + t)`` off the surface (``jaxrt.shade.offset_scale``; p the hit
         point, t the ray's length), and a shadow ray stops ``1e-6`` of its length short of the
         point. This warns (:class:`SceneRangeWarning`) where the first, taken at the scene box's
         largest coordinate (or the camera's) and its farthest corner from the camera, exceeds
@@ -417,16 +425,14 @@ class Scene:
         a big room) are not looked at.
         """
         lo, hi = self.bounds()
-        extent = hi - lo
-        peak = float(extent.max())
-        if not peak > 0.0:  # a single point
+        size = self.size()
+        if not size > 0.0:  # a single point
             return None
-        size = peak * float(np.linalg.norm(extent / peak))  # no underflow for tiny scenes
         corners = np.array(np.meshgrid(*zip(lo, hi, strict=True), indexing="ij")).reshape(3, -1)
         eye = self.camera.eye
         far = float(np.linalg.norm(corners - eye[:, None], axis=0).max())
         magnitude = max(float(np.abs(corners).max()), float(np.abs(eye).max()))
-        offset = _OFFSET * (1.0 + magnitude + far)
+        offset = _OFFSET * (_OFFSET_FLOOR * size + magnitude + far)
         problems = []
         if size < _MIN_SIZE:
             problems.append(

@@ -26,6 +26,7 @@ __all__ = [
     "LightTable",
     "ShadingPoint",
     "LightSample",
+    "OFFSET_FLOOR",
     "offset_scale",
     "reflect",
     "shading_point",
@@ -116,10 +117,20 @@ class LightSample(NamedTuple):
     facing: Array  # bool: the light faces the surface and has some intensity
 
 
-def offset_scale(px, py, pz, t):
-    """The distance a secondary ray's origin is pushed off the surface at a hit point."""
+#: The offset's floor, as a fraction of the scene's size (its box's diagonal): it only matters
+#: for hit points near the origin reached by very short rays.
+OFFSET_FLOOR = 1e-3
+
+
+def offset_scale(px, py, pz, t, size):
+    """The distance a secondary ray's origin is pushed off the surface at a hit point:
+    ``OFFSET * (OFFSET_FLOOR * size + max|p| + t)``, with ``size`` the scene's size.
+
+    Every term scales with the scene, so a scene scaled by any factor renders the same picture
+    (an absolute floor of 1, used before, made scenes much smaller than 1 lose contact shadows).
+    """
     m = jnp.maximum(jnp.maximum(jnp.abs(px), jnp.abs(py)), jnp.abs(pz))
-    return OFFSET * (1.0 + m + jnp.where(jnp.isfinite(t), t, 0.0))
+    return OFFSET * (OFFSET_FLOOR * size + m + jnp.where(jnp.isfinite(t), t, 0.0))
 
 
 def reflect(dx, dy, dz, nx, ny, nz):
@@ -128,11 +139,14 @@ def reflect(dx, dy, dz, nx, ny, nz):
     return dx - k * nx, dy - k * ny, dz - k * nz
 
 
-def shading_point(surface: Surface, t, direction, materials: MaterialTable, hit) -> ShadingPoint:
-    """Everything shading needs at hits: the surface, its offset origin, the view direction
-    (the reversed ray ``direction``, a unit (x, y, z)) and the material's values."""
+def shading_point(
+    surface: Surface, t, direction, materials: MaterialTable, hit, size
+) -> ShadingPoint:
+    """Everything shading needs at hits: the surface, its offset origin (``size``: the scene's
+    size, for :func:`offset_scale`), the view direction (the reversed ray ``direction``, a unit
+    (x, y, z)) and the material's values."""
     s = surface
-    eps = offset_scale(s.px, s.py, s.pz, t)
+    eps = offset_scale(s.px, s.py, s.pz, t, size)
     origin = (s.px + eps * s.gx, s.py + eps * s.gy, s.pz + eps * s.gz)
     view = tuple(-c for c in direction)
     return ShadingPoint(s, origin, view, materials.at(s.material), hit)

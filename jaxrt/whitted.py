@@ -118,6 +118,7 @@ class _Frame(NamedTuple):
     basis: jax.Array  # the camera (:func:`jaxrt.camera.camera_basis`)
     size: jax.Array  # (width, height)
     ambient: jax.Array
+    scene_size: jax.Array  # the scene's size (:meth:`~jaxrt.scene.Scene.size`), for offsets
 
 
 class _Pass(NamedTuple):
@@ -215,7 +216,7 @@ def _trace_levels(frame: _Frame, tiles, settings: RenderSettings, sink):
         flat = lambda a: a.reshape(-1)  # noqa: E731
         surf = surface_at(frame.prims, flat(r.prim), *map(flat, o), *map(flat, d), flat(r.t))
         surf = jax.tree.map(lambda a: a.reshape(shape), surf)
-        point = shading_point(surf, r.t, d, frame.materials, hit)
+        point = shading_point(surf, r.t, d, frame.materials, hit, frame.scene_size)
         levels.append(_Level(point, active, weight))
         if level == settings.depth:
             break
@@ -397,6 +398,7 @@ class PreparedRender:
             jnp.asarray(camera_basis(scene.camera, width, height)),
             jnp.asarray([width, height], jnp.int32),
             jnp.float32(ambient),
+            jnp.float32(scene.size()),
         )
         self._frame = devices.replicate(frame)
         self._compiled = None

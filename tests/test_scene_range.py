@@ -81,23 +81,19 @@ def reference():
 
 # Scale invariance -----------------------------------------------------------------------------
 
-# Tolerance: the pictures of a scaled scene differ only by float32 rounding of the scaled inputs,
-# measured at most 2e-5 (1e1 .. 1e6) and 1.8e-4 (1e-1, where the offset's absolute floor weighs
-# more) per pixel, on values in [0, ~1.5]. 1e-3 is 5x above that and below one 8-bit step
-# of mid-grey: a pixel beyond it has a different hit, or a moved shadow or highlight edge.
+# Tolerance: the pictures of a scaled scene differ only by float32 rounding of the scaled inputs
+# (every term of the secondary-ray offset scales with the scene: jaxrt.shade.offset_scale),
+# measured at most ~2e-5 per pixel (with the earlier absolute offset floor 1.8e-4 at 1e-1 and
+# 0.37 at 1e-3), on values in [0, ~1.5]. 1e-3 is below one 8-bit step of mid-grey: a pixel
+# beyond it has a different hit, or a moved shadow or highlight edge.
 TOLERANCE = 1e-3
-_FLOOR = (
-    "jaxrt.shade.offset_scale's absolute 3e-5 floor (its '1 +') is 3.5e-3 of this scene's size "
-    "at 1e-3, so shadows and reflections shift (Scene.check_precision warns); an offset relative "
-    "to the scene's size renders it the same (measured 1e-10 .. 1e8)"
-)
 BOUND = MAX_COORDINATE / 3  # the floor's corners reach +-MAX_COORDINATE; camera and lights 2.3e9
 
 
 @pytest.mark.parametrize(
     "s",
     [
-        pytest.param(1e-3, marks=pytest.mark.xfail(strict=True, reason=_FLOOR)),
+        1e-3,
         1e-1,
         1e1,
         1e3,
@@ -330,5 +326,7 @@ def test_resolvable_scenes_do_not_warn():
 def test_check_precision_mirrors_the_renderer():
     """check_precision restates the renderer's offset (scene.py does not import shade.py)."""
     assert scene_module._OFFSET == shade.OFFSET
-    x = [jnp.float32(v) for v in (10.0, -2.0, 3.0, 5.0)]
-    assert float(shade.offset_scale(*x)) == pytest.approx(shade.OFFSET * (1 + 10 + 5))
+    assert scene_module._OFFSET_FLOOR == shade.OFFSET_FLOOR
+    x = [jnp.float32(v) for v in (10.0, -2.0, 3.0, 5.0, 200.0)]
+    expected = shade.OFFSET * (shade.OFFSET_FLOOR * 200 + 10 + 5)
+    assert float(shade.offset_scale(*x)) == pytest.approx(expected)
