@@ -7,7 +7,11 @@ submodule first, then checking the public names, catches that whatever the impor
 
 import importlib
 import inspect
+import os
 import pkgutil
+from pathlib import Path
+
+import pytest
 
 import jaxrt
 import jaxrt.scenes
@@ -85,3 +89,11 @@ def test_all_lists_only_existing_names():
     for package in (jaxrt, jaxrt.scenes):
         for name in package.__all__:
             assert hasattr(package, name), f"{package.__name__}.__all__ names missing {name}"
+
+
+def test_ci_tests_the_installed_package():
+    """Under CI (a fresh non-editable install), jaxrt comes from site-packages, not the clone."""
+    if not os.environ.get("CI"):
+        pytest.skip("CI only: a developer's editable install imports the checkout on purpose")
+    repo = Path(__file__).resolve().parents[1]
+    assert not Path(jaxrt.__file__).resolve().is_relative_to(repo), jaxrt.__file__
