@@ -274,12 +274,13 @@ def _light_levels(frame: _Frame, points: ShadingPoint, settings: RenderSettings,
         return tuple(a + b for a, b in zip(rgb, contrib, strict=True)), stats, rays_cast, packets
 
     zero = jnp.zeros(stacked, jnp.float32)
-    per_light = jnp.zeros((frame.lights.count, n_levels, *stacked[1:]), jnp.int32)
+    rows = frame.lights.count if settings.shadows else 0  # no shadow rays: no statistics
+    per_light = jnp.zeros((rows, n_levels, *stacked[1:]), jnp.int32)
     carry = (
         (zero, zero, zero),
         Counters(*(per_light for _ in COUNTERS)),
         per_light,
-        jnp.zeros((frame.lights.count, 3), jnp.int32),
+        jnp.zeros((rows, 3), jnp.int32),
     )
     direct, stats, rays_cast, packets = lax.fori_loop(0, frame.lights.count, light_step, carry)
     return direct, _KindOut(stats, rays_cast, packets[None])
@@ -431,35 +432,41 @@ class PreparedRender:
         """Render the frame: a :class:`RenderResult`."""
         self.compile()
         width, height = self.width, self.height
-        image = np.zeros((3, height, width), np.float32)
-        traced = [_HostKind.zeros((height, width)) for _ in range(1 + self.settings.depth)]
-        shadow = _HostKind.zeros((self._num_lights, height, width))
+        # Results are kept in the chunks' own layout (rows of 64 lanes, chunk after chunk: plain
+        # copies) and put in image order once at the end.
+        rows = sum(c.shape[0] for c in self._host_chunks)
+        color = np.zeros((3, rows, PACKET), np.float32)
+        traced = [_HostKind.zeros((rows, PACKET)) for _ in range(1 + self.settings.depth)]
+        lights = self._num_lights if self.settings.shadows else 0
+        shadow = _HostKind.zeros((lights, rows, PACKET))
         start = time.perf_counter()
         with self._progress_bar() as bar:
             self._sink.bar = None if bar.disable else bar
             try:
                 # Chunk c + 1 is queued before chunk c's results are copied out.
-                pending = None
-                for host, chunk in zip(self._host_chunks, self._chunks, strict=True):
+                pending, row = None, 0
+                for chunk in self._chunks:
                     out = self._compiled(self._frame, chunk)
                     if pending is not None:
-                        _scatter(image, traced, shadow, *pending, width, height)
-                    pending = (host, out)
-                _scatter(image, traced, shadow, *pending, width, height)
+                        row = _store(color, traced, shadow, row, pending)
+                    pending = out
+                _store(color, traced, shadow, row, pending)
             finally:
                 self._sink.bar = None
-        timings = dict(self.timings, execute=time.perf_counter() - start)
-        timings["total"] = timings["build"] + timings["compile"] + timings["execute"]
-        per_light = tuple(shadow.kind(i) for i in range(self._num_lights))
+        pixels = _pixel_rows(self._host_chunks, width, height)
+        image = np.stack([c.reshape(-1)[pixels] for c in color], axis=-1)
+        per_light = tuple(shadow.kind(pixels, i) for i in range(lights))
+        if not lights:  # no shadow rays: every light's statistics are zero
+            per_light = (_no_rays(height, width),) * self._num_lights
         stats = RenderStats(
-            primary=traced[0].kind(),
-            reflections=tuple(k.kind() for k in traced[1:]),
-            shadow=shadow.total(),
+            primary=traced[0].kind(pixels),
+            reflections=tuple(k.kind(pixels) for k in traced[1:]),
+            shadow=shadow.total(pixels) if lights else _no_rays(height, width),
             shadow_per_light=per_light,
         )
-        return RenderResult(
-            np.ascontiguousarray(image.transpose(1, 2, 0)), timings, stats, self.accel.stats
-        )
+        timings = dict(self.timings, execute=time.perf_counter() - start)
+        timings["total"] = timings["build"] + timings["compile"] + timings["execute"]
+        return RenderResult(image, timings, stats, self.accel.stats)
 
     def _progress_bar(self):
         from tqdm import tqdm
@@ -603,8 +610,9 @@ def render(
 
 
 class _HostKind(NamedTuple):
-    """Host arrays of one ray kind, filled chunk by chunk: counters and rays (..., H, W) int32,
-    packet counters (..., 3) int64 (shadow rays: a leading light axis)."""
+    """Host arrays of one ray kind, filled chunk by chunk in the chunks' layout: counters and
+    rays (..., rows, 64) int32, packet counters (..., 3) int64 (shadow rays: a leading light
+    axis)."""
 
     stats: Counters
     rays: np.ndarray
@@ -618,44 +626,60 @@ class _HostKind(NamedTuple):
             np.zeros((*shape[:-2], 3), np.int64),
         )
 
-    def kind(self, *index) -> KindStats:
-        """The :class:`KindStats` (of light ``index`` for shadow rays)."""
+    def store(self, row: int, got: _KindOut) -> None:
+        """Copy one chunk's rows (and add its packet counters), from ``row`` on."""
+        # Per light: the scene's lights only (the rest of the chunk's rows is padding).
+        lights = self.rays.shape[0] if self.rays.ndim == 3 else None
+        for dst, src in zip((*self.stats, self.rays), (*got.stats, got.rays), strict=True):
+            src = np.asarray(src)[:lights]
+            dst[..., row : row + src.shape[-2], :] = src
+        self.packets[...] += np.asarray(got.packets, np.int64).sum(axis=0)[:lights]
+
+    def kind(self, pixels, *index) -> KindStats:
+        """The :class:`KindStats` in image layout (of light ``index`` for shadow rays)."""
         return KindStats(
-            Counters(*(a[index] for a in self.stats)),
-            self.rays[index],
+            Counters(*(a[index].reshape(-1)[pixels] for a in self.stats)),
+            self.rays[index].reshape(-1)[pixels],
             PacketCounts(*(int(x) for x in self.packets[index])),
         )
 
-    def total(self) -> KindStats:
-        """Shadow rays: the sum over the lights."""
+    def total(self, pixels) -> KindStats:
+        """Shadow rays: the sum over the lights, in image layout."""
         return KindStats(
-            Counters(*(a.sum(axis=0, dtype=np.int32) for a in self.stats)),
-            self.rays.sum(axis=0, dtype=np.int32),
+            Counters(*(a.sum(axis=0, dtype=np.int32).reshape(-1)[pixels] for a in self.stats)),
+            self.rays.sum(axis=0, dtype=np.int32).reshape(-1)[pixels],
             PacketCounts(*(int(x) for x in self.packets.sum(axis=0))),
         )
 
 
-def _scatter(image, traced, shadow, chunk, out, width, height):
-    """Copy a chunk's per-tile results into the image and the statistics arrays."""
+def _no_rays(height: int, width: int) -> KindStats:
+    """The statistics of a ray kind none of which was cast (read-only zero arrays)."""
+    zero = np.broadcast_to(np.zeros((), np.int32), (height, width))
+    return KindStats(Counters(*(zero for _ in COUNTERS)), zero, PacketCounts(0, 0, 0))
+
+
+def _store(color, traced, shadow, row: int, out: _ChunkOut) -> int:
+    """Copy a chunk's results into the host arrays from ``row`` on; returns the next row."""
     out = jax.device_get(out)
-    lane = np.arange(PACKET)
-    px = chunk[:, :1] * TILE + lane[None] % TILE
-    py = chunk[:, 1:2] * TILE + lane[None] // TILE
-    ok = (chunk[:, :1] >= 0) & (px < width) & (py < height)
-    px, py = px[ok], py[ok]
-    color = np.asarray(out.color)
-    for k in range(3):
-        image[k, py, px] = color[k][ok]
+    c = np.asarray(out.color)
+    color[:, row : row + c.shape[1]] = c
     for host, got in zip(traced, out.traced, strict=True):
-        for dst, src in zip((*host.stats, host.rays), (*got.stats, got.rays), strict=True):
-            dst[py, px] = np.asarray(src)[ok]
-        host.packets[...] += np.asarray(got.packets, np.int64).sum(axis=0)
-    # Shadow rays: the scene's lights only (the rest is padding).
-    n = shadow.rays.shape[0]
-    got = out.shadow
-    for dst, src in zip((*shadow.stats, shadow.rays), (*got.stats, got.rays), strict=True):
-        dst[:, py, px] = np.asarray(src)[:n][:, ok]
-    shadow.packets[...] += np.asarray(got.packets, np.int64).sum(axis=0)[:n]
+        host.store(row, got)
+    if shadow.rays.shape[0]:
+        shadow.store(row, out.shadow)
+    return row + c.shape[1]
+
+
+def _pixel_rows(chunks: list[np.ndarray], width: int, height: int) -> np.ndarray:
+    """For every pixel (H, W), its position in the chunks' layout (row * 64 + lane)."""
+    tiles = np.concatenate(chunks)
+    lane = np.arange(PACKET)
+    px = tiles[:, :1] * TILE + lane[None] % TILE
+    py = tiles[:, 1:2] * TILE + lane[None] // TILE
+    ok = (tiles[:, :1] >= 0) & (px < width) & (py < height)
+    where = np.empty((height, width), np.int64)
+    where[py[ok], px[ok]] = np.flatnonzero(ok)
+    return where
 
 
 def _resolve_size(scene: Scene, width, height) -> tuple[int, int]:
