@@ -133,6 +133,7 @@ def main(argv=None) -> int:
     size, repeats, tree_sf, balls_sf = args.size, args.repeats, 11, 6
     if args.quick:
         size, repeats, tree_sf, balls_sf = 32, 1, 3, 2
+    machine = common.machine_info()  # provenance, taken before the measurements
     dev = devices_variants(size, repeats, tree_sf)
     scenes = [("ships", None), ("balls", balls_sf), ("tree", tree_sf)]
     if args.quick:  # one scene with reflections and shadows: three compiles, not nine
@@ -168,7 +169,9 @@ def main(argv=None) -> int:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        common.write_outputs(out, "variants", text, {"devices": dev, "secondary": refl})
+        common.write_outputs(
+            out, "variants", text, {"machine": machine, "devices": dev, "secondary": refl}
+        )
     return 0
 
 

@@ -575,9 +575,10 @@ def render(
         chunk_tiles: 8x8 tiles traced per jitted call (bounds memory; larger is faster).
         reflection_packets: trace reflected rays as 8x8 packets instead of one by one.
         shadow_packets: trace shadow rays as 8x8 packets (all from the light) instead of one by
-            one. Per ray is the default: on the sphereflake at 1024x1024 it took 21 s against 39 s
-            in packets (hit points on tiny spheres make a tile's shadow rays diverge), while on
-            the tree scene packets were 12-40 % faster (benchmarks/RESULTS.md).
+            one. Per ray is the default: in the recorded run (benchmarks/RESULTS.md, 1024x1024)
+            the sphereflake took 20.9 s per ray against 34.3 s with shadows in packets (hit
+            points on tiny spheres make a tile's shadow rays diverge), while packets were faster
+            on flat scenes (tree 8.1 s against 10.7 s, ships 4.1 s against 6.3 s).
         slots: packets in flight per traversal.
         progress: show a progress bar (one tick per tracing pass per device); default: when
             stderr is a terminal. The bar needs host callbacks in the compiled code, and JAX's
