@@ -189,12 +189,12 @@ def test_rays_through_shared_vertices_and_edges_hit_the_mesh(accel):
     assert len(target) == k
     # From anywhere above or beside the tent: the target is on the watertight mesh, so the
     # ray must hit something no farther than the target (t = 1), not fall through to the
-    # floor. Rays within ~12 degrees of the surface may fall through (see
-    # test_grazing_rays_through_shared_edges_hit_the_mesh); steeper ones must not.
+    # floor. The barycentric slack grows as 1 / |cos| up to a cap (jaxrt.primitives), which
+    # covers every ray steeper than |cos| 1e-3 (0.06 degrees).
     o = target + rng.normal(size=(k, 3)) * [2, 2, 1] + [0, 0, 2.5]
     d = target - o
-    steep = incidence_at(v, target, d) > 0.3
-    assert steep.sum() > 300
+    steep = incidence_at(v, target, d) > 1e-3
+    assert steep.sum() > 500
     for width in (1, 64):
         got = jaxrt.intersect(tree, o, d, packet_width=width)
         check_closest(scene, o, d, got)
@@ -252,11 +252,6 @@ LEAKS = [
 ]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="jaxrt.primitives.BARY_EPS (1e-6, absolute) does not cover float32 rounding of "
-    "rays within ~12 degrees of a surface: they fall through shared edges",
-)
 @pytest.mark.parametrize("accel", ["kd", "none"])
 def test_grazing_rays_through_shared_edges_hit_the_mesh(accel):
     scene = tent_and_balls()

@@ -2,7 +2,7 @@
 
 Every primitive is one row of a float32 table of :data:`ROW` columns, gathered as a whole:
 
-* triangle: ``v0 (3), e1 = v1 - v0 (3), e2 = v2 - v0 (3), 0, 0, kind = 0``
+* triangle: ``v0 (3), e1 = v1 - v0 (3), e2 = v2 - v0 (3), |e1 x e2|, 0, kind = 0``
 * sphere:   ``centre (3), radius, radius^2, 0, 0, 0, 0, 0, 0, kind = 1``
 * padding:  ``kind = 2``, never hit.
 
@@ -40,8 +40,12 @@ KIND_TRIANGLE, KIND_SPHERE, KIND_PAD = 0.0, 1.0, 2.0
 
 # Barycentric slack: a ray through a shared edge or vertex must hit at least one of the
 # triangles that meet there, whatever the rounding (rays through edges are hit twice, which
-# is harmless for the closest hit).
+# is harmless for the closest hit). The rounding error of float32 barycentrics grows as
+# 1 / |cos| of the ray's angle to the surface, so the slack is BARY_EPS / |cos| (at most
+# BARY_EPS * BARY_MAX_SCALE): a fixed slack let rays within ~12 degrees of a mesh fall through
+# its shared edges.
 BARY_EPS = 1e-6
+BARY_MAX_SCALE = 1e4
 
 #: Primitives tested per iteration of :func:`brute_force` (tables are padded to a multiple).
 BRUTE_FORCE_BLOCK = 128
@@ -71,6 +75,7 @@ def pack_primitives(scene) -> PrimTable:
     rows[:t, 0:3] = v[0].T
     rows[:t, 3:6] = (v[1] - v[0]).T
     rows[:t, 6:9] = (v[2] - v[0]).T
+    rows[:t, 9] = np.linalg.norm(np.cross((v[1] - v[0]).T, (v[2] - v[0]).T), axis=1)
     rows[:t, 11] = KIND_TRIANGLE
     rows[t : t + s, 0:3] = scene.sph_center.T
     rows[t : t + s, 3] = scene.sph_radius
@@ -114,11 +119,14 @@ def hit_row(row, ox, oy, oz, dx, dy, dz, tmin, tmax, *, triangles=True, spheres=
     qx, qy, qz = _cross(sx, sy, sz, e1x, e1y, e1z)
     v = (dx * qx + dy * qy + dz * qz) * inv
     t_tri = (e2x * qx + e2y * qy + e2z * qz) * inv
+    # Slack BARY_EPS / |cos|: |d| |e1 x e2| / |det| is 1 / |cos| of the ray's angle to the normal.
+    d_len = jnp.sqrt(dx * dx + dy * dy + dz * dz)
+    slack = BARY_EPS * jnp.minimum(d_len * row[9] * jnp.abs(inv), BARY_MAX_SCALE)
     ok_tri = (
         (det != 0.0)
-        & (u >= -BARY_EPS)
-        & (v >= -BARY_EPS)
-        & (u + v <= 1.0 + BARY_EPS)
+        & (u >= -slack)
+        & (v >= -slack)
+        & (u + v <= 1.0 + slack)
         & (t_tri > tmin)
         & (t_tri < tmax)
     )
