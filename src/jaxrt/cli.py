@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from .accel import ACCELS
+from .errors import quote_token
 
 __all__ = ["main"]
 
@@ -32,11 +33,6 @@ _SIZE = re.compile(r"\s*([-+]?[0-9]+)\s*(?:[xX]\s*([-+]?[0-9]+))?\s*")
 _NUMBER = re.compile(r"\s*[-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][-+]?[0-9]+)?\s*")
 
 
-def _shown(text: str) -> str:
-    """An argument echoed in an error message: repr, cut to 40 characters."""
-    return repr(text) if len(text) <= 40 else f"{text[:40]!r}... ({len(text)} characters)"
-
-
 def _size(text: str) -> tuple[int, int | None]:
     """``W`` or ``WxH``: whole numbers of pixels, 1 to MAX_IMAGE_SIDE each."""
     from .errors import MAX_IMAGE_SIDE
@@ -46,10 +42,10 @@ def _size(text: str) -> tuple[int, int | None]:
         if all(_NUMBER.fullmatch(part) for part in re.split("[xX]", text, maxsplit=1)):
             raise argparse.ArgumentTypeError(
                 f"image size must be whole numbers of pixels (W or WxH, e.g. 512 or 640x480), "
-                f"got {_shown(text)}"
+                f"got {quote_token(text)}"
             )
         raise argparse.ArgumentTypeError(
-            f"expected W or WxH (e.g. 512 or 640x480), got {_shown(text)}"
+            f"expected W or WxH (e.g. 512 or 640x480), got {quote_token(text)}"
         )
     sides = []
     for group in m.groups():
@@ -57,10 +53,13 @@ def _size(text: str) -> tuple[int, int | None]:
             continue
         digits = group.lstrip("+-").lstrip("0")
         if not digits or group.startswith("-"):
-            raise argparse.ArgumentTypeError(f"image size must be positive, got {_shown(text)}")
+            raise argparse.ArgumentTypeError(
+                f"image size must be positive, got {quote_token(text)}"
+            )
         if len(digits) > len(str(MAX_IMAGE_SIDE)) or int(digits) > MAX_IMAGE_SIDE:
             raise argparse.ArgumentTypeError(
-                f"image size must be at most {MAX_IMAGE_SIDE} pixels per side, got {_shown(text)}"
+                f"image size must be at most {MAX_IMAGE_SIDE} pixels per side, "
+                f"got {quote_token(text)}"
             )
         sides.append(int(digits))
     return sides[0], sides[1] if len(sides) > 1 else None

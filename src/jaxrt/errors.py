@@ -7,7 +7,14 @@ line can catch one type. :class:`SceneFileError` carries the file and line numbe
 
 from __future__ import annotations
 
-__all__ = ["JaxrtError", "SceneError", "SceneFileError", "MAX_IMAGE_SIDE"]
+__all__ = [
+    "JaxrtError",
+    "SceneError",
+    "SceneFileError",
+    "MAX_IMAGE_SIDE",
+    "QUOTE_CHARS",
+    "quote_token",
+]
 
 #: The largest image width or height, in pixels, that jaxrt accepts (an NFF ``resolution``,
 #: ``render(width=, height=)``, ``jaxrt render --size``). Larger sides are refused with a
@@ -42,3 +49,17 @@ class SceneFileError(SceneError):
         self.message = message
         where = f"{self.path}:{line}" if line is not None else self.path
         super().__init__(f"{where}: {message}")
+
+
+#: Error messages quote at most this many characters of a token from the input.
+QUOTE_CHARS = 40
+
+
+def quote_token(tok: str) -> str:
+    """A token as error messages quote it: ``'tok'``, cut to its first 40 characters and
+    followed by ``... (N characters)`` when longer; characters that are not printable (control
+    characters, a stray byte-order mark) are shown as escapes."""
+    shown = "".join(c if c.isprintable() else ascii(c)[1:-1] for c in tok[:QUOTE_CHARS])
+    if len(tok) <= QUOTE_CHARS:
+        return f"'{shown}'"
+    return f"'{shown}...' ({len(tok)} characters)"

@@ -34,6 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import MAX_IMAGE_SIDE, SceneError, SceneFileError
+from ..errors import QUOTE_CHARS as _QUOTE_CHARS
+from ..errors import quote_token as _quote
 from ..scene import (
     MAX_COORDINATE,
     Camera,
@@ -55,7 +57,6 @@ __all__ = ["load_nff", "parse_nff", "save_nff", "format_nff"]
 _KEYWORDS = ("v", "b", "l", "f", "c", "s", "p", "pp")
 _COMMENT = re.compile(r"#[^\n]*")
 _DEFAULT_MATERIAL = (1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 0.0, 1.0)  # r g b Kd Ks Shine T ior
-_QUOTE_CHARS = 40  # input echoed in error messages is cut to this many characters
 
 
 def load_nff(path, *, cone_segments: int = 12, max_bytes: int | None = None) -> Scene:
@@ -543,16 +544,6 @@ class _Parser:
             raise SceneFileError(self.path, None, str(exc)) from None
         scene.check_precision()  # a SceneRangeWarning where float32 cannot resolve it
         return scene
-
-
-def _quote(tok: str) -> str:
-    """A token as error messages quote it: ``'tok'``, cut to its first 40 characters and
-    followed by ``... (N characters)`` when longer; characters that are not printable (control
-    characters, a stray byte-order mark) are shown as escapes."""
-    shown = "".join(c if c.isprintable() else ascii(c)[1:-1] for c in tok[:_QUOTE_CHARS])
-    if len(tok) <= _QUOTE_CHARS:
-        return f"'{shown}'"
-    return f"'{shown}...' ({len(tok)} characters)"
 
 
 def _is_number(tok: str) -> bool:
