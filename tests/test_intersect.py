@@ -66,13 +66,18 @@ def test_sphere_hits_match_float64(seed, radius, far):
     aim = c + rng.normal(size=(N, 3)) * radius * 0.8
     d = aim - o
     d /= np.linalg.norm(d, axis=1, keepdims=True)
+    # The oracle traces the rays and spheres the float32 code is given (rounding a direction
+    # to float32 moves a ray 100 units long by ~6e-6, 1 % of the smallest radius).
+    o, d, c, r = (np.asarray(a, np.float32).astype(np.float64) for a in (o, d, c, r))
     oc = o - c
     b = np.sum(oc * d, 1)
     miss_dist = np.linalg.norm(oc - b[:, None] * d, axis=1)
     disc = r * r - miss_dist**2
     t_true = np.where(disc > 0, -b - np.sqrt(np.maximum(disc, 0)), np.inf)
     t_true = np.where((disc > 0) & (t_true <= 0), -b + np.sqrt(np.maximum(disc, 0)), t_true)
-    clear = np.abs(miss_dist - r) > 1e-3 * r  # not tangent
+    # Not tangent: clear of the sphere's rim by more than float32 can place the ray there
+    # (its offset from the centre is computed to ~eps32 * |o - c|).
+    clear = np.abs(miss_dist - r) > 1e-3 * r + 1e-6 * (np.abs(o).max(1) + np.abs(c).max(1))
     scene = jaxrt.Scene.build(spheres=np.concatenate([c, r[:, None]], 1), lights=[[0, 0, 1]])
     rows = pack_primitives(scene).rows[:N]
     t, _, _ = (np.asarray(a) for a in _hit(rows, f32(o.T), f32(d.T)))
