@@ -26,6 +26,10 @@ import subprocess
 import sys
 import time
 
+# Compile figures are cold unless a benchmark chooses a cache folder (--cache-dir, the compile
+# probe): jaxrt's default persistent cache would otherwise make them depend on earlier runs.
+os.environ.setdefault("JAXRT_CACHE_DIR", "")
+
 # The paper's Table 2 (seconds). Hardware not stated, circa 2008-2010.
 PAPER_TABLE2 = {
     "ships": dict(
@@ -126,11 +130,13 @@ def header_lines(info: dict) -> list[str]:
 
 
 def enable_persistent_cache(path: str) -> None:
-    """Turn on JAX's persistent compilation cache (must run before any compile)."""
+    """Keep compiled programs in ``path`` (``jaxrt.compile_cache``; must run before any
+    compile). Without it a benchmark compiles cold: see ``JAXRT_CACHE_DIR`` below."""
     import jax
 
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    import jaxrt
+
+    jaxrt.compile_cache(path)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
 

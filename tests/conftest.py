@@ -4,9 +4,15 @@ Hypothesis runs derandomized (the same examples every run, no example database) 
 set, as ``.ci/run`` does, so a CI failure reproduces locally with ``CI=1``; elsewhere it draws
 new examples each run and prints a reproduction blob for every failure. ``HYPOTHESIS_PROFILE``
 picks a profile explicitly.
+
+The persistent compile cache stays off (``JAXRT_CACHE_DIR=""``) unless the caller set the
+variable, so the suite neither reads nor fills the user's cache; the processes tests start
+inherit that. ``tests/test_startup.py`` checks the cache itself in folders of its own.
 """
 
 import os
+
+os.environ.setdefault("JAXRT_CACHE_DIR", "")
 
 from hypothesis import settings
 

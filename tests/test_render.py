@@ -187,9 +187,14 @@ def test_result_fields_and_statistics(shadow_scene):
     assert sum(s.packets.packets for s in st.shadow_per_light) == st.shadow.packets.packets
     # Both lights are seen from the floor; the sphere blocks light 0 at the centre only.
     assert all(s.totals.rays > 0 for s in st.shadow_per_light)
-    # Packet level: the 33x33 image is 25 tiles of 8x8 (5 x 5), each traced as one packet.
-    assert prim.packets.packets == 25 and prim.packets.steps >= 25
+    # Packet level: a small image traces its camera rays one by one (one packet per ray)...
+    assert prim.packets.packets == SIZE * SIZE and prim.packets.steps >= SIZE * SIZE
     assert st.reflections[0].packets.packets == 0
+    # ... and in packets on request: the 33x33 image is 25 tiles of 8x8 (5 x 5), each a packet.
+    tiles = jaxrt.render(shadow_scene, accel="kd", max_depth=2, camera_packets=True)
+    assert tiles.stats.primary.packets.packets == 25 and tiles.stats.primary.packets.steps >= 25
+    np.testing.assert_allclose(tiles.image, r.image, atol=1e-6)
+    np.testing.assert_array_equal(tiles.stats.primary.rays, prim.rays)
 
 
 def test_size_defaults_and_aspect(lambert_scene):
@@ -367,7 +372,9 @@ def many_shadows_scene(shadow_scene):
 def test_shadow_and_reflection_packets_match_per_ray_and_hand_values(name, request):
     scene = request.getfixturevalue(name)
     per_ray = jaxrt.render(scene, accel="kd").image
-    packets = jaxrt.render(scene, accel="kd", shadow_packets=True, reflection_packets=True).image
+    packets = jaxrt.render(
+        scene, accel="kd", camera_packets=True, shadow_packets=True, reflection_packets=True
+    ).image
     checked = 0
     for j in range(0, SIZE, 2):
         for i in range(0, SIZE, 2):

@@ -191,3 +191,41 @@ def test_renders_with_none_bsp_and_kd_agree():
     other = jaxrt.render(scene, accel="kd", reflection_packets=True, shadow_packets=False).image
     np.testing.assert_allclose(other, images["none"], atol=1e-5)
     assert images["kd"].std() > 0.01  # a real picture, not a blank
+
+
+def test_run_time_any_hit_and_counters_off_match_the_specialised_loops():
+    """The renderer's one per-ray executable takes closest-hit or any-hit at run time; it must
+    answer exactly as the loops specialised for each, and leaving the counters out must not
+    change a hit."""
+    import functools
+
+    import jax
+    import jax.numpy as jnp
+
+    from jaxrt.traverse import Rays, trace, trace_rays
+
+    scene = jaxrt.scenes.get("balls", size_factor=1)
+    accel = jaxrt.build(scene, "kd")
+    o, d = make_rays(scene, accel, 7)
+    col = lambda a: jnp.asarray(np.asarray(a, np.float32)[:, None])  # noqa: E731
+    statics = dict(slots=128, stack=accel.config.stack, triangles=False, spheres=True)
+    dynamic = jax.jit(lambda tree, rows, rays, flag: trace_rays(tree, rows, rays, flag, **statics))
+    for any_hit, t_max in ((False, np.inf), (True, 1.5)):
+        rays = Rays(
+            *(col(o[:, k]) for k in range(3)),
+            *(col(d[:, k]) for k in range(3)),
+            col(np.zeros(len(o))),
+            col(np.full(len(o), t_max)),
+        )
+        args = (accel.tree, accel.prims.rows, rays)
+        want = trace(*args, any_hit=any_hit, **statics)
+        got = dynamic(*args, jnp.asarray(any_hit))
+        bare = jax.jit(functools.partial(trace, any_hit=any_hit, counters=False, **statics))(*args)
+        assert bare.stats is None
+        for r in (got, bare):
+            np.testing.assert_array_equal(r.t, want.t)
+            np.testing.assert_array_equal(r.prim, want.prim)
+        for a, b in zip(got.stats, want.stats, strict=True):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(got.steps, want.steps)
+        assert (np.asarray(want.prim) >= 0).any() and (np.asarray(want.prim) < 0).any()

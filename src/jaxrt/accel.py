@@ -18,16 +18,15 @@ import numpy as np
 from jax.sharding import PartitionSpec as P
 
 from . import devices
+from ._kinds import ACCELS
 from ._padding import bucket_size
 from .errors import SceneError
 from .primitives import BRUTE_FORCE_BLOCK, PrimTable, brute_force, pack_primitives, surface_at
 from .scene import Scene
-from .traverse import Counters, Rays, TraceResult, trace
+from .traverse import Counters, Rays, TraceResult, trace_rays
 from .tree import FrozenTree, TreeArrays, TreeStats, freeze, stack_depth
 
 __all__ = ["ACCELS", "Accel", "TraceConfig", "Hits", "build", "intersect", "cast"]
-
-ACCELS = ("kd", "bsp", "none")
 
 
 class TraceConfig(NamedTuple):
@@ -125,7 +124,7 @@ def cast(
     rays: Rays,
     config: TraceConfig,
     *,
-    any_hit: bool = False,
+    any_hit=False,
     packet_width: int | None = None,
     slots: int = 64,
 ) -> TraceResult:
@@ -135,7 +134,9 @@ def cast(
         tree: :attr:`Accel.tree` (ignored for brute force); rows: :attr:`Accel.prims` ``.rows``.
         rays: (P, W) per field (origins may be (P, 1), shared per packet).
         config: :attr:`Accel.config` (static).
-        any_hit: shadow rays: stop at the first hit inside (tmin, tmax).
+        any_hit: shadow rays: stop at the first hit inside (tmin, tmax). A Python bool
+            specialises the loop; a boolean scalar array chooses at run time (one compiled
+            loop for closest-hit and shadow rays). Brute force finds the closest hit either way.
         packet_width: rays traced together; default W (the given packets). Any divisor of
             P * W re-lays the rays, e.g. 1 traces them one by one.
         slots: packets in flight.
@@ -152,7 +153,7 @@ def cast(
         rays = Rays(*(jnp.broadcast_to(c, shape) for c in rays))
     if config.brute_force:
         flat = Rays(*(jnp.ravel(c) for c in rays))
-        t, prim = brute_force(rows, *flat, any_hit=any_hit)
+        t, prim = brute_force(rows, *flat)
         live = (flat.tmin < flat.tmax).astype(jnp.int32)
         n_rows = rows.shape[0]
         zero = jnp.zeros_like(live)
@@ -171,11 +172,11 @@ def cast(
         )
     if width != shape[1]:
         rays = Rays(*(c.reshape(-1, width) for c in rays))
-    r = trace(
+    r = trace_rays(
         tree,
         rows,
         rays,
-        any_hit=any_hit,
+        any_hit,
         slots=slots,
         stack=config.stack,
         triangles=config.triangles,
@@ -279,6 +280,9 @@ def intersect(
     n, rays = _as_rays(origins, directions, t_min, t_max, packet_width)
     if slots is None:
         slots = max(1, 4096 // packet_width)
+    from .cache import ensure_default
+
+    ensure_default()
     n_dev = devices.count()
     fn = _sharded_cast(n_dev, accel.config, any_hit=any_hit, slots=slots)
     dealt = devices.split(Rays(*(jnp.asarray(devices.interleave(c, n_dev)) for c in rays)))

@@ -7,12 +7,11 @@ Errors in the input (a malformed file, an unknown scene, a bad option) print one
 from __future__ import annotations
 
 import argparse
-import os
 import re
 import sys
 from pathlib import Path
 
-from .accel import ACCELS
+from ._kinds import ACCELS
 from .errors import quote_token
 
 __all__ = ["main"]
@@ -127,8 +126,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "--progress",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="progress bar (default: on a terminal). Compiled code with a bar is not "
-        "kept in the compile cache, so --no-progress makes repeated runs start faster",
+        help="progress bar, one tick per tracing pass (default: on a terminal)",
     )
 
     st = sub.add_parser(
@@ -165,24 +163,6 @@ def _build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _enable_compile_cache() -> None:
-    """Keep compiled renderers between runs (JAX's persistent cache): a second ``jaxrt render``
-    of a similar scene skips most of the compile. ``JAXRT_CACHE_DIR`` chooses the folder
-    (default ``~/.cache/jaxrt/xla``); set it to an empty string to turn the cache off."""
-    import jax
-
-    folder = os.environ.get("JAXRT_CACHE_DIR")
-    if folder is None:
-        folder = str(
-            Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "jaxrt" / "xla"
-        )
-    if folder:
-        try:
-            jax.config.update("jax_compilation_cache_dir", folder)
-        except Exception:  # a cache is an optimisation; never fail a render over it
-            pass
-
-
 def _render(args) -> int:
     from .errors import SceneError
     from .io import write_image
@@ -214,7 +194,6 @@ def _render(args) -> int:
         from .scenes import PAPER_RESOLUTION
 
         width, height = PAPER_RESOLUTION
-    _enable_compile_cache()
     result = render(
         scene,
         accel=args.accel,
@@ -262,7 +241,6 @@ def _stats(args) -> int:
     scene, _ = _load_scene(args.scene, args.size_factor)
     width, height = args.size if args.size is not None else (256, None)
     height = width if height is None else height
-    _enable_compile_cache()
     from .accel import build
 
     results, trees, report = {}, {}, {"scene": scene.name, "size": [width, height]}

@@ -7,20 +7,23 @@ pinned to one). One device per core, with the work split between the devices, av
 (1.40 Mrays/s on the same rays; ``benchmarks/RESULTS.md``).
 
 :func:`configure` asks JAX for one CPU device per core in this process's affinity mask. It
-must run before JAX starts its backend, so ``import jaxrt`` calls it; if JAX is already running
-it leaves the device count as it is. ``JAXRT_CPU_DEVICES=N`` in the environment chooses N
-instead (1 turns the splitting off); an ``XLA_FLAGS`` device count given by the user wins.
+must run before JAX starts its backend, so ``import jaxrt`` calls it: before JAX is imported it
+sets ``JAX_NUM_CPU_DEVICES`` in this process's environment (which JAX reads when it is imported,
+and which processes started from this one inherit), so that ``import jaxrt`` need not import
+JAX; once JAX is imported it sets the ``jax_num_cpu_devices`` option instead, and if JAX is
+already running it leaves the device count as it is. ``JAXRT_CPU_DEVICES=N`` in the environment
+chooses N (1 turns the splitting off); a device count the user gave (``JAX_NUM_CPU_DEVICES``,
+or an ``XLA_FLAGS`` host device count) wins. On a GPU or other accelerator backend the CPU
+device count does not matter: the work is split over ``jax.devices()``.
 """
 
 from __future__ import annotations
 
 import functools
 import os
+import sys
 
-import jax
 import numpy as np
-from jax.sharding import NamedSharding
-from jax.sharding import PartitionSpec as P
 
 __all__ = ["configure", "count", "mesh", "interleave", "deinterleave", "replicate", "split"]
 
@@ -31,12 +34,19 @@ def configure() -> int | None:
     """Request one CPU device per core; returns the number requested, or None if unchanged."""
     if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
         return None
+    if "JAX_NUM_CPU_DEVICES" in os.environ:
+        return None  # the user's own choice (or this function's, in a parent process)
     wanted = os.environ.get("JAXRT_CPU_DEVICES")
     try:
         n = int(wanted) if wanted else len(os.sched_getaffinity(0))
     except (ValueError, AttributeError):
         n = os.cpu_count() or 1
     n = max(1, n)
+    if "jax" not in sys.modules:  # read by JAX when it is imported: no need to import it now
+        os.environ["JAX_NUM_CPU_DEVICES"] = str(n)
+        return n
+    import jax
+
     try:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError:  # the backend is already running: keep its devices
@@ -46,12 +56,16 @@ def configure() -> int | None:
 
 def count() -> int:
     """The number of devices work is split across."""
+    import jax
+
     return len(jax.devices())
 
 
 @functools.cache
 def mesh():
     """A one-axis mesh over all devices."""
+    import jax
+
     return jax.make_mesh((count(),), (AXIS,))
 
 
@@ -73,9 +87,15 @@ def deinterleave(a: np.ndarray, n: int) -> np.ndarray:
 
 def replicate(tree):
     """Put a pytree of arrays on every device."""
-    return jax.device_put(tree, NamedSharding(mesh(), P()))
+    import jax
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    return jax.device_put(tree, NamedSharding(mesh(), PartitionSpec()))
 
 
 def split(tree):
     """Split a pytree of arrays over the devices along their first axis."""
-    return jax.device_put(tree, NamedSharding(mesh(), P(AXIS)))
+    import jax
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    return jax.device_put(tree, NamedSharding(mesh(), PartitionSpec(AXIS)))

@@ -39,7 +39,7 @@ from jax import lax
 from .primitives import ROW, hit_row
 from .tree import LEAF, FrozenTree
 
-__all__ = ["Rays", "Counters", "COUNTERS", "TraceResult", "trace"]
+__all__ = ["Rays", "Counters", "COUNTERS", "TraceResult", "trace", "trace_rays"]
 
 _REL = 4e-6  # relative slack for interval and box decisions (about 32 float32 ulps)
 
@@ -84,7 +84,7 @@ class TraceResult(NamedTuple):
 
     t: jax.Array
     prim: jax.Array
-    stats: Counters
+    stats: Counters | None  # None when traced without counters
     steps: jax.Array
     idle: jax.Array
 
@@ -106,7 +106,7 @@ class _Slots(NamedTuple):
     prim: jax.Array  # (S, W) its primitive, -1 while none
     done: jax.Array  # (S,) the slot's packet is finished (or the slot is empty)
     steps: jax.Array  # (S,) loop iterations since the packet was loaded
-    stats: Counters  # (S, W)
+    stats: Counters | None  # (S, W); None without counters
 
 
 class _Outputs(NamedTuple):
@@ -114,7 +114,7 @@ class _Outputs(NamedTuple):
 
     t: jax.Array
     prim: jax.Array
-    stats: Counters
+    stats: Counters | None
     steps: jax.Array
 
 
@@ -151,7 +151,8 @@ def _select_axis(ax, x, y, z):
 
 
 @functools.partial(
-    jax.jit, static_argnames=("any_hit", "slots", "stack", "refill", "triangles", "spheres")
+    jax.jit,
+    static_argnames=("any_hit", "slots", "stack", "refill", "triangles", "spheres", "counters"),
 )
 def trace(
     tree: FrozenTree,
@@ -164,6 +165,7 @@ def trace(
     refill: int = 8,
     triangles: bool = True,
     spheres: bool = True,
+    counters: bool = True,
 ) -> TraceResult:
     """Trace packets of rays through a frozen tree.
 
@@ -177,11 +179,43 @@ def trace(
         refill: iterations between refills of finished slots.
         triangles, spheres: whether the scene has primitives of that kind (static: the test
             for an absent kind is left out of the loop).
+        counters: count the per-ray statistics (False leaves them out of the loop, and the
+            result's ``stats`` is None).
 
     Returns:
         A :class:`TraceResult`: ``t`` (+inf on a miss) and ``prim`` (-1 on a miss) per ray,
         and the statistics.
     """
+    return trace_rays(
+        tree,
+        rows,
+        rays,
+        any_hit,
+        slots=slots,
+        stack=stack,
+        refill=refill,
+        triangles=triangles,
+        spheres=spheres,
+        counters=counters,
+    )
+
+
+def trace_rays(
+    tree: FrozenTree,
+    rows,
+    rays: Rays,
+    any_hit,
+    *,
+    slots: int = 64,
+    stack: int = 32,
+    refill: int = 8,
+    triangles: bool = True,
+    spheres: bool = True,
+    counters: bool = True,
+) -> TraceResult:
+    """:func:`trace` inside a jitted function, with ``any_hit`` either a Python bool (the loop
+    is specialised for it) or a boolean scalar array (one compiled loop serves closest-hit
+    and shadow rays, chosen at run time)."""
     num_packets, width = rays.dx.shape
     S, W, D, P = slots, width, stack, num_packets
     f32, i32 = jnp.float32, jnp.int32
@@ -193,23 +227,27 @@ def trace(
     queued = jnp.sum(has_rays.astype(i32))
     root_box = jnp.broadcast_to(tree.box[0], (S, 6))
 
-    def load(loop: _Loop) -> _Loop:
-        """Write finished slots' results, then give free slots the next packets."""
+    def write(loop: _Loop) -> _Outputs:
+        """The outputs with the finished slots' results written (P is out of range: dropped)."""
         s = loop.slots
-        free = s.done
-        # Write the finished packets' results (P is out of range: dropped).
-        out_at = jnp.where(free, s.pkt, P)
+        out_at = jnp.where(s.done, s.pkt, P)
 
         def put(dst, value):
             return dst.at[out_at].set(value, mode="drop")
 
         o = loop.out
-        out = _Outputs(
+        return _Outputs(
             t=put(o.t, jnp.where(s.prim >= 0, s.best, jnp.inf)),
             prim=put(o.prim, s.prim),
-            stats=Counters(*map(put, o.stats, s.stats)),
+            stats=Counters(*map(put, o.stats, s.stats)) if counters else None,
             steps=put(o.steps, s.steps),
         )
+
+    def load(loop: _Loop) -> _Loop:
+        """Write finished slots' results, then give free slots the next packets."""
+        s = loop.slots
+        free = s.done
+        out = write(loop)
         # Assign the next packets of the queue in slot order.
         rank = jnp.cumsum(free.astype(i32)) - 1
         new = loop.next + rank
@@ -240,7 +278,7 @@ def trace(
             prim=jnp.where(g, -1, s.prim),
             done=~gets & free,
             steps=jnp.where(gets, 0, s.steps),
-            stats=Counters(*(jnp.where(g, zero, c) for c in s.stats)),
+            stats=Counters(*(jnp.where(g, zero, c) for c in s.stats)) if counters else None,
         )
         return _Loop(slots_, nxt, loop.idle, out)
 
@@ -251,7 +289,10 @@ def trace(
         o = (ray.ox, ray.oy, ray.oz)
         d = (ray.dx, ray.dy, ray.dz)
         best, prim, lo, hi = s.best, s.prim, s.lo, s.hi
-        unhit = (prim < 0) if any_hit else True
+        if isinstance(any_hit, bool):
+            unhit = (prim < 0) if any_hit else True
+        else:
+            unhit = (prim < 0) | ~any_hit
         cap = best + _REL * jnp.abs(best)
         live = active[:, None] & (lo <= jnp.minimum(hi, cap)) & unhit
         cur, end = s.cur, s.end
@@ -313,11 +354,11 @@ def trace(
         # Pop when this slot has nothing left here; finish when the stack is empty (or, for
         # any-hit, when every ray of the packet has its answer).
         need_pop = active & (node < 0) & (cur >= end)
-        if any_hit:
-            settled = ~jnp.any((prim < 0) & (ray.tmin < ray.tmax), axis=1)
-            finished = active & (settled | (need_pop & (sp == 0)))
-        else:
+        if any_hit is False:
             finished = need_pop & (sp == 0)
+        else:
+            settled = ~jnp.any((prim < 0) & (ray.tmin < ray.tmax), axis=1)
+            finished = active & ((any_hit & settled) | (need_pop & (sp == 0)))
         popping = need_pop & ~finished
         top = stk[slot_ids, jnp.clip(sp - 1, 0)]
         p_lo, p_hi = _clip_box(tree.box[top], o, d, inv, ray.tmin, best)
@@ -329,12 +370,13 @@ def trace(
         # Statistics.
         i = lambda m: m.astype(i32)  # noqa: E731
         c = s.stats
-        stats = Counters(
-            interior=c.interior + i(interior[:, None] & live),
-            leaves=c.leaves + i(entering[:, None] & live),
-            tests=c.tests + i(testing),
-            iterations=c.iterations + i(live),
-        )
+        if counters:
+            c = Counters(
+                interior=c.interior + i(interior[:, None] & live),
+                leaves=c.leaves + i(entering[:, None] & live),
+                tests=c.tests + i(testing),
+                iterations=c.iterations + i(live),
+            )
         slots_ = s._replace(
             best=best,
             prim=prim,
@@ -347,7 +389,7 @@ def trace(
             sp=sp,
             done=s.done | finished,
             steps=s.steps + i(active),
-            stats=stats,
+            stats=c,
         )
         return loop._replace(slots=slots_, idle=loop.idle + jnp.sum(i(s.done)))
 
@@ -371,14 +413,14 @@ def trace(
             prim=zi - 1,
             done=jnp.ones((S,), bool),
             steps=zs,
-            stats=Counters(*(zi for _ in COUNTERS)),
+            stats=Counters(*(zi for _ in COUNTERS)) if counters else None,
         ),
         next=jnp.asarray(0, i32),
         idle=jnp.asarray(0, i32),
         out=_Outputs(
             t=per_packet(jnp.inf, f32),
             prim=per_packet(-1, i32),
-            stats=Counters(*(per_packet(0, i32) for _ in COUNTERS)),
+            stats=Counters(*(per_packet(0, i32) for _ in COUNTERS)) if counters else None,
             steps=jnp.zeros((P,), i32),
         ),
     )
@@ -389,6 +431,7 @@ def trace(
     def body(loop: _Loop) -> _Loop:
         return lax.fori_loop(0, refill, step, load(loop))
 
-    state = load(lax.while_loop(cond, body, state))
-    o = state.out
+    # The last packets' results (no refill after the loop: only the writes).
+    state = lax.while_loop(cond, body, state)
+    o = write(state)
     return TraceResult(o.t, o.prim, o.stats, o.steps, state.idle)

@@ -32,7 +32,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
+from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from . import devices
@@ -40,7 +40,7 @@ from ._padding import bucket_size
 from .accel import ACCELS, Accel, TraceConfig, build, cast
 from .camera import TILE, camera_basis, primary_rays, tile_order
 from .errors import MAX_IMAGE_SIDE, SceneError
-from .primitives import PrimTable, surface_at
+from .primitives import PrimTable, Surface, surface_at
 from .scene import Scene
 from .shade import (
     LightTable,
@@ -58,6 +58,10 @@ from .tree import FrozenTree, TreeStats
 __all__ = ["RenderResult", "PreparedRender", "render", "prepare_render"]
 
 PACKET = TILE * TILE
+
+#: Images of at least this many pixels trace their camera rays in 8x8 packets by default
+#: (``render(camera_packets=None)``); smaller ones per ray, with the other rays' program.
+CAMERA_PACKETS_FROM = 512 * 512
 
 
 @dataclasses.dataclass
@@ -101,29 +105,52 @@ class RenderSettings(NamedTuple):
     trace: TraceConfig
     depth: int
     shadows: bool
+    camera_width: int  # packet width of camera rays (64 or 1)
     reflection_width: int  # packet width of reflected rays (64 or 1)
     shadow_width: int  # packet width of shadow rays (64 or 1)
-    slots: int  # packets of 64 rays in flight
-    progress: bool  # tick the progress bar from the compiled code
+    slots: int  # at most this many packets of 64 rays in flight per device
+    progress: bool  # show a progress bar
+
+
+class _View(NamedTuple):
+    """The camera rays' inputs: the camera (:func:`jaxrt.camera.camera_basis`) and the image
+    size (width, height)."""
+
+    basis: jax.Array
+    size: jax.Array
+
+
+class _Surfaces(NamedTuple):
+    """What shading a hit reads: the primitives, the materials, and the scene's size
+    (:meth:`~jaxrt.scene.Scene.size`, for offsets)."""
+
+    prims: PrimTable
+    materials: MaterialTable
+    scene_size: jax.Array
+
+
+class _Sky(NamedTuple):
+    """What a pixel shows besides direct light: the ambient term and the background colour."""
+
+    ambient: jax.Array
+    background: jax.Array
 
 
 class _Frame(NamedTuple):
-    """What every chunk of a frame reads (replicated on every device)."""
+    """What every chunk of a frame reads (replicated on every device), in the parts that each
+    program takes (so that a scene of another size recompiles only the programs that read
+    its primitives or tree)."""
 
     tree: FrozenTree | None
-    prims: PrimTable
-    materials: MaterialTable
+    view: _View
+    surfaces: _Surfaces
     lights: LightTable
-    background: jax.Array
-    basis: jax.Array  # the camera (:func:`jaxrt.camera.camera_basis`)
-    size: jax.Array  # (width, height)
-    ambient: jax.Array
-    scene_size: jax.Array  # the scene's size (:meth:`~jaxrt.scene.Scene.size`), for offsets
+    sky: _Sky
 
 
 class _Pass(NamedTuple):
     """One tracing pass of a chunk: hits, per-ray counters, and the packet-level counters
-    (packets traced, their loop iterations, idle slot-iterations), (3,)."""
+    (packets traced, their loop iterations, idle slot-iterations), (1, 3) per device."""
 
     t: jax.Array
     prim: jax.Array
@@ -131,49 +158,18 @@ class _Pass(NamedTuple):
     packets: jax.Array
 
 
-class _Level(NamedTuple):
-    """The hits of one level of the recursion (primary: level 0)."""
+class _Bounce(NamedTuple):
+    """The rays of one level of the recursion (primary: level 0), as shading needs them."""
 
-    point: ShadingPoint
+    o: tuple  # (x, y, z) origins, (P, 64)
+    d: tuple  # (x, y, z) unit directions, (P, 64)
     active: jax.Array  # the level's ray was cast
     weight: jax.Array  # product of the Ks of the reflections that led here
 
 
-class _ProgressSink:
-    """Where a compiled chunk program's host callbacks report finished passes: the bar of the
-    render in flight with that program (None between renders)."""
-
-    def __init__(self):
-        self.bar = None
-
-    def pass_done(self, _packets):
-        if self.bar is not None:
-            self.bar.update(1)
-
-
-def _trace_pass(
-    frame: _Frame, rays: Rays, settings: RenderSettings, sink, *, any_hit: bool, width: int
-) -> _Pass:
-    """Cast (P, 64)-laid rays; ``width`` 64 keeps the tiles as packets, 1 traces per ray."""
-    r = cast(
-        frame.tree,
-        frame.prims.rows,
-        rays,
-        settings.trace,
-        any_hit=any_hit,
-        packet_width=width,
-        slots=settings.slots * PACKET // width,
-    )
-    packets = jnp.stack([jnp.sum((r.steps > 0).astype(jnp.int32)), jnp.sum(r.steps), r.idle])
-    if settings.progress:  # a host callback after the trace (it depends on the trace's result)
-        jax.debug.callback(sink.pass_done, packets[0])
-    return _Pass(r.t, r.prim, r.stats, packets)
-
-
 class _KindOut(NamedTuple):
-    """One ray kind's statistics from a chunk: per-ray counters and rays cast, (P, 64) (shadow
-    rays: (L, P, 64), one row per light), and the packet counters, (1, 3) (shadow: (1, L, 3)),
-    with a leading axis of one so that the devices' rows stack up."""
+    """One ray kind's statistics from a chunk: per-ray counters and rays cast, (P, 64), and
+    the packet counters, (1, 3) per device (so that the devices' rows stack up)."""
 
     stats: Counters
     rays: jax.Array
@@ -181,158 +177,256 @@ class _KindOut(NamedTuple):
 
 
 class _ChunkOut(NamedTuple):
-    """What the chunk program returns."""
+    """What a chunk's passes leave: the colour, (3, P, 64), and the statistics."""
 
-    color: jax.Array  # (3, P, 64)
+    color: jax.Array
     traced: tuple  # _KindOut of the primary rays, then each reflection level
-    shadow: _KindOut  # per light
+    shadow: tuple  # _KindOut per light, summed over the levels (empty without shadows)
 
 
-def _kind_out(r: _Pass, cast) -> _KindOut:
-    return _KindOut(r.stats, cast.astype(jnp.int32), r.packets[None])
+# The programs of a render, each compiled once and shared by every pass and level that needs
+# it: the traversal (one executable per packet width, closest-hit or any-hit chosen at run
+# time) and four small shading kernels. Each runs split over the devices (shard_map): a
+# device traces and shades its share of the chunk's tiles, dealt out in turn, on its core.
+
+_REP, _SPLIT, _SPLIT3 = P(), P(devices.AXIS), P(None, devices.AXIS)
+_RAYS = Rays(*(_SPLIT for _ in Rays._fields))
+_PASS = _Pass(_SPLIT, _SPLIT, Counters(*(_SPLIT for _ in COUNTERS)), _SPLIT)
+_KIND = _KindOut(Counters(*(_SPLIT for _ in COUNTERS)), _SPLIT, _SPLIT)
+_BOUNCE = _Bounce((_SPLIT,) * 3, (_SPLIT,) * 3, _SPLIT, _SPLIT)
+_POINT = ShadingPoint(
+    Surface(*(_SPLIT for _ in Surface._fields)),
+    (_SPLIT,) * 3,
+    (_SPLIT,) * 3,
+    MaterialTable(_SPLIT3, _SPLIT, _SPLIT, _SPLIT),
+    _SPLIT,
+)
 
 
-def _trace_levels(frame: _Frame, tiles, settings: RenderSettings, sink):
-    """Primary rays and up to ``depth`` reflections, level by level (unrolled).
-
-    Returns the levels' hits (:class:`_Level`), and the statistics of the primary rays and of
-    each reflection level (:class:`_KindOut`).
-    """
-    width, height = frame.size[0], frame.size[1]
-    ox, oy, oz, dx, dy, dz, valid, _, _ = primary_rays(frame.basis, tiles, width, height)
-    shape = dx.shape
-    inf = jnp.full(shape, jnp.inf, jnp.float32)
-    rays = Rays(ox, oy, oz, dx, dy, dz, jnp.where(valid, 0.0, jnp.inf), inf)
-    r = _trace_pass(frame, rays, settings, sink, any_hit=False, width=PACKET)
-    traced = [_kind_out(r, valid)]
-    o = tuple(jnp.broadcast_to(c, shape) for c in (ox, oy, oz))
-    d = (dx, dy, dz)
-    weight = jnp.where(valid, 1.0, 0.0).astype(jnp.float32)
-    active = valid
-    levels = []
-    for level in range(settings.depth + 1):
-        # Shade the level's hits.
-        hit = active & (r.prim >= 0)
-        flat = lambda a: a.reshape(-1)  # noqa: E731
-        surf = surface_at(frame.prims, flat(r.prim), *map(flat, o), *map(flat, d), flat(r.t))
-        surf = jax.tree.map(lambda a: a.reshape(shape), surf)
-        point = shading_point(surf, r.t, d, frame.materials, hit, frame.scene_size)
-        levels.append(_Level(point, active, weight))
-        if level == settings.depth:
-            break
-        # Reflected rays where the surface is specular.
-        active = hit & (point.material.ks > 0.0)
-        weight = weight * jnp.where(active, point.material.ks, 0.0)
-        o = point.origin
-        d = reflect(*d, surf.nx, surf.ny, surf.nz)
-        rays = Rays(*o, *d, jnp.where(active, 0.0, jnp.inf), inf)
-        r = _trace_pass(frame, rays, settings, sink, any_hit=False, width=settings.reflection_width)
-        traced.append(_kind_out(r, active))
-    return levels, tuple(traced)
-
-
-def _light_levels(frame: _Frame, points: ShadingPoint, settings: RenderSettings, sink):
-    """Direct light from every light at the stacked hits of all levels.
-
-    Shadow rays do not change where reflections go, so the hits of all levels come stacked
-    along the packet axis and each light's shadow rays for all of them are traced in one pass
-    (one traversal loop in the program per light loop, not one per level).
-
-    Returns ((r, g, b) direct light, and the shadow rays' statistics per light, summed over the
-    levels: a :class:`_KindOut` whose arrays have a leading light axis).
-    """
-    stacked = points.hit.shape
-    n_levels = stacked[0] // (settings.depth + 1)
-
-    def per_pixel(a):  # (levels x P, 64) -> (P, 64): sum over the levels
-        return a.reshape(settings.depth + 1, n_levels, *stacked[1:]).sum(axis=0)
-
-    def light_step(i, carry):
-        rgb, stats, rays_cast, packets = carry
-        lp, lc = frame.lights.position[:, i], frame.lights.color[:, i]
-        light = sample_light(points, lp, lc)
-        visible = light.facing
-        if settings.shadows:
-            # Shadow rays from the light to the offset points, for the facing ones.
-            at_light = [jnp.broadcast_to(lp[k], (stacked[0], 1)) for k in range(3)]
-            d = tuple(points.origin[k] - lp[k] for k in range(3))
-            rays = Rays(
-                *at_light,
-                *d,
-                jnp.where(light.facing, 0.0, jnp.inf),
-                jnp.full(stacked, 1.0 - 1e-6, jnp.float32),
-            )
-            r = _trace_pass(frame, rays, settings, sink, any_hit=True, width=settings.shadow_width)
-            visible = light.facing & (r.prim < 0)
-            # This light's row of the statistics.
-            stats = Counters(
-                *(a.at[i].set(per_pixel(c)) for a, c in zip(stats, r.stats, strict=True))
-            )
-            rays_cast = rays_cast.at[i].set(per_pixel(light.facing.astype(jnp.int32)))
-            packets = packets.at[i].set(r.packets)
-        contrib = direct_light(points, light, lc, visible)
-        return tuple(a + b for a, b in zip(rgb, contrib, strict=True)), stats, rays_cast, packets
-
-    zero = jnp.zeros(stacked, jnp.float32)
-    rows = frame.lights.count if settings.shadows else 0  # no shadow rays: no statistics
-    per_light = jnp.zeros((rows, n_levels, *stacked[1:]), jnp.int32)
-    carry = (
-        (zero, zero, zero),
-        Counters(*(per_light for _ in COUNTERS)),
-        per_light,
-        jnp.zeros((rows, 3), jnp.int32),
-    )
-    direct, stats, rays_cast, packets = lax.fori_loop(0, frame.lights.count, light_step, carry)
-    return direct, _KindOut(stats, rays_cast, packets[None])
-
-
-def _composite(frame: _Frame, levels: list[_Level], points: ShadingPoint, direct):
-    """Each level's local colour (direct light plus ambient, or the background on a miss),
-    weighted by its reflection weight and summed over the levels: (3, P, 64)."""
-    shape = levels[0].active.shape
-    mat = points.material
-    color = []
-    for k in range(3):
-        local = jnp.where(
-            points.hit, direct[k] + frame.ambient * mat.kd * mat.color[k], frame.background[k]
+def _program(body, in_specs, out_specs, n_devices: int):
+    del n_devices  # part of the caches' keys: the mesh spans every device
+    return jax.jit(
+        jax.shard_map(
+            body, mesh=devices.mesh(), in_specs=in_specs, out_specs=out_specs, check_vma=False
         )
-        c = jnp.zeros(shape, jnp.float32)
-        for level, lv in enumerate(levels):
-            part = local[level * shape[0] : (level + 1) * shape[0]]
-            c = c + jnp.where(lv.active, lv.weight * part, 0.0)
-        color.append(c)
-    return jnp.stack(color)
-
-
-def _render_chunk(frame: _Frame, tiles, *, settings: RenderSettings, sink: _ProgressSink):
-    """One chunk of tiles (P, 2) on one device: a :class:`_ChunkOut`."""
-    levels, traced = _trace_levels(frame, tiles, settings, sink)
-    # Stack the levels' hits along the packet axis (the second-to-last of every field).
-    points = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=-2), *[lv.point for lv in levels])
-    direct, shadow = _light_levels(frame, points, settings, sink)
-    return _ChunkOut(_composite(frame, levels, points, direct), traced, shadow)
+    )
 
 
 @functools.cache
-def _chunk_program(settings: RenderSettings, n_devices: int):
-    """The jitted chunk renderer for these settings, split over the devices (each device
-    traces its share of the chunk's tiles, dealt out in turn, on its own core), and the
-    progress sink its host callbacks report to."""
-    sink = _ProgressSink()
-    body = functools.partial(_render_chunk, settings=settings, sink=sink)
-    rep, split = P(), P(devices.AXIS)
-    per_light = P(None, devices.AXIS)  # (L, P, 64): split along the packets
-    out_specs = _ChunkOut(per_light, split, _KindOut(per_light, per_light, split))
-    fn = jax.jit(
-        jax.shard_map(
-            body, mesh=devices.mesh(), in_specs=(rep, split), out_specs=out_specs, check_vma=False
+def _trace_program(config: TraceConfig, width: int, lanes: int, any_hit, n_devices: int):
+    """The traversal: (tree, rows, rays, any_hit) -> :class:`_Pass`; ``width`` 64 keeps the
+    tiles as packets, 1 traces per ray; ``lanes`` rays in flight per device.
+
+    ``any_hit`` None takes closest-hit or any-hit from the ``any_hit`` argument at run time (one
+    executable for reflected and shadow rays; measured at 1-2 % slower per ray than a loop
+    specialised for one or the other); True or False specialises the loop (packets: a run-time
+    choice cost 15 % on camera rays) and ignores the argument."""
+
+    def body(tree, rows, rays, flag):
+        r = cast(
+            tree,
+            rows,
+            rays,
+            config,
+            any_hit=flag[()] if any_hit is None else any_hit,
+            packet_width=width,
+            slots=lanes // width,
         )
-    )
-    return fn, sink
+        packets = jnp.stack([jnp.sum((r.steps > 0).astype(jnp.int32)), jnp.sum(r.steps), r.idle])
+        return _Pass(r.t, r.prim, r.stats, packets[None])
+
+    return _program(body, (_REP, _REP, _RAYS, _REP), _PASS, n_devices)
 
 
-# Compiled chunk programs of this process, by argument shapes and settings.
+@functools.cache
+def _primary_program(per_ray: bool, n_devices: int):
+    """Camera rays of a chunk's tiles: (view, tiles) -> (rays, their :class:`_Bounce`).
+    Traced per ray, their origins come per ray (the layout of reflected rays, so that one
+    traversal executable serves both); in packets, one per packet (the shared camera origin
+    saves work in the loop)."""
+
+    def body(view: _View, tiles):
+        width, height = view.size[0], view.size[1]
+        ox, oy, oz, dx, dy, dz, valid, _, _ = primary_rays(view.basis, tiles, width, height)
+        shape = dx.shape
+        o = tuple(jnp.broadcast_to(c, shape) for c in (ox, oy, oz))
+        inf = jnp.full(shape, jnp.inf, jnp.float32)
+        rays = Rays(*(o if per_ray else (ox, oy, oz)), dx, dy, dz, jnp.where(valid, 0.0, inf), inf)
+        weight = jnp.where(valid, 1.0, 0.0).astype(jnp.float32)
+        return rays, _Bounce(o, (dx, dy, dz), valid, weight)
+
+    return _program(body, (_REP, _SPLIT), (_RAYS, _BOUNCE), n_devices)
+
+
+@functools.cache
+def _shade_program(n_devices: int):
+    """A level's hits ready for shading, and the reflected rays of the next level:
+    (surfaces, bounce, pass) -> (point, next bounce, next rays, the level's
+    :class:`_KindOut`)."""
+
+    def body(surfaces: _Surfaces, b: _Bounce, r: _Pass):
+        shape = r.t.shape
+        hit = b.active & (r.prim >= 0)
+        flat = lambda a: a.reshape(-1)  # noqa: E731
+        prims = surfaces.prims
+        surf = surface_at(prims, flat(r.prim), *map(flat, b.o), *map(flat, b.d), flat(r.t))
+        surf = jax.tree.map(lambda a: a.reshape(shape), surf)
+        point = shading_point(surf, r.t, b.d, surfaces.materials, hit, surfaces.scene_size)
+        # Reflected rays where the surface is specular.
+        active = hit & (point.material.ks > 0.0)
+        weight = b.weight * jnp.where(active, point.material.ks, 0.0)
+        d = reflect(*b.d, surf.nx, surf.ny, surf.nz)
+        inf = jnp.full(shape, jnp.inf, jnp.float32)
+        rays = Rays(*point.origin, *d, jnp.where(active, 0.0, jnp.inf), inf)
+        kind = _KindOut(r.stats, b.active.astype(jnp.int32), r.packets)
+        return point, _Bounce(point.origin, d, active, weight), rays, kind
+
+    return _program(body, (_REP, _BOUNCE, _PASS), (_POINT, _BOUNCE, _RAYS, _KIND), n_devices)
+
+
+@functools.cache
+def _shadow_program(per_ray: bool, n_devices: int):
+    """Shadow rays from light ``i`` to the points that it faces: (lights, point, i) -> rays.
+    Traced per ray, their origins come per ray (the layout of reflected rays, so that one
+    traversal executable serves both); in packets, one per packet (the camera rays')."""
+
+    def body(lights: LightTable, point: ShadingPoint, i):
+        lp, lc = lights.position[:, i], lights.color[:, i]
+        light = sample_light(point, lp, lc)
+        shape = point.hit.shape
+        at_light = [jnp.broadcast_to(lp[k], shape if per_ray else (shape[0], 1)) for k in range(3)]
+        d = tuple(point.origin[k] - lp[k] for k in range(3))
+        return Rays(
+            *at_light,
+            *d,
+            jnp.where(light.facing, 0.0, jnp.inf),
+            jnp.full(shape, 1.0 - 1e-6, jnp.float32),
+        )
+
+    return _program(body, (_REP, _POINT, _REP), _RAYS, n_devices)
+
+
+@functools.cache
+def _light_program(shadows: bool, n_devices: int):
+    """Light ``i``'s direct light added at the points, and its shadow rays' statistics added
+    to the light's: (lights, point, i, direct, [shadow pass, statistics]) -> direct[, stats]."""
+
+    def body(lights: LightTable, point: ShadingPoint, i, direct, *shadow):
+        lp, lc = lights.position[:, i], lights.color[:, i]
+        light = sample_light(point, lp, lc)
+        visible = light.facing
+        if shadows:
+            r, acc = shadow
+            visible = light.facing & (r.prim < 0)
+        contrib = direct_light(point, light, lc, visible)
+        direct = jnp.stack([a + b for a, b in zip(direct, contrib, strict=True)])
+        if not shadows:
+            return direct
+        acc = _KindOut(
+            Counters(*(a + c for a, c in zip(acc.stats, r.stats, strict=True))),
+            acc.rays + light.facing.astype(jnp.int32),
+            acc.packets + r.packets,
+        )
+        return direct, acc
+
+    ins = (_REP, _POINT, _REP, _SPLIT3) + ((_PASS, _KIND) if shadows else ())
+    outs = (_SPLIT3, _KIND) if shadows else _SPLIT3
+    return _program(body, ins, outs, n_devices)
+
+
+@functools.cache
+def _composite_program(n_devices: int):
+    """A level's local colour (direct light plus ambient, or the background on a miss),
+    weighted by its reflection weight, added to the pixels: (sky, point, bounce, direct,
+    color) -> color."""
+
+    def body(sky: _Sky, point: ShadingPoint, b: _Bounce, direct, color):
+        mat = point.material
+        out = []
+        for k in range(3):
+            local = jnp.where(
+                point.hit, direct[k] + sky.ambient * mat.kd * mat.color[k], sky.background[k]
+            )
+            out.append(color[k] + jnp.where(b.active, b.weight * local, 0.0))
+        return jnp.stack(out)
+
+    return _program(body, (_REP, _POINT, _BOUNCE, _SPLIT3, _SPLIT3), _SPLIT3, n_devices)
+
+
+class _Programs(NamedTuple):
+    """The compiled programs of one render (see :meth:`PreparedRender.compile`); the three
+    traversals are often one and the same executable (shadow rays in packets trace like camera
+    rays, reflections and shadow rays per ray alike)."""
+
+    primary: object
+    trace_primary: object  # camera rays in 8x8 packets
+    trace_reflected: object | None  # None without reflections
+    trace_shadow: object | None  # None without shadows
+    shade: object
+    shadow: object | None
+    light: object
+    composite: object
+
+
+class _Zeros(NamedTuple):
+    """Zero arrays of a chunk's shape, made once per render on the host (no program needed):
+    the colour and each level's direct light start from ``color``, each light's shadow-ray
+    statistics from ``kind``."""
+
+    color: jax.Array  # (3, P, 64) float32
+    kind: _KindOut
+
+
+# Programs compiled in this process, by program and argument shapes: the compile (running
+# in a worker thread) and the program's outputs as :func:`_abstract` gives them.
 _COMPILED: dict = {}
+_compile_pool = None
+
+
+def _program_for(fn, *args):
+    """Start compiling ``fn`` for ``args`` (arrays or their shapes), unless it was compiled in
+    this process before; returns (the compile's future, the outputs' shapes and splits).
+
+    Tracing and lowering run here (they hold the GIL); XLA's compile runs in one of two
+    worker threads, so that the next program is traced while the last one compiles."""
+    global _compile_pool
+    avals = tuple((a.shape, a.dtype) for a in jax.tree_util.tree_leaves(args))
+    key = (fn, jax.tree_util.tree_structure(args), avals)
+    entry = _COMPILED.get(key)
+    if entry is None:
+        traced = fn.trace(*args)
+        outs = _abstract(traced.out_info)
+        lowered = traced.lower()
+        if _compile_pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            _compile_pool = ThreadPoolExecutor(2, thread_name_prefix="jaxrt-compile")
+        entry = _COMPILED[key] = (_compile_pool.submit(lowered.compile), outs)
+    return entry
+
+
+def _abstract(out_info):
+    """Outputs' shapes and dtypes with the devices' split (what the next program of a chain is
+    compiled for): (3, P, 64) arrays split along their second axis, all others their first."""
+    mesh = devices.mesh()
+
+    def typed(a):
+        spec = _SPLIT3 if len(a.shape) == 3 else _SPLIT
+        return jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=NamedSharding(mesh, spec))
+
+    return jax.tree.map(typed, out_info)
+
+
+def _finish(future):
+    """The compiled program of a :func:`_program_for` future (a failed compile is forgotten,
+    so that a later call tries again, and raised)."""
+    try:
+        return future.result()
+    except BaseException:
+        for key, (f, _) in list(_COMPILED.items()):
+            if f is future:
+                del _COMPILED[key]
+        raise
 
 
 def _resolve_accel(scene: Scene, accel) -> Accel:
@@ -392,41 +486,144 @@ class PreparedRender:
         self._chunks = [devices.split(jnp.asarray(c)) for c in self._host_chunks]
         frame = _Frame(
             accel.tree,
-            accel.prims,
-            MaterialTable.from_materials(scene.materials),
+            _View(
+                jnp.asarray(camera_basis(scene.camera, width, height)),
+                jnp.asarray([width, height], jnp.int32),
+            ),
+            _Surfaces(
+                accel.prims,
+                MaterialTable.from_materials(scene.materials),
+                jnp.float32(scene.size()),
+            ),
             LightTable.from_scene(scene),
-            jnp.asarray(scene.background.astype(np.float32)),
-            jnp.asarray(camera_basis(scene.camera, width, height)),
-            jnp.asarray([width, height], jnp.int32),
-            jnp.float32(ambient),
-            jnp.float32(scene.size()),
+            _Sky(jnp.float32(ambient), jnp.asarray(scene.background.astype(np.float32))),
         )
         self._frame = devices.replicate(frame)
-        self._compiled = None
-        self._sink = None
+        self._programs = None
+        # The run-time arguments of the programs: closest or any hit, and each light's index.
+        closest, any_hit = devices.replicate([jnp.asarray(False), jnp.asarray(True)])
+        self._any_hit = {False: closest, True: any_hit}
+        self._light_ids = devices.replicate([jnp.int32(i) for i in range(self._num_lights)])
+        packets = self._host_chunks[0].shape[0]
+        # Rays in flight per device: the chunk's rays / 16, within [512, slots * 64].
+        per_device = packets * PACKET // self._n_dev
+        self._lanes = int(min(settings.slots * PACKET, max(8 * PACKET, per_device // 16)))
+        self._lanes -= self._lanes % PACKET
+        mesh = devices.mesh()
+        zero = np.zeros((packets, PACKET), np.int32)
+        self._zeros = _Zeros(
+            jax.device_put(
+                np.zeros((3, packets, PACKET), np.float32), NamedSharding(mesh, _SPLIT3)
+            ),
+            devices.split(
+                _KindOut(
+                    Counters(*(zero for _ in COUNTERS)), zero, np.zeros((self._n_dev, 3), np.int32)
+                )
+            ),
+        )
 
     def compile(self) -> float:
-        """Compile the chunk program, or find it compiled in this process (then ~0 s).
+        """Compile the render's programs, or find them compiled in this process (then ~0 s).
+
+        The programs are the traversal (one executable per packet width and ray layout,
+        shared by every pass that uses it) and the small shading kernels; a persistent
+        compile cache (:func:`jaxrt.compile_cache`) keeps them between processes.
 
         Returns:
             The seconds taken (also ``timings["compile"]``).
         """
+        if self._programs is not None:
+            return self.timings["compile"]
+        from .cache import ensure_default
+
+        ensure_default()
         start = time.perf_counter()
-        if self._compiled is None:
-            args = (self._frame, self._chunks[0])
-            key = (
-                jax.tree_util.tree_structure(args),
-                tuple((a.shape, a.dtype) for a in jax.tree_util.tree_leaves(args)),
-                self.settings,
-                self._n_dev,
-            )
-            entry = _COMPILED.get(key)
-            if entry is None:
-                fn, sink = _chunk_program(self.settings, self._n_dev)
-                entry = _COMPILED[key] = (fn.lower(*args).compile(), sink)
-            self._compiled, self._sink = entry
-            self.timings["compile"] = time.perf_counter() - start
+        self._programs = self._compile_programs()
+        self.timings["compile"] = time.perf_counter() - start
         return self.timings["compile"]
+
+    def _compile_programs(self) -> _Programs:
+        s, n = self.settings, self._n_dev
+        frame, chunk, flag = self._frame, self._chunks[0], self._any_hit[False]
+        tree, rows = frame.tree, frame.surfaces.prims.rows
+        color, kind = self._zeros
+
+        def tracer(width, any_hit):
+            return _trace_program(s.trace, width, self._lanes, any_hit, n)
+
+        # Queue each program (traced here, compiled in the background), in the order of use.
+        programs = {}
+        programs["primary"], (rays, bounce) = _program_for(
+            _primary_program(s.camera_width == 1, n), frame.view, chunk
+        )
+        camera = tracer(s.camera_width, None if s.camera_width == 1 else False)
+        programs["trace_primary"], hits = _program_for(camera, tree, rows, rays, flag)
+        programs["shade"], (point, _, reflected, _) = _program_for(
+            _shade_program(n), frame.surfaces, bounce, hits
+        )
+        if s.depth > 0:
+            fn = tracer(s.reflection_width, None if s.reflection_width == 1 else False)
+            programs["trace_reflected"], _ = _program_for(fn, tree, rows, reflected, flag)
+        light_args = ()
+        if s.shadows and self._num_lights:
+            ids = self._light_ids[0]
+            programs["shadow"], srays = _program_for(
+                _shadow_program(s.shadow_width == 1, n), frame.lights, point, ids
+            )
+            fn = tracer(s.shadow_width, None if s.shadow_width == 1 else True)
+            programs["trace_shadow"], shits = _program_for(fn, tree, rows, srays, flag)
+            light_args = (shits, kind)
+        if self._num_lights:
+            programs["light"], _ = _program_for(
+                _light_program(s.shadows, n),
+                frame.lights,
+                point,
+                self._light_ids[0],
+                color,
+                *light_args,
+            )
+        programs["composite"], _ = _program_for(
+            _composite_program(n), frame.sky, point, bounce, color, color
+        )
+        done = {name: _finish(future) for name, future in programs.items()}
+        return _Programs(**{name: done.get(name) for name in _Programs._fields})
+
+    def _render_chunk(self, chunk) -> tuple[_ChunkOut, list]:
+        """Queue one chunk's passes (nothing waits here); returns its :class:`_ChunkOut` and
+        the packet counters of its traversal passes, in order (for the progress bar)."""
+        pr, s, f = self._programs, self.settings, self._frame
+        tree, rows = f.tree, f.surfaces.prims.rows
+        closest, any_hit = self._any_hit[False], self._any_hit[True]
+        color, zero_kind = self._zeros
+        rays, bounce = pr.primary(f.view, chunk)
+        hits = pr.trace_primary(tree, rows, rays, closest)
+        passes = [hits.packets]
+        traced = []
+        lights = [zero_kind] * (self._num_lights if s.shadows else 0)
+        for level in range(s.depth + 1):
+            point, reflected, reflected_rays, kind = pr.shade(f.surfaces, bounce, hits)
+            traced.append(kind)
+            # Each light's direct light at the level's hits (its shadow rays traced first).
+            direct = self._zeros.color
+            for i in range(self._num_lights):
+                light_id = self._light_ids[i]
+                if s.shadows:
+                    shadow_rays = pr.shadow(f.lights, point, light_id)
+                    shadow_hits = pr.trace_shadow(tree, rows, shadow_rays, any_hit)
+                    passes.append(shadow_hits.packets)
+                    direct, lights[i] = pr.light(
+                        f.lights, point, light_id, direct, shadow_hits, lights[i]
+                    )
+                else:
+                    direct = pr.light(f.lights, point, light_id, direct)
+            color = pr.composite(f.sky, point, bounce, direct, color)
+            if level == s.depth:
+                break
+            # The next level: the reflected rays.
+            bounce = reflected
+            hits = pr.trace_reflected(tree, rows, reflected_rays, closest)
+            passes.append(hits.packets)
+        return _ChunkOut(color, tuple(traced), tuple(lights)), passes
 
     def run(self) -> RenderResult:
         """Render the frame: a :class:`RenderResult`."""
@@ -438,30 +635,26 @@ class PreparedRender:
         color = np.zeros((3, rows, PACKET), np.float32)
         traced = [_HostKind.zeros((rows, PACKET)) for _ in range(1 + self.settings.depth)]
         lights = self._num_lights if self.settings.shadows else 0
-        shadow = _HostKind.zeros((lights, rows, PACKET))
+        shadow = [_HostKind.zeros((rows, PACKET)) for _ in range(lights)]
         start = time.perf_counter()
         with self._progress_bar() as bar:
-            self._sink.bar = None if bar.disable else bar
-            try:
-                # Chunk c + 1 is queued before chunk c's results are copied out.
-                pending, row = None, 0
-                for chunk in self._chunks:
-                    out = self._compiled(self._frame, chunk)
-                    if pending is not None:
-                        row = _store(color, traced, shadow, row, pending)
-                    pending = out
-                _store(color, traced, shadow, row, pending)
-            finally:
-                self._sink.bar = None
+            # Chunk c + 1 is queued before chunk c's results are waited for and copied out.
+            pending, row = None, 0
+            for chunk in self._chunks:
+                out = self._render_chunk(chunk)
+                if pending is not None:
+                    row = _store(color, traced, shadow, row, pending, bar)
+                pending = out
+            _store(color, traced, shadow, row, pending, bar)
         pixels = _pixel_rows(self._host_chunks, width, height)
         image = np.stack([c.reshape(-1)[pixels] for c in color], axis=-1)
-        per_light = tuple(shadow.kind(pixels, i) for i in range(lights))
+        per_light = tuple(k.kind(pixels) for k in shadow)
         if not lights:  # no shadow rays: every light's statistics are zero
             per_light = (_no_rays(height, width),) * self._num_lights
         stats = RenderStats(
             primary=traced[0].kind(pixels),
             reflections=tuple(k.kind(pixels) for k in traced[1:]),
-            shadow=shadow.total(pixels) if lights else _no_rays(height, width),
+            shadow=_HostKind.total(shadow, pixels) if lights else _no_rays(height, width),
             shadow_per_light=per_light,
         )
         timings = dict(self.timings, execute=time.perf_counter() - start)
@@ -471,12 +664,12 @@ class PreparedRender:
     def _progress_bar(self):
         from tqdm import tqdm
 
-        # One tick per tracing pass per device: primary, each reflection level, and the
-        # shadow rays of each light (all levels at once).
+        # One tick per tracing pass: primary, each reflection level, and each light's shadow
+        # rays at each level.
         s = self.settings
-        passes = (1 + s.depth) + self._frame.lights.count * bool(s.shadows)
+        passes = (1 + s.depth) * (1 + self._num_lights * bool(s.shadows))
         return tqdm(
-            total=len(self._chunks) * passes * self._n_dev,
+            total=len(self._chunks) * passes,
             unit="pass",
             disable=not s.progress,
             leave=False,
@@ -495,6 +688,7 @@ def prepare_render(
     shadows: bool = True,
     ambient: float = 0.0,
     chunk_tiles: int = 16384,
+    camera_packets: bool | None = None,
     reflection_packets: bool = False,
     shadow_packets: bool = False,
     slots: int = 64,
@@ -533,10 +727,13 @@ def prepare_render(
     _check_memory(width, height, int(max_depth), scene.num_lights, int(chunk_tiles))
     acc = _resolve_accel(scene, accel)
     build_seconds = acc.stats.build_seconds if isinstance(accel, str) else 0.0
+    if camera_packets is None:
+        camera_packets = width * height >= CAMERA_PACKETS_FROM
     settings = RenderSettings(
         trace=acc.config,
         depth=int(max_depth),
         shadows=bool(shadows),
+        camera_width=PACKET if camera_packets else 1,
         reflection_width=PACKET if reflection_packets else 1,
         shadow_width=PACKET if shadow_packets else 1,
         slots=int(slots),
@@ -557,6 +754,7 @@ def render(
     shadows: bool = True,
     ambient: float = 0.0,
     chunk_tiles: int = 16384,
+    camera_packets: bool | None = None,
     reflection_packets: bool = False,
     shadow_packets: bool = False,
     slots: int = 64,
@@ -573,16 +771,23 @@ def render(
         shadows: trace shadow rays (False: every light facing a surface reaches it).
         ambient: an ambient term ``ambient * Kd * colour`` (NFF has none; default 0).
         chunk_tiles: 8x8 tiles traced per jitted call (bounds memory; larger is faster).
+        camera_packets: trace camera rays as 8x8 packets (True) or one by one (False). The
+            default, None, uses packets from :data:`CAMERA_PACKETS_FROM` pixels (512x512)
+            on: packets trace camera rays about twice as fast, but need a traversal program
+            of their own, which costs about 2 s to compile; below that size one program,
+            compiled once, traces every ray of the frame.
         reflection_packets: trace reflected rays as 8x8 packets instead of one by one.
         shadow_packets: trace shadow rays as 8x8 packets (all from the light) instead of one by
             one. Per ray is the default: in the recorded run (benchmarks/RESULTS.md, 1024x1024)
             the sphereflake took 20.9 s per ray against 34.3 s with shadows in packets (hit
             points on tiny spheres make a tile's shadow rays diverge), while packets were faster
             on flat scenes (tree 8.1 s against 10.7 s, ships 4.1 s against 6.3 s).
-        slots: packets in flight per traversal.
-        progress: show a progress bar (one tick per tracing pass per device); default: when
-            stderr is a terminal. The bar needs host callbacks in the compiled code, and JAX's
-            persistent compilation cache does not store such code.
+        slots: at most this many packets of 64 rays in flight per traversal and device;
+            fewer when a chunk has fewer than 16 times as many rays (a small image's passes
+            would otherwise be all start-up and tail).
+        progress: show a progress bar (one tick per finished tracing pass: the camera rays,
+            each reflection level, each light's shadow rays at each level); default: when
+            stderr is a terminal.
 
     Returns:
         A :class:`RenderResult` with ``.image`` (H, W, 3) float32 linear RGB, ``.timings``,
@@ -603,6 +808,7 @@ def render(
         shadows=shadows,
         ambient=ambient,
         chunk_tiles=chunk_tiles,
+        camera_packets=camera_packets,
         reflection_packets=reflection_packets,
         shadow_packets=shadow_packets,
         slots=slots,
@@ -612,8 +818,7 @@ def render(
 
 class _HostKind(NamedTuple):
     """Host arrays of one ray kind, filled chunk by chunk in the chunks' layout: counters and
-    rays (..., rows, 64) int32, packet counters (..., 3) int64 (shadow rays: a leading light
-    axis)."""
+    rays (rows, 64) int32, packet counters (3,) int64."""
 
     stats: Counters
     rays: np.ndarray
@@ -624,32 +829,35 @@ class _HostKind(NamedTuple):
         return cls(
             Counters(*(np.zeros(shape, np.int32) for _ in COUNTERS)),
             np.zeros(shape, np.int32),
-            np.zeros((*shape[:-2], 3), np.int64),
+            np.zeros(3, np.int64),
         )
 
     def store(self, row: int, got: _KindOut) -> None:
         """Copy one chunk's rows (and add its packet counters), from ``row`` on."""
-        # Per light: the scene's lights only (the rest of the chunk's rows is padding).
-        lights = self.rays.shape[0] if self.rays.ndim == 3 else None
         for dst, src in zip((*self.stats, self.rays), (*got.stats, got.rays), strict=True):
-            src = np.asarray(src)[:lights]
-            dst[..., row : row + src.shape[-2], :] = src
-        self.packets[...] += np.asarray(got.packets, np.int64).sum(axis=0)[:lights]
+            src = np.asarray(src)
+            dst[row : row + src.shape[0]] = src
+        self.packets[...] += np.asarray(got.packets, np.int64).sum(axis=0)
 
-    def kind(self, pixels, *index) -> KindStats:
-        """The :class:`KindStats` in image layout (of light ``index`` for shadow rays)."""
+    def kind(self, pixels) -> KindStats:
+        """The :class:`KindStats` in image layout."""
         return KindStats(
-            Counters(*(a[index].reshape(-1)[pixels] for a in self.stats)),
-            self.rays[index].reshape(-1)[pixels],
-            PacketCounts(*(int(x) for x in self.packets[index])),
+            Counters(*(a.reshape(-1)[pixels] for a in self.stats)),
+            self.rays.reshape(-1)[pixels],
+            PacketCounts(*(int(x) for x in self.packets)),
         )
 
-    def total(self, pixels) -> KindStats:
-        """Shadow rays: the sum over the lights, in image layout."""
+    @staticmethod
+    def total(kinds: list[_HostKind], pixels) -> KindStats:
+        """The sum of several kinds (shadow rays: over the lights), in image layout."""
+
+        def add(arrays):
+            return functools.reduce(np.add, arrays).reshape(-1)[pixels]
+
         return KindStats(
-            Counters(*(a.sum(axis=0, dtype=np.int32).reshape(-1)[pixels] for a in self.stats)),
-            self.rays.sum(axis=0, dtype=np.int32).reshape(-1)[pixels],
-            PacketCounts(*(int(x) for x in self.packets.sum(axis=0))),
+            Counters(*(add([k.stats[c] for k in kinds]) for c in range(len(COUNTERS)))),
+            add([k.rays for k in kinds]),
+            PacketCounts(*(int(x) for x in sum(k.packets for k in kinds))),
         )
 
 
@@ -659,15 +867,20 @@ def _no_rays(height: int, width: int) -> KindStats:
     return KindStats(Counters(*(zero for _ in COUNTERS)), zero, PacketCounts(0, 0, 0))
 
 
-def _store(color, traced, shadow, row: int, out: _ChunkOut) -> int:
-    """Copy a chunk's results into the host arrays from ``row`` on; returns the next row."""
+def _store(color, traced, shadow, row: int, pending, bar) -> int:
+    """Wait for a chunk's passes (ticking the progress bar as each finishes), copy its results
+    into the host arrays from ``row`` on; returns the next row."""
+    out, passes = pending
+    for packets in passes:
+        packets.block_until_ready()
+        bar.update(1)
     out = jax.device_get(out)
     c = np.asarray(out.color)
     color[:, row : row + c.shape[1]] = c
     for host, got in zip(traced, out.traced, strict=True):
         host.store(row, got)
-    if shadow.rays.shape[0]:
-        shadow.store(row, out.shadow)
+    for host, got in zip(shadow, out.shadow, strict=True):
+        host.store(row, got)
     return row + c.shape[1]
 
 
