@@ -200,7 +200,11 @@ def timed_render(
     shadows=True,
     chunk_tiles=16384,
 ) -> dict:
-    """One compiling render, then up to ``repeats`` timed renders (steady state).
+    """One compiling render, then up to ``repeats`` timed renders (steady state), all without
+    statistics (the default), then one render with ``stats=True`` for the per-kind figures
+    (its compile and execute recorded apart as ``stats_compile``/``stats_execute``). Brute
+    force counts its statistics outside its loop at no cost, so its timed renders count them
+    and no extra render is made.
 
     ``max_seconds``: cap on the time spent on the extra renders: the number of repeats is cut
     to ``max(1, floor(max_seconds / first_execute))`` (recorded as ``repeats``), so very slow
@@ -216,6 +220,9 @@ def timed_render(
         chunk_tiles=chunk_tiles,
         progress=False,
     )
+    brute = accel == "none" or getattr(accel, "kind", None) == "none"
+    if brute:
+        kw["stats"] = True
     first = jaxrt.render(scene, accel=accel, **kw)
     t = first.timings
     n = repeats
@@ -226,7 +233,10 @@ def timed_render(
         last = jaxrt.render(scene, accel=accel, **kw)
         executes.append(last.timings["execute"])
     execute = median(executes) if executes else t["execute"]
-    rays = last.stats.rays
+    rays = last.rays
+    # The statistics come from one more render that counts them (the timed ones do not: a
+    # default render leaves the counters out of its compiled loop).
+    counted = last if brute else jaxrt.render(scene, accel=accel, stats=True, **kw)
     return dict(
         width=width,
         height=height,
@@ -237,7 +247,9 @@ def timed_render(
         execute=execute,
         rays=rays,
         mrays_per_s=rays / execute / 1e6 if execute > 0 else None,
-        per_kind=ray_summary(last),
+        per_kind=ray_summary(counted),
+        stats_compile=None if brute else counted.timings["compile"],
+        stats_execute=None if brute else counted.timings["execute"],
         tree=tree_summary(last.tree_stats),
         build_in_render=t["build"],
     )

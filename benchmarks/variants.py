@@ -44,7 +44,7 @@ for i in range(repeats + 1):
         compile_s = r.timings["compile"]
     else:
         times.append(r.timings["execute"])
-print(json.dumps({"times": times, "compile": compile_s, "rays": r.stats.rays,
+print(json.dumps({"times": times, "compile": compile_s, "rays": r.rays,
                   "devices": jaxrt.devices.count()}))
 """
 
@@ -105,7 +105,11 @@ def packet_variants(size: int, repeats: int, scenes) -> list[dict]:
                 )
                 if i:
                     times.append(r.timings["execute"])
-            refl = sum(k.totals.rays for k in r.stats.reflections)
+            # Ray counts from one more render that counts them (the timed ones do not).
+            st = jaxrt.render(
+                scene, accel=tree, width=size, height=size, progress=False, stats=True, **kwargs
+            ).stats
+            refl = sum(k.totals.rays for k in st.reflections)
             med = statistics.median(times)
             rows.append(
                 dict(
@@ -113,9 +117,9 @@ def packet_variants(size: int, repeats: int, scenes) -> list[dict]:
                     mode=label,
                     seconds=med,
                     reflection_rays=refl,
-                    shadow_rays=r.stats.shadow.totals.rays,
-                    all_rays=r.stats.rays,
-                    mrays_per_s=r.stats.rays / med / 1e6,
+                    shadow_rays=st.shadow.totals.rays,
+                    all_rays=r.rays,
+                    mrays_per_s=r.rays / med / 1e6,
                     compile=r.timings["compile"],
                     runs=times,
                 )

@@ -158,7 +158,7 @@ def test_reflected_miss_returns_weighted_background(mirror_scene):
 
 
 def test_result_fields_and_statistics(shadow_scene):
-    r = jaxrt.render(shadow_scene, accel="kd", max_depth=2)
+    r = jaxrt.render(shadow_scene, accel="kd", max_depth=2, stats=True)
     assert r.image.shape == (SIZE, SIZE, 3) and r.image.dtype == np.float32
     assert set(r.timings) >= {"build", "compile", "execute", "total"}
     st = r.stats
@@ -191,10 +191,22 @@ def test_result_fields_and_statistics(shadow_scene):
     assert prim.packets.packets == SIZE * SIZE and prim.packets.steps >= SIZE * SIZE
     assert st.reflections[0].packets.packets == 0
     # ... and in packets on request: the 33x33 image is 25 tiles of 8x8 (5 x 5), each a packet.
-    tiles = jaxrt.render(shadow_scene, accel="kd", max_depth=2, camera_packets=True)
+    tiles = jaxrt.render(shadow_scene, accel="kd", max_depth=2, camera_packets=True, stats=True)
     assert tiles.stats.primary.packets.packets == 25 and tiles.stats.primary.packets.steps >= 25
     np.testing.assert_allclose(tiles.image, r.image, atol=1e-6)
     np.testing.assert_array_equal(tiles.stats.primary.rays, prim.rays)
+
+
+def test_statistics_are_counted_only_when_asked_for(shadow_scene):
+    """The default render leaves the counters out of the compiled loop: same picture, the
+    same rays cast, no statistics (and a heatmap of it says so)."""
+    plain = jaxrt.render(shadow_scene, accel="kd", max_depth=2)
+    counted = jaxrt.render(shadow_scene, accel="kd", max_depth=2, stats=True)
+    assert plain.stats is None and counted.stats is not None
+    np.testing.assert_array_equal(plain.image, counted.image)
+    assert plain.rays == counted.rays == counted.stats.rays > SIZE * SIZE
+    with pytest.raises(jaxrt.SceneError, match="stats=True"):
+        jaxrt.heatmap(plain)
 
 
 def test_size_defaults_and_aspect(lambert_scene):

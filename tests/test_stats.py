@@ -67,7 +67,7 @@ def test_render_stats_exr_channels_round_trip(tmp_path):
     assert main([*args, "-o", str(png), "--stats", str(exr), "--no-progress"]) == 0
     channels = jaxrt.read_image(exr, channels=True)
     scene = jaxrt.scenes.get("balls", size_factor=1)
-    want = jaxrt.render(scene, width=16, height=16, max_depth=1, progress=False)
+    want = jaxrt.render(scene, width=16, height=16, max_depth=1, stats=True, progress=False)
     np.testing.assert_allclose(channels["RGB"], want.image, rtol=1e-6)
     expected = want.stats.channels()
     assert set(expected) <= set(channels)

@@ -179,7 +179,7 @@ def test_renders_with_none_bsp_and_kd_agree():
     scene = jaxrt.scenes.get("balls", size_factor=1).replace(
         camera=jaxrt.scenes.get("balls", size_factor=1).camera.with_resolution(33, 33)
     )
-    results = {a: jaxrt.render(scene, accel=a) for a in ("none", "bsp", "kd")}
+    results = {a: jaxrt.render(scene, accel=a, stats=True) for a in ("none", "bsp", "kd")}
     images = {a: r.image for a, r in results.items()}
     # Statistics tell the trees from brute force: nodes visited, and fewer tests per ray.
     none, kd = results["none"].stats.primary.totals, results["kd"].stats.primary.totals

@@ -29,6 +29,12 @@ from .tree import FrozenTree, TreeArrays, TreeStats, freeze, stack_depth
 __all__ = ["ACCELS", "Accel", "TraceConfig", "Hits", "build", "intersect", "cast"]
 
 
+#: Trees of scenes up to this many primitives (and nodes, and leaf references) are padded to
+#: the same sizes, so that small scenes share their compiled programs: a traversal compiles
+#: in about 2 s, while padding costs nothing in the loop (only rows a leaf names are read).
+SMALL_SCENE = 4096
+
+
 class TraceConfig(NamedTuple):
     """What a traversal needs to know of an :class:`Accel` at compile time (hashable, static).
 
@@ -95,8 +101,8 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
     """
     if accel not in ACCELS:
         raise SceneError(f"unknown accel {accel!r}; choose one of {', '.join(ACCELS)}")
-    prims = pack_primitives(scene)
     n, tri = scene.num_primitives, scene.num_triangles
+    prims = pack_primitives(scene) if accel == "none" else pack_primitives(scene, SMALL_SCENE)
     if accel == "none":
         if params:
             raise TypeError(f"accel 'none' takes no parameters, got {sorted(params)}")
@@ -115,7 +121,7 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
 
     arrays = (build_kd if accel == "kd" else build_bsp)(scene, **params)
     config = TraceConfig(False, stack_depth(arrays), tri > 0, n > tri)
-    return Accel(accel, prims, freeze(arrays), arrays, arrays.stats, config)
+    return Accel(accel, prims, freeze(arrays, SMALL_SCENE), arrays, arrays.stats, config)
 
 
 def cast(
@@ -127,6 +133,7 @@ def cast(
     any_hit=False,
     packet_width: int | None = None,
     slots: int = 64,
+    counters: bool = True,
 ) -> TraceResult:
     """Trace rays through a tree, or brute force when ``config.brute_force``; inside jit.
 
@@ -140,6 +147,7 @@ def cast(
         packet_width: rays traced together; default W (the given packets). Any divisor of
             P * W re-lays the rays, e.g. 1 traces them one by one.
         slots: packets in flight.
+        counters: count the per-ray statistics (False: the result's ``stats`` is None).
 
     Returns:
         A :class:`~jaxrt.traverse.TraceResult` whose per-ray fields have the rays' (P, W) shape.
@@ -166,7 +174,7 @@ def cast(
         return TraceResult(
             t.reshape(shape),
             prim.reshape(shape),
-            Counters(*(c.reshape(shape) for c in stats)),
+            Counters(*(c.reshape(shape) for c in stats)) if counters else None,
             jnp.zeros((0,), jnp.int32),
             jnp.zeros((), jnp.int32),
         )
@@ -181,11 +189,12 @@ def cast(
         stack=config.stack,
         triangles=config.triangles,
         spheres=config.spheres,
+        counters=counters,
     )
     return r._replace(
         t=r.t.reshape(shape),
         prim=r.prim.reshape(shape),
-        stats=Counters(*(c.reshape(shape) for c in r.stats)),
+        stats=Counters(*(c.reshape(shape) for c in r.stats)) if counters else None,
     )
 
 

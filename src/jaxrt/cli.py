@@ -202,6 +202,7 @@ def _render(args) -> int:
         max_depth=args.depth,
         shadows=not args.no_shadows,
         ambient=args.ambient,
+        stats=bool(args.stats),
         progress=args.progress,
     )
     write_image(out, result.image)
@@ -211,7 +212,7 @@ def _render(args) -> int:
     h, w = result.image.shape[:2]
     print(
         f"{out}: {w}x{h}, {args.accel}: build {t['build']:.3f} s, compile {t['compile']:.2f} s, "
-        f"render {t['execute']:.2f} s, {result.stats.rays:,} rays"
+        f"render {t['execute']:.2f} s, {result.rays:,} rays"
     )
     if args.stats:
         for kind, st in result.stats.kinds().items():
@@ -252,6 +253,7 @@ def _stats(args) -> int:
             width=width,
             height=height,
             max_depth=args.depth,
+            stats=True,
             progress=args.progress,
         )
         results[accel], trees[accel] = r, tree

@@ -17,7 +17,8 @@ Example:
     >>> import jaxrt
     >>> from jaxrt.heatmaps import compare_heatmaps, heatmap
     >>> scene = jaxrt.scenes.get("balls", size_factor=2)
-    >>> runs = {k: jaxrt.render(scene, accel=k, width=64, height=64) for k in ("bsp", "kd")}
+    >>> size = dict(width=64, height=64)
+    >>> runs = {k: jaxrt.render(scene, accel=k, stats=True, **size) for k in ("bsp", "kd")}
     >>> heatmap(runs["kd"], "tests").savefig("kd_tests.png")  # doctest: +SKIP
     >>> compare_heatmaps(runs, "tests").savefig("bsp_vs_kd.png")  # doctest: +SKIP
 """
@@ -75,6 +76,10 @@ def _stats_of(source: Any) -> Any:
     """A render result's statistics (anything with ``.stats``), else the source itself."""
     if isinstance(source, (RenderStats, KindStats, np.ndarray)):
         return source
+    if hasattr(source, "stats") and source.stats is None:
+        from .errors import SceneError
+
+        raise SceneError("this render has no statistics: render with stats=True")
     return getattr(source, "stats", source)
 
 
@@ -292,7 +297,8 @@ def compare_heatmaps(
         SceneError: no results, an unknown counter or kind.
 
     Example:
-        >>> runs = {k: jaxrt.render(scene, accel=k) for k in ("bsp", "kd")}  # doctest: +SKIP
+        >>> kinds = ("bsp", "kd")
+        >>> runs = {k: jaxrt.render(scene, accel=k, stats=True) for k in kinds}  # doctest: +SKIP
         >>> compare_heatmaps(runs, "tests", percentile=99.5).savefig("cmp.png")  # doctest: +SKIP
     """
     mpl = _matplotlib("compare_heatmaps()")

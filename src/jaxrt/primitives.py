@@ -65,10 +65,12 @@ class PrimTable(NamedTuple):
     material: Array
 
 
-def pack_primitives(scene) -> PrimTable:
-    """Pack a :class:`~jaxrt.scene.Scene`'s triangles and spheres into a :class:`PrimTable`."""
+def pack_primitives(scene, minimum: int = BRUTE_FORCE_BLOCK) -> PrimTable:
+    """Pack a :class:`~jaxrt.scene.Scene`'s triangles and spheres into a :class:`PrimTable`
+    of a power-of-two number of rows, at least ``minimum`` (brute force tests every row, so
+    it keeps the smallest; a tree only gathers the rows it names, so it may pad further)."""
     t, s = scene.num_triangles, scene.num_spheres
-    n = bucket_size(t + s, BRUTE_FORCE_BLOCK)
+    n = bucket_size(t + s, minimum)
     rows = np.zeros((n, ROW), np.float64)
     rows[:, 11] = KIND_PAD
     v = scene.tri_vertices

@@ -11,7 +11,7 @@ for reflection level k, ``shadow`` (summed over lights and levels) and ``shadow_
 Example:
     >>> import jaxrt
     >>> scene = jaxrt.Scene.build(spheres=[[0, 0, 0, 1]], lights=[[5, 5, 5]])
-    >>> st = jaxrt.render(scene, width=16, height=16, max_depth=1).stats
+    >>> st = jaxrt.render(scene, width=16, height=16, max_depth=1, stats=True).stats
     >>> st.primary.counters.tests.shape, int(st.primary.rays.sum())
     ((16, 16), 256)
     >>> [name for name in st.kinds()]

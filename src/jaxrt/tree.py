@@ -100,15 +100,17 @@ class FrozenTree(NamedTuple):
 
 
 def stack_depth(tree: TreeArrays) -> int:
-    """Traversal stack entries needed by a tree, bucketed so similar trees share a compile."""
-    return bucket_size(tree.stats.depth + 2, 16)
+    """Traversal stack entries needed by a tree, bucketed so similar trees share a compile
+    (at least 32: trees up to depth 30 share one; 16 entries instead cost nothing measurable)."""
+    return bucket_size(tree.stats.depth + 2, 32)
 
 
-def freeze(tree: TreeArrays) -> FrozenTree:
-    """Pad a NumPy tree to bucket sizes and move it to the device."""
+def freeze(tree: TreeArrays, minimum: int = 1024) -> FrozenTree:
+    """Pad a NumPy tree to bucket sizes (powers of two, at least ``minimum`` nodes and leaf
+    references) and move it to the device."""
     n, r = tree.num_nodes, tree.leaf_prims.shape[0]
     # Small trees all pad to the same sizes, so they share one compiled traversal.
-    nb, rb = bucket_size(n, 1024), bucket_size(r, 1024)
+    nb, rb = bucket_size(n, minimum), bucket_size(r, minimum)
 
     def pad(a, size, value, dtype):
         out = np.full(size, value, dtype)

@@ -72,18 +72,21 @@ class RenderResult:
         image: linear RGB, float32, shape (H, W, 3).
         timings: seconds: ``build`` (tree), ``compile`` (jit lowering and compilation, 0 when the
             compiled function was cached), ``execute`` (tracing and shading), ``total``.
-        stats: the traversal statistics per ray kind (:class:`~jaxrt.stats.RenderStats`:
-            ``primary``, ``reflections[k]``, ``shadow``, ``shadow_per_light[i]``, each with
-            (H, W) counter arrays, rays per pixel, totals and packet counters).
+        stats: with ``render(..., stats=True)``, the traversal statistics per ray kind
+            (:class:`~jaxrt.stats.RenderStats`: ``primary``, ``reflections[k]``, ``shadow``,
+            ``shadow_per_light[i]``, each with (H, W) counter arrays, rays per pixel, totals
+            and packet counters); None otherwise.
         tree_stats: the acceleration structure's :class:`~jaxrt.tree.TreeStats`.
+        rays: the rays cast (camera, reflected and shadow rays), with or without statistics.
 
     In Jupyter a result shows as its image (sRGB).
     """
 
     image: np.ndarray
     timings: dict
-    stats: RenderStats
+    stats: RenderStats | None
     tree_stats: TreeStats
+    rays: int
 
     def _repr_png_(self) -> bytes:
         """The image as PNG bytes (sRGB, 8 bits), for notebooks."""
@@ -109,6 +112,7 @@ class RenderSettings(NamedTuple):
     reflection_width: int  # packet width of reflected rays (64 or 1)
     shadow_width: int  # packet width of shadow rays (64 or 1)
     slots: int  # at most this many packets of 64 rays in flight per device
+    stats: bool  # count the per-ray traversal statistics
     progress: bool  # show a progress bar
 
 
@@ -191,8 +195,7 @@ class _ChunkOut(NamedTuple):
 
 _REP, _SPLIT, _SPLIT3 = P(), P(devices.AXIS), P(None, devices.AXIS)
 _RAYS = Rays(*(_SPLIT for _ in Rays._fields))
-_PASS = _Pass(_SPLIT, _SPLIT, Counters(*(_SPLIT for _ in COUNTERS)), _SPLIT)
-_KIND = _KindOut(Counters(*(_SPLIT for _ in COUNTERS)), _SPLIT, _SPLIT)
+_PASS = _KIND = _SPLIT  # every field (counters None without statistics) split alike
 _BOUNCE = _Bounce((_SPLIT,) * 3, (_SPLIT,) * 3, _SPLIT, _SPLIT)
 _POINT = ShadingPoint(
     Surface(*(_SPLIT for _ in Surface._fields)),
@@ -213,9 +216,12 @@ def _program(body, in_specs, out_specs, n_devices: int):
 
 
 @functools.cache
-def _trace_program(config: TraceConfig, width: int, lanes: int, any_hit, n_devices: int):
+def _trace_program(
+    config: TraceConfig, width: int, lanes: int, any_hit, counters: bool, n_devices: int
+):
     """The traversal: (tree, rows, rays, any_hit) -> :class:`_Pass`; ``width`` 64 keeps the
-    tiles as packets, 1 traces per ray; ``lanes`` rays in flight per device.
+    tiles as packets, 1 traces per ray; ``lanes`` rays in flight per device; ``counters``
+    False leaves the per-ray counters out of the loop (a render without statistics).
 
     ``any_hit`` None takes closest-hit or any-hit from the ``any_hit`` argument at run time (one
     executable for reflected and shadow rays; measured at 1-2 % slower per ray than a loop
@@ -231,6 +237,7 @@ def _trace_program(config: TraceConfig, width: int, lanes: int, any_hit, n_devic
             any_hit=flag[()] if any_hit is None else any_hit,
             packet_width=width,
             slots=lanes // width,
+            counters=counters,
         )
         packets = jnp.stack([jnp.sum((r.steps > 0).astype(jnp.int32)), jnp.sum(r.steps), r.idle])
         return _Pass(r.t, r.prim, r.stats, packets[None])
@@ -322,8 +329,9 @@ def _light_program(shadows: bool, n_devices: int):
         direct = jnp.stack([a + b for a, b in zip(direct, contrib, strict=True)])
         if not shadows:
             return direct
+        counted = None if r.stats is None else zip(acc.stats, r.stats, strict=True)
         acc = _KindOut(
-            Counters(*(a + c for a, c in zip(acc.stats, r.stats, strict=True))),
+            None if counted is None else Counters(*(a + c for a, c in counted)),
             acc.rays + light.facing.astype(jnp.int32),
             acc.packets + r.packets,
         )
@@ -517,7 +525,9 @@ class PreparedRender:
             ),
             devices.split(
                 _KindOut(
-                    Counters(*(zero for _ in COUNTERS)), zero, np.zeros((self._n_dev, 3), np.int32)
+                    Counters(*(zero for _ in COUNTERS)) if settings.stats else None,
+                    zero,
+                    np.zeros((self._n_dev, 3), np.int32),
                 )
             ),
         )
@@ -549,7 +559,7 @@ class PreparedRender:
         color, kind = self._zeros
 
         def tracer(width, any_hit):
-            return _trace_program(s.trace, width, self._lanes, any_hit, n)
+            return _trace_program(s.trace, width, self._lanes, any_hit, s.stats, n)
 
         # Queue each program (traced here, compiled in the background), in the order of use.
         programs = {}
@@ -633,9 +643,10 @@ class PreparedRender:
         # copies) and put in image order once at the end.
         rows = sum(c.shape[0] for c in self._host_chunks)
         color = np.zeros((3, rows, PACKET), np.float32)
-        traced = [_HostKind.zeros((rows, PACKET)) for _ in range(1 + self.settings.depth)]
+        counted = self.settings.stats
+        traced = [_HostKind.zeros((rows, PACKET), counted) for _ in range(1 + self.settings.depth)]
         lights = self._num_lights if self.settings.shadows else 0
-        shadow = [_HostKind.zeros((rows, PACKET)) for _ in range(lights)]
+        shadow = [_HostKind.zeros((rows, PACKET), counted) for _ in range(lights)]
         start = time.perf_counter()
         with self._progress_bar() as bar:
             # Chunk c + 1 is queued before chunk c's results are waited for and copied out.
@@ -648,6 +659,11 @@ class PreparedRender:
             _store(color, traced, shadow, row, pending, bar)
         pixels = _pixel_rows(self._host_chunks, width, height)
         image = np.stack([c.reshape(-1)[pixels] for c in color], axis=-1)
+        rays = int(sum(int(k.rays.sum()) for k in (*traced, *shadow)))
+        timings = dict(self.timings, execute=time.perf_counter() - start)
+        timings["total"] = timings["build"] + timings["compile"] + timings["execute"]
+        if not counted:
+            return RenderResult(image, timings, None, self.accel.stats, rays)
         per_light = tuple(k.kind(pixels) for k in shadow)
         if not lights:  # no shadow rays: every light's statistics are zero
             per_light = (_no_rays(height, width),) * self._num_lights
@@ -657,9 +673,7 @@ class PreparedRender:
             shadow=_HostKind.total(shadow, pixels) if lights else _no_rays(height, width),
             shadow_per_light=per_light,
         )
-        timings = dict(self.timings, execute=time.perf_counter() - start)
-        timings["total"] = timings["build"] + timings["compile"] + timings["execute"]
-        return RenderResult(image, timings, stats, self.accel.stats)
+        return RenderResult(image, timings, stats, self.accel.stats, rays)
 
     def _progress_bar(self):
         from tqdm import tqdm
@@ -692,6 +706,7 @@ def prepare_render(
     reflection_packets: bool = False,
     shadow_packets: bool = False,
     slots: int = 64,
+    stats: bool = False,
     progress: bool | None = None,
 ) -> PreparedRender:
     """Check the arguments, build the accel if named, and plan the render (nothing compiles
@@ -737,6 +752,7 @@ def prepare_render(
         reflection_width=PACKET if reflection_packets else 1,
         shadow_width=PACKET if shadow_packets else 1,
         slots=int(slots),
+        stats=bool(stats),
         progress=bool(sys.stderr.isatty() if progress is None else progress),
     )
     return PreparedRender(
@@ -758,6 +774,7 @@ def render(
     reflection_packets: bool = False,
     shadow_packets: bool = False,
     slots: int = 64,
+    stats: bool = False,
     progress: bool | None = None,
 ) -> RenderResult:
     """Render a scene with Whitted ray tracing (``prepare_render(...).run()``).
@@ -782,6 +799,10 @@ def render(
             the sphereflake took 20.9 s per ray against 34.3 s with shadows in packets (hit
             points on tiny spheres make a tile's shadow rays diverge), while packets were faster
             on flat scenes (tree 8.1 s against 10.7 s, ships 4.1 s against 6.3 s).
+        stats: count the per-ray traversal statistics (``result.stats``); without them
+            (the default) the counters are left out of the compiled traversal, which then
+            compiles about 10 % faster and runs up to 4 % faster, and ``result.stats`` is None
+            (``result.rays``, the rays cast, is there either way).
         slots: at most this many packets of 64 rays in flight per traversal and device;
             fewer when a chunk has fewer than 16 times as many rays (a small image's passes
             would otherwise be all start-up and tail).
@@ -812,20 +833,24 @@ def render(
         reflection_packets=reflection_packets,
         shadow_packets=shadow_packets,
         slots=slots,
+        stats=stats,
         progress=progress,
     ).run()
 
 
 class _HostKind(NamedTuple):
     """Host arrays of one ray kind, filled chunk by chunk in the chunks' layout: counters and
-    rays (rows, 64) int32, packet counters (3,) int64."""
+    rays (rows, 64) int32, packet counters (3,) int64. Without statistics: no counters, and
+    ``rays`` is only their running total (int64 scalar)."""
 
-    stats: Counters
+    stats: Counters | None
     rays: np.ndarray
     packets: np.ndarray
 
     @classmethod
-    def zeros(cls, shape) -> _HostKind:
+    def zeros(cls, shape, counted: bool = True) -> _HostKind:
+        if not counted:
+            return cls(None, np.zeros((), np.int64), np.zeros(3, np.int64))
         return cls(
             Counters(*(np.zeros(shape, np.int32) for _ in COUNTERS)),
             np.zeros(shape, np.int32),
@@ -834,10 +859,13 @@ class _HostKind(NamedTuple):
 
     def store(self, row: int, got: _KindOut) -> None:
         """Copy one chunk's rows (and add its packet counters), from ``row`` on."""
+        self.packets[...] += np.asarray(got.packets, np.int64).sum(axis=0)
+        if self.stats is None:
+            self.rays[...] += np.asarray(got.rays).sum(dtype=np.int64)
+            return
         for dst, src in zip((*self.stats, self.rays), (*got.stats, got.rays), strict=True):
             src = np.asarray(src)
             dst[row : row + src.shape[0]] = src
-        self.packets[...] += np.asarray(got.packets, np.int64).sum(axis=0)
 
     def kind(self, pixels) -> KindStats:
         """The :class:`KindStats` in image layout."""
