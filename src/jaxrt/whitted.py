@@ -269,7 +269,7 @@ def _primary_program(per_ray: bool, n_devices: int):
 def _shade_program(n_devices: int):
     """A level's hits ready for shading, and the reflected rays of the next level:
     (surfaces, bounce, pass) -> (point, next bounce, next rays, the level's
-    :class:`_KindOut`)."""
+    :class:`_KindOut`, whether any reflected ray is cast (1,) per device)."""
 
     def body(surfaces: _Surfaces, b: _Bounce, r: _Pass):
         shape = r.t.shape
@@ -286,9 +286,11 @@ def _shade_program(n_devices: int):
         inf = jnp.full(shape, jnp.inf, jnp.float32)
         rays = Rays(*point.origin, *d, jnp.where(active, 0.0, jnp.inf), inf)
         kind = _KindOut(r.stats, b.active.astype(jnp.int32), r.packets)
-        return point, _Bounce(point.origin, d, active, weight), rays, kind
+        alive = jnp.any(active)[None]
+        return point, _Bounce(point.origin, d, active, weight), rays, kind, alive
 
-    return _program(body, (_REP, _BOUNCE, _PASS), (_POINT, _BOUNCE, _RAYS, _KIND), n_devices)
+    outs = (_POINT, _BOUNCE, _RAYS, _KIND, _SPLIT)
+    return _program(body, (_REP, _BOUNCE, _PASS), outs, n_devices)
 
 
 @functools.cache
@@ -568,7 +570,7 @@ class PreparedRender:
         )
         camera = tracer(s.camera_width, None if s.camera_width == 1 else False)
         programs["trace_primary"], hits = _program_for(camera, tree, rows, rays, flag)
-        programs["shade"], (point, _, reflected, _) = _program_for(
+        programs["shade"], (point, _, reflected, _, _) = _program_for(
             _shade_program(n), frame.surfaces, bounce, hits
         )
         if s.depth > 0:
@@ -599,8 +601,11 @@ class PreparedRender:
         return _Programs(**{name: done.get(name) for name in _Programs._fields})
 
     def _render_chunk(self, chunk) -> tuple[_ChunkOut, list]:
-        """Queue one chunk's passes (nothing waits here); returns its :class:`_ChunkOut` and
-        the packet counters of its traversal passes, in order (for the progress bar)."""
+        """Queue one chunk's passes; returns its :class:`_ChunkOut` and the packet counters of
+        its traversal passes, in order (for the progress bar; None for a pass not needed).
+
+        The only wait: after queueing a level's shadow rays, whether any of its hits reflects
+        a ray; when none does, the deeper levels are not traced (their statistics are zero)."""
         pr, s, f = self._programs, self.settings, self._frame
         tree, rows = f.tree, f.surfaces.prims.rows
         closest, any_hit = self._any_hit[False], self._any_hit[True]
@@ -611,7 +616,7 @@ class PreparedRender:
         traced = []
         lights = [zero_kind] * (self._num_lights if s.shadows else 0)
         for level in range(s.depth + 1):
-            point, reflected, reflected_rays, kind = pr.shade(f.surfaces, bounce, hits)
+            point, reflected, reflected_rays, kind, alive = pr.shade(f.surfaces, bounce, hits)
             traced.append(kind)
             # Each light's direct light at the level's hits (its shadow rays traced first).
             direct = self._zeros.color
@@ -628,6 +633,11 @@ class PreparedRender:
                     direct = pr.light(f.lights, point, light_id, direct)
             color = pr.composite(f.sky, point, bounce, direct, color)
             if level == s.depth:
+                break
+            if not np.any(np.asarray(alive)):  # no reflected ray: the deeper levels are dark
+                skipped = s.depth - level
+                traced += [zero_kind] * skipped
+                passes += [None] * (skipped * (1 + len(lights)))
                 break
             # The next level: the reflected rays.
             bounce = reflected
@@ -705,7 +715,7 @@ def prepare_render(
     camera_packets: bool | None = None,
     reflection_packets: bool = False,
     shadow_packets: bool = False,
-    slots: int = 64,
+    slots: int = 32,
     stats: bool = False,
     progress: bool | None = None,
 ) -> PreparedRender:
@@ -773,7 +783,7 @@ def render(
     camera_packets: bool | None = None,
     reflection_packets: bool = False,
     shadow_packets: bool = False,
-    slots: int = 64,
+    slots: int = 32,
     stats: bool = False,
     progress: bool | None = None,
 ) -> RenderResult:
@@ -900,7 +910,8 @@ def _store(color, traced, shadow, row: int, pending, bar) -> int:
     into the host arrays from ``row`` on; returns the next row."""
     out, passes = pending
     for packets in passes:
-        packets.block_until_ready()
+        if packets is not None:
+            packets.block_until_ready()
         bar.update(1)
     out = jax.device_get(out)
     c = np.asarray(out.color)
