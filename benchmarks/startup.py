@@ -144,7 +144,7 @@ def src_commit(src: str) -> str | None:
 
 def report(label: str, src: str, r: dict) -> str:
     med = common.median
-    where = os.path.relpath(src, ROOT) if src.startswith(ROOT) else src
+    where = os.path.relpath(src, ROOT) if src.startswith(ROOT) else "another checkout's src"
     lines = [
         f"### {label} (`{where}` at commit {r.get('src_commit') or 'unknown'})",
         "",
@@ -206,7 +206,8 @@ def main(argv=None) -> dict:
     r["src_commit"] = src_commit(src)
     md = "\n".join([*common.header_lines(common.machine_info()), "", report(args.label, src, r)])
     stem = "startup-" + "".join(c if c.isalnum() else "-" for c in args.label)
-    common.write_outputs(args.out, stem, md, dict(label=args.label, src=src, results=r))
+    shown = os.path.relpath(src, ROOT) if src.startswith(ROOT) else "another checkout's src"
+    common.write_outputs(args.out, stem, md, dict(label=args.label, src=shown, results=r))
     print(md)
     return r
 
