@@ -47,6 +47,9 @@ def test_import_asks_for_one_cpu_device_per_core_before_or_after_jax(jax_first):
     # JAXRT_CPU_DEVICES chooses; a count the user gave JAX wins over both.
     assert run_python(code, JAXRT_CPU_DEVICES="3").split()[0] == "3"
     assert run_python(code, JAXRT_CPU_DEVICES="3", JAX_NUM_CPU_DEVICES="1").split()[0] == "1"
+    # A child of a jaxrt process inherits jaxrt's choice, marked as such: it chooses anew.
+    inherited = dict(JAX_NUM_CPU_DEVICES="2", JAXRT_SET_CPU_DEVICES="2", JAXRT_CPU_DEVICES="1")
+    assert run_python(code, **inherited).split()[0] == "1"
 
 
 RENDER = (

@@ -7,14 +7,15 @@ pinned to one). One device per core, with the work split between the devices, av
 (1.40 Mrays/s on the same rays; ``benchmarks/RESULTS.md``).
 
 :func:`configure` asks JAX for one CPU device per core in this process's affinity mask. It
-must run before JAX starts its backend, so ``import jaxrt`` calls it: before JAX is imported it
-sets ``JAX_NUM_CPU_DEVICES`` in this process's environment (which JAX reads when it is imported,
-and which processes started from this one inherit), so that ``import jaxrt`` need not import
-JAX; once JAX is imported it sets the ``jax_num_cpu_devices`` option instead, and if JAX is
-already running it leaves the device count as it is. ``JAXRT_CPU_DEVICES=N`` in the environment
-chooses N (1 turns the splitting off); a device count the user gave (``JAX_NUM_CPU_DEVICES``,
-or an ``XLA_FLAGS`` host device count) wins. On a GPU or other accelerator backend the CPU
-device count does not matter: the work is split over ``jax.devices()``.
+must run before JAX starts its backend, so ``import jaxrt`` calls it. Before JAX is imported,
+it sets ``JAX_NUM_CPU_DEVICES`` in this process's environment (JAX reads it when imported, so
+``import jaxrt`` need not import JAX); processes started from this one inherit it, marked as
+jaxrt's choice by ``JAXRT_SET_CPU_DEVICES``, so that jaxrt in a child chooses anew. Once JAX
+is imported it sets the ``jax_num_cpu_devices`` option instead, and if JAX is already running
+it leaves the device count as it is. ``JAXRT_CPU_DEVICES=N`` in the environment chooses N (1
+turns the splitting off); a device count the user gave (``JAX_NUM_CPU_DEVICES``, or an
+``XLA_FLAGS`` host device count) wins. On a GPU or other accelerator backend the CPU device
+count does not matter: the work is split over ``jax.devices()``.
 """
 
 from __future__ import annotations
@@ -29,13 +30,18 @@ __all__ = ["configure", "count", "mesh", "interleave", "deinterleave", "replicat
 
 AXIS = "packets"
 
+# Set beside JAX_NUM_CPU_DEVICES when configure() set it, so that a process started from this
+# one (which inherits both) tells jaxrt's choice from its user's and chooses anew.
+_MARK = "JAXRT_SET_CPU_DEVICES"
+
 
 def configure() -> int | None:
     """Request one CPU device per core; returns the number requested, or None if unchanged."""
     if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
         return None
-    if "JAX_NUM_CPU_DEVICES" in os.environ:
-        return None  # the user's own choice (or this function's, in a parent process)
+    given = os.environ.get("JAX_NUM_CPU_DEVICES")
+    if given is not None and os.environ.get(_MARK) != given:
+        return None  # the user's own choice (one this function made in a parent is redone)
     wanted = os.environ.get("JAXRT_CPU_DEVICES")
     try:
         n = int(wanted) if wanted else len(os.sched_getaffinity(0))
@@ -43,7 +49,7 @@ def configure() -> int | None:
         n = os.cpu_count() or 1
     n = max(1, n)
     if "jax" not in sys.modules:  # read by JAX when it is imported: no need to import it now
-        os.environ["JAX_NUM_CPU_DEVICES"] = str(n)
+        os.environ["JAX_NUM_CPU_DEVICES"] = os.environ[_MARK] = str(n)
         return n
     import jax
 
