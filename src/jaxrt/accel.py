@@ -294,7 +294,7 @@ def intersect(
     ensure_default()
     n_dev = devices.count()
     fn = _sharded_cast(n_dev, accel.config, any_hit=any_hit, slots=slots)
-    dealt = devices.split(Rays(*(jnp.asarray(devices.interleave(c, n_dev)) for c in rays)))
+    dealt = devices.split(Rays(*(devices.interleave(c, n_dev) for c in rays)))
     r = jax.device_get(fn(*devices.replicate((accel.tree, accel.prims.rows)), dealt))
 
     def per_ray(a):

@@ -88,9 +88,8 @@ def pack_primitives(scene, minimum: int = BRUTE_FORCE_BLOCK) -> PrimTable:
     material = np.zeros(n, np.int32)
     material[:t] = scene.tri_material
     material[t : t + s] = scene.sph_material
-    return PrimTable(
-        jnp.asarray(rows.astype(np.float32)), jnp.asarray(normals), jnp.asarray(material)
-    )
+    # jax.device_put, not jnp.asarray: the latter compiles a small program per new shape.
+    return PrimTable(*jax.device_put((rows.astype(np.float32), normals, material)))
 
 
 def _cross(ax, ay, az, bx, by, bz):

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -57,7 +58,7 @@ class MaterialTable(NamedTuple):
         def column(a, rows=()):
             out = np.zeros((*rows, size), np.float32)
             out[..., : materials.count] = a
-            return jnp.asarray(out)
+            return jax.device_put(out)  # (jnp.asarray would compile a program per shape)
 
         return cls(
             color=column(materials.color, (3,)),
@@ -91,7 +92,7 @@ class LightTable(NamedTuple):
         col = np.zeros((3, size), np.float32)
         pos[:, : scene.num_lights] = scene.light_position
         col[:, : scene.num_lights] = scene.light_color
-        return cls(jnp.asarray(pos), jnp.asarray(col))
+        return cls(*jax.device_put((pos, col)))
 
     @property
     def count(self) -> int:

@@ -22,7 +22,7 @@ from __future__ import annotations
 import dataclasses
 from typing import NamedTuple
 
-import jax.numpy as jnp
+import jax
 import numpy as np
 from jaxtyping import Array, Float, Int
 
@@ -115,7 +115,7 @@ def freeze(tree: TreeArrays, minimum: int = 1024) -> FrozenTree:
     def pad(a, size, value, dtype):
         out = np.full(size, value, dtype)
         out[: a.shape[0]] = a
-        return jnp.asarray(out)
+        return jax.device_put(out)  # (jnp.asarray would compile a program per shape)
 
     boxes = np.zeros((nb, 6), np.float64)
     boxes[:n] = node_boxes(tree)
@@ -130,9 +130,9 @@ def freeze(tree: TreeArrays, minimum: int = 1024) -> FrozenTree:
         child=pad(tree.child, nb, 0, np.int32),
         count=pad(tree.count, nb, 0, np.int32),
         leaf_prims=pad(tree.leaf_prims, rb, 0, np.int32),
-        lo=jnp.asarray(np.asarray(tree.lo, np.float32)),
-        hi=jnp.asarray(np.asarray(tree.hi, np.float32)),
-        box=jnp.asarray(boxes.astype(np.float32)),
+        lo=jax.device_put(np.asarray(tree.lo, np.float32)),
+        hi=jax.device_put(np.asarray(tree.hi, np.float32)),
+        box=jax.device_put(boxes.astype(np.float32)),
     )
 
 

@@ -493,27 +493,29 @@ class PreparedRender:
         self.timings = {"build": build_seconds}
         self._n_dev = devices.count()
         self._host_chunks = _plan_chunks(width, height, chunk_tiles, self._n_dev)
-        self._chunks = [devices.split(jnp.asarray(c)) for c in self._host_chunks]
+        # Host arrays go to the devices with device_put (jnp.asarray would compile a small
+        # program for every new shape: ~20 ms each, a third of a second per render).
+        self._chunks = [devices.split(c) for c in self._host_chunks]
         frame = _Frame(
             accel.tree,
             _View(
-                jnp.asarray(camera_basis(scene.camera, width, height)),
-                jnp.asarray([width, height], jnp.int32),
+                np.asarray(camera_basis(scene.camera, width, height)),
+                np.asarray([width, height], np.int32),
             ),
             _Surfaces(
                 accel.prims,
                 MaterialTable.from_materials(scene.materials),
-                jnp.float32(scene.size()),
+                np.float32(scene.size()),
             ),
             LightTable.from_scene(scene),
-            _Sky(jnp.float32(ambient), jnp.asarray(scene.background.astype(np.float32))),
+            _Sky(np.float32(ambient), scene.background.astype(np.float32)),
         )
         self._frame = devices.replicate(frame)
         self._programs = None
         # The run-time arguments of the programs: closest or any hit, and each light's index.
-        closest, any_hit = devices.replicate([jnp.asarray(False), jnp.asarray(True)])
+        closest, any_hit = devices.replicate([np.bool_(False), np.bool_(True)])
         self._any_hit = {False: closest, True: any_hit}
-        self._light_ids = devices.replicate([jnp.int32(i) for i in range(self._num_lights)])
+        self._light_ids = devices.replicate([np.int32(i) for i in range(self._num_lights)])
         packets = self._host_chunks[0].shape[0]
         # Rays in flight per device: the chunk's rays / 16, within [512, slots * 64].
         per_device = packets * PACKET // self._n_dev
