@@ -332,12 +332,9 @@ def _sharded_cast(n_dev: int, config: TraceConfig, **statics):
 def _barycentrics(prims: PrimTable, rays: Rays, t, prim, n):
     """u, v of each ray's hit (0 on a miss and for spheres), from one more test per ray."""
     flat = [np.asarray(c).reshape(-1)[:n] for c in rays[:6]]
-    s = _surface(
-        prims,
-        jnp.asarray(prim),
-        *(jnp.asarray(c) for c in flat),
-        jnp.asarray(np.where(np.isfinite(t), t, 0.0).astype(np.float32)),
-    )
+    # NumPy arguments go straight to the jitted function (jnp.asarray would compile a small
+    # program for every new shape).
+    s = _surface(prims, prim, *flat, np.where(np.isfinite(t), t, 0.0).astype(np.float32))
     hit = prim >= 0
     return tuple(np.where(hit, np.asarray(c), 0.0).astype(np.float32) for c in (s.u, s.v))
 
