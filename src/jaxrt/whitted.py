@@ -405,7 +405,9 @@ def _program_for(fn, *args):
     entry = _COMPILED.get(key)
     if entry is None:
         traced = fn.trace(*args)
-        outs = _abstract(traced.out_info)
+        # Traced.out_info is newer than jit(...).trace; older JAX traces once more for it.
+        info = getattr(traced, "out_info", None)
+        outs = _abstract(jax.eval_shape(fn, *args) if info is None else info)
         lowered = traced.lower()
         if _compile_pool is None:
             from concurrent.futures import ThreadPoolExecutor
