@@ -1,4 +1,4 @@
-"""``render(scene)``: a Whitted ray tracer over ray packets, one jitted function per chunk.
+"""``render(scene)``: a Whitted ray tracer over ray packets, driven pass by pass from Python.
 
 Per pixel (see the README for the exact model):
 
@@ -14,11 +14,16 @@ Per pixel (see the README for the exact model):
 the primary ray and up to three bounces, each with its shadow rays.
 
 The driver (:class:`PreparedRender`) resolves the accel, plans chunks of tiles (one tile of
-8x8 pixels is one packet), compiles one chunk program, and runs it on every chunk, so memory
-stays bounded for any image size. Inside the chunk program the recursion is unrolled in three
-stages: :func:`_trace_levels` (one closest-hit traversal per level), :func:`_light_levels`
-(since shadow rays do not change where reflections go, each light's shadow rays for the hits
-of all levels in one traversal) and :func:`_composite`.
+8x8 pixels is one packet), so memory stays bounded for any image size, and compiles a render's
+programs once (:meth:`PreparedRender.compile`): the traversal (:func:`_trace_program`: one
+executable for rays traced one by one, closest-hit or any-hit chosen at run time, and one for
+camera rays in 8x8 packets) and five small kernels: camera rays (:func:`_primary_program`),
+shading a level's hits and making its reflected rays (:func:`_shade_program`), a light's
+shadow rays (:func:`_shadow_program`) and direct light (:func:`_light_program`), and
+compositing a level into the pixels (:func:`_composite_program`). Per chunk the recursion is
+unrolled in Python (:meth:`PreparedRender._render_chunk`): for each level, trace, shade, then
+each light's shadow rays and direct light, composite, and reflect; a level whose hits reflect
+nothing ends it. Each program runs split over the devices (``shard_map``).
 """
 
 from __future__ import annotations
@@ -103,7 +108,7 @@ class RenderResult:
 
 
 class RenderSettings(NamedTuple):
-    """The static settings of a chunk program (hashable: one compiled program per value)."""
+    """The static settings of a render (hashable: the compiled programs depend on them)."""
 
     trace: TraceConfig
     depth: int
@@ -469,9 +474,9 @@ def _plan_chunks(width: int, height: int, chunk_tiles: int, n_dev: int) -> list[
 class PreparedRender:
     """A render ready to compile and run: made by :func:`prepare_render`.
 
-    :meth:`compile` compiles the chunk program (or finds it compiled earlier in this process)
-    and returns the seconds it took; :meth:`run` renders (compiling first if needed). Each
-    :meth:`run` renders the frame anew.
+    :meth:`compile` compiles the render's programs (or finds them compiled earlier in this
+    process, or in the persistent cache) and returns the seconds it took; :meth:`run` renders
+    (compiling first if needed). Each :meth:`run` renders the frame anew.
 
     Attributes:
         accel: the :class:`~jaxrt.accel.Accel` used. width, height: the image size.
@@ -801,7 +806,7 @@ def render(
         max_depth: reflected rays after the primary hit (0: no reflections).
         shadows: trace shadow rays (False: every light facing a surface reaches it).
         ambient: an ambient term ``ambient * Kd * colour`` (NFF has none; default 0).
-        chunk_tiles: 8x8 tiles traced per jitted call (bounds memory; larger is faster).
+        chunk_tiles: 8x8 tiles per chunk (bounds memory; larger is faster).
         camera_packets: trace camera rays as 8x8 packets (True) or one by one (False). The
             default, None, uses packets from :data:`CAMERA_PACKETS_FROM` pixels (512x512)
             on: packets trace camera rays about twice as fast, but need a traversal program
