@@ -27,9 +27,7 @@ from pathlib import Path
 
 __all__ = ["compile_cache", "default_folder", "ensure_default"]
 
-_UNSET = object()
-_chosen = _UNSET  # what compile_cache() was told: a Path, or None for off
-_settled = False  # the default has been applied in this process
+_settled = False  # compile_cache() was called, or the default applied, in this process
 
 
 def default_folder() -> Path:
@@ -54,7 +52,7 @@ def compile_cache(folder: str | os.PathLike | bool | None = True) -> Path | None
         >>> jaxrt.compile_cache(False) is None  # compile everything afresh in this process
         True
     """
-    global _chosen, _settled
+    global _settled
     if folder is True:
         env = os.environ.get("JAXRT_CACHE_DIR")
         folder = Path(env) if env else default_folder()
@@ -63,7 +61,7 @@ def compile_cache(folder: str | os.PathLike | bool | None = True) -> Path | None
     else:
         folder = Path(folder)
     _apply(folder)
-    _chosen, _settled = folder, True
+    _settled = True
     return folder
 
 
@@ -73,8 +71,6 @@ def ensure_default() -> None:
     if _settled:
         return
     _settled = True
-    if _chosen is not _UNSET:
-        return
     env = os.environ.get("JAXRT_CACHE_DIR")
     if env is not None:
         _apply(Path(env) if env else None)

@@ -195,7 +195,7 @@ class _ChunkOut(NamedTuple):
 
 # The programs of a render, each compiled once and shared by every pass and level that needs
 # it: the traversal (one executable per packet width, closest-hit or any-hit chosen at run
-# time) and four small shading kernels. Each runs split over the devices (shard_map): a
+# time) and five small shading kernels. Each runs split over the devices (shard_map): a
 # device traces and shades its share of the chunk's tiles, dealt out in turn, on its core.
 
 _REP, _SPLIT, _SPLIT3 = P(), P(devices.AXIS), P(None, devices.AXIS)
@@ -211,8 +211,9 @@ _POINT = ShadingPoint(
 )
 
 
-def _program(body, in_specs, out_specs, n_devices: int):
-    del n_devices  # part of the caches' keys: the mesh spans every device
+def _program(body, in_specs, out_specs):
+    """``body`` jitted and split over the devices (the cached ``_*_program`` functions take
+    the device count only so that it is part of their cache keys)."""
     return jax.jit(
         jax.shard_map(
             body, mesh=devices.mesh(), in_specs=in_specs, out_specs=out_specs, check_vma=False
@@ -247,7 +248,7 @@ def _trace_program(
         packets = jnp.stack([jnp.sum((r.steps > 0).astype(jnp.int32)), jnp.sum(r.steps), r.idle])
         return _Pass(r.t, r.prim, r.stats, packets[None])
 
-    return _program(body, (_REP, _REP, _RAYS, _REP), _PASS, n_devices)
+    return _program(body, (_REP, _REP, _RAYS, _REP), _PASS)
 
 
 @functools.cache
@@ -267,7 +268,7 @@ def _primary_program(per_ray: bool, n_devices: int):
         weight = jnp.where(valid, 1.0, 0.0).astype(jnp.float32)
         return rays, _Bounce(o, (dx, dy, dz), valid, weight)
 
-    return _program(body, (_REP, _SPLIT), (_RAYS, _BOUNCE), n_devices)
+    return _program(body, (_REP, _SPLIT), (_RAYS, _BOUNCE))
 
 
 @functools.cache
@@ -295,7 +296,7 @@ def _shade_program(n_devices: int):
         return point, _Bounce(point.origin, d, active, weight), rays, kind, alive
 
     outs = (_POINT, _BOUNCE, _RAYS, _KIND, _SPLIT)
-    return _program(body, (_REP, _BOUNCE, _PASS), outs, n_devices)
+    return _program(body, (_REP, _BOUNCE, _PASS), outs)
 
 
 @functools.cache
@@ -317,7 +318,7 @@ def _shadow_program(per_ray: bool, n_devices: int):
             jnp.full(shape, 1.0 - 1e-6, jnp.float32),
         )
 
-    return _program(body, (_REP, _POINT, _REP), _RAYS, n_devices)
+    return _program(body, (_REP, _POINT, _REP), _RAYS)
 
 
 @functools.cache
@@ -346,7 +347,7 @@ def _light_program(shadows: bool, n_devices: int):
 
     ins = (_REP, _POINT, _REP, _SPLIT3) + ((_PASS, _KIND) if shadows else ())
     outs = (_SPLIT3, _KIND) if shadows else _SPLIT3
-    return _program(body, ins, outs, n_devices)
+    return _program(body, ins, outs)
 
 
 @functools.cache
@@ -365,7 +366,7 @@ def _composite_program(n_devices: int):
             out.append(color[k] + jnp.where(b.active, b.weight * local, 0.0))
         return jnp.stack(out)
 
-    return _program(body, (_REP, _POINT, _BOUNCE, _SPLIT3, _SPLIT3), _SPLIT3, n_devices)
+    return _program(body, (_REP, _POINT, _BOUNCE, _SPLIT3, _SPLIT3), _SPLIT3)
 
 
 class _Programs(NamedTuple):
@@ -618,7 +619,8 @@ class PreparedRender:
         pr, s, f = self._programs, self.settings, self._frame
         tree, rows = f.tree, f.surfaces.prims.rows
         closest, any_hit = self._any_hit[False], self._any_hit[True]
-        color, zero_kind = self._zeros
+        zero_color, zero_kind = self._zeros
+        color = zero_color
         rays, bounce = pr.primary(f.view, chunk)
         hits = pr.trace_primary(tree, rows, rays, closest)
         passes = [hits.packets]
@@ -628,7 +630,7 @@ class PreparedRender:
             point, reflected, reflected_rays, kind, alive = pr.shade(f.surfaces, bounce, hits)
             traced.append(kind)
             # Each light's direct light at the level's hits (its shadow rays traced first).
-            direct = self._zeros.color
+            direct = zero_color
             for i in range(self._num_lights):
                 light_id = self._light_ids[i]
                 if s.shadows:
