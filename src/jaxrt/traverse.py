@@ -189,8 +189,12 @@ def _queue(has_work):
     """The positions of the entries with work, in order (then the out-of-range fill
     ``len``), and how many there are: empty packets and rays cost the loop nothing."""
     n = has_work.shape[0]
-    queue = jnp.nonzero(has_work, size=n, fill_value=n)[0].astype(jnp.int32)
-    return queue, jnp.sum(has_work.astype(jnp.int32))
+    # One prefix sum gives each entry with work its place in the queue (jnp.nonzero takes two
+    # and a histogram: a dozen more kernels to compile, and as many passes over the entries).
+    place = jnp.cumsum(has_work.astype(jnp.int32)) - 1
+    at = jnp.where(has_work, place, n)
+    queue = jnp.full((n,), n, jnp.int32).at[at].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
+    return queue, place[-1] + 1
 
 
 def _assign(free, next_, queue, queued, current):
@@ -509,7 +513,7 @@ def trace_rays(
     )
 
     def cond(loop: _Loop):
-        return jnp.any(~loop.slots.done) | (loop.next < queued)
+        return (jnp.min(loop.slots.done.astype(jnp.int32)) == 0) | (loop.next < queued)
 
     def body(loop: _Loop) -> _Loop:
         return lax.fori_loop(0, refill, step, load(loop))
@@ -752,7 +756,9 @@ def _trace_single(
     )
 
     def cond(loop: _SingleLoop):
-        return jnp.any(~loop.lanes.done) | (loop.next < queued)
+        # Every lane is done when the largest node is _DONE (a max of int32 compiles to a
+        # kernel a tenth the size of an any() of booleans).
+        return (jnp.max(loop.lanes.node) > _DONE) | (loop.next < queued)
 
     def body(loop: _SingleLoop) -> _SingleLoop:
         return lax.fori_loop(0, refill, step, load(loop))
