@@ -26,7 +26,7 @@ import sys
 
 import numpy as np
 
-__all__ = ["configure", "count", "mesh", "interleave", "deinterleave", "replicate", "split"]
+__all__ = ["configure", "count", "platform", "mesh", "interleave", "deinterleave", "replicate", "split"]
 
 AXIS = "packets"
 
@@ -65,6 +65,13 @@ def count() -> int:
     import jax
 
     return len(jax.devices())
+
+
+def platform() -> str:
+    """The devices' platform: "cpu", "gpu", ..."""
+    import jax
+
+    return jax.devices()[0].platform
 
 
 @functools.cache

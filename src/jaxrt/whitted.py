@@ -211,14 +211,39 @@ _POINT = ShadingPoint(
 )
 
 
-def _program(body, in_specs, out_specs):
+def _program(body, in_specs, out_specs, *, shading=True):
     """``body`` jitted and split over the devices (the cached ``_*_program`` functions take
-    the device count only so that it is part of their cache keys)."""
-    return jax.jit(
+    the device count only so that it is part of their cache keys). ``shading``: a program of
+    a few passes over the rays, compiled for a short compile (:data:`_SHADING_OPTIONS`)."""
+    fn = jax.jit(
         jax.shard_map(
             body, mesh=devices.mesh(), in_specs=in_specs, out_specs=out_specs, check_vma=False
         )
     )
+    if shading:
+        _SHADING.add(fn)
+    return fn
+
+
+#: XLA-CPU compiler options for the shading programs: XLA's older kernel emitter compiles a
+#: kernel in about a third of the time of its newer one (15 ms of CPU per kernel, whatever its
+#: size), and the shading programs have ~90 kernels that each run a few times per chunk; it
+#: made the tree's frame compile 0.6 s shorter and its execute no slower. The traversal keeps
+#: the newer emitter: its loop runs 1.7x slower with the older one.
+_SHADING_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+_SHADING: set = set()
+
+
+def _compile(lowered, shading: bool):
+    """``lowered.compile()``, with :data:`_SHADING_OPTIONS` for a shading program on CPU
+    (a JAX that does not know the option compiles with its defaults)."""
+    if shading and devices.platform() == "cpu":
+        try:
+            return lowered.compile(compiler_options=_SHADING_OPTIONS)
+        except Exception as e:  # noqa: BLE001 (XLA raises its own runtime error type)
+            if "compile option" not in str(e):
+                raise
+    return lowered.compile()
 
 
 @functools.cache
@@ -248,7 +273,7 @@ def _trace_program(
         packets = jnp.stack([jnp.sum((r.steps > 0).astype(jnp.int32)), jnp.sum(r.steps), r.idle])
         return _Pass(r.t, r.prim, r.stats, packets[None])
 
-    return _program(body, (_REP, _REP, _RAYS, _REP), _PASS)
+    return _program(body, (_REP, _REP, _RAYS, _REP), _PASS, shading=False)
 
 
 @functools.cache
@@ -419,7 +444,8 @@ def _program_for(fn, *args):
             from concurrent.futures import ThreadPoolExecutor
 
             _compile_pool = ThreadPoolExecutor(2, thread_name_prefix="jaxrt-compile")
-        entry = _COMPILED[key] = (_compile_pool.submit(lowered.compile), outs)
+        future = _compile_pool.submit(_compile, lowered, fn in _SHADING)
+        entry = _COMPILED[key] = (future, outs)
     return entry
 
 
