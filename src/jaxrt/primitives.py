@@ -29,8 +29,10 @@ __all__ = [
     "PrimTable",
     "pack_primitives",
     "hit_row",
+    "HitPrims",
     "Surface",
     "surface_at",
+    "surface_of",
     "brute_force",
     "BRUTE_FORCE_BLOCK",
 ]
@@ -62,6 +64,30 @@ class PrimTable(NamedTuple):
 
     rows: Float[Array, "P 12"]
     normals: Float[Array, "3 3 P"]
+    material: Array
+
+    def at(self, prim) -> HitPrims:
+        """The table's entries of primitives ``prim`` ((N,) ids; -1 or any id out of range
+        reads a valid row whose values do not matter)."""
+        pid = jnp.clip(prim, 0, self.rows.shape[0] - 1)
+        normals = self.normals[:, :, pid].reshape(9, -1)
+        return HitPrims(self.rows[pid], jnp.transpose(normals), self.material[pid])
+
+
+class HitPrims(NamedTuple):
+    """A :class:`PrimTable`'s entries at ray hits, one per ray (:meth:`PrimTable.at`): what
+    :func:`surface_of` reads. Shading from these instead of the table makes the shading
+    programs independent of the scene's size: a scene of another size bucket recompiles
+    only the traversal and this gather.
+
+    Arguments:
+        rows: (N, ROW) the hit primitives' rows.
+        normals: (N, 9) their corner normals, corner c's axis k in column 3 c + k.
+        material: (N,) int32 their material index.
+    """
+
+    rows: Float[Array, "N 12"]
+    normals: Float[Array, "N 9"]
     material: Array
 
 
@@ -184,9 +210,12 @@ def surface_at(prims: PrimTable, prim, ox, oy, oz, dx, dy, dz, t) -> Surface:
     Returns:
         A :class:`Surface` of (N,) arrays.
     """
-    pid = jnp.clip(prim, 0, prims.rows.shape[0] - 1)
-    row = prims.rows[pid]
-    cols = [row[:, k] for k in range(ROW)]
+    return surface_of(prims.at(prim), ox, oy, oz, dx, dy, dz, t)
+
+
+def surface_of(hit: HitPrims, ox, oy, oz, dx, dy, dz, t) -> Surface:
+    """:func:`surface_at` from the hit primitives' entries (:meth:`PrimTable.at`)."""
+    cols = [hit.rows[:, k] for k in range(ROW)]
     is_sph = cols[11] == KIND_SPHERE
     _, u, v = hit_row(cols, ox, oy, oz, dx, dy, dz, -jnp.inf, jnp.inf)
     tt = jnp.where(jnp.isfinite(t), t, 0.0)
@@ -207,8 +236,8 @@ def surface_at(prims: PrimTable, prim, ox, oy, oz, dx, dy, dz, t) -> Surface:
     pz = jnp.where(is_sph, cols[2] + r * gz, hz)
     # Shading normal: interpolated corner normals for triangles.
     w0 = 1.0 - u - v
-    nrm = prims.normals[:, :, pid]  # (3 corners, 3 axes, N)
-    sn = [w0 * nrm[0, k] + u * nrm[1, k] + v * nrm[2, k] for k in range(3)]
+    nrm = [hit.normals[:, k] for k in range(9)]  # corner c, axis k: 3 c + k
+    sn = [w0 * nrm[k] + u * nrm[3 + k] + v * nrm[6 + k] for k in range(3)]
     sx_ = jnp.where(is_sph, gx, sn[0])
     sy_ = jnp.where(is_sph, gy, sn[1])
     sz_ = jnp.where(is_sph, gz, sn[2])
@@ -233,7 +262,7 @@ def surface_at(prims: PrimTable, prim, ox, oy, oz, dx, dy, dz, t) -> Surface:
         nx=sx_ * sflip,
         ny=sy_ * sflip,
         nz=sz_ * sflip,
-        material=prims.material[pid],
+        material=hit.material,
         u=u,
         v=v,
     )

@@ -77,9 +77,15 @@ class MaterialTable(NamedTuple):
         )
 
 
+#: Light tables hold at least this many lights (the SPD scenes have 1 to 7).
+LIGHT_BUCKET = 8
+
+
 class LightTable(NamedTuple):
-    """Point lights as device columns, padded to a power of two; padding lights have zero
-    intensity and so light nothing and cast no shadow rays."""
+    """Point lights as device columns, padded to a power of two and at least
+    :data:`LIGHT_BUCKET` (so that scenes with up to that many lights share their compiled
+    shadow and light programs); padding lights have zero intensity and so light nothing and
+    cast no shadow rays."""
 
     position: Float[Array, "3 L"]
     color: Float[Array, "3 L"]
@@ -87,7 +93,7 @@ class LightTable(NamedTuple):
     @classmethod
     def from_scene(cls, scene) -> LightTable:
         """From a :class:`~jaxrt.scene.Scene`'s lights."""
-        size = bucket_size(scene.num_lights, 1)
+        size = bucket_size(scene.num_lights, LIGHT_BUCKET)
         pos = np.zeros((3, size), np.float32)
         col = np.zeros((3, size), np.float32)
         pos[:, : scene.num_lights] = scene.light_position

@@ -17,8 +17,9 @@ The driver (:class:`PreparedRender`) resolves the accel, plans chunks of tiles (
 8x8 pixels is one packet), so memory stays bounded for any image size, and compiles a render's
 programs once (:meth:`PreparedRender.compile`): the traversal (:func:`_trace_program`: one
 executable for rays traced one by one, closest-hit or any-hit chosen at run time, and one for
-camera rays in 8x8 packets) and five small kernels: camera rays (:func:`_primary_program`),
-shading a level's hits and making its reflected rays (:func:`_shade_program`), a light's
+camera rays in 8x8 packets) and six small programs: camera rays (:func:`_primary_program`),
+the primitives' entries at a level's hits (:func:`_hit_program`), shading the hits and
+making their reflected rays (:func:`_shade_program`), a light's
 shadow rays (:func:`_shadow_program`) and direct light (:func:`_light_program`), and
 compositing a level into the pixels (:func:`_composite_program`). Per chunk the recursion is
 unrolled in Python (:meth:`PreparedRender._render_chunk`): for each level, trace, shade, then
@@ -45,7 +46,7 @@ from ._padding import bucket_size
 from .accel import ACCELS, Accel, TraceConfig, build, cast
 from .camera import TILE, camera_basis, primary_rays, tile_order
 from .errors import MAX_IMAGE_SIDE, SceneError
-from .primitives import PrimTable, Surface, surface_at
+from .primitives import HitPrims, PrimTable, Surface, surface_of
 from .scene import Scene
 from .shade import (
     LightTable,
@@ -130,10 +131,9 @@ class _View(NamedTuple):
 
 
 class _Surfaces(NamedTuple):
-    """What shading a hit reads: the primitives, the materials, and the scene's size
-    (:meth:`~jaxrt.scene.Scene.size`, for offsets)."""
+    """What shading a hit reads besides its primitive's entries (:class:`HitPrims`): the
+    materials, and the scene's size (:meth:`~jaxrt.scene.Scene.size`, for offsets)."""
 
-    prims: PrimTable
     materials: MaterialTable
     scene_size: jax.Array
 
@@ -151,6 +151,7 @@ class _Frame(NamedTuple):
     its primitives or tree)."""
 
     tree: FrozenTree | None
+    prims: PrimTable
     view: _View
     surfaces: _Surfaces
     lights: LightTable
@@ -195,13 +196,16 @@ class _ChunkOut(NamedTuple):
 
 # The programs of a render, each compiled once and shared by every pass and level that needs
 # it: the traversal (one executable per packet width, closest-hit or any-hit chosen at run
-# time) and five small shading kernels. Each runs split over the devices (shard_map): a
+# time) and six small shading programs. Each runs split over the devices (shard_map): a
 # device traces and shades its share of the chunk's tiles, dealt out in turn, on its core.
+# Only the traversal and the hits' gather (_hit_program) read the tree or the primitive table,
+# so only they are compiled again for a scene of another size bucket.
 
 _REP, _SPLIT, _SPLIT3 = P(), P(devices.AXIS), P(None, devices.AXIS)
 _RAYS = Rays(*(_SPLIT for _ in Rays._fields))
 _PASS = _KIND = _SPLIT  # every field (counters None without statistics) split alike
 _BOUNCE = _Bounce((_SPLIT,) * 3, (_SPLIT,) * 3, _SPLIT, _SPLIT)
+_HIT = HitPrims(_SPLIT, _SPLIT, _SPLIT)
 _POINT = ShadingPoint(
     Surface(*(_SPLIT for _ in Surface._fields)),
     (_SPLIT,) * 3,
@@ -227,7 +231,7 @@ def _program(body, in_specs, out_specs, *, shading=True):
 
 #: XLA-CPU compiler options for the shading programs: XLA's older kernel emitter compiles a
 #: kernel in about a third of the time of its newer one (15 ms of CPU per kernel, whatever its
-#: size), and the shading programs have ~90 kernels that each run a few times per chunk; it
+#: size), and the shading programs have ~90 kernels that each run once or a few times per level; it
 #: made the tree's frame compile 0.6 s shorter and its execute no slower. The traversal keeps
 #: the newer emitter: its loop runs 1.7x slower with the older one.
 _SHADING_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
@@ -270,7 +274,11 @@ def _trace_program(
             slots=lanes // width,
             counters=counters,
         )
-        packets = jnp.stack([jnp.sum((r.steps > 0).astype(jnp.int32)), jnp.sum(r.steps), r.idle])
+        if counters:
+            steps = r.steps
+            packets = jnp.stack([jnp.sum((steps > 0).astype(jnp.int32)), jnp.sum(steps), r.idle])
+        else:  # nothing counted: no reductions to compile (they were 7 kernels)
+            packets = jnp.zeros((3,), jnp.int32)
         return _Pass(r.t, r.prim, r.stats, packets[None])
 
     return _program(body, (_REP, _REP, _RAYS, _REP), _PASS, shading=False)
@@ -297,17 +305,28 @@ def _primary_program(per_ray: bool, n_devices: int):
 
 
 @functools.cache
+def _hit_program(n_devices: int):
+    """The primitive table's entries at a pass's hits: (prims, prim) -> :class:`HitPrims`,
+    (P * 64,) per field. The one shading step that reads the table: a scene of another size
+    recompiles only this gather (and the traversal), not the shading."""
+
+    def body(prims: PrimTable, prim):
+        return prims.at(prim.reshape(-1))
+
+    return _program(body, (_REP, _SPLIT), _HIT)
+
+
+@functools.cache
 def _shade_program(n_devices: int):
     """A level's hits ready for shading, and the reflected rays of the next level:
-    (surfaces, bounce, pass) -> (point, next bounce, next rays, the level's
-    :class:`_KindOut`, whether any reflected ray is cast (1,) per device)."""
+    (surfaces, bounce, pass, its :class:`HitPrims`) -> (point, next bounce, next rays, the
+    level's :class:`_KindOut`, whether any reflected ray is cast (1,) per device)."""
 
-    def body(surfaces: _Surfaces, b: _Bounce, r: _Pass):
+    def body(surfaces: _Surfaces, b: _Bounce, r: _Pass, at: HitPrims):
         shape = r.t.shape
         hit = b.active & (r.prim >= 0)
         flat = lambda a: a.reshape(-1)  # noqa: E731
-        prims = surfaces.prims
-        surf = surface_at(prims, flat(r.prim), *map(flat, b.o), *map(flat, b.d), flat(r.t))
+        surf = surface_of(at, *map(flat, b.o), *map(flat, b.d), flat(r.t))
         surf = jax.tree.map(lambda a: a.reshape(shape), surf)
         point = shading_point(surf, r.t, b.d, surfaces.materials, hit, surfaces.scene_size)
         # Reflected rays where the surface is specular.
@@ -321,7 +340,7 @@ def _shade_program(n_devices: int):
         return point, _Bounce(point.origin, d, active, weight), rays, kind, alive
 
     outs = (_POINT, _BOUNCE, _RAYS, _KIND, _SPLIT)
-    return _program(body, (_REP, _BOUNCE, _PASS), outs)
+    return _program(body, (_REP, _BOUNCE, _PASS, _HIT), outs)
 
 
 @functools.cache
@@ -403,6 +422,7 @@ class _Programs(NamedTuple):
     trace_primary: object  # camera rays in 8x8 packets
     trace_reflected: object | None  # None without reflections
     trace_shadow: object | None  # None without shadows
+    hit: object
     shade: object
     shadow: object | None
     light: object
@@ -532,12 +552,12 @@ class PreparedRender:
         self._chunks = [devices.split(c) for c in self._host_chunks]
         frame = _Frame(
             accel.tree,
+            accel.prims,
             _View(
                 np.asarray(camera_basis(scene.camera, width, height)),
                 np.asarray([width, height], np.int32),
             ),
             _Surfaces(
-                accel.prims,
                 MaterialTable.from_materials(scene.materials),
                 np.float32(scene.size()),
             ),
@@ -593,7 +613,7 @@ class PreparedRender:
     def _compile_programs(self) -> _Programs:
         s, n = self.settings, self._n_dev
         frame, chunk, flag = self._frame, self._chunks[0], self._any_hit[False]
-        tree, rows = frame.tree, frame.surfaces.prims.rows
+        tree, rows = frame.tree, frame.prims.rows
         color, kind = self._zeros
 
         def tracer(width, any_hit):
@@ -606,8 +626,9 @@ class PreparedRender:
         )
         camera = tracer(s.camera_width, None if s.camera_width == 1 else False)
         programs["trace_primary"], hits = _program_for(camera, tree, rows, rays, flag)
+        programs["hit"], at = _program_for(_hit_program(n), frame.prims, hits.prim)
         programs["shade"], (point, _, reflected, _, _) = _program_for(
-            _shade_program(n), frame.surfaces, bounce, hits
+            _shade_program(n), frame.surfaces, bounce, hits, at
         )
         if s.depth > 0:
             fn = tracer(s.reflection_width, None if s.reflection_width == 1 else False)
@@ -643,7 +664,7 @@ class PreparedRender:
         The only wait: after queueing a level's shadow rays, whether any of its hits reflects
         a ray; when none does, the deeper levels are not traced (their statistics are zero)."""
         pr, s, f = self._programs, self.settings, self._frame
-        tree, rows = f.tree, f.surfaces.prims.rows
+        tree, rows = f.tree, f.prims.rows
         closest, any_hit = self._any_hit[False], self._any_hit[True]
         zero_color, zero_kind = self._zeros
         color = zero_color
@@ -653,7 +674,8 @@ class PreparedRender:
         traced = []
         lights = [zero_kind] * (self._num_lights if s.shadows else 0)
         for level in range(s.depth + 1):
-            point, reflected, reflected_rays, kind, alive = pr.shade(f.surfaces, bounce, hits)
+            at = pr.hit(f.prims, hits.prim)
+            point, reflected, reflected_rays, kind, alive = pr.shade(f.surfaces, bounce, hits, at)
             traced.append(kind)
             # Each light's direct light at the level's hits (its shadow rays traced first).
             direct = zero_color
