@@ -26,7 +26,16 @@ import sys
 
 import numpy as np
 
-__all__ = ["configure", "count", "platform", "mesh", "interleave", "deinterleave", "replicate", "split"]
+__all__ = [
+    "configure",
+    "count",
+    "platform",
+    "mesh",
+    "interleave",
+    "deinterleave",
+    "replicate",
+    "split",
+]
 
 AXIS = "packets"
 
