@@ -7,7 +7,8 @@
   ``shapes.nff``, the compile of a second scene of the same primitive kinds (triangles), one
   within the padded sizes of small scenes and one beyond them (another size bucket);
 * ``frame cold`` / ``frame warm``: ``prepare_render(...).compile()`` of a full 1024x1024
-  frame (depth 3, shadows) in a fresh process, with an empty cache and with a filled one;
+  frame (depth 3, shadows) in a fresh process, with an empty cache and with the one it filled
+  (``--repeats`` pairs, each with a cache of its own);
 * ``frames`` (``--frames``): the steady-state execute time of the paper's three scenes at
   1024x1024 (KD; compile excluded), so that no change trades frame speed away unseen.
 
@@ -120,11 +121,14 @@ def measure(src: str, repeats: int, frames: bool, log) -> dict:
             runs = [_json_line(_run(["-c", code], src, None)[1]) for _ in range(repeats)]
             out[f"second_{which}"] = runs
         for name in ("tree", "balls"):
-            log(f"frame compile {name}")
-            cache = os.path.join(tmp, f"frame-{name}")
             code = _COMPILE_FRAME.format(name=name)
-            out[f"frame_cold_{name}"] = _json_line(_run(["-c", code], src, cache)[1])["compile"]
-            out[f"frame_warm_{name}"] = _json_line(_run(["-c", code], src, cache)[1])["compile"]
+            cold, warm = [], []
+            for i in range(repeats):
+                log(f"frame compile {name} {i + 1}/{repeats}")
+                cache = os.path.join(tmp, f"frame-{name}-{i}")
+                cold.append(_json_line(_run(["-c", code], src, cache)[1])["compile"])
+                warm.append(_json_line(_run(["-c", code], src, cache)[1])["compile"])
+            out[f"frame_cold_{name}"], out[f"frame_warm_{name}"] = cold, warm
     if frames:
         log("frames")
         out["frames"] = _json_line(_run(["-c", _FRAMES.format(repeats=repeats)], src, None)[1])
@@ -141,6 +145,11 @@ def src_commit(src: str) -> str | None:
     commit = git("rev-parse", "--short", "HEAD")
     dirty = git("status", "--porcelain", "--untracked-files=no", ".")
     return None if commit is None else commit + ("+" if dirty else "")
+
+
+def _runs(x) -> list:
+    """A figure's runs (results written before 2026-12-13 hold one number, not a list)."""
+    return x if isinstance(x, list) else [x]
 
 
 def report(label: str, src: str, r: dict) -> str:
@@ -172,10 +181,14 @@ def report(label: str, src: str, r: dict) -> str:
                     ]
                     for k in ("second_small", "second_large")
                 ),
-                ["full frame compile, tree, cold", common.fmt_s(r["frame_cold_tree"]), 1],
-                ["full frame compile, tree, warm cache", common.fmt_s(r["frame_warm_tree"]), 1],
-                ["full frame compile, balls, cold", common.fmt_s(r["frame_cold_balls"]), 1],
-                ["full frame compile, balls, warm cache", common.fmt_s(r["frame_warm_balls"]), 1],
+                *(
+                    [f"full frame compile, {name}, {how}", common.fmt_s(med(runs)), len(runs)]
+                    for name in ("tree", "balls")
+                    for how, runs in (
+                        ("cold", _runs(r[f"frame_cold_{name}"])),
+                        ("warm cache", _runs(r[f"frame_warm_{name}"])),
+                    )
+                ),
             ],
         ),
     ]
