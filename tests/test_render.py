@@ -487,3 +487,34 @@ def test_smooth_patch_is_lit_with_interpolated_normals():
             np.testing.assert_allclose(img[j, i], want, rtol=2e-4, atol=2e-5)
             checked += np.abs(want - flat).max() > 0.02  # differs from flat shading
     assert checked > 30
+
+
+def test_a_scene_of_another_size_recompiles_only_the_traversal_and_the_hits_gather(
+    lambert_scene,
+):
+    """Shading reads the hit primitives' entries (HitPrims), never the primitive table, so a
+    scene of another size bucket shares every shading program; and it shades its hits alike."""
+    from jaxrt import devices, whitted
+
+    first = jaxrt.render(lambert_scene, accel="none")
+    # 300 more spheres behind the camera: the brute-force table grows from 128 to 512 rows.
+    far = [[x, y, 20.0, 0.1] for x in range(-10, 10) for y in range(15)]
+    bigger = Scene.build(
+        spheres=[[0, 0, 0, 1], *far],
+        materials=lambert_scene.materials,
+        lights=lambert_scene.light_position.T,
+        light_colors=lambert_scene.light_color.T,
+        background=(0.1, 0.2, 0.3),
+        camera=lambert_scene.camera,
+    )
+    before = set(whitted._COMPILED)
+    second = jaxrt.render(bigger, accel="none")
+    new = {key[0] for key in set(whitted._COMPILED) - before}
+    n = devices.count()
+    assert whitted._hit_program(n) in new
+    shading = [whitted._shade_program(n), whitted._light_program(True, n)]
+    shading += [whitted._composite_program(n), whitted._shadow_program(True, n)]
+    shading += [whitted._shadow_program(False, n), whitted._primary_program(True, n)]
+    shading += [whitted._primary_program(False, n)]
+    assert not new & set(shading)
+    np.testing.assert_allclose(second.image, first.image, rtol=1e-5, atol=1e-6)
