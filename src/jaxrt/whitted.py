@@ -117,7 +117,7 @@ class RenderSettings(NamedTuple):
     camera_width: int  # packet width of camera rays (64 or 1)
     reflection_width: int  # packet width of reflected rays (64 or 1)
     shadow_width: int  # packet width of shadow rays (64 or 1)
-    slots: int  # at most this many packets of 64 rays in flight per device
+    slots: int  # at most this many packets of 64 rays in flight per device (see _lanes)
     stats: bool  # count the per-ray traversal statistics
     progress: bool  # show a progress bar
 
@@ -493,6 +493,28 @@ def _finish(future):
         raise
 
 
+#: Rays traced one by one in flight per device, at most: 4096 made the tree's and the
+#: sphereflake's 1024x1024 frames 1-2 % slower than 2048, and 1024 no faster.
+PER_RAY_LANES = 2048
+
+
+def _lanes(width: int, rays: int, slots: int) -> int:
+    """Rays in flight per device in a traversal of packets of ``width`` rays, for a chunk of
+    ``rays`` rays per device: packets of 64 keep ``rays / 64`` within [512, ``slots`` * 64],
+    rays one by one ``rays / 16`` within [512, :data:`PER_RAY_LANES`] (and ``slots`` * 64).
+
+    Fewer lanes than that leave a loop step's fixed cost (~18 us a step of 8x8 packets, on
+    top of ~1.1 us per packet) to few rays; more leave the pass's tail to few busy slots. At
+    1024x1024 (524,288 rays per device) packets get 8192 lanes, 4x what they had: tree and
+    sphereflake frames 3-4 % faster; at 512x512 they keep 2048 (8192 was 7 % slower there).
+    """
+    if width == 1:
+        n = min(max(8 * PACKET, rays // 16), PER_RAY_LANES, slots * PACKET)
+    else:
+        n = min(max(8 * PACKET, rays // 64), slots * PACKET)
+    return int(n - n % PACKET)
+
+
 def _resolve_accel(scene: Scene, accel) -> Accel:
     if isinstance(accel, Accel):
         return accel
@@ -571,10 +593,8 @@ class PreparedRender:
         self._any_hit = {False: closest, True: any_hit}
         self._light_ids = devices.replicate([np.int32(i) for i in range(self._num_lights)])
         packets = self._host_chunks[0].shape[0]
-        # Rays in flight per device: the chunk's rays / 16, within [512, slots * 64].
         per_device = packets * PACKET // self._n_dev
-        self._lanes = int(min(settings.slots * PACKET, max(8 * PACKET, per_device // 16)))
-        self._lanes -= self._lanes % PACKET
+        self._lanes = {w: _lanes(w, per_device, settings.slots) for w in (1, PACKET)}
         mesh = devices.mesh()
         zero = np.zeros((packets, PACKET), np.int32)
         self._zeros = _Zeros(
@@ -617,7 +637,7 @@ class PreparedRender:
         color, kind = self._zeros
 
         def tracer(width, any_hit):
-            return _trace_program(s.trace, width, self._lanes, any_hit, s.stats, n)
+            return _trace_program(s.trace, width, self._lanes[width], any_hit, s.stats, n)
 
         # Queue each program (traced here, compiled in the background), in the order of use.
         programs = {}
@@ -774,7 +794,7 @@ def prepare_render(
     camera_packets: bool | None = None,
     reflection_packets: bool = False,
     shadow_packets: bool = False,
-    slots: int = 32,
+    slots: int = 128,
     stats: bool = False,
     progress: bool | None = None,
 ) -> PreparedRender:
@@ -842,7 +862,7 @@ def render(
     camera_packets: bool | None = None,
     reflection_packets: bool = False,
     shadow_packets: bool = False,
-    slots: int = 32,
+    slots: int = 128,
     stats: bool = False,
     progress: bool | None = None,
 ) -> RenderResult:
@@ -872,9 +892,10 @@ def render(
             (the default) the counters are left out of the compiled traversal, which then
             compiles about 10 % faster and runs up to 4 % faster, and ``result.stats`` is None
             (``result.rays``, the rays cast, is there either way).
-        slots: at most this many packets of 64 rays in flight per traversal and device;
-            fewer when a chunk has fewer than 16 times as many rays (a small image's passes
-            would otherwise be all start-up and tail).
+        slots: at most this many packets of 64 rays in flight per device in a traversal of
+            8x8 packets (rays traced one by one: at most :data:`PER_RAY_LANES`, and
+            ``slots`` * 64); fewer when a chunk has fewer than 64 times as many rays (16 times
+            per ray), since a small image's passes would otherwise be all start-up and tail.
         progress: show a progress bar (one tick per finished tracing pass: the camera rays,
             each reflection level, each light's shadow rays at each level); default: when
             stderr is a terminal.
