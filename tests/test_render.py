@@ -518,3 +518,17 @@ def test_a_scene_of_another_size_recompiles_only_the_traversal_and_the_hits_gath
     shading += [whitted._primary_program(False, n)]
     assert not new & set(shading)
     np.testing.assert_allclose(second.image, first.image, rtol=1e-5, atol=1e-6)
+
+
+def test_rays_in_flight_follow_the_chunk():
+    """Packets of camera rays: a chunk's rays / 64 within [512, slots * 64]; rays one by one:
+    rays / 16 within [512, PER_RAY_LANES] (whitted._lanes)."""
+    from jaxrt.whitted import PER_RAY_LANES, _lanes
+
+    per_device_1024 = 1024 * 1024 // 2
+    assert _lanes(64, per_device_1024, 128) == 8192
+    assert _lanes(1, per_device_1024, 128) == PER_RAY_LANES == 2048
+    assert _lanes(64, 512 * 512 // 2, 128) == 2048
+    assert _lanes(64, per_device_1024, 32) == 2048  # slots caps both
+    assert _lanes(1, per_device_1024, 4) == 256
+    assert _lanes(64, 128 * 128 // 2, 128) == _lanes(1, 128 * 128 // 2, 128) == 512

@@ -113,7 +113,7 @@ class _Slots(NamedTuple):
     best: jax.Array  # (S, W) nearest hit so far (tmax while none)
     prim: jax.Array  # (S, W) its primitive, -1 while none
     done: jax.Array  # (S,) the slot's packet is finished (or the slot is empty)
-    steps: jax.Array  # (S,) loop iterations since the packet was loaded
+    steps: jax.Array | None  # (S,) loop iterations since the packet was loaded (counted)
     stats: Counters | None  # (S, W); None without counters
 
 
@@ -123,7 +123,7 @@ class _Outputs(NamedTuple):
     t: jax.Array
     prim: jax.Array
     stats: Counters | None
-    steps: jax.Array
+    steps: jax.Array | None  # None without counters
 
 
 class _Loop(NamedTuple):
@@ -216,7 +216,7 @@ def _no_outputs(shape, counters: bool) -> _Outputs:
         t=jnp.full(shape, jnp.inf, jnp.float32),
         prim=jnp.full(shape, -1, jnp.int32),
         stats=Counters(*(zeros for _ in COUNTERS)) if counters else None,
-        steps=jnp.zeros(shape[:1], jnp.int32),
+        steps=jnp.zeros(shape[:1], jnp.int32) if counters else None,
     )
 
 
@@ -232,7 +232,7 @@ def _write(out: _Outputs, done, ids, best, prim, stats, steps) -> _Outputs:
         t=put(out.t, jnp.where(prim >= 0, best, jnp.inf)),
         prim=put(out.prim, prim),
         stats=None if stats is None else Counters(*map(put, out.stats, stats)),
-        steps=put(out.steps, steps),
+        steps=None if steps is None else put(out.steps, steps),
     )
 
 
@@ -362,7 +362,7 @@ def trace_rays(
             best=jnp.where(g, ray.tmax, s.best),
             prim=jnp.where(g, -1, s.prim),
             done=~gets & free,
-            steps=jnp.where(gets, 0, s.steps),
+            steps=jnp.where(gets, 0, s.steps) if counters else None,
             stats=Counters(*(jnp.where(g, zero, c) for c in s.stats)) if counters else None,
         )
         return _Loop(slots_, nxt, loop.idle, out)
@@ -480,7 +480,7 @@ def trace_rays(
             stk=stk,
             sp=sp,
             done=s.done | finished,
-            steps=s.steps + i(active) if counters else s.steps,
+            steps=s.steps + i(active) if counters else None,
             stats=c,
         )
         idle = loop.idle + jnp.sum(i(s.done)) if counters else loop.idle
@@ -504,7 +504,7 @@ def trace_rays(
             best=zf,
             prim=zi - 1,
             done=jnp.ones((S,), bool),
-            steps=zs,
+            steps=zs if counters else None,
             stats=Counters(*(zi for _ in COUNTERS)) if counters else None,
         ),
         next=jnp.asarray(0, i32),
@@ -521,7 +521,8 @@ def trace_rays(
     # The last packets' results (no refill after the loop: only the writes).
     state = lax.while_loop(cond, body, state)
     o = write(state)
-    return TraceResult(o.t, o.prim, o.stats, o.steps, state.idle)
+    steps = o.steps if counters else jnp.zeros((P,), i32)
+    return TraceResult(o.t, o.prim, o.stats, steps, state.idle)
 
 
 class _Lanes(NamedTuple):
@@ -541,7 +542,7 @@ class _Lanes(NamedTuple):
     stack: jax.Array  # (S, D, 3) int32: far child, the float32 bits of its lo and hi
     best: jax.Array
     prim: jax.Array
-    steps: jax.Array
+    steps: jax.Array | None  # None without counters
     stats: Counters | None
 
     @property
@@ -612,7 +613,7 @@ def _trace_single(
             stack=s.stack,
             best=jnp.where(gets, ray.tmax, s.best),
             prim=jnp.where(gets, -1, s.prim),
-            steps=jnp.where(gets, 0, s.steps),
+            steps=jnp.where(gets, 0, s.steps) if counters else None,
             stats=Counters(*(jnp.where(gets, zero, c) for c in s.stats)) if counters else None,
         )
         return _SingleLoop(lanes, nxt, loop.idle, out)
@@ -725,7 +726,7 @@ def _trace_single(
             stack=stack_,
             best=best,
             prim=prim,
-            steps=s.steps + i(live) if counters else s.steps,
+            steps=s.steps + i(live) if counters else None,
             stats=c,
         )
         idle = loop.idle + jnp.sum(i(s.done)) if counters else loop.idle
@@ -747,7 +748,7 @@ def _trace_single(
             stack=jnp.zeros((S, D, 3), i32),
             best=zf,
             prim=zi - 1,
-            steps=zi,
+            steps=zi if counters else None,
             stats=Counters(*(zi for _ in COUNTERS)) if counters else None,
         ),
         next=jnp.asarray(0, i32),
@@ -770,6 +771,6 @@ def _trace_single(
         col(o.t),
         col(o.prim),
         Counters(*map(col, o.stats)) if counters else None,
-        o.steps,
+        o.steps if counters else jnp.zeros((P,), i32),
         state.idle,
     )
