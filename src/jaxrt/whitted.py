@@ -644,6 +644,14 @@ class PreparedRender:
         programs["primary"], (rays, bounce) = _program_for(
             _primary_program(s.camera_width == 1, n), frame.view, chunk
         )
+        per_ray = (s.depth > 0 and s.reflection_width == 1) or (
+            s.shadows and self._num_lights and s.shadow_width == 1
+        )
+        if per_ray and s.camera_width != 1:
+            # The per-ray traversal (reflected and shadow rays: (P, 64) per field) is queued
+            # next, before the camera rays' packets: the two largest compiles start together.
+            like = Rays(*(rays.dx for _ in Rays._fields))
+            programs["trace_per_ray"], _ = _program_for(tracer(1, None), tree, rows, like, flag)
         camera = tracer(s.camera_width, None if s.camera_width == 1 else False)
         programs["trace_primary"], hits = _program_for(camera, tree, rows, rays, flag)
         programs["hit"], at = _program_for(_hit_program(n), frame.prims, hits.prim)
