@@ -231,7 +231,7 @@ def _program(body, in_specs, out_specs, *, shading=True):
 
 #: XLA-CPU compiler options for the shading programs: XLA's older kernel emitter compiles a
 #: kernel in about a third of the time of its newer one (15 ms of CPU per kernel, whatever its
-#: size), and the shading programs have ~90 kernels that each run once or a few times per level; it
+#: size), and the shading programs have ~70 kernels that each run once or a few times per level; it
 #: made the tree's frame compile 0.6 s shorter and its execute no slower. The traversal keeps
 #: the newer emitter: its loop runs 1.7x slower with the older one.
 _SHADING_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
@@ -307,8 +307,8 @@ def _primary_program(per_ray: bool, n_devices: int):
 @functools.cache
 def _hit_program(n_devices: int):
     """The primitive table's entries at a pass's hits: (prims, prim) -> :class:`HitPrims`,
-    (P * 64,) per field. The one shading step that reads the table: a scene of another size
-    recompiles only this gather (and the traversal), not the shading."""
+    one row per ray ((P * 64, ...) per field). The one shading step that reads the table: a
+    scene of another size recompiles only this gather (and the traversal), not the shading."""
 
     def body(prims: PrimTable, prim):
         return prims.at(prim.reshape(-1))
