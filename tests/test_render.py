@@ -512,11 +512,14 @@ def test_a_scene_of_another_size_recompiles_only_the_traversal_and_the_hits_gath
     new = {key[0] for key in set(whitted._COMPILED) - before}
     n = devices.count()
     assert whitted._hit_program(n) in new
-    shading = [whitted._shade_program(n), whitted._light_program(True, n)]
-    shading += [whitted._composite_program(n), whitted._shadow_program(True, n)]
-    shading += [whitted._shadow_program(False, n), whitted._primary_program(True, n)]
-    shading += [whitted._primary_program(False, n)]
-    assert not new & set(shading)
+    shading = {
+        whitted._shade_program(n),
+        whitted._light_program(True, n),
+        whitted._composite_program(n),
+        *(whitted._shadow_program(per_ray, n) for per_ray in (True, False)),
+        *(whitted._primary_program(per_ray, n) for per_ray in (True, False)),
+    }
+    assert not new & shading
     np.testing.assert_allclose(second.image, first.image, rtol=1e-5, atol=1e-6)
 
 
