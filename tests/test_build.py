@@ -437,6 +437,51 @@ def test_clipping_reduces_references():
     assert clipped.stats.references_per_primitive < boxed.stats.references_per_primitive
 
 
+def _clipped_polygon(corners, axis, s, keep_left):
+    """The part of one triangle on one side of ``x[axis] = s`` (Sutherland-Hodgman, one
+    plane, scalar): its vertices, (M, 3)."""
+    side = (lambda q: q[axis] <= s) if keep_left else (lambda q: q[axis] >= s)
+    out = []
+    for i in range(3):
+        a, b = corners[i], corners[(i + 1) % 3]
+        if side(a):
+            out.append(a)
+        if (a[axis] - s) * (b[axis] - s) < 0:
+            t = (a[axis] - s) / (a[axis] - b[axis])
+            q = a + t * (b - a)
+            q[axis] = s
+            out.append(q)
+    return np.array(out).reshape(-1, 3)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31),
+    k=st.integers(1, 12),
+    on_plane=st.booleans(),
+)
+def test_clip_triangles_to_plane_bounds_each_part(seed, k, on_plane):
+    rng = np.random.default_rng(seed)
+    tris = rng.normal(size=(3, 3, k)) * rng.choice([1e-3, 1.0, 1e3])
+    axis = rng.integers(0, 3, k)
+    s = tris[rng.integers(0, 3, k), axis, np.arange(k)] if on_plane else rng.normal(size=k)
+    eps = 1e-9
+    tri = rng.permutation(k)
+    other, *parts = _level.clip_triangles_to_plane(tris.reshape(-1), tri, axis, s, eps)
+    for j in range(tri.size):
+        corners = tris[:, :, tri[j]]
+        assert sorted(other[:, j]) == sorted(set(range(3)) - {axis[j]})
+        for keep_left, (lo, hi) in ((True, parts[:2]), (False, parts[2:])):
+            poly = _clipped_polygon(corners, axis[j], s[j], keep_left)
+            if not len(poly):
+                assert np.all(lo[:, j] == np.inf) and np.all(hi[:, j] == -np.inf)
+                continue
+            want_lo = poly[:, other[:, j]].min(axis=0) - eps
+            want_hi = poly[:, other[:, j]].max(axis=0) + eps
+            np.testing.assert_allclose(lo[:, j], want_lo, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(hi[:, j], want_hi, rtol=1e-12, atol=1e-12)
+
+
 def test_split_values_are_float32_and_inside_boxes():
     scene = random_scene(11, 300, 300, "random")
     for build in BUILDERS.values():

@@ -178,7 +178,7 @@ class Prepared:
     def __init__(self, scene):
         self.num_prims = n = int(scene.num_primitives)
         self.num_triangles = int(scene.num_triangles)
-        self.tri_vertices = scene.tri_vertices
+        self.tri_flat = np.ascontiguousarray(scene.tri_vertices, np.float64).reshape(-1)
         if n == 0:
             lo, hi = scene.bounds()
             self.lo, self.hi = round_out_f32(lo, hi)
@@ -196,36 +196,57 @@ class Prepared:
         self.lo, self.hi = round_out_f32(slo - 2 * eps, shi + 2 * eps)
 
 
-def clip_triangles_to_plane(v, axis, s, eps):
-    """Bounds of the two parts of triangles cut by the planes ``x[axis] = s``.
+def clip_triangles_to_plane(vertices, tri, axis, s, eps):
+    """Bounds of the two parts of triangles cut by the planes ``x[axis] = s``, on the two
+    axes other than the plane's.
 
-    ``v``: corners (3 corners, 3 axes, K); ``axis``: (K,); ``s``: (K,). Returns
-    ``(left_lo, left_hi, right_lo, right_hi)``, each (3, K), padded by ``eps``. A part that is
-    empty gets lo = +inf, hi = -inf.
+    ``vertices``: all triangle corners, flat, as ``Scene.tri_vertices.reshape(-1)`` (corner,
+    axis, triangle); ``tri``: the triangles (K,); ``axis``: (K,); ``s``: (K,). Returns
+    ``(other, left_lo, left_hi, right_lo, right_hi)``: ``other`` (2, K) the axes
+    ``(axis + 1) % 3`` and ``(axis + 2) % 3``, and the parts' bounds on them, each (2, K),
+    padded by ``eps``; a part that is empty gets lo = +inf, hi = -inf. (On the plane's axis a
+    part's bounds are the triangle's, cut at ``s``.)
     """
-    k = v.shape[2]
-    cols = np.arange(k)
-    d = v[:, axis, cols] - s  # (3 corners, K)
+    k = tri.size
+    t_all = vertices.size // 9
     inf = np.inf
-    # Candidate points: 3 corners and 3 edge/plane intersections.
-    i0 = np.array([0, 1, 2])
-    i1 = np.array([1, 2, 0])
-    da, db = d[i0], d[i1]  # (3 edges, K)
-    crosses = (da * db) < 0
-    denom = np.where(crosses, da - db, 1.0)
-    t = np.where(crosses, da / denom, 0.0)  # (3 edges, K)
-    p = v[i0] + t[:, None, :] * (v[i1] - v[i0])  # (3 edges, 3 axes, K)
-    p[:, axis, cols] = s  # exactly on the plane
+    # Gather the corners: coordinate on the plane's axis (3, K) and on the other two (3, 2, K)
+    other = np.stack([(axis + 1) % 3, (axis + 2) % 3])
+    corner = (3 * t_all) * np.arange(3)
+    d = vertices[corner[:, None] + (axis * t_all + tri)[None, :]]
+    d -= s
+    w = vertices[corner[:, None, None] + (other * t_all + tri)[None]]
+    # Corners on each side: +inf / -inf added to the others, then the min / max of three
+    pen_l = np.where(d <= 0, 0.0, inf)[:, None, :]
+    pen_r = np.where(d >= 0, 0.0, inf)[:, None, :]
     out = []
-    for keep in (d <= 0, d >= 0):
-        mask_c = keep[:, None, :]
-        mask_e = crosses[:, None, :]
-        lo = np.minimum(np.where(mask_c, v, inf).min(axis=0), np.where(mask_e, p, inf).min(axis=0))
-        hi = np.maximum(
-            np.where(mask_c, v, -inf).max(axis=0), np.where(mask_e, p, -inf).max(axis=0)
-        )
-        out += [lo - eps, hi + eps]
-    return tuple(out)
+    buf = np.empty_like(w)
+    for pen in (pen_l, pen_r):
+        np.add(w, pen, out=buf)
+        lo = np.minimum(np.minimum(buf[0], buf[1]), buf[2])
+        np.subtract(w, pen, out=buf)
+        hi = np.maximum(np.maximum(buf[0], buf[1]), buf[2])
+        out += [lo, hi]
+    # Where edges (0 1), (1 2), (2 0) cross the plane: points on both parts
+    nxt = [1, 2, 0]
+    db = d[nxt]
+    crosses = (d * db) < 0
+    t = d / np.where(crosses, d - db, 1.0)
+    p = w[nxt]
+    p -= w
+    p *= t[:, None, :]
+    p += w
+    pen = np.where(crosses, 0.0, inf)[:, None, :]
+    np.add(p, pen, out=buf)
+    e_lo = np.minimum(np.minimum(buf[0], buf[1]), buf[2])
+    np.subtract(p, pen, out=buf)
+    e_hi = np.maximum(np.maximum(buf[0], buf[1]), buf[2])
+    for i in (0, 2):
+        np.minimum(out[i], e_lo, out=out[i])
+        out[i] -= eps
+        np.maximum(out[i + 1], e_hi, out=out[i + 1])
+        out[i + 1] += eps
+    return (other, *out)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -658,7 +679,7 @@ class LevelBuilder:
         new_lo[a_sp, 2 * col + 1] = split[sp]
         # Scatter both sides into the children's blocks (left child 2k, right child 2k + 1):
         # compute each reference's destination, invert it into a gather index, then gather
-        # the parent arrays row by row (1-D gathers are several times faster than 2-D ones).
+        # the parent arrays (``np.take`` along an axis: about half the time of ``box[:, src]``).
         il, ir = idx[go_l], idx[go_r]
         counts = np.empty(2 * n_split, np.int64)
         counts[0::2], counts[1::2] = nl_k, nr_k
@@ -673,9 +694,7 @@ class LevelBuilder:
         new_node = np.repeat(np.arange(2 * n_split), counts)
         new_box = None
         if self.carry_bounds:
-            new_box = np.empty((6, total), np.float32)
-            for row in range(6):
-                np.take(level.box[row], src, out=new_box[row])
+            new_box = np.take(level.box, src, axis=1)
             # Clip the bounds to the child on the split axis.
             nf = new_box.reshape(-1)
             pos = dest_l + np.repeat((a_sp + 3) * total, nl_k)
@@ -695,7 +714,8 @@ class LevelBuilder:
                         r_prim[idx[b]], ax_b, cls.s_i[b].astype(np.float64), d_l, d_r, new_box
                     )
                     if valid is not None:
-                        new_box, new_prim = new_box[:, valid], new_prim[valid]
+                        new_box = np.compress(valid, new_box, axis=1)
+                        new_prim = new_prim[valid]
                         new_node = new_node[valid]
                         counts = np.bincount(new_node, minlength=2 * n_split)
         return Level(
@@ -717,19 +737,24 @@ class LevelBuilder:
         "perfect split").
         """
         prep = self.prep
-        v = prep.tri_vertices[:, :, tri]
-        llo, lhi, rlo, rhi = clip_triangles_to_plane(v, ax, s, prep.eps)
+        other, llo, lhi, rlo, rhi = clip_triangles_to_plane(prep.tri_flat, tri, ax, s, prep.eps)
+        # Only the two axes off the plane change: on the plane's axis the child bounds are
+        # already the reference's bounds cut at the plane.
+        total = new_box.shape[1]
+        flat = new_box.reshape(-1)
         valid = None
         for d, clo, chi in ((d_l, llo, lhi), (d_r, rlo, rhi)):
-            clo, chi = round_out_f32(np.maximum(clo, -3e38), np.minimum(chi, 3e38))
-            nlo = np.maximum(new_box[:3, d], clo)
-            nhi = np.minimum(new_box[3:, d], chi)
-            ok = np.all(nlo <= nhi, axis=0)
-            new_box[:3, d] = np.where(ok, nlo, new_box[:3, d])
-            new_box[3:, d] = np.where(ok, nhi, new_box[3:, d])
+            at_lo = other * total + d
+            at_hi = at_lo + 3 * total
+            old_lo, old_hi = flat[at_lo], flat[at_hi]
+            nlo = np.maximum(old_lo, _round_out_f32(np.maximum(clo, -3e38), -1))
+            nhi = np.minimum(old_hi, _round_out_f32(np.minimum(chi, 3e38), 1))
+            ok = (nlo[0] <= nhi[0]) & (nlo[1] <= nhi[1])
+            flat[at_lo] = np.where(ok, nlo, old_lo)
+            flat[at_hi] = np.where(ok, nhi, old_hi)
             if not ok.all():
                 if valid is None:
-                    valid = np.ones(new_box.shape[1], bool)
+                    valid = np.ones(total, bool)
                 valid[d[~ok]] = False
         return valid
 
