@@ -207,7 +207,6 @@ def clip_triangles_to_plane(vertices, tri, axis, s, eps):
     padded by ``eps``; a part that is empty gets lo = +inf, hi = -inf. (On the plane's axis a
     part's bounds are the triangle's, cut at ``s``.)
     """
-    k = tri.size
     t_all = vertices.size // 9
     inf = np.inf
     # Gather the corners: coordinate on the plane's axis (3, K) and on the other two (3, 2, K)
