@@ -595,7 +595,6 @@ class LevelBuilder:
         seq = np.arange(tot)
         first_ref = start[sp] - _excl(ns)
         idx = np.repeat(first_ref, ns) + seq
-        ref_rank = np.repeat(np.arange(sp.size), ns)
         s_sp = split[sp].astype(np.float32)
         s_i = np.repeat(s_sp, ns)
         # Each reference's lower bound on its node's axis, then (3 rows on) its upper bound.
@@ -609,8 +608,10 @@ class LevelBuilder:
         where_l += 3 * (r if self.carry_bounds else n_prims)
         go_r = flat[where_l] >= s_i
         del where_l
-        nl_k = np.bincount(ref_rank[go_l], minlength=sp.size)
-        nr_k = np.bincount(ref_rank[go_r], minlength=sp.size)
+        # References per child: segment sums (every split node has references)
+        seg = _excl(ns)
+        nl_k = np.add.reduceat(go_l, seg, dtype=np.intp) if sp.size else ns.copy()
+        nr_k = np.add.reduceat(go_r, seg, dtype=np.intp) if sp.size else ns.copy()
         return _Classified(
             sp=sp, ns=ns, s_sp=s_sp, idx=idx, s_i=s_i, go_l=go_l, go_r=go_r, nl_k=nl_k, nr_k=nr_k
         )
@@ -703,11 +704,12 @@ class LevelBuilder:
             del pos
             # Clip the triangles that straddle the plane to each side ("perfect splits").
             if self.clip_triangles and self.prep.num_triangles:
-                both = go_l & go_r & (r_prim[idx] < self.prep.num_triangles)
-                if both.any():
-                    b = np.flatnonzero(both)
-                    d_l = dest_l[(np.cumsum(go_l) - 1)[b]]
-                    d_r = dest_r[(np.cumsum(go_r) - 1)[b]]
+                b = np.flatnonzero(go_l & go_r)
+                b = b[r_prim[idx[b]] < self.prep.num_triangles]
+                if b.size:
+                    # Their columns in each child: their ranks among that side's references
+                    d_l = dest_l[np.searchsorted(il, idx[b])]
+                    d_r = dest_r[np.searchsorted(ir, idx[b])]
                     ax_b = np.repeat(a_sp, ns)[b]
                     valid = self._clip(
                         r_prim[idx[b]], ax_b, cls.s_i[b].astype(np.float64), d_l, d_r, new_box

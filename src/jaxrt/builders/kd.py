@@ -119,29 +119,43 @@ def _choose_binned(sah: SahCost, nodes, nbk, nax, n, node_lo, node_hi, sa, r_lo,
     s_cnt = cnt[seg_node]
     seg_of = np.repeat(first_seg[None, :], 3, axis=0) + np.where(one, 0, np.arange(3)[:, None])
     uses = ~one[None, :] | (np.arange(3)[:, None] == longest[None, :])
-    hl = np.zeros(total, np.int64)
-    hh = np.zeros(total, np.int64)
     m = n.size
+    refs = r_lo.shape[1]
+    # One key per (reference, binned axis, bound): lower bounds' keys first, then the upper
+    # bounds' (offset by ``total``), counted by a single ``bincount``.
+    sels = [np.flatnonzero(uses[a]) for a in range(3)]
+    sizes = [int(cnt[sel].sum()) for sel in sels]
+    half = sum(sizes)
+    keys = np.empty(2 * half, np.int64)
+    at = 0
     for a in range(3):
-        sel = np.flatnonzero(uses[a])
-        if not sel.size:
+        sel, size = sels[a], sizes[a]
+        if not size:
             continue
-        gmask = np.zeros(m, bool)
-        gmask[nodes[sel]] = True
-        rmask = np.repeat(gmask, n)
         c = cnt[sel]
         sg = seg_of[a, sel]
         off = np.repeat(lo[a, sel].astype(f32), c)
         sc = np.repeat(s_scale[sg], c)
         base = np.repeat(s_start[sg], c)
-        for rows, h in ((r_lo, hl), (r_hi, hh)):
-            t = rows[a][rmask]
-            t -= off
+        if size == refs:  # every reference of the level: no selection
+            rmask = None
+        else:
+            gmask = np.zeros(m, bool)
+            gmask[nodes[sel]] = True
+            rmask = np.repeat(gmask, n)
+        for rows, first_key, shift in ((r_lo, at, 0), (r_hi, half + at, total)):
+            t = rows[a] - off if rmask is None else np.subtract(rows[a][rmask], off)
             t *= sc
-            key = t.astype(np.int64)
+            key = keys[first_key : first_key + size]
+            np.copyto(key, t, casting="unsafe")  # truncation: t >= 0
             key += base
-            h += np.bincount(key, minlength=total)
-        del t, key, off, sc, base, rmask
+            if shift:
+                key += shift
+        at += size
+        del t, off, sc, base, rmask
+    h = np.bincount(keys, minlength=2 * total)
+    del keys
+    hl, hh = h[:total], h[total:]
     # Counts at the boundary after each slot.
     cl = np.cumsum(hl)
     ch = np.cumsum(hh)
