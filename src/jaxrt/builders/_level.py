@@ -695,24 +695,31 @@ class LevelBuilder:
         new_box = None
         if self.carry_bounds:
             new_box = np.take(level.box, src, axis=1)
-            # Clip the bounds to the child on the split axis.
-            nf = new_box.reshape(-1)
-            pos = dest_l + np.repeat((a_sp + 3) * total, nl_k)
-            nf[pos] = np.minimum(nf[pos], np.repeat(cls.s_sp, nl_k))
-            pos = dest_r + np.repeat(a_sp * total, nr_k)
-            nf[pos] = np.maximum(nf[pos], np.repeat(cls.s_sp, nr_k))
-            del pos
-            # Clip the triangles that straddle the plane to each side ("perfect splits").
-            if self.clip_triangles and self.prep.num_triangles:
-                b = np.flatnonzero(go_l & go_r)
-                b = b[r_prim[idx[b]] < self.prep.num_triangles]
-                if b.size:
-                    # Their columns in each child: their ranks among that side's references
-                    d_l = dest_l[np.searchsorted(il, idx[b])]
-                    d_r = dest_r[np.searchsorted(ir, idx[b])]
-                    ax_b = np.repeat(a_sp, ns)[b]
+            # Clip the bounds to the child on the split axis: only the references that go to
+            # both sides change (a reference on one side lies within its child already), and
+            # there the plane becomes their upper bound on the left, their lower on the right.
+            b = np.flatnonzero(go_l & go_r)
+            if b.size:
+                ib = idx[b]
+                # Their columns in each child: their ranks among that side's references
+                d_l = dest_l[np.searchsorted(il, ib)]
+                d_r = dest_r[np.searchsorted(ir, ib)]
+                ax_b = a_sp[np.searchsorted(_excl(ns), b, "right") - 1]
+                s_b = cls.s_i[b]
+                nf = new_box.reshape(-1)
+                nf[(ax_b + 3) * total + d_l] = s_b
+                nf[ax_b * total + d_r] = s_b
+                # Clip the triangles among them to each side ("perfect splits").
+                tri = r_prim[ib]
+                keep = tri < self.prep.num_triangles
+                if self.clip_triangles and keep.any():
                     valid = self._clip(
-                        r_prim[idx[b]], ax_b, cls.s_i[b].astype(np.float64), d_l, d_r, new_box
+                        tri[keep],
+                        ax_b[keep],
+                        s_b[keep].astype(np.float64),
+                        d_l[keep],
+                        d_r[keep],
+                        new_box,
                     )
                     if valid is not None:
                         new_box = np.compress(valid, new_box, axis=1)
