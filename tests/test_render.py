@@ -404,6 +404,34 @@ def test_shadow_and_reflection_packets_match_per_ray_and_hand_values(name, reque
     assert checked > 200 and shadowed > 5
 
 
+def test_shadow_packets_by_default_where_each_primitive_has_many_pixels(shadow_scene, monkeypatch):
+    from jaxrt import whitted
+
+    scene, pixels = shadow_scene, SIZE * SIZE  # 3 primitives
+
+    def shadow_width(**kw):
+        return jaxrt.prepare_render(scene, progress=False, **kw).settings.shadow_width
+
+    # Camera rays in packets and at least SHADOW_PACKETS_PIXELS pixels per primitive
+    monkeypatch.setattr(whitted, "SHADOW_PACKETS_PIXELS", pixels // 3)
+    assert shadow_width(camera_packets=True) == 64
+    assert shadow_width(camera_packets=False) == 1
+    assert shadow_width(camera_packets=True, shadow_packets=False) == 1
+    monkeypatch.setattr(whitted, "SHADOW_PACKETS_PIXELS", pixels // 3 + 1)
+    assert shadow_width(camera_packets=True) == 1
+    assert shadow_width(camera_packets=True, shadow_packets=True) == 64
+    # Traced by the camera rays' executable, and the same picture as per ray
+    monkeypatch.setattr(whitted, "SHADOW_PACKETS_PIXELS", pixels // 3)
+    job = jaxrt.prepare_render(scene, accel="kd", camera_packets=True, progress=False)
+    image = job.run().image
+    assert job._programs.trace_shadow is job._programs.trace_primary
+    per_ray = jaxrt.render(scene, accel="kd", camera_packets=True, shadow_packets=False).image
+    np.testing.assert_allclose(image, per_ray, atol=1e-5)
+    c = SIZE // 2  # the floor's centre: light 0 blocked by the sphere
+    l2 = scene.light_position[:, 1] / np.linalg.norm(scene.light_position[:, 1])
+    np.testing.assert_allclose(image[c, c], [0.2 * l2[2]] * 3, rtol=2e-4)
+
+
 # Ambient ---------------------------------------------------------------------------------
 
 

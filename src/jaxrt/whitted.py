@@ -69,6 +69,15 @@ PACKET = TILE * TILE
 #: (``render(camera_packets=None)``); smaller ones per ray, with the other rays' program.
 CAMERA_PACKETS_FROM = 512 * 512
 
+#: Shadow rays go in 8x8 packets by default (``render(shadow_packets=None)``) when camera rays
+#: do and the image has at least this many pixels per primitive: few primitives, large on
+#: screen, keep a tile's shadow rays together. At 1024x1024 (execute, KD, 2026-12-13): ships
+#: (1,017 primitives) 3.52 -> 2.68 s, sphereflake SF2 (93) 4.17 -> 2.89 s, SF3 (822) 5.17 ->
+#: 5.17 s, but SF4 (7,383) 6.39 -> 8.93 s and the tree at SF11 (180,182) 4.45 -> 5.56 s.
+#: (The tree wins at SF9, 45,014 primitives, 3.77 -> 3.33 s: its shadow rays cross foliage
+#: only near the tree; no single count fits both scenes, so the rule stays on the safe side.)
+SHADOW_PACKETS_PIXELS = 1024
+
 
 @dataclasses.dataclass
 class RenderResult:
@@ -667,7 +676,10 @@ class PreparedRender:
             programs["shadow"], srays = _program_for(
                 _shadow_program(s.shadow_width == 1, n), frame.lights, point, ids
             )
-            fn = tracer(s.shadow_width, None if s.shadow_width == 1 else True)
+            # In packets, shadow rays (from the light) take the camera rays' closest-hit loop:
+            # the same executable, so no compile of their own (ships: 2.59 s against 2.69 s
+            # with an any-hit packet loop). The first hit before the point shadows it.
+            fn = tracer(s.shadow_width, None if s.shadow_width == 1 else False)
             programs["trace_shadow"], shits = _program_for(fn, tree, rows, srays, flag)
             light_args = (shits, kind)
         if self._num_lights:
@@ -801,7 +813,7 @@ def prepare_render(
     chunk_tiles: int = 16384,
     camera_packets: bool | None = None,
     reflection_packets: bool = False,
-    shadow_packets: bool = False,
+    shadow_packets: bool | None = None,
     slots: int = 128,
     stats: bool = False,
     progress: bool | None = None,
@@ -841,6 +853,9 @@ def prepare_render(
     build_seconds = acc.stats.build_seconds if isinstance(accel, str) else 0.0
     if camera_packets is None:
         camera_packets = width * height >= CAMERA_PACKETS_FROM
+    if shadow_packets is None:
+        few = width * height >= SHADOW_PACKETS_PIXELS * max(scene.num_primitives, 1)
+        shadow_packets = bool(camera_packets) and few
     settings = RenderSettings(
         trace=acc.config,
         depth=int(max_depth),
@@ -869,7 +884,7 @@ def render(
     chunk_tiles: int = 16384,
     camera_packets: bool | None = None,
     reflection_packets: bool = False,
-    shadow_packets: bool = False,
+    shadow_packets: bool | None = None,
     slots: int = 128,
     stats: bool = False,
     progress: bool | None = None,
@@ -890,12 +905,16 @@ def render(
             on: packets trace camera rays about twice as fast, but need a traversal program
             of their own, which costs about 2 s to compile; below that size one program,
             compiled once, traces every ray of the frame.
-        reflection_packets: trace reflected rays as 8x8 packets instead of one by one.
-        shadow_packets: trace shadow rays as 8x8 packets (all from the light) instead of one by
-            one. Per ray is the default: in the recorded run (benchmarks/RESULTS.md, 1024x1024)
-            the sphereflake took 20.9 s per ray against 34.3 s with shadows in packets (hit
-            points on tiny spheres make a tile's shadow rays diverge), while packets were faster
-            on flat scenes (tree 8.1 s against 10.7 s, ships 4.1 s against 6.3 s).
+        reflection_packets: trace reflected rays as 8x8 packets instead of one by one (ships
+            at 1024x1024 with shadow packets: 2.68 -> 2.43 s; but the sphereflake at size
+            factor 3: 5.17 -> 6.08 s, as reflections off curved surfaces diverge).
+        shadow_packets: trace shadow rays as 8x8 packets (all from the light, through the
+            camera rays' closest-hit traversal) or one by one. The default, None, uses packets
+            when camera rays are in packets and the image has at least
+            :data:`SHADOW_PACKETS_PIXELS` (1024) pixels per primitive: the ships at 1024x1024
+            render in 2.7 s instead of 3.5 s, while on scenes of many small primitives a
+            tile's shadow rays diverge and packets lose (the sphereflake at size factor 4: 8.9 s
+            against 6.4 s; benchmarks/RESULTS.md).
         stats: count the per-ray traversal statistics (``result.stats``); without them
             (the default) the counters are left out of the compiled traversal, which then
             compiles about 10 % faster and runs up to 4 % faster, and ``result.stats`` is None
