@@ -49,6 +49,9 @@ __all__ = ["build_kd", "KD_DEFAULTS"]
 #: Exact nodes up to this many references use the dense all-pairs count; larger ones the sort.
 DENSE_MAX = 16
 
+#: The binned SAH runs over blocks of consecutive nodes of about this many references.
+BINNED_BLOCK = 131072
+
 #: Defaults of :func:`build_kd`.
 #:
 #: * ``traversal_cost=15, intersection_cost=20, empty_bonus=0.8``: Wald & Havran's constants.
@@ -369,10 +372,31 @@ class SahSplits:
         if pos.size:
             nbk = np.minimum(self.bins, np.maximum(4, nc[pos] // 2))
             nax = np.where(nc[pos] <= self.longest_axis_below, 1, 3)
-            put(
-                pos,
-                _choose_binned(self.sah, cand[pos], nbk, nax, n, node_lo, node_hi, sa, r_lo, r_hi),
-            )
+            # In blocks of consecutive nodes holding about BINNED_BLOCK references, so that a
+            # block's temporaries stay in the cache from one pass over them to the next.
+            nodes = cand[pos]
+            bid = (np.cumsum(nc[pos]) - nc[pos]) // BINNED_BLOCK
+            cuts = np.r_[np.flatnonzero(np.diff(bid)) + 1, pos.size]
+            i0 = 0
+            for i1 in cuts:
+                j0, j1 = nodes[i0], nodes[i1 - 1] + 1
+                s0, s1 = start[j0], start[j1 - 1] + n[j1 - 1]
+                put(
+                    pos[i0:i1],
+                    _choose_binned(
+                        self.sah,
+                        nodes[i0:i1] - j0,
+                        nbk[i0:i1],
+                        nax[i0:i1],
+                        n[j0:j1],
+                        node_lo[:, j0:j1],
+                        node_hi[:, j0:j1],
+                        sa[j0:j1],
+                        r_lo[:, s0:s1],
+                        r_hi[:, s0:s1],
+                    ),
+                )
+                i0 = i1
         # Split only where the best split is cheaper than the leaf.
         ok = best < self.sah.leaf(nc)
         return axis, split, ok
