@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from jaxrt import Scene
-from jaxrt.builders import BSP_DEFAULTS, KD_DEFAULTS, _level, build_bsp, build_kd
+from jaxrt.builders import BSP_DEFAULTS, KD_DEFAULTS, _level, build_bsp, build_kd, kd
 from jaxrt.builders._level import SahCost
 from jaxrt.tree import LEAF, LEFT_EMPTY, RIGHT_EMPTY, TreeStats, freeze, pack_nodes
 
@@ -315,6 +315,19 @@ def test_two_threads_build_the_same_kd_tree(style, monkeypatch):
         s2.references,
     )
     assert s2.sah_cost == pytest.approx(s1.sah_cost, rel=1e-12)
+
+
+@pytest.mark.parametrize("style", ["random", "grid"])
+def test_binned_sah_in_blocks_builds_the_same_tree(style, monkeypatch):
+    """The binned SAH runs over blocks of consecutive nodes: any block size, the same tree."""
+    scene = random_scene(12, 500, 300, style)
+    monkeypatch.setattr(kd, "BINNED_BLOCK", 10**9)
+    whole = build_kd(scene)
+    monkeypatch.setattr(kd, "BINNED_BLOCK", 37)
+    blocks = build_kd(scene)
+    check_tree(scene, blocks, "kd")
+    for name in ("axis", "split", "child", "count", "leaf_prims"):
+        np.testing.assert_array_equal(getattr(blocks, name), getattr(whole, name))
 
 
 @pytest.mark.parametrize("kind", ["bsp", "kd"])
