@@ -3,7 +3,8 @@
 Every depth of the tree is processed in one go. The references (primitive id, clipped bounds,
 local node index) of all nodes of the level live in flat arrays sorted by node; counts, splits,
 classification and the partition into the children are segmented NumPy operations keyed by the
-node index (``bincount``, ``cumsum``, stable sorts). Python loops once per level only.
+node index (``bincount``, ``reduceat``, ``cumsum``, ``searchsorted``). Python loops once per
+level, and in the kd-tree's binned SAH once per block of ~131k references (cache-sized).
 
 Conventions shared by both builders (see :mod:`jaxrt.tree` for the output format):
 
