@@ -432,6 +432,42 @@ def test_shadow_packets_by_default_where_each_primitive_has_many_pixels(shadow_s
     np.testing.assert_allclose(image[c, c], [0.2 * l2[2]] * 3, rtol=2e-4)
 
 
+def test_a_floor_outside_the_tree_renders_the_same_picture(monkeypatch):
+    """Many spheres on a two-triangle floor: with the floor left out of the tree (tested by
+    every ray first), camera, reflected and shadow rays, per ray and in packets, give the
+    picture of the tree that holds everything."""
+    from jaxrt import accel as accel_module
+
+    rng = np.random.default_rng(4)
+    spheres = np.concatenate([rng.uniform(-2, 2, (40, 2)), rng.uniform(0.3, 1, (40, 1))], 1)
+    spheres = np.concatenate([spheres, rng.uniform(0.2, 0.5, (40, 1))], 1)
+    mats = Materials.concat(
+        [Materials.single((1, 1, 1), kd=0.5, ks=0.5), Materials.single((0.8, 0.4, 0.2), kd=0.7)]
+    )
+    scene = Scene.build(
+        triangles=quad(0.0, 10),
+        triangle_material=[0, 0],
+        spheres=spheres,
+        sphere_material=[1] * 40,
+        materials=mats,
+        lights=[[0, 0, 10], [6, -4, 5]],
+        light_colors=[[0.7] * 3, [0.4] * 3],
+        camera=camera([0, -7, 4], [0, 0, 0.5], up=(0, 0, 1)),
+    )
+    images = {}
+    for outside in (True, False):
+        monkeypatch.setattr(accel_module, "OUTSIDE_FROM", 16 if outside else 10**9)
+        acc = jaxrt.build(scene, "kd")
+        assert acc.config.outside == outside
+        for packets in (False, True):
+            images[outside, packets] = jaxrt.render(scene, accel=acc, camera_packets=packets).image
+    for packets in (False, True):
+        np.testing.assert_allclose(images[True, packets], images[False, packets], atol=1e-6)
+    # The floor is in the picture, lit and shadowed, and mirrors the spheres.
+    floor = images[True, False][-3:, :, 0]
+    assert floor.max() > 0.3 and floor.min() < 0.5 * floor.max()
+
+
 # Ambient ---------------------------------------------------------------------------------
 
 

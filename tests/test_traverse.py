@@ -161,6 +161,47 @@ def test_shadow_answers_match_float64_oracle(accel, width, scene, seed, frac):
     assert np.all(np.isinf(got.t[~hit]))
 
 
+@st.composite
+def rare_kind_scenes(draw):
+    """Scenes of many primitives of one kind and at most four of the other, some large."""
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    many, few = draw(st.integers(24, 60)), draw(st.integers(3, 4))  # 4 outside, padded
+    spheres_rare = draw(st.booleans())
+    n_tri, n_sph = (many, few) if spheres_rare else (few, many)
+    scale = rng.choice([0.1, 1.0, 3.0], n_tri)[:, None, None]
+    tris = rng.uniform(-1, 1, (n_tri, 1, 3)) + rng.normal(0, 1, (n_tri, 3, 3)) * scale
+    radius = np.where(rng.random((n_sph, 1)) < 0.3, 1.0, rng.uniform(0.02, 0.3, (n_sph, 1)))
+    sph = np.concatenate([rng.uniform(-1, 1, (n_sph, 3)), radius], 1)
+    return jaxrt.Scene.build(triangles=tris, spheres=sph, lights=[[0, 0, 5]])
+
+
+@pytest.mark.parametrize("width", [1, 64])
+@SETTINGS
+@given(scene=rare_kind_scenes(), seed=st.integers(0, 2**31), frac=st.floats(0.05, 1.5))
+def test_primitives_outside_the_tree_match_float64_oracle(width, scene, seed, frac):
+    """The rarer kind's few primitives left out of the tree (tested by every ray first):
+    closest and any hits still match the oracle."""
+    from jaxrt import accel as accel_module
+
+    saved = accel_module.OUTSIDE_FROM
+    accel_module.OUTSIDE_FROM = 16
+    try:
+        tree = jaxrt.build(scene, "kd")
+    finally:
+        accel_module.OUTSIDE_FROM = saved
+    rare = min(scene.num_triangles, scene.num_spheres)
+    assert tree.config.outside and np.asarray(tree.tree.outside).size == 4
+    assert tree.config.triangles == (scene.num_triangles > rare)
+    o, d = make_rays(scene, tree, seed)
+    got = jaxrt.intersect(tree, o, d, packet_width=width)
+    check_closest(scene, o, d, got)
+    t_max = np.full(N_RAYS, frac * 2.0)
+    shadow = jaxrt.intersect(tree, o, d, any_hit=True, t_max=t_max, packet_width=width)
+    check_any_hit(scene, o, d, shadow, t_max=t_max)
+    # Every ray tested the outside primitives besides its tree tests.
+    assert np.all(got.stats.tests >= rare)
+
+
 def test_intersect_under_the_public_api_returns_numpy_per_ray():
     scene = jaxrt.Scene.build(spheres=[[0, 0, 0, 1], [0, 0, 3, 1]], lights=[[0, 0, 9]])
     tree = jaxrt.build(scene, "kd")

@@ -21,12 +21,20 @@ from . import devices
 from ._kinds import ACCELS
 from ._padding import bucket_size
 from .errors import SceneError
-from .primitives import BRUTE_FORCE_BLOCK, PrimTable, brute_force, pack_primitives, surface_at
+from .primitives import (
+    BRUTE_FORCE_BLOCK,
+    ROW,
+    PrimTable,
+    brute_force,
+    hit_row,
+    pack_primitives,
+    surface_at,
+)
 from .scene import Scene
 from .traverse import Counters, Rays, TraceResult, trace_rays
 from .tree import FrozenTree, TreeArrays, TreeStats, freeze, stack_depth
 
-__all__ = ["ACCELS", "Accel", "TraceConfig", "Hits", "build", "intersect", "cast"]
+__all__ = ["ACCELS", "Accel", "TraceConfig", "Hits", "build", "intersect", "cast", "outside_pass"]
 
 
 #: Trees of scenes up to this many primitives (and nodes, and leaf references) are padded to
@@ -36,6 +44,15 @@ __all__ = ["ACCELS", "Accel", "TraceConfig", "Hits", "build", "intersect", "cast
 #: against 3.72 s padded to 4,096, and take about 10 MB of device memory per tree.
 SMALL_SCENE = 1 << 16
 
+#: A scene with at least OUTSIDE_FROM primitives of one kind and at most OUTSIDE_MAX of the
+#: other (the sphereflake's two floor triangles) builds its tree over the first kind only:
+#: every ray tests the few others by brute force before it walks the tree, whose loop then
+#: compiles one ray-primitive test instead of two. 1024x1024, KD (benchmarks/RESULTS.md,
+#: "Performance, part 3"): balls 10.84 -> 8.90 s; the ships with their 13 spheres outside
+#: (16 tests per ray) 2.73 -> 2.73 s, not worth the two small programs' compile.
+OUTSIDE_MAX = 4
+OUTSIDE_FROM = 1024
+
 
 class TraceConfig(NamedTuple):
     """What a traversal needs to know of an :class:`Accel` at compile time (hashable, static).
@@ -43,13 +60,17 @@ class TraceConfig(NamedTuple):
     Attributes:
         brute_force: no tree: test every ray against every primitive.
         stack: traversal stack entries per packet.
-        triangles, spheres: whether the scene has primitives of that kind.
+        triangles, spheres: whether the tree (or, for brute force, the scene) has primitives
+            of that kind: the traversal leaves out the test of an absent kind.
+        outside: the tree leaves out a few primitives of the scene's rarer kind
+            (:data:`OUTSIDE_MAX`), which every ray tests first (``FrozenTree.outside``).
     """
 
     brute_force: bool
     stack: int
     triangles: bool
     spheres: bool
+    outside: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,7 +113,10 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
 
     Returns:
         An :class:`Accel`; ``.stats`` holds node and leaf counts, depth, references per
-        primitive, SAH cost and build time.
+        primitive, SAH cost and build time. A scene of at least :data:`OUTSIDE_FROM`
+        primitives of one kind and at most :data:`OUTSIDE_MAX` of the other gets a tree over
+        the first kind only (``.stats`` counts those; ``.tree.outside`` lists the others,
+        which every ray tests first).
 
     Example:
         >>> import jaxrt
@@ -121,7 +145,30 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
         return Accel("none", prims, None, None, stats, TraceConfig(True, 0, tri > 0, n > tri))
     from .builders import build_bsp, build_kd
 
-    arrays = (build_kd if accel == "kd" else build_bsp)(scene, **params)
+    builder = build_kd if accel == "kd" else build_bsp
+    sph = n - tri
+    if min(tri, sph) and min(tri, sph) <= OUTSIDE_MAX and max(tri, sph) >= OUTSIDE_FROM:
+        # The rarer kind stays outside the tree: build it over the other kind only
+        if sph > tri:
+            outside = np.arange(tri)
+            none = np.zeros((3, 3, 0))
+            part = scene.replace(
+                tri_vertices=none, tri_normals=none, tri_smooth=[], tri_material=[]
+            )
+        else:
+            outside = np.arange(tri, n)
+            part = scene.replace(sph_center=np.zeros((3, 0)), sph_radius=[], sph_material=[])
+        arrays = builder(part, **params)
+        if sph > tri:  # the spheres' ids follow the triangles'
+            arrays = dataclasses.replace(arrays, leaf_prims=arrays.leaf_prims + tri)
+        config = TraceConfig(False, stack_depth(arrays), tri > sph, sph > tri, outside=True)
+        # Padded to a power of two with the last id again (testing it twice changes nothing),
+        # so that such scenes share compiles.
+        outside = np.resize(outside, bucket_size(outside.size, 1))
+        outside[min(tri, sph) :] = outside[min(tri, sph) - 1]
+        tree = freeze(arrays, SMALL_SCENE, outside)
+        return Accel(accel, prims, tree, arrays, arrays.stats, config)
+    arrays = builder(scene, **params)
     config = TraceConfig(False, stack_depth(arrays), tri > 0, n > tri)
     return Accel(accel, prims, freeze(arrays, SMALL_SCENE), arrays, arrays.stats, config)
 
@@ -136,6 +183,7 @@ def cast(
     packet_width: int | None = None,
     slots: int = 64,
     counters: bool = True,
+    prior=None,
 ) -> TraceResult:
     """Trace rays through a tree, or brute force when ``config.brute_force``; inside jit.
 
@@ -150,6 +198,8 @@ def cast(
             P * W re-lays the rays, e.g. 1 traces them one by one.
         slots: packets in flight.
         counters: count the per-ray statistics (False: the result's ``stats`` is None).
+        prior: with ``config.outside``, what :func:`outside_pass` returned for these rays
+            (``rays`` then being the rays it returned); None runs it here.
 
     Returns:
         A :class:`~jaxrt.traverse.TraceResult` whose per-ray fields have the rays' (P, W) shape.
@@ -180,6 +230,8 @@ def cast(
             jnp.zeros((0,), jnp.int32),
             jnp.zeros((), jnp.int32),
         )
+    if config.outside and prior is None:
+        rays, prior = outside_pass(tree, rows, rays, config)
     if width != shape[1]:
         rays = Rays(*(c.reshape(-1, width) for c in rays))
     r = trace_rays(
@@ -193,11 +245,57 @@ def cast(
         spheres=config.spheres,
         counters=counters,
     )
-    return r._replace(
-        t=r.t.reshape(shape),
-        prim=r.prim.reshape(shape),
-        stats=Counters(*(c.reshape(shape) for c in r.stats)) if counters else None,
-    )
+    t, prim = r.t.reshape(shape), r.prim.reshape(shape)
+    stats = Counters(*(c.reshape(shape) for c in r.stats)) if counters else None
+    if config.outside:
+        # A hit in the tree is nearer than the outside one (its range ended there)
+        t_out, p_out = prior
+        in_tree = prim >= 0
+        t = jnp.where(in_tree, t, t_out)
+        prim = jnp.where(in_tree, prim, p_out)
+        if counters:  # every ray that was live tested the outside primitives
+            live = (rays.tmin < rays.tmax).reshape(shape) | (p_out >= 0)
+            stats = stats._replace(tests=stats.tests + live * tree.outside.shape[0])
+    return r._replace(t=t, prim=prim, stats=stats)
+
+
+def outside_pass(tree: FrozenTree, rows, rays: Rays, config: TraceConfig):
+    """Test rays against the primitives outside the tree (``config.outside``), before the
+    tree: returns the rays with their range cut at that hit (the tree then looks for a nearer
+    one only) and ``prior``, the hits found, for :func:`cast` to merge; inside jit."""
+    t_out, p_out = _outside_hits(tree, rows, rays, config)
+    return rays._replace(tmax=jnp.minimum(rays.tmax, t_out)), (t_out, p_out)
+
+
+def _outside_hits(tree: FrozenTree, rows, rays: Rays, config: TraceConfig):
+    """The nearest hit of each ray among the primitives outside the tree (``tree.outside``:
+    few, all of the kind the tree does not hold): (t, global primitive id), +inf and -1 on a
+    miss, in the rays' shape."""
+    shape = rays.dx.shape
+    o = [jnp.broadcast_to(c, shape) for c in (rays.ox, rays.oy, rays.oz)]
+    d = (rays.dx, rays.dy, rays.dz)
+
+    def test(k, carry):
+        best, prim = carry
+        pid = tree.outside[k]
+        row = rows[pid]
+        th, _, _ = hit_row(
+            [row[c] for c in range(ROW)],
+            *o,
+            *d,
+            rays.tmin,
+            rays.tmax,
+            triangles=not config.triangles,
+            spheres=not config.spheres,
+        )
+        nearer = th < best
+        return jnp.where(nearer, th, best), jnp.where(nearer, pid, prim)
+
+    carry = (jnp.full(shape, jnp.inf, jnp.float32), jnp.full(shape, -1, jnp.int32))
+    for k in range(tree.outside.shape[0]):  # few (OUTSIDE_MAX): unrolled
+        carry = test(k, carry)
+    best, prim = carry
+    return best, prim
 
 
 class Hits(NamedTuple):

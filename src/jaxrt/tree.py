@@ -113,6 +113,7 @@ class FrozenTree(NamedTuple):
     hi: Float[Array, 3]
     box: Float[Array, "N 6"]
     nodes: Int[Array, "N 4"]  # the same nodes packed for one gather: see pack_nodes
+    outside: Int[Array, " K"]  # primitives every ray tests besides the tree (K may be 0)
 
 
 #: Bits of a packed node's first word above its axis: the left / the right child is an
@@ -142,9 +143,10 @@ def stack_depth(tree: TreeArrays) -> int:
     return bucket_size(tree.stats.depth + 2, 32)
 
 
-def freeze(tree: TreeArrays, minimum: int = 1024) -> FrozenTree:
+def freeze(tree: TreeArrays, minimum: int = 1024, outside=()) -> FrozenTree:
     """Pad a NumPy tree to bucket sizes (powers of two, at least ``minimum`` nodes and leaf
-    references) and move it to the device."""
+    references) and move it to the device; ``outside``: the ids of primitives left out of the
+    tree, which every ray tests besides it."""
     n, r = tree.num_nodes, tree.leaf_prims.shape[0]
     # Small trees all pad to the same sizes, so they share one compiled traversal.
     nb, rb = bucket_size(n, minimum), bucket_size(r, minimum)
@@ -176,6 +178,7 @@ def freeze(tree: TreeArrays, minimum: int = 1024) -> FrozenTree:
         hi=jax.device_put(np.asarray(tree.hi, np.float32)),
         box=jax.device_put(boxes.astype(np.float32)),
         nodes=jax.device_put(pack_nodes(axis, split, child, count)),
+        outside=jax.device_put(np.asarray(outside, np.int32).reshape(-1)),
     )
 
 

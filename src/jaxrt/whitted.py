@@ -43,7 +43,7 @@ from jax.sharding import PartitionSpec as P
 
 from . import devices
 from ._padding import bucket_size
-from .accel import ACCELS, Accel, TraceConfig, build, cast
+from .accel import ACCELS, Accel, TraceConfig, build, cast, outside_pass
 from .camera import TILE, camera_basis, primary_rays, tile_order
 from .errors import MAX_IMAGE_SIDE, SceneError
 from .primitives import HitPrims, PrimTable, Surface, surface_of
@@ -272,7 +272,7 @@ def _trace_program(
     specialised for one or the other); True or False specialises the loop (packets: a run-time
     choice cost 15 % on camera rays) and ignores the argument."""
 
-    def body(tree, rows, rays, flag):
+    def body(tree, rows, rays, flag, *prior):
         r = cast(
             tree,
             rows,
@@ -282,6 +282,7 @@ def _trace_program(
             packet_width=width,
             slots=lanes // width,
             counters=counters,
+            prior=prior[0] if prior else None,
         )
         if counters:
             steps = r.steps
@@ -290,7 +291,20 @@ def _trace_program(
             packets = jnp.zeros((3,), jnp.int32)
         return _Pass(r.t, r.prim, r.stats, packets[None])
 
-    return _program(body, (_REP, _REP, _RAYS, _REP), _PASS, shading=False)
+    specs = (_REP, _REP, _RAYS, _REP) + (((_SPLIT, _SPLIT),) if config.outside else ())
+    return _program(body, specs, _PASS, shading=False)
+
+
+@functools.cache
+def _outside_program(config: TraceConfig, n_devices: int):
+    """The rays' test against the primitives outside the tree (``config.outside``):
+    (tree, rows, rays) -> (the rays cut at their hit, the hits) for the traversal to merge.
+    A program of its own, compiled for a short compile, not part of the traversal's."""
+
+    def body(tree, rows, rays):
+        return outside_pass(tree, rows, rays, config)
+
+    return _program(body, (_REP, _REP, _RAYS), (_RAYS, (_SPLIT, _SPLIT)))
 
 
 @functools.cache
@@ -431,6 +445,9 @@ class _Programs(NamedTuple):
     trace_primary: object  # camera rays in 8x8 packets
     trace_reflected: object | None  # None without reflections
     trace_shadow: object | None  # None without shadows
+    outside_primary: object | None  # the rays' test against primitives outside the tree,
+    outside_reflected: object | None  # before each traversal (None: the tree holds every
+    outside_shadow: object | None  # primitive, or no such rays)
     hit: object
     shade: object
     shadow: object | None
@@ -650,6 +667,24 @@ class PreparedRender:
 
         # Queue each program (traced here, compiled in the background), in the order of use.
         programs = {}
+
+        def prior_like(rays):
+            """The shapes of the outside hits of ``rays`` (t, prim), as the traversal takes."""
+            d = rays.dx
+            return (d, jax.ShapeDtypeStruct(d.shape, jnp.int32, sharding=d.sharding))
+
+        def traced(kind, fn, rays):
+            """Queue the traversal of ``rays``, then (when the tree leaves primitives outside)
+            their test against those, which runs first but is a small compile; the hits'
+            shapes."""
+            extra = (prior_like(rays),) if s.trace.outside else ()
+            programs["trace_" + kind], out = _program_for(fn, tree, rows, rays, flag, *extra)
+            if s.trace.outside:
+                programs["outside_" + kind], _ = _program_for(
+                    _outside_program(s.trace, n), tree, rows, rays
+                )
+            return out
+
         programs["primary"], (rays, bounce) = _program_for(
             _primary_program(s.camera_width == 1, n), frame.view, chunk
         )
@@ -660,16 +695,20 @@ class PreparedRender:
             # The per-ray traversal (reflected and shadow rays: (P, 64) per field) is queued
             # next, before the camera rays' packets: the two largest compiles start together.
             like = Rays(*(rays.dx for _ in Rays._fields))
-            programs["trace_per_ray"], _ = _program_for(tracer(1, None), tree, rows, like, flag)
-        camera = tracer(s.camera_width, None if s.camera_width == 1 else False)
-        programs["trace_primary"], hits = _program_for(camera, tree, rows, rays, flag)
+            extra = (prior_like(like),) if s.trace.outside else ()
+            programs["trace_per_ray"], _ = _program_for(
+                tracer(1, None), tree, rows, like, flag, *extra
+            )
+        hits = traced(
+            "primary", tracer(s.camera_width, None if s.camera_width == 1 else False), rays
+        )
         programs["hit"], at = _program_for(_hit_program(n), frame.prims, hits.prim)
         programs["shade"], (point, _, reflected, _, _) = _program_for(
             _shade_program(n), frame.surfaces, bounce, hits, at
         )
         if s.depth > 0:
             fn = tracer(s.reflection_width, None if s.reflection_width == 1 else False)
-            programs["trace_reflected"], _ = _program_for(fn, tree, rows, reflected, flag)
+            traced("reflected", fn, reflected)
         light_args = ()
         if s.shadows and self._num_lights:
             ids = self._light_ids[0]
@@ -680,7 +719,7 @@ class PreparedRender:
             # the same executable, so no compile of their own (ships: 2.59 s against 2.69 s
             # with an any-hit packet loop). The first hit before the point shadows it.
             fn = tracer(s.shadow_width, None if s.shadow_width == 1 else False)
-            programs["trace_shadow"], shits = _program_for(fn, tree, rows, srays, flag)
+            shits = traced("shadow", fn, srays)
             light_args = (shits, kind)
         if self._num_lights:
             programs["light"], _ = _program_for(
@@ -709,7 +748,14 @@ class PreparedRender:
         zero_color, zero_kind = self._zeros
         color = zero_color
         rays, bounce = pr.primary(f.view, chunk)
-        hits = pr.trace_primary(tree, rows, rays, closest)
+
+        def trace(fn, outside, rays, flag):
+            if outside is None:
+                return fn(tree, rows, rays, flag)
+            rays, prior = outside(tree, rows, rays)
+            return fn(tree, rows, rays, flag, prior)
+
+        hits = trace(pr.trace_primary, pr.outside_primary, rays, closest)
         passes = [hits.packets]
         traced = []
         lights = [zero_kind] * (self._num_lights if s.shadows else 0)
@@ -723,7 +769,7 @@ class PreparedRender:
                 light_id = self._light_ids[i]
                 if s.shadows:
                     shadow_rays = pr.shadow(f.lights, point, light_id)
-                    shadow_hits = pr.trace_shadow(tree, rows, shadow_rays, any_hit)
+                    shadow_hits = trace(pr.trace_shadow, pr.outside_shadow, shadow_rays, any_hit)
                     passes.append(shadow_hits.packets)
                     direct, lights[i] = pr.light(
                         f.lights, point, light_id, direct, shadow_hits, lights[i]
@@ -740,7 +786,7 @@ class PreparedRender:
                 break
             # The next level: the reflected rays.
             bounce = reflected
-            hits = pr.trace_reflected(tree, rows, reflected_rays, closest)
+            hits = trace(pr.trace_reflected, pr.outside_reflected, reflected_rays, closest)
             passes.append(hits.packets)
         return _ChunkOut(color, tuple(traced), tuple(lights)), passes
 
