@@ -202,6 +202,25 @@ def test_primitives_outside_the_tree_match_float64_oracle(width, scene, seed, fr
     assert np.all(got.stats.tests >= rare)
 
 
+def test_a_tree_of_one_kind_gathers_only_the_columns_its_test_reads():
+    """Triangles only: 10 columns per primitive, spheres only: 4, both: the full rows (the
+    oracle tests above check the hits through them)."""
+    rng = np.random.default_rng(3)
+    tris = rng.normal(size=(30, 3, 3))
+    sph = np.concatenate([rng.normal(size=(30, 3)), np.full((30, 1), 0.2)], 1)
+    for kw, columns in (
+        (dict(triangles=tris), 10),
+        (dict(spheres=sph), 4),
+        (dict(triangles=tris, spheres=sph), 0),
+    ):
+        scene = jaxrt.Scene.build(lights=[[0, 0, 5]], **kw)
+        tree = jaxrt.build(scene, "kd")
+        assert tree.tree.prim_rows.shape[1] == columns
+        o = rng.uniform(-2, 2, (N_RAYS, 3))
+        d = rng.normal(size=(N_RAYS, 3))
+        check_closest(scene, o, d, jaxrt.intersect(tree, o, d))
+
+
 def test_intersect_under_the_public_api_returns_numpy_per_ray():
     scene = jaxrt.Scene.build(spheres=[[0, 0, 0, 1], [0, 0, 3, 1]], lights=[[0, 0, 9]])
     tree = jaxrt.build(scene, "kd")

@@ -27,6 +27,7 @@ from .primitives import (
     PrimTable,
     brute_force,
     hit_row,
+    narrow_rows,
     pack_primitives,
     surface_at,
 )
@@ -166,11 +167,19 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
         # so that such scenes share compiles.
         outside = np.resize(outside, bucket_size(outside.size, 1))
         outside[min(tri, sph) :] = outside[min(tri, sph) - 1]
-        tree = freeze(arrays, SMALL_SCENE, outside)
+        tree = freeze(arrays, SMALL_SCENE, outside, _narrow(prims, config))
         return Accel(accel, prims, tree, arrays, arrays.stats, config)
     arrays = builder(scene, **params)
     config = TraceConfig(False, stack_depth(arrays), tri > 0, n > tri)
-    return Accel(accel, prims, freeze(arrays, SMALL_SCENE), arrays, arrays.stats, config)
+    tree = freeze(arrays, SMALL_SCENE, prim_rows=_narrow(prims, config))
+    return Accel(accel, prims, tree, arrays, arrays.stats, config)
+
+
+def _narrow(prims: PrimTable, config: TraceConfig):
+    """For a tree of one kind, the columns of the rows its test reads; else None."""
+    if config.triangles == config.spheres:
+        return None
+    return narrow_rows(np.asarray(prims.rows), "triangles" if config.triangles else "spheres")
 
 
 def cast(
@@ -236,7 +245,7 @@ def cast(
         rays = Rays(*(c.reshape(-1, width) for c in rays))
     r = trace_rays(
         tree,
-        rows,
+        tree.prim_rows if tree.prim_rows.size else rows,  # a tree of one kind: narrow rows
         rays,
         any_hit,
         slots=slots,

@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .primitives import ROW, hit_row
+from .primitives import hit_row, row_columns
 from .tree import LEAF, LEFT_EMPTY, RIGHT_EMPTY, FrozenTree
 
 __all__ = ["Rays", "Counters", "COUNTERS", "TraceResult", "trace", "trace_rays"]
@@ -432,7 +432,7 @@ def trace_rays(
         in_leaf = active & (cur < end)
         pid = tree.leaf_prims[jnp.clip(cur, 0, tree.leaf_prims.shape[0] - 1)]
         row = rows[pid]
-        cols = [row[:, k : k + 1] for k in range(ROW)]
+        cols = row_columns(row, triangles=triangles, spheres=spheres, keep=True)
         th, _, _ = hit_row(cols, *o, *d, ray.tmin, best, triangles=triangles, spheres=spheres)
         th = once(th)
         testing = in_leaf[:, None] & live
@@ -695,7 +695,7 @@ def _trace_single(
         testing = active & ~finished & (cur < end)
         pid = tree.leaf_prims[jnp.clip(cur, 0, n_refs - 1)]
         row = rows[pid]
-        cols = [row[:, k] for k in range(ROW)]
+        cols = row_columns(row, triangles=triangles, spheres=spheres)
         th, _, _ = hit_row(cols, *o, *d, ray.tmin, s.best, triangles=triangles, spheres=spheres)
         better = _bit(bits(testing & (th < s.best)), 0)
         best = jnp.where(better, th, s.best)

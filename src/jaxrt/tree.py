@@ -114,6 +114,7 @@ class FrozenTree(NamedTuple):
     box: Float[Array, "N 6"]
     nodes: Int[Array, "N 4"]  # the same nodes packed for one gather: see pack_nodes
     outside: Int[Array, " K"]  # primitives every ray tests besides the tree (K may be 0)
+    prim_rows: Float[Array, "P C"]  # a tree of one kind: the rows its test reads (else 0 x 0)
 
 
 #: Bits of a packed node's first word above its axis: the left / the right child is an
@@ -143,10 +144,12 @@ def stack_depth(tree: TreeArrays) -> int:
     return bucket_size(tree.stats.depth + 2, 32)
 
 
-def freeze(tree: TreeArrays, minimum: int = 1024, outside=()) -> FrozenTree:
+def freeze(tree: TreeArrays, minimum: int = 1024, outside=(), prim_rows=None) -> FrozenTree:
     """Pad a NumPy tree to bucket sizes (powers of two, at least ``minimum`` nodes and leaf
     references) and move it to the device; ``outside``: the ids of primitives left out of the
-    tree, which every ray tests besides it."""
+    tree, which every ray tests besides it; ``prim_rows``: for a tree of one kind, the columns
+    of the primitive rows that its test reads (by primitive id), which the traversal gathers
+    instead of whole rows."""
     n, r = tree.num_nodes, tree.leaf_prims.shape[0]
     # Small trees all pad to the same sizes, so they share one compiled traversal.
     nb, rb = bucket_size(n, minimum), bucket_size(r, minimum)
@@ -179,6 +182,9 @@ def freeze(tree: TreeArrays, minimum: int = 1024, outside=()) -> FrozenTree:
         box=jax.device_put(boxes.astype(np.float32)),
         nodes=jax.device_put(pack_nodes(axis, split, child, count)),
         outside=jax.device_put(np.asarray(outside, np.int32).reshape(-1)),
+        prim_rows=jax.device_put(
+            np.zeros((0, 0), np.float32) if prim_rows is None else np.asarray(prim_rows, np.float32)
+        ),
     )
 
 
