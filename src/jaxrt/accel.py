@@ -23,12 +23,12 @@ from ._padding import bucket_size
 from .errors import SceneError
 from .primitives import (
     BRUTE_FORCE_BLOCK,
-    ROW,
     PrimTable,
     brute_force,
     hit_row,
     narrow_rows,
     pack_primitives,
+    row_columns,
     surface_at,
 )
 from .scene import Scene
@@ -148,25 +148,26 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
 
     builder = build_kd if accel == "kd" else build_bsp
     sph = n - tri
-    if min(tri, sph) and min(tri, sph) <= OUTSIDE_MAX and max(tri, sph) >= OUTSIDE_FROM:
+    rare = min(tri, sph)
+    if 0 < rare <= OUTSIDE_MAX and max(tri, sph) >= OUTSIDE_FROM:
         # The rarer kind stays outside the tree: build it over the other kind only
         if sph > tri:
-            outside = np.arange(tri)
-            none = np.zeros((3, 3, 0))
+            outside, none = np.arange(tri), np.zeros((3, 3, 0))
             part = scene.replace(
                 tri_vertices=none, tri_normals=none, tri_smooth=[], tri_material=[]
             )
+            arrays = builder(part, **params)
+            # The spheres' ids follow the triangles'
+            arrays = dataclasses.replace(arrays, leaf_prims=arrays.leaf_prims + tri)
         else:
             outside = np.arange(tri, n)
             part = scene.replace(sph_center=np.zeros((3, 0)), sph_radius=[], sph_material=[])
-        arrays = builder(part, **params)
-        if sph > tri:  # the spheres' ids follow the triangles'
-            arrays = dataclasses.replace(arrays, leaf_prims=arrays.leaf_prims + tri)
+            arrays = builder(part, **params)
         config = TraceConfig(False, stack_depth(arrays), tri > sph, sph > tri, outside=True)
         # Padded to a power of two with the last id again (testing it twice changes nothing),
         # so that such scenes share compiles.
-        outside = np.resize(outside, bucket_size(outside.size, 1))
-        outside[min(tri, sph) :] = outside[min(tri, sph) - 1]
+        outside = np.resize(outside, bucket_size(rare, 1))
+        outside[rare:] = outside[rare - 1]
         tree = freeze(arrays, SMALL_SCENE, outside, _narrow(prims, config))
         return Accel(accel, prims, tree, arrays, arrays.stats, config)
     arrays = builder(scene, **params)
@@ -269,27 +270,19 @@ def cast(
 
 
 def outside_pass(tree: FrozenTree, rows, rays: Rays, config: TraceConfig):
-    """Test rays against the primitives outside the tree (``config.outside``), before the
-    tree: returns the rays with their range cut at that hit (the tree then looks for a nearer
-    one only) and ``prior``, the hits found, for :func:`cast` to merge; inside jit."""
-    t_out, p_out = _outside_hits(tree, rows, rays, config)
-    return rays._replace(tmax=jnp.minimum(rays.tmax, t_out)), (t_out, p_out)
-
-
-def _outside_hits(tree: FrozenTree, rows, rays: Rays, config: TraceConfig):
-    """The nearest hit of each ray among the primitives outside the tree (``tree.outside``:
-    few, all of the kind the tree does not hold): (t, global primitive id), +inf and -1 on a
-    miss, in the rays' shape."""
+    """Test rays against the primitives outside the tree (``tree.outside``: few, all of the
+    kind the tree does not hold), before the tree: returns the rays with their range cut at
+    the nearest such hit (the tree then looks for a nearer one only) and ``prior``, the hits
+    (t, global primitive id; +inf and -1 on a miss), for :func:`cast` to merge; inside jit."""
     shape = rays.dx.shape
     o = [jnp.broadcast_to(c, shape) for c in (rays.ox, rays.oy, rays.oz)]
     d = (rays.dx, rays.dy, rays.dz)
-
-    def test(k, carry):
-        best, prim = carry
+    best = jnp.full(shape, jnp.inf, jnp.float32)
+    prim = jnp.full(shape, -1, jnp.int32)
+    for k in range(tree.outside.shape[0]):  # few (OUTSIDE_MAX): unrolled
         pid = tree.outside[k]
-        row = rows[pid]
         th, _, _ = hit_row(
-            [row[c] for c in range(ROW)],
+            row_columns(rows[pid]),
             *o,
             *d,
             rays.tmin,
@@ -298,13 +291,9 @@ def _outside_hits(tree: FrozenTree, rows, rays: Rays, config: TraceConfig):
             spheres=not config.spheres,
         )
         nearer = th < best
-        return jnp.where(nearer, th, best), jnp.where(nearer, pid, prim)
-
-    carry = (jnp.full(shape, jnp.inf, jnp.float32), jnp.full(shape, -1, jnp.int32))
-    for k in range(tree.outside.shape[0]):  # few (OUTSIDE_MAX): unrolled
-        carry = test(k, carry)
-    best, prim = carry
-    return best, prim
+        best = jnp.where(nearer, th, best)
+        prim = jnp.where(nearer, pid, prim)
+    return rays._replace(tmax=jnp.minimum(rays.tmax, best)), (best, prim)
 
 
 class Hits(NamedTuple):
