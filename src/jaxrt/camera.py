@@ -48,12 +48,17 @@ def _morton(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return spread(x) | (spread(y) << np.uint64(1))
 
 
-def tile_order(width: int, height: int) -> np.ndarray:
-    """Tile coordinates (K, 2) as (tx, ty) covering a width x height image, in Morton order."""
+def tile_order(width: int, height: int, band_rows: int | None = None) -> np.ndarray:
+    """Tile coordinates (K, 2) as (tx, ty) covering a width x height image, in Morton order;
+    with ``band_rows``, band after band of that many rows of tiles, top to bottom, each in
+    Morton order (so that the image's scanlines are done in order, a band at a time)."""
     tw, th = -(-width // TILE), -(-height // TILE)
     ty, tx = np.mgrid[0:th, 0:tw]
     tx, ty = tx.ravel(), ty.ravel()
-    order = np.argsort(_morton(tx, ty), kind="stable")
+    key = _morton(tx, ty)
+    if band_rows is not None:
+        key = key | (ty // max(1, int(band_rows))).astype(np.uint64) << np.uint64(40)
+    order = np.argsort(key, kind="stable")
     return np.stack([tx[order], ty[order]], axis=1).astype(np.int32)
 
 

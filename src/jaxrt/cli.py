@@ -7,6 +7,7 @@ Errors in the input (a malformed file, an unknown scene, a bad option) print one
 from __future__ import annotations
 
 import argparse
+import contextlib
 import re
 import sys
 from pathlib import Path
@@ -126,7 +127,34 @@ def _build_parser() -> argparse.ArgumentParser:
         "--progress",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="progress bar, one tick per tracing pass (default: on a terminal)",
+        help="progress bar in tiles done (default: on a terminal)",
+    )
+    j = r.add_argument_group(
+        "several processes (jax.distributed): each renders its share of the tiles, process 0 "
+        "writes the image"
+    )
+    j.add_argument(
+        "--processes",
+        type=int,
+        metavar="N",
+        help="start N cooperating processes on this machine (127.0.0.1), each with its share "
+        "of the cores",
+    )
+    j.add_argument(
+        "--coordinator",
+        metavar="HOST:PORT",
+        help="join a job whose process 0 listens at HOST:PORT (default: JAX_COORDINATOR_ADDRESS "
+        "or a cluster JAX detects)",
+    )
+    j.add_argument("--num-processes", type=int, metavar="N", help="processes in the job")
+    j.add_argument("--process-id", type=int, metavar="I", help="this process's id, 0..N-1")
+    j.add_argument(
+        "--process-timeout",
+        type=int,
+        default=None,
+        metavar="S",
+        help="seconds to wait for the processes to join, and for a silent one before it counts "
+        "as dead (default 60)",
     )
 
     st = sub.add_parser(
@@ -163,10 +191,46 @@ def _build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _render(args) -> int:
+def _render(args, argv: list[str]) -> int:
+    from . import processes
     from .errors import SceneError
-    from .io import write_image
-    from .whitted import render
+
+    timeout = processes.TIMEOUT if args.process_timeout is None else args.process_timeout
+    if timeout < 1:
+        raise SceneError(f"--process-timeout must be at least 1 second, got {timeout}")
+    joined = (args.coordinator, args.num_processes, args.process_id) != (None, None, None)
+    if args.processes is not None:
+        if joined:
+            raise SceneError(
+                "--processes starts a job on this machine; --coordinator, --num-processes and "
+                "--process-id join one: give one or the other"
+            )
+        if args.processes < 1:
+            raise SceneError(f"--processes must be at least 1, got {args.processes}")
+        if args.processes > 1:
+            _check_render_args(args)  # a bad option fails here once, not in every process
+            return processes.launch(_without_processes(argv), args.processes, timeout=timeout)
+    if joined:
+        processes.initialize(args.coordinator, args.num_processes, args.process_id, timeout=timeout)
+    return _render_here(args)
+
+
+def _without_processes(argv: list[str]) -> list[str]:
+    """``argv`` without its ``--processes N`` (or ``--processes=N``)."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--processes":
+            skip = True
+        elif not a.startswith("--processes="):
+            out.append(a)
+    return out
+
+
+def _check_render_args(args) -> tuple[Path | None, Path | None]:
+    """The output and statistics paths, checked before anything is loaded."""
+    from .errors import SceneError
 
     out = Path(args.output) if args.output else None
     if out is not None and out.suffix.lower() not in IMAGE_EXTENSIONS:
@@ -178,8 +242,20 @@ def _render(args) -> int:
         )
     if stats_exr is not None and stats_exr.parent != Path("") and not stats_exr.parent.is_dir():
         raise SceneError(f"output directory {str(stats_exr.parent)!r} does not exist")
+    if out is not None and out.parent != Path("") and not out.parent.is_dir():
+        raise SceneError(f"output directory {str(out.parent)!r} does not exist")
     if args.depth < 0:
         raise SceneError(f"--depth must be non-negative, got {args.depth}")
+    return out, stats_exr
+
+
+def _render_here(args) -> int:
+    """Render in this process (alone, or as one process of a job)."""
+    from .errors import SceneError
+    from .io import write_image
+    from .whitted import prepare_render
+
+    out, stats_exr = _check_render_args(args)
     scene, paper = _load_scene(args.scene, args.size_factor)
     if out is None:
         out = Path(f"{scene.name or 'render'}.png")
@@ -194,7 +270,7 @@ def _render(args) -> int:
         from .scenes import PAPER_RESOLUTION
 
         width, height = PAPER_RESOLUTION
-    result = render(
+    job = prepare_render(
         scene,
         accel=args.accel,
         width=width,
@@ -205,14 +281,24 @@ def _render(args) -> int:
         stats=bool(args.stats),
         progress=args.progress,
     )
-    write_image(out, result.image)
-    if stats_exr is not None:
+    import jax
+
+    first = jax.process_index() == 0  # in a job, process 0 writes and reports
+    if out.suffix.lower() == ".exr" and not args.stats:
+        result = job.run(output=out)  # written in blocks of scanlines as they finish
+    else:
+        result = job.run()
+        if first:
+            write_image(out, result.image)
+    if stats_exr is not None and first:
         write_image(stats_exr, result.image, channels=result.stats.channels())
+    if not first:
+        return 0
     t = result.timings
-    h, w = result.image.shape[:2]
+    job_note = f", {jax.process_count()} processes" if jax.process_count() > 1 else ""
     print(
-        f"{out}: {w}x{h}, {args.accel}: build {t['build']:.3f} s, compile {t['compile']:.2f} s, "
-        f"render {t['execute']:.2f} s, {result.rays:,} rays"
+        f"{out}: {job.width}x{job.height}, {args.accel}{job_note}: build {t['build']:.3f} s, "
+        f"compile {t['compile']:.2f} s, render {t['execute']:.2f} s, {result.rays:,} rays"
     )
     if args.stats:
         for kind, st in result.stats.kinds().items():
@@ -377,12 +463,39 @@ def _info(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    with _terminate_as_exit():
+        return _main(argv)
+
+
+@contextlib.contextmanager
+def _terminate_as_exit():
+    """SIGTERM (how a job's launcher stops its processes) raises SystemExit while the command
+    runs, so that a file being written is removed, not left half-written."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame):
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: list[str]) -> int:
     from .errors import JaxrtError
 
     try:
         args = _build_parser().parse_args(argv)
         if args.command == "render":
-            return _render(args)
+            return _render(args, argv)
         if args.command == "stats":
             return _stats(args)
         if args.command == "export":

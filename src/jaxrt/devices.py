@@ -14,8 +14,10 @@ jaxrt's choice by ``JAXRT_SET_CPU_DEVICES``, so that jaxrt in a child chooses an
 is imported it sets the ``jax_num_cpu_devices`` option instead, and if JAX is already running
 it leaves the device count as it is. ``JAXRT_CPU_DEVICES=N`` in the environment chooses N (1
 turns the splitting off); a device count the user gave (``JAX_NUM_CPU_DEVICES``, or an
-``XLA_FLAGS`` host device count) wins. On a GPU or other accelerator backend the CPU device
-count does not matter: the work is split over ``jax.devices()``.
+``XLA_FLAGS`` host device count) wins. Where JAX will run on a GPU or TPU (``JAX_PLATFORMS``
+names one first, or one of JAX's accelerator plugins is installed) it sets nothing, and the
+work is split over the accelerators. In a multi-process job (:mod:`jaxrt.processes`) each
+process splits its share over its own devices (``jax.local_devices()``).
 """
 
 from __future__ import annotations
@@ -45,8 +47,14 @@ _MARK = "JAXRT_SET_CPU_DEVICES"
 
 
 def configure() -> int | None:
-    """Request one CPU device per core; returns the number requested, or None if unchanged."""
+    """Request one CPU device per core; returns the number requested, or None if unchanged.
+
+    Nothing is changed where JAX will run on an accelerator: when ``JAX_PLATFORMS`` names
+    another platform first, or a GPU or TPU plugin of JAX is installed (:func:`_accelerated`).
+    """
     if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return None
+    if _accelerated():
         return None
     given = os.environ.get("JAX_NUM_CPU_DEVICES")
     if given is not None and os.environ.get(_MARK) != given:
@@ -69,26 +77,60 @@ def configure() -> int | None:
     return n
 
 
+# JAX's accelerator plugins (each a module that JAX finds when it starts its backends).
+_PLUGINS = (
+    "jax_cuda12_plugin",
+    "jax_cuda13_plugin",
+    "jax_rocm60_plugin",
+    "jax_rocm7_plugin",
+    "jax_plugins.xla_cuda12",
+    "jax_plugins.xla_cuda13",
+    "jax_plugins.xla_rocm60",
+    "jax_plugins.xla_rocm7",
+    "libtpu",
+)
+
+
+def _accelerated() -> bool:
+    """Whether JAX will use an accelerator: ``JAX_PLATFORMS`` names a platform other than
+    cpu first, or (``JAX_PLATFORMS`` unset) one of JAX's GPU or TPU plugins is installed.
+    Decided without importing JAX (its backends must not start before :func:`configure`)."""
+    import importlib.util
+
+    chosen = os.environ.get("JAX_PLATFORMS", "").strip()
+    if chosen:
+        return chosen.split(",")[0].strip().lower() != "cpu"
+    for name in _PLUGINS:
+        try:
+            if importlib.util.find_spec(name) is not None:
+                return True
+        except (ImportError, ValueError):  # a parent package missing
+            continue
+    return False
+
+
 def count() -> int:
-    """The number of devices work is split across."""
+    """The number of devices work is split across: this process's own (in a multi-process
+    job, :mod:`jaxrt.processes`, each process splits its share over its local devices)."""
     import jax
 
-    return len(jax.devices())
+    return jax.local_device_count()
 
 
 def platform() -> str:
     """The devices' platform: "cpu", "gpu", ..."""
     import jax
 
-    return jax.devices()[0].platform
+    return jax.local_devices()[0].platform
 
 
 @functools.cache
 def mesh():
-    """A one-axis mesh over all devices."""
+    """A one-axis mesh over this process's devices."""
     import jax
+    from jax.sharding import Mesh
 
-    return jax.make_mesh((count(),), (AXIS,))
+    return Mesh(np.array(jax.local_devices()), (AXIS,))
 
 
 def interleave(a: np.ndarray, n: int) -> np.ndarray:

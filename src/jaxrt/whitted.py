@@ -33,6 +33,7 @@ import dataclasses
 import functools
 import sys
 import time
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -47,6 +48,7 @@ from .accel import ACCELS, Accel, TraceConfig, build, cast, outside_pass
 from .camera import TILE, camera_basis, primary_rays, tile_order
 from .errors import MAX_IMAGE_SIDE, SceneError
 from .primitives import HitPrims, PrimTable, Surface, surface_of
+from .processes import ProcessError, gather, share
 from .scene import Scene
 from .shade import (
     LightTable,
@@ -551,19 +553,28 @@ def _resolve_accel(scene: Scene, accel) -> Accel:
     raise SceneError(f"accel must be a name or an Accel, got {type(accel).__name__}")
 
 
-def _plan_chunks(width: int, height: int, chunk_tiles: int, n_dev: int) -> list[np.ndarray]:
-    """The image's tiles in Morton order, cut into equal chunks padded with (-1, -1) tiles,
-    each dealt out between the devices in turn."""
-    tiles = tile_order(width, height)
-    per_call = max(min(chunk_tiles, bucket_size(tiles.shape[0], 1)), n_dev)
-    per_call = -(-per_call // n_dev) * n_dev
+def _plan_chunks(
+    width: int, height: int, chunk_tiles: int, n_dev: int, processes: int = 1
+) -> list[np.ndarray]:
+    """The image's tiles cut into equal chunks, padded with (-1, -1) tiles: bands of whole
+    rows of tiles, top to bottom, each in Morton order (one band: the whole image in Morton
+    order), so that scanlines are finished in order. A chunk's tiles divide evenly between
+    the ``processes`` and each one's ``n_dev`` devices (:func:`_local_chunk`)."""
+    tiles_x, tiles_y = -(-width // TILE), -(-height // TILE)
+    unit = n_dev * processes
+    per_call = max(min(chunk_tiles, bucket_size(tiles_x * tiles_y, 1)), unit)
+    per_call = -(-per_call // unit) * unit
+    tiles = tile_order(width, height, band_rows=max(1, per_call // tiles_x))
     n_chunks = -(-tiles.shape[0] // per_call)
     padded = np.full((n_chunks * per_call, 2), -1, np.int32)
     padded[: tiles.shape[0]] = tiles
-    return [
-        devices.interleave(padded[c * per_call : (c + 1) * per_call], n_dev)
-        for c in range(n_chunks)
-    ]
+    return [padded[c * per_call : (c + 1) * per_call] for c in range(n_chunks)]
+
+
+def _local_chunk(chunk: np.ndarray, process: int, processes: int, n_dev: int) -> np.ndarray:
+    """Process ``process``'s share of a chunk's tiles (:func:`jaxrt.processes.share`), dealt
+    out between its devices in turn (rows in the order a split over the devices wants)."""
+    return devices.interleave(share(chunk, process, processes), n_dev)
 
 
 class PreparedRender:
@@ -594,7 +605,16 @@ class PreparedRender:
         self._num_lights = scene.num_lights
         self.timings = {"build": build_seconds}
         self._n_dev = devices.count()
-        self._host_chunks = _plan_chunks(width, height, chunk_tiles, self._n_dev)
+        self._process, self._processes = jax.process_index(), jax.process_count()
+        if jax.device_count() != self._n_dev * self._processes:
+            raise ProcessError(
+                f"the processes of a job must have as many devices each; this one has "
+                f"{self._n_dev} of the job's {jax.device_count()} in {self._processes} processes"
+            )
+        self._plan = _plan_chunks(width, height, chunk_tiles, self._n_dev, self._processes)
+        self._host_chunks = [
+            _local_chunk(c, self._process, self._processes, self._n_dev) for c in self._plan
+        ]
         # Host arrays go to the devices with device_put (jnp.asarray would compile a small
         # program for every new shape: ~20 ms each, a third of a second per render).
         self._chunks = [devices.split(c) for c in self._host_chunks]
@@ -653,6 +673,8 @@ class PreparedRender:
         ensure_default()
         start = time.perf_counter()
         self._programs = self._compile_programs()
+        if self._processes > 1:  # the job's render starts when every process has compiled
+            gather(np.zeros(1, np.int32))
         self.timings["compile"] = time.perf_counter() - start
         return self.timings["compile"]
 
@@ -790,60 +812,131 @@ class PreparedRender:
             passes.append(hits.packets)
         return _ChunkOut(color, tuple(traced), tuple(lights)), passes
 
-    def run(self) -> RenderResult:
-        """Render the frame: a :class:`RenderResult`."""
+    def run(self, output=None) -> RenderResult:
+        """Render the frame: a :class:`RenderResult`.
+
+        Arguments:
+            output: None, or an ``.exr`` path to write the image to as it is rendered: a
+                block of scanlines as soon as all its tiles are done, so that the whole frame
+                is never held (``result.image`` is then None). The file appears, complete,
+                when the render ends (written under a temporary name, then renamed; nothing
+                is left on an error). Not with statistics (they are whole-frame arrays). In a
+                multi-process job only process 0 writes.
+
+        Raises:
+            SceneError: ``output`` is not an ``.exr`` path, or given with statistics.
+            ProcessError: another process of a multi-process job stopped.
+        """
         self.compile()
+        if output is None:
+            return self._run(_Pixels(self.width, self.height))
+        path = Path(output)
+        if path.suffix.lower() != ".exr":
+            raise SceneError(
+                f"run(output=) writes EXR scanlines: the file must end in .exr, got {str(path)!r}"
+            )
+        if self.settings.stats:
+            raise SceneError(
+                "run(output=) never holds the whole frame, which the statistics need: render "
+                "with stats=True without output=, then write_image()"
+            )
+        if self._process != 0:  # process 0 writes what every process rendered
+            return self._run(_Pixels(self.width, self.height, discard=True))
+        from .io._atomic import write_atomically
+        from .io.image import ScanlineWriter
+
+        done = []
+
+        def write(tmp):
+            with ScanlineWriter(tmp, self.width, self.height) as lines:
+                done.append(self._run(_Pixels(self.width, self.height, lines)))
+
+        write_atomically(path, write)
+        return done[0]
+
+    def _run(self, pixels: _Pixels) -> RenderResult:
+        """Render every chunk, its colours into ``pixels``; the result (with ``pixels``'
+        whole image, if it keeps one)."""
         width, height = self.width, self.height
-        # Results are kept in the chunks' own layout (rows of 64 lanes, chunk after chunk: plain
-        # copies) and put in image order once at the end.
-        rows = sum(c.shape[0] for c in self._host_chunks)
-        color = np.zeros((3, rows, PACKET), np.float32)
         counted = self.settings.stats
+        rows = sum(c.shape[0] for c in self._plan) if counted else 0
+        # Statistics are kept in the chunks' own layout (rows of 64 lanes, chunk after chunk:
+        # plain copies) and put in image order once at the end.
         traced = [_HostKind.zeros((rows, PACKET), counted) for _ in range(1 + self.settings.depth)]
         lights = self._num_lights if self.settings.shadows else 0
         shadow = [_HostKind.zeros((rows, PACKET), counted) for _ in range(lights)]
+        layout = []  # the tiles of each chunk, in the rows' order (every process's share)
         start = time.perf_counter()
         with self._progress_bar() as bar:
             # Chunk c + 1 is queued before chunk c's results are waited for and copied out.
             pending, row = None, 0
-            for chunk in self._chunks:
+            for c, chunk in enumerate(self._chunks):
                 out = self._render_chunk(chunk)
                 if pending is not None:
-                    row = _store(color, traced, shadow, row, pending, bar)
-                pending = out
-            _store(color, traced, shadow, row, pending, bar)
-        pixels = _pixel_rows(self._host_chunks, width, height)
-        image = np.stack([c.reshape(-1)[pixels] for c in color], axis=-1)
+                    row = self._collect(pending, pixels, traced, shadow, row, layout, bar)
+                pending = (c, *out)
+            self._collect(pending, pixels, traced, shadow, row, layout, bar)
+        image = pixels.finish()
         rays = int(sum(int(k.rays.sum()) for k in (*traced, *shadow)))
         timings = dict(self.timings, execute=time.perf_counter() - start)
         timings["total"] = timings["build"] + timings["compile"] + timings["execute"]
         if not counted:
             return RenderResult(image, timings, None, self.accel.stats, rays)
-        per_light = tuple(k.kind(pixels) for k in shadow)
+        where = _pixel_rows(layout, width, height)
+        per_light = tuple(k.kind(where) for k in shadow)
         if not lights:  # no shadow rays: every light's statistics are zero
             per_light = (_no_rays(height, width),) * self._num_lights
         stats = RenderStats(
-            primary=traced[0].kind(pixels),
-            reflections=tuple(k.kind(pixels) for k in traced[1:]),
-            shadow=_HostKind.total(shadow, pixels) if lights else _no_rays(height, width),
+            primary=traced[0].kind(where),
+            reflections=tuple(k.kind(where) for k in traced[1:]),
+            shadow=_HostKind.total(shadow, where) if lights else _no_rays(height, width),
             shadow_per_light=per_light,
         )
         return RenderResult(image, timings, stats, self.accel.stats, rays)
 
+    def _collect(self, pending, pixels, traced, shadow, row: int, layout: list, bar) -> int:
+        """Wait for chunk ``c``'s passes (the progress bar advancing by the chunk's tiles as
+        each pass finishes), gather every process's share of it, put its colours into
+        ``pixels`` and its statistics into the host arrays from ``row`` on; the next row."""
+        c, out, passes = pending
+        tiles = int(np.count_nonzero(self._host_chunks[c][:, 0] >= 0))
+        for packets in passes:
+            if packets is not None:
+                packets.block_until_ready()
+            bar.update(tiles / len(passes))
+        out = jax.device_get(out)
+        if self._processes > 1:
+            out = _merge(gather(out))
+            chunk = np.concatenate(
+                [
+                    _local_chunk(self._plan[c], q, self._processes, self._n_dev)
+                    for q in range(self._processes)
+                ]
+            )
+        else:
+            chunk = self._host_chunks[c]
+        color = np.asarray(out.color)
+        pixels.add(chunk, color)
+        layout.append(chunk)
+        for host, got in zip(traced, out.traced, strict=True):
+            host.store(row, got)
+        for host, got in zip(shadow, out.shadow, strict=True):
+            host.store(row, got)
+        return row + color.shape[1]
+
     def _progress_bar(self):
         from tqdm import tqdm
 
-        # One tick per tracing pass: primary, each reflection level, and each light's shadow
-        # rays at each level.
-        s = self.settings
-        passes = (1 + s.depth) * (1 + self._num_lights * bool(s.shadows))
+        # This process's tiles (in a multi-process job only process 0 shows its bar), a
+        # chunk's share for each of its tracing passes as the pass finishes.
+        tiles = sum(int(np.count_nonzero(c[:, 0] >= 0)) for c in self._host_chunks)
         return tqdm(
-            total=len(self._chunks) * passes,
-            unit="pass",
-            disable=not s.progress,
+            total=tiles,
+            unit="tile",
+            disable=not self.settings.progress or self._process != 0,
             leave=False,
             desc=f"render {self.accel.kind} {self.width}x{self.height}",
-            bar_format="{l_bar}{bar}| {elapsed}<{remaining}",
+            bar_format="{l_bar}{bar}| {n:.0f}/{total} tiles [{elapsed}<{remaining}]",
         )
 
 
@@ -1058,22 +1151,67 @@ def _no_rays(height: int, width: int) -> KindStats:
     return KindStats(Counters(*(zero for _ in COUNTERS)), zero, PacketCounts(0, 0, 0))
 
 
-def _store(color, traced, shadow, row: int, pending, bar) -> int:
-    """Wait for a chunk's passes (ticking the progress bar as each finishes), copy its results
-    into the host arrays from ``row`` on; returns the next row."""
-    out, passes = pending
-    for packets in passes:
-        if packets is not None:
-            packets.block_until_ready()
-        bar.update(1)
-    out = jax.device_get(out)
-    c = np.asarray(out.color)
-    color[:, row : row + c.shape[1]] = c
-    for host, got in zip(traced, out.traced, strict=True):
-        host.store(row, got)
-    for host, got in zip(shadow, out.shadow, strict=True):
-        host.store(row, got)
-    return row + c.shape[1]
+class _Pixels:
+    """Chunks' colours put in image order: into the whole frame, or (with ``lines``, a
+    :class:`~jaxrt.io.image.ScanlineWriter`) into the rows of tiles not yet written, each row
+    written to the file and dropped as soon as all its tiles are in; ``discard``: neither
+    (another process writes)."""
+
+    def __init__(self, width: int, height: int, lines=None, *, discard: bool = False):
+        self.width, self.height, self.lines, self.discard = width, height, lines, discard
+        self.tiles_x, self.tiles_y = -(-width // TILE), -(-height // TILE)
+        self.frame = None
+        if lines is None and not discard:
+            self.frame = np.zeros((self.tiles_y, TILE, self.tiles_x, TILE, 3), np.float32)
+        self.pending: dict[int, np.ndarray] = {}  # tile row -> its (8, tiles_x, 8, 3) pixels
+        self.filled = np.zeros(self.tiles_y, np.int64)  # tiles in, per row of tiles
+        self.written = 0  # rows of tiles written
+
+    def add(self, tiles: np.ndarray, color: np.ndarray) -> None:
+        """Put the colours ``color`` (3, R, 64) of the tiles ``tiles`` (R, 2; -1: padding)."""
+        if self.discard:
+            return
+        ok = tiles[:, 0] >= 0
+        tiles = tiles[ok]
+        block = color[:, ok].reshape(3, -1, TILE, TILE).transpose(1, 2, 3, 0)  # (k, y, x, rgb)
+        if self.frame is not None:
+            self.frame[tiles[:, 1], :, tiles[:, 0]] = block
+            return
+        for ty in np.unique(tiles[:, 1]):
+            here = tiles[:, 1] == ty
+            row = self.pending.get(int(ty))
+            if row is None:
+                row = self.pending[int(ty)] = np.zeros((TILE, self.tiles_x, TILE, 3), np.float32)
+            row[:, tiles[here, 0]] = block[here].transpose(1, 0, 2, 3)
+            self.filled[ty] += int(np.count_nonzero(here))
+        # Write the complete rows of tiles that come next, in order.
+        while self.written < self.tiles_y and self.filled[self.written] == self.tiles_x:
+            row = self.pending.pop(self.written).reshape(TILE, self.tiles_x * TILE, 3)
+            lines = min(TILE, self.height - self.written * TILE)
+            self.lines.write(row[:lines, : self.width])
+            self.written += 1
+
+    def finish(self) -> np.ndarray | None:
+        """The whole image (H, W, 3), or None when it went to a file (every row checked)."""
+        if self.frame is not None:
+            shape = (self.tiles_y * TILE, self.tiles_x * TILE, 3)
+            return np.ascontiguousarray(self.frame.reshape(shape)[: self.height, : self.width])
+        if self.lines is not None and self.written != self.tiles_y:
+            raise RuntimeError(f"{self.tiles_y - self.written} rows of tiles were never rendered")
+        return None
+
+
+def _merge(tree):
+    """Every process's share of a chunk's results (a leading process axis, from
+    :func:`jaxrt.processes.gather`) as one chunk's: the shares' rows one after another."""
+
+    def merge(a):
+        a = np.asarray(a)
+        if a.ndim == 4:  # colours (processes, 3, R, 64)
+            return np.moveaxis(a, 0, 1).reshape(a.shape[1], -1, *a.shape[3:])
+        return a.reshape(-1, *a.shape[2:])
+
+    return jax.tree.map(merge, tree)
 
 
 def _pixel_rows(chunks: list[np.ndarray], width: int, height: int) -> np.ndarray:

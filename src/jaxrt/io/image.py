@@ -14,7 +14,7 @@ from ..errors import SceneError, SceneFileError
 from ._atomic import write_atomically
 from ._files import check_file
 
-__all__ = ["write_image", "read_image", "srgb_encode", "srgb_decode"]
+__all__ = ["write_image", "read_image", "srgb_encode", "srgb_decode", "ScanlineWriter"]
 
 _FORMATS = (".exr", ".png")
 
@@ -116,6 +116,54 @@ def _write_exr(tmp: str, img: np.ndarray, extra: dict) -> None:
 
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     OpenEXR.File(header, {"RGB": img, **extra}).write(tmp)
+
+
+class ScanlineWriter:
+    """An EXR image (RGB float32, ZIP-compressed scanlines, like :func:`write_image`'s)
+    written top to bottom in blocks of scanlines, so that the whole image is never held.
+
+    A context manager: ``with ScanlineWriter(path, width, height) as out: out.write(rows)``,
+    each ``rows`` (h, width, 3) float32 the next h scanlines; the file is complete when every
+    scanline is written, closed on leaving. Callers that want no half-written file behind
+    write to a temporary file and rename it (as the renderer's ``run(output=)`` does).
+
+    It uses OpenEXR's scanline ``OutputFile``, the one API of its Python binding that writes
+    an image in parts (kept for compatibility in OpenEXR 3.3 to 3.5).
+    """
+
+    def __init__(self, path, width: int, height: int):
+        import OpenEXR
+
+        if not hasattr(OpenEXR, "OutputFile"):
+            raise SceneError(
+                f"this OpenEXR ({getattr(OpenEXR, '__version__', '?')}) cannot write an image "
+                "in blocks of scanlines; render without output= and write_image() instead"
+            )
+        header = OpenEXR.Header(int(width), int(height))  # R, G, B float; ZIP compression
+        self.width, self.height, self.next = int(width), int(height), 0
+        self._file = OpenEXR.OutputFile(str(path), header)
+
+    def write(self, rows: np.ndarray) -> None:
+        """Write the next ``rows.shape[0]`` scanlines, (h, width, 3)."""
+        rows = np.asarray(rows, np.float32)
+        if rows.ndim != 3 or rows.shape[1:] != (self.width, 3):
+            raise ValueError(f"expected (h, {self.width}, 3) scanlines, got {rows.shape}")
+        if self.next + rows.shape[0] > self.height:
+            raise ValueError(f"more than the image's {self.height} scanlines")
+        planes = {c: np.ascontiguousarray(rows[..., k]).tobytes() for k, c in enumerate("RGB")}
+        self._file.writePixels(planes, rows.shape[0])
+        self.next += rows.shape[0]
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> ScanlineWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def _write_png(tmp: str, img: np.ndarray) -> None:

@@ -1,0 +1,295 @@
+"""Several processes rendering one image together, on one machine or several hosts, through
+``jax.distributed``.
+
+Each process of a job loads the scene and builds the tree itself (the same on every one),
+renders its share of every chunk's tiles on its own devices (:func:`share`), and sends its
+results to the others (:func:`gather`, JAX's ``process_allgather``); process 0 writes the
+image and the statistics. Nothing passes between the processes while they trace: a process
+never waits for another until its share of a chunk is done.
+
+:func:`initialize` joins a job (``jax.distributed.initialize`` with jaxrt's settings);
+:func:`launch` starts a whole job of N processes on this machine (``jaxrt render
+--processes N``), each given its share of the cores.
+
+A process that dies (killed, out of memory, a lost host) is noticed by the others at their
+next gather: they wait at most ``timeout`` seconds for its heartbeat and raise
+:class:`ProcessError` (the command line prints one line and exits with status 2, and writes
+nothing: images are written to a temporary file and renamed only when complete).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+from .errors import JaxrtError
+
+__all__ = [
+    "ProcessError",
+    "TIMEOUT",
+    "initialize",
+    "index",
+    "count",
+    "share",
+    "gather",
+    "launch",
+]
+
+#: Seconds a process of a job may go without a heartbeat before the others give up on it
+#: (and the longest :func:`initialize` waits for all of them to join).
+TIMEOUT = 60
+
+
+class ProcessError(JaxrtError, RuntimeError):
+    """Another process of a multi-process render failed or stopped answering."""
+
+
+def initialize(
+    coordinator: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+    *,
+    timeout: int = TIMEOUT,
+) -> None:
+    """Join a multi-process job: ``jax.distributed.initialize``, before any JAX work.
+
+    Arguments left None are found the way JAX finds them: ``JAX_COORDINATOR_ADDRESS``, or a
+    cluster environment JAX detects (SLURM, Open MPI, ...).
+
+    Besides that call, this sets two JAX options for the whole process: cross-process
+    collectives on CPU through gloo (``jax_cpu_collectives_implementation``, when not set),
+    and ``jax_enable_recoverability``, so that a dead process makes the others raise
+    :class:`ProcessError` at their next :func:`gather` instead of aborting them.
+
+    Arguments:
+        coordinator: ``host:port`` of process 0's coordination service.
+        num_processes: the processes in the job. process_id: this one's, 0 .. N - 1.
+        timeout: seconds to wait for every process to join, and for a silent process's
+            heartbeat before it counts as dead.
+
+    Raises:
+        ProcessError: the job could not be joined (no coordinator, a process missing).
+    """
+    import jax
+
+    if num_processes is not None and num_processes < 1:
+        raise ProcessError(f"the number of processes must be at least 1, got {num_processes}")
+    if process_id is not None and num_processes is not None:
+        if not 0 <= process_id < num_processes:
+            raise ProcessError(f"process id must be in 0..{num_processes - 1}, got {process_id}")
+    if jax.config.jax_cpu_collectives_implementation is None:
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    try:
+        jax.config.update("jax_enable_recoverability", True)
+    except AttributeError:  # an older JAX: a dead process aborts the others
+        pass
+    try:
+        jax.distributed.initialize(
+            coordinator,
+            num_processes,
+            process_id,
+            initialization_timeout=int(timeout),
+            heartbeat_timeout_seconds=int(timeout),
+        )
+    except (ValueError, RuntimeError) as e:
+        where = coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS", "?")
+        raise ProcessError(f"cannot join the job at {where}: {_first_line(e)}") from None
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
+def index() -> int:
+    """This process's index in the job (0 when there is no job)."""
+    import jax
+
+    return jax.process_index()
+
+
+def count() -> int:
+    """The processes in the job (1 when there is no job)."""
+    import jax
+
+    return jax.process_count()
+
+
+def share(items: np.ndarray, process: int, processes: int) -> np.ndarray:
+    """Process ``process``'s share of ``items`` (rows), dealt out in turn: rows ``process``,
+    ``process + processes``, ...; every share has the same length, the short ones padded with
+    rows of -1 (so that the processes' results stack up)."""
+    n = -(-items.shape[0] // processes)
+    out = np.full((n, *items.shape[1:]), -1, items.dtype)
+    mine = items[process::processes]
+    out[: mine.shape[0]] = mine
+    return out
+
+
+def gather(tree):
+    """Every process's ``tree`` of host arrays (the same shapes on each), stacked along a new
+    first axis in process order; the same on every process.
+
+    Waits for every process to reach its own call; a process that died or went silent for
+    :data:`TIMEOUT` seconds (``initialize(timeout=)``) makes it raise.
+
+    Raises:
+        ProcessError: a process of the job stopped before it reached the gather.
+    """
+    import jax
+    from jax.experimental import multihost_utils as mh
+
+    n = jax.process_count()
+    if n == 1:
+        return jax.tree.map(lambda a: np.asarray(a)[None], tree)
+    live_devices = getattr(mh, "live_devices", None)
+    if live_devices is None:  # an older JAX: no check (a dead process aborts the others)
+        return jax.tree.map(np.asarray, mh.process_allgather(tree))
+    everyone = jax.devices()
+    try:
+        with live_devices(everyone) as live:
+            lost = sorted({d.process_index for d in everyone} - {d.process_index for d in live})
+            if lost:
+                raise ProcessError(
+                    f"process {', '.join(map(str, lost))} of {n} stopped before finishing "
+                    "its share of the image (no heartbeat within the timeout); nothing was "
+                    "written"
+                )
+            return jax.tree.map(np.asarray, mh.process_allgather(tree))
+    except ProcessError:
+        raise
+    except Exception as e:  # noqa: BLE001 (XLA raises its own runtime error type)
+        raise ProcessError(f"the processes could not exchange results: {_first_line(e)}") from None
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port on ``host`` that nothing listens on now (for the coordinator)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def launch(args: list[str], processes: int, *, timeout: int = TIMEOUT) -> int:
+    """Run ``jaxrt <args>`` as a job of ``processes`` processes on this machine, each with
+    ``--coordinator 127.0.0.1:PORT --num-processes N --process-id I`` added and its share of
+    this process's cores (its CPU affinity, so that jaxrt gives it one device per core of
+    its own); returns the job's exit status.
+
+    Process 0's output and error lines are shown as they come; the others' standard output
+    is dropped, and their error output is shown only when one of them fails. When a process
+    fails, the others are stopped at once and its status is returned (with one line saying
+    which process failed, when it was not process 0, which prints its own error).
+    """
+    if processes < 1:
+        raise ProcessError(f"--processes must be at least 1, got {processes}")
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    address = f"127.0.0.1:{free_port()}"
+    env = dict(os.environ)
+    children = []
+    logs = []
+    try:
+        for i in range(processes):
+            mine = cores[i::processes] if len(cores) >= processes else cores
+            child_env = dict(env)
+            child_env.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # XLA's info and warning lines
+            if mine:
+                # jaxrt in the child chooses one device per core of its own affinity mask.
+                child_env["JAXRT_CPU_DEVICES"] = str(len(mine))
+            log = None if i == 0 else _log_file()
+            logs.append(log)
+            cmd = [sys.executable, "-m", "jaxrt", *args, "--coordinator", address]
+            cmd += ["--num-processes", str(processes), "--process-id", str(i)]
+            cmd += ["--process-timeout", str(int(timeout))]
+            children.append(
+                subprocess.Popen(
+                    cmd,
+                    env=child_env,
+                    stdout=subprocess.PIPE if i == 0 else subprocess.DEVNULL,
+                    stderr=None if i == 0 else log,
+                    preexec_fn=(lambda m=tuple(mine): os.sched_setaffinity(0, m)) if mine else None,
+                )
+            )
+        echo = threading.Thread(target=_echo, args=(children[0].stdout,), daemon=True)
+        echo.start()
+        while True:
+            codes = [c.poll() for c in children]
+            failed = [i for i, rc in enumerate(codes) if rc not in (None, 0)]
+            if failed:
+                i = failed[0]
+                _stop(children)
+                if i != 0:
+                    last = _last_line(logs[i])
+                    print(
+                        f"jaxrt: error: process {i} of {processes} exited with status "
+                        f"{_status(codes[i])}" + (f": {last}" if last else ""),
+                        file=sys.stderr,
+                    )
+                return codes[i] if codes[i] > 0 else 2
+            if all(rc == 0 for rc in codes):
+                echo.join(5)
+                return 0
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        _stop(children)
+        raise
+    finally:
+        for log in logs:
+            if log is not None:
+                log.close()
+
+
+def _echo(stream) -> None:
+    """Copy process 0's output lines to this process's, without gloo's connection notices
+    (``[Gloo] Rank 0 is connected to ...``, which its collectives print on first use)."""
+    for line in iter(stream.readline, b""):
+        if not line.startswith(b"[Gloo]"):
+            sys.stdout.write(line.decode(errors="replace"))
+            sys.stdout.flush()
+
+
+def _log_file():
+    import tempfile
+
+    return tempfile.TemporaryFile(mode="w+b")
+
+
+def _last_line(log) -> str:
+    """The last non-empty line a child wrote to its error log (without its ``jaxrt: ``)."""
+    if log is None:
+        return ""
+    log.seek(0)
+    lines = [ln.strip() for ln in log.read().decode(errors="replace").splitlines() if ln.strip()]
+    if not lines:
+        return ""
+    last = lines[-1]
+    return last.removeprefix("jaxrt: error: ")
+
+
+def _status(rc: int) -> str:
+    if rc < 0:
+        try:
+            return f"{-rc} ({signal.Signals(-rc).name})"
+        except ValueError:
+            return str(rc)
+    return str(rc)
+
+
+def _stop(children) -> None:
+    """Stop every child still running: SIGTERM, then SIGKILL after 3 s."""
+    for c in children:
+        if c.poll() is None:
+            c.terminate()
+    deadline = time.monotonic() + 3
+    for c in children:
+        try:
+            c.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            c.kill()
+            c.wait()
