@@ -599,3 +599,71 @@ def test_rays_in_flight_follow_the_chunk():
     assert _lanes(64, per_device_1024, 32) == 2048  # slots caps both
     assert _lanes(1, per_device_1024, 4) == 256
     assert _lanes(64, 128 * 128 // 2, 128) == _lanes(1, 128 * 128 // 2, 128) == 512
+
+
+@pytest.fixture(scope="module")
+def flake():
+    """A small sphereflake: reflections and three lights' shadows."""
+    return jaxrt.scenes.get("balls", size_factor=1)
+
+
+def test_an_image_streamed_to_exr_in_scanline_blocks_equals_the_rendered_one(flake, tmp_path):
+    """run(output=) writes rows of tiles as they complete (here 4 tiles a chunk: a row of 5
+    tiles completes across chunks), never keeping the frame, and the file holds the same
+    picture, bit for bit, as the image render() returns."""
+    frame = jaxrt.render(flake, width=36, height=20, progress=False)
+    job = jaxrt.prepare_render(flake, width=36, height=20, chunk_tiles=4, progress=False)
+    out = tmp_path / "flake.exr"
+    streamed = job.run(output=out)
+    assert streamed.image is None and streamed.rays == frame.rays
+    np.testing.assert_array_equal(jaxrt.read_image(out), frame.image)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["flake.exr"]
+
+
+def test_a_failed_streamed_render_leaves_no_file(flake, tmp_path, monkeypatch):
+    from jaxrt.io.image import ScanlineWriter
+
+    calls = []
+
+    def failing(self, rows):
+        calls.append(rows.shape)
+        if len(calls) == 2:
+            raise RuntimeError("disk gone")
+        return original(self, rows)
+
+    original = ScanlineWriter.write
+    monkeypatch.setattr(ScanlineWriter, "write", failing)
+    job = jaxrt.prepare_render(flake, width=36, height=20, chunk_tiles=4, progress=False)
+    with pytest.raises(RuntimeError, match="disk gone"):
+        job.run(output=tmp_path / "flake.exr")
+    assert calls[0] == (8, 36, 3)  # a row of tiles: 8 scanlines
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_streaming_takes_exr_only_and_no_statistics(flake, tmp_path):
+    job = jaxrt.prepare_render(flake, width=8, height=8, progress=False)
+    with pytest.raises(jaxrt.SceneError, match=r"\.exr"):
+        job.run(output=tmp_path / "x.png")
+    counted = jaxrt.prepare_render(flake, width=8, height=8, stats=True, progress=False)
+    with pytest.raises(jaxrt.SceneError, match="statistics"):
+        counted.run(output=tmp_path / "x.exr")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_chunks_are_bands_of_tile_rows_in_order_and_the_progress_bar_counts_tiles():
+    from jaxrt.camera import tile_order
+    from jaxrt.whitted import _plan_chunks
+
+    # 100x50 pixels: 13 x 7 tiles; chunks of 26 tiles are bands of 2 rows of tiles.
+    chunks = _plan_chunks(100, 50, 26, n_dev=2)
+    tiles = np.concatenate(chunks)
+    tiles = tiles[tiles[:, 0] >= 0]
+    assert len(tiles) == 13 * 7 and len({tuple(t) for t in tiles}) == 13 * 7
+    assert np.all(np.diff(tiles[:, 1] // 2) >= 0)  # band after band, top to bottom
+    assert all(len(c) == len(chunks[0]) and len(c) % 2 == 0 for c in chunks)
+    one_band = np.concatenate(_plan_chunks(100, 50, 16384, n_dev=2))
+    np.testing.assert_array_equal(one_band[one_band[:, 0] >= 0], tile_order(100, 50))
+    scene = Scene.build(spheres=[[0, 0, 0, 1]], lights=[[5, 5, 5]])
+    job = jaxrt.prepare_render(scene, width=100, height=50, chunk_tiles=26, progress=False)
+    with job._progress_bar() as bar:
+        assert bar.total == 13 * 7

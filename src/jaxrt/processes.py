@@ -101,6 +101,10 @@ def initialize(
     except (ValueError, RuntimeError) as e:
         where = coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS", "?")
         raise ProcessError(f"cannot join the job at {where}: {_first_line(e)}") from None
+    try:  # the devices start together: every process publishes its own (JAX waits 2 min)
+        jax.devices()
+    except RuntimeError as e:
+        raise ProcessError(f"the job's devices could not start: {_first_line(e)}") from None
 
 
 def _first_line(e: BaseException) -> str:
@@ -223,6 +227,14 @@ def launch(args: list[str], processes: int, *, timeout: int = TIMEOUT) -> int:
             failed = [i for i, rc in enumerate(codes) if rc not in (None, 0)]
             if failed:
                 i = failed[0]
+                if i != 0 and codes[0] is None:
+                    # Bad input fails every process alike: let process 0 say it, in one line.
+                    try:
+                        codes[0] = children[0].wait(1.0)
+                    except subprocess.TimeoutExpired:
+                        pass
+                    if codes[0] not in (None, 0):
+                        i = 0
                 _stop(children)
                 if i != 0:
                     last = _last_line(logs[i])
