@@ -128,16 +128,47 @@ def test_render_over_memory_is_refused_before_allocating(monkeypatch):
         raise AssertionError("the accel was built before the memory check")
 
     monkeypatch.setattr(whitted, "_resolve_accel", no_build)
-    with pytest.raises(SceneError) as err:
-        jaxrt.prepare_render(scene, width=4096, height=4096, progress=False)
+    with pytest.raises(SceneError) as err:  # 2 GiB of per-pixel statistics
+        jaxrt.prepare_render(scene, width=4096, height=4096, stats=True, progress=False)
     msg = str(err.value)
     assert "4096x4096" in msg and "GiB" in msg and "1.0 GiB" in msg and "--size" in msg
     # without the patch: no machine has the memory for 65536^2 pixels at depth 50
     monkeypatch.undo()
     with pytest.raises(SceneError, match="needs about"):
         jaxrt.prepare_render(
-            scene, width=MAX_IMAGE_SIDE, height=MAX_IMAGE_SIDE, max_depth=50, progress=False
+            scene,
+            width=MAX_IMAGE_SIDE,
+            height=MAX_IMAGE_SIDE,
+            max_depth=50,
+            stats=True,
+            progress=False,
         )
+
+
+def test_a_whole_frame_over_memory_is_refused_by_run_but_not_one_written_as_it_goes(
+    monkeypatch, tmp_path
+):
+    scene = parse_nff(VIEW.format(w=64, h=64) + BALL)
+    # The frame (two float32 copies, 24 bytes a pixel) of 1024x1024 needs 24 MiB on top of
+    # what any render holds (the chunks' buffers, estimated with room for statistics).
+    frame = whitted._render_memory(1024, 1024, 0, 1, stats=False)
+    chunks = whitted._render_memory(1024, 1024, 0, 1, stats=False, frame=False)
+    assert frame - chunks == 24 * 1024 * 1024
+    monkeypatch.setattr(whitted, "_machine_memory", lambda: chunks + 1)
+    job = jaxrt.prepare_render(
+        scene, accel="none", width=1024, height=1024, max_depth=0, shadows=False, progress=False
+    )
+
+    def no_compile(*args, **kwargs):
+        raise AssertionError("compiled before the memory check")
+
+    monkeypatch.setattr(job, "compile", no_compile)
+    with pytest.raises(SceneError, match=r"needs about .*-o FILE\.exr"):
+        job.run()
+    monkeypatch.undo()
+    monkeypatch.setattr(whitted, "_machine_memory", lambda: chunks + 1)
+    small = jaxrt.prepare_render(scene, accel="none", width=16, height=16, progress=False)
+    assert small.run(output=tmp_path / "small.exr").image is None
 
 
 def test_cli_resolution_over_the_limit(tmp_path, capsys):
@@ -385,13 +416,13 @@ def test_cli_reads_a_file_with_a_byte_order_mark(tmp_path, capsys):
 def test_cli_memory_error_and_multi_line_messages_give_one_line(tmp_path, capsys, monkeypatch):
     import jaxrt.cli
 
-    def out_of_memory(args):
+    def out_of_memory(args, argv):
         raise MemoryError
 
     monkeypatch.setattr(jaxrt.cli, "_render", out_of_memory)
     assert "out of memory" in _cli_fails(tmp_path, capsys, [])
 
-    def two_lines(args):
+    def two_lines(args, argv):
         raise SceneError("first\nsecond")
 
     monkeypatch.setattr(jaxrt.cli, "_render", two_lines)

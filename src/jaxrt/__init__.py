@@ -4,7 +4,8 @@ This file only re-exports the public API; each module behind it owns one concept
 ``docs/design.md``): ``scene`` (data), ``io`` (NFF, meshes, images), ``builders`` (NumPy tree
 builders), ``tree`` (frozen arrays), ``primitives`` (ray-primitive tests, brute force),
 ``traverse`` (the jitted tree walk), ``accel`` (``build``, ``intersect``, the one ray cast),
-``camera``, ``shade``, ``whitted`` (the renderer) and ``scenes`` (generators).
+``camera``, ``shade``, ``whitted`` (the renderer), ``processes`` (multi-process jobs) and
+``scenes`` (generators).
 
 The names are loaded when first used (``import jaxrt`` itself imports neither JAX nor
 trimesh, OpenEXR or matplotlib): ``jaxrt.render`` imports the renderer and JAX on first
@@ -26,6 +27,7 @@ _EXPORTS = {
     "JaxrtError": "errors",
     "SceneError": "errors",
     "SceneFileError": "errors",
+    "ProcessError": "processes",
     "Camera": "scene",
     "Materials": "scene",
     "Scene": "scene",
@@ -94,6 +96,7 @@ if TYPE_CHECKING:  # what static tools and IDEs see: the same names, imported ea
     from .io import read_image as read_image
     from .io import save as save
     from .io import write_image as write_image
+    from .processes import ProcessError as ProcessError
     from .scene import Camera as Camera
     from .scene import Materials as Materials
     from .scene import Scene as Scene

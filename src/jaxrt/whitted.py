@@ -603,6 +603,7 @@ class PreparedRender:
     ):
         self.accel, self.width, self.height, self.settings = accel, width, height, settings
         self._num_lights = scene.num_lights
+        self._chunk_tiles = chunk_tiles
         self.timings = {"build": build_seconds}
         self._n_dev = devices.count()
         self._process, self._processes = jax.process_index(), jax.process_count()
@@ -827,9 +828,11 @@ class PreparedRender:
             SceneError: ``output`` is not an ``.exr`` path, or given with statistics.
             ProcessError: another process of a multi-process job stopped.
         """
-        self.compile()
         if output is None:
+            self._check_frame_memory()
+            self.compile()
             return self._run(_Pixels(self.width, self.height))
+        self.compile()
         path = Path(output)
         if path.suffix.lower() != ".exr":
             raise SceneError(
@@ -853,6 +856,12 @@ class PreparedRender:
 
         write_atomically(path, write)
         return done[0]
+
+    def _check_frame_memory(self) -> None:
+        """Refuse (SceneError) a whole frame that would not fit in memory (run() keeps one)."""
+        s = self.settings
+        lights = self._num_lights
+        _check_memory(self.width, self.height, s.depth, lights, self._chunk_tiles, stats=s.stats)
 
     def _run(self, pixels: _Pixels) -> RenderResult:
         """Render every chunk, its colours into ``pixels``; the result (with ``pixels``'
@@ -961,11 +970,12 @@ def prepare_render(
     yet): the arguments are :func:`render`'s.
 
     Limits: an image side above :data:`jaxrt.errors.MAX_IMAGE_SIDE` (65536 pixels) is refused,
-    and so is a render whose estimated host memory (:func:`_render_memory`: the image and the
-    per-pixel ray statistics, which grow with ``max_depth``, and the chunk buffers) exceeds the
-    machine's physical memory (or a container's cgroup limit), before anything image-sized is
-    allocated. Render smaller (``width``/``height``, ``jaxrt render --size``) or with fewer
-    reflection levels (``max_depth``, ``--depth``) to go on.
+    and so is a render whose estimated host memory (:func:`_render_memory`: the per-pixel ray
+    statistics, which grow with ``max_depth``, and the chunk buffers; the whole image too when
+    :meth:`PreparedRender.run` keeps it, checked there) exceeds the machine's physical memory
+    (or a container's cgroup limit), before anything image-sized is allocated. Render smaller
+    (``width``/``height``, ``jaxrt render --size``), with fewer reflection levels
+    (``max_depth``, ``--depth``), or to an EXR file as it goes (``run(output=)``) to go on.
 
     Returns:
         A :class:`PreparedRender`: ``.compile()`` returns the compile seconds, ``.run()`` the
@@ -987,7 +997,9 @@ def prepare_render(
         raise SceneError(f"max_depth must be a non-negative integer, got {max_depth!r}")
     if not np.isfinite(ambient):
         raise SceneError("ambient must be finite")
-    _check_memory(width, height, int(max_depth), scene.num_lights, int(chunk_tiles))
+    # What any render holds (a whole frame is checked by run(), unless written as it goes).
+    args = (width, height, int(max_depth), scene.num_lights, int(chunk_tiles))
+    _check_memory(*args, stats=bool(stats), frame=False)
     acc = _resolve_accel(scene, accel)
     build_seconds = acc.stats.build_seconds if isinstance(accel, str) else 0.0
     if camera_packets is None:
@@ -1250,17 +1262,26 @@ def _resolve_size(scene: Scene, width, height) -> tuple[int, int]:
 
 
 def _render_memory(
-    width: int, height: int, max_depth: int, num_lights: int = 1, chunk_tiles: int = 16384
+    width: int,
+    height: int,
+    max_depth: int,
+    num_lights: int = 1,
+    chunk_tiles: int = 16384,
+    *,
+    stats: bool = True,
+    frame: bool = True,
 ) -> int:
-    """Estimated host memory, in bytes, of rendering a ``width`` x ``height`` image: the float32
-    image (and its final copy), the int32 statistics arrays (5 per ray kind per pixel; the
-    kinds are primary, one per reflection level, each light's shadow rays and their sum), the
-    tile lists and the chunk buffers (two chunks in flight, on the device and copied to the
-    host). The tree and the compiled program come on top; they do not grow with the image."""
+    """Estimated host memory, in bytes, of rendering a ``width`` x ``height`` image: with
+    ``frame``, the float32 image (and its final copy); with ``stats``, the int32 statistics
+    arrays (5 per ray kind per pixel; the kinds are primary, one per reflection level, each
+    light's shadow rays and their sum); always the tile lists and the chunk buffers (two chunks
+    in flight, on the device and copied to the host; a render written to a file as it goes
+    holds at most about a chunk of rows besides). The tree and the compiled program come on
+    top; they do not grow with the image."""
     pixels = width * height
     tiles = -(-width // TILE) * -(-height // TILE)
     kinds = 1 + max_depth + num_lights + 1
-    per_pixel = 2 * 3 * 4 + kinds * (len(COUNTERS) + 1) * 4
+    per_pixel = (2 * 3 * 4 if frame else 0) + (kinds * (len(COUNTERS) + 1) * 4 if stats else 0)
     chunk_pixels = max(1, min(chunk_tiles, tiles)) * PACKET
     per_chunk_pixel = 3 * 4 + kinds * (len(COUNTERS) + 1) * 4
     return pixels * per_pixel + tiles * 96 + 4 * chunk_pixels * per_chunk_pixel
@@ -1288,16 +1309,31 @@ def _machine_memory() -> int | None:
 
 
 def _check_memory(
-    width: int, height: int, max_depth: int, num_lights: int, chunk_tiles: int
+    width: int,
+    height: int,
+    max_depth: int,
+    num_lights: int,
+    chunk_tiles: int,
+    *,
+    stats: bool = True,
+    frame: bool = True,
 ) -> None:
     """Refuse a render whose :func:`_render_memory` exceeds :func:`_machine_memory`."""
-    need = _render_memory(width, height, max_depth, num_lights, chunk_tiles)
+    need = _render_memory(
+        width, height, max_depth, num_lights, chunk_tiles, stats=stats, frame=frame
+    )
     have = _machine_memory()
     if have is not None and need > have:
         gib = 1024**3
+        held = "image and per-pixel ray statistics" if stats else "the image"
         raise SceneError(
             f"a {width}x{height} render with max_depth {max_depth} needs about "
-            f"{need / gib:.1f} GiB of memory (image and per-pixel ray statistics), more than "
-            f"this machine's {have / gib:.1f} GiB; render smaller (--size, or width=/height=) "
-            f"or with fewer reflection levels (--depth, max_depth=)"
+            f"{need / gib:.1f} GiB of memory ({held}), more than this machine's "
+            f"{have / gib:.1f} GiB; render smaller (--size, or width=/height=)"
+            + (", or with fewer reflection levels (--depth, max_depth=)" if stats else "")
+            + (
+                ", or write it to an .exr as it renders (-o FILE.exr, run(output=))"
+                if frame
+                else ""
+            )
         )
