@@ -84,7 +84,7 @@ def initialize(
     if process_id is not None and num_processes is not None:
         if not 0 <= process_id < num_processes:
             raise ProcessError(f"process id must be in 0..{num_processes - 1}, got {process_id}")
-    if jax.config.jax_cpu_collectives_implementation is None:
+    if getattr(jax.config, "jax_cpu_collectives_implementation", "") is None:
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
     try:
         jax.config.update("jax_enable_recoverability", True)

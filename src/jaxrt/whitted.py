@@ -832,7 +832,6 @@ class PreparedRender:
             self._check_frame_memory()
             self.compile()
             return self._run(_Pixels(self.width, self.height))
-        self.compile()
         path = Path(output)
         if path.suffix.lower() != ".exr":
             raise SceneError(
@@ -843,6 +842,7 @@ class PreparedRender:
                 "run(output=) never holds the whole frame, which the statistics need: render "
                 "with stats=True without output=, then write_image()"
             )
+        self.compile()
         if self._process != 0:  # process 0 writes what every process rendered
             return self._run(_Pixels(self.width, self.height, discard=True))
         from .io._atomic import write_atomically
