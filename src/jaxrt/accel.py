@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import PartitionSpec as P
 
-from . import devices
+from . import _memory, devices
 from ._kinds import ACCELS
 from ._padding import bucket_size
 from .errors import SceneError
@@ -119,6 +119,13 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
         the first kind only (``.stats`` counts those; ``.tree.outside`` lists the others,
         which every ray tests first).
 
+    Raises:
+        SceneError: an unknown ``accel``; or, before anything is allocated, a scene whose build
+            and render would not fit the machine's memory (:func:`jaxrt._memory.build_bytes`:
+            the scene's arrays plus, per primitive, about 1.0 KB for KD, 0.4 KB for BSP and
+            0.3 KB per padded row of the primitive table, with a margin); or, before the tree
+            is moved to an accelerator, a tree and primitive table larger than its memory.
+
     Example:
         >>> import jaxrt
         >>> scene = jaxrt.Scene.build(spheres=[[0, 0, 0, 1], [3, 0, 0, 1]], lights=[[0, 0, 9]])
@@ -129,6 +136,7 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
     if accel not in ACCELS:
         raise SceneError(f"unknown accel {accel!r}; choose one of {', '.join(ACCELS)}")
     n, tri = scene.num_primitives, scene.num_triangles
+    _check_memory(scene, accel)
     prims = pack_primitives(scene) if accel == "none" else pack_primitives(scene, SMALL_SCENE)
     if accel == "none":
         if params:
@@ -168,12 +176,56 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
         # so that such scenes share compiles.
         outside = np.resize(outside, bucket_size(rare, 1))
         outside[rare:] = outside[rare - 1]
-        tree = freeze(arrays, SMALL_SCENE, outside, _narrow(prims, config))
+        narrow = _narrow(prims, config)
+        _check_device_memory(arrays, prims, narrow)
+        tree = freeze(arrays, SMALL_SCENE, outside, narrow)
         return Accel(accel, prims, tree, arrays, arrays.stats, config)
     arrays = builder(scene, **params)
     config = TraceConfig(False, stack_depth(arrays), tri > 0, n > tri)
-    tree = freeze(arrays, SMALL_SCENE, prim_rows=_narrow(prims, config))
+    narrow = _narrow(prims, config)
+    _check_device_memory(arrays, prims, narrow)
+    tree = freeze(arrays, SMALL_SCENE, prim_rows=narrow)
     return Accel(accel, prims, tree, arrays, arrays.stats, config)
+
+
+def _check_memory(scene: Scene, accel: str) -> None:
+    """Refuse a build whose :func:`jaxrt._memory.build_bytes` exceeds the machine's memory."""
+    scene_bytes = sum(
+        a.nbytes
+        for a in (getattr(scene, f.name) for f in dataclasses.fields(scene))
+        if isinstance(a, np.ndarray)
+    )
+    n = scene.num_primitives
+    advice = "use a smaller scene (a smaller size factor)" + (
+        "" if accel == "none" else ', a BSP tree (less memory than KD) or accel="none"'
+    )
+    _memory.check(
+        _memory.build_bytes(accel, n, scene_bytes),
+        f"building accel {accel!r} for {n:,} primitives and rendering through it",
+        advice,
+    )
+
+
+def _check_device_memory(arrays: TreeArrays, prims: PrimTable, narrow) -> None:
+    """Refuse a frozen tree and primitive table larger than the accelerator's memory (none is
+    checked on the CPU, whose arrays :func:`_check_memory` counted)."""
+    have = _memory.device_memory()
+    if have is None:
+        return
+    need = _memory.frozen_bytes(
+        max(arrays.num_nodes, SMALL_SCENE),
+        max(arrays.leaf_prims.shape[0], SMALL_SCENE),
+        prims.rows.shape[0],
+        0 if narrow is None else narrow.shape[1],
+    )
+    _memory.check(
+        need,
+        f"a tree of {arrays.num_nodes:,} nodes and {arrays.leaf_prims.shape[0]:,} references "
+        f"with its {prims.rows.shape[0]:,} primitive rows",
+        'use a smaller scene, a BSP tree or accel="none", or render on the CPU',
+        have=have,
+        where="the device's",
+    )
 
 
 def _narrow(prims: PrimTable, config: TraceConfig):

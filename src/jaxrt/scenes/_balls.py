@@ -24,6 +24,7 @@ import math
 import numpy as np
 from jaxtyping import Float
 
+from .. import _memory
 from ..scene import Camera, Materials, Scene
 from ._size import check_size_factor
 
@@ -94,8 +95,19 @@ def sphereflake_count(size_factor: int) -> int:
 
 
 def sphereflake_spheres(size_factor: int = DEFAULT_SIZE_FACTOR) -> Float[np.ndarray, "K 4"]:
-    """The sphereflake's spheres as (K, 4) rows (cx, cy, cz, r), in SPD's pre-order."""
+    """The sphereflake's spheres as (K, 4) rows (cx, cy, cz, r), in SPD's pre-order.
+
+    Raises:
+        SceneError: a size factor out of 0..7, or one whose generation would not fit the
+            machine's memory (:func:`jaxrt._memory.sphereflake_bytes`, checked before anything
+            is allocated).
+    """
     sf = check_size_factor("balls", size_factor, MAX_SIZE_FACTOR)
+    _memory.check(
+        _memory.sphereflake_bytes(sphereflake_count(sf)),
+        f"balls at size factor {sf} ({sphereflake_count(sf):,} spheres)",
+        "choose a smaller size factor",
+    )
     objset = canonical_directions()
     out = np.empty((sphereflake_count(sf), 4))
     centre = np.zeros((1, 3))
@@ -127,6 +139,9 @@ def balls(size_factor: int = DEFAULT_SIZE_FACTOR) -> Scene:
         The scene with SPD's 3 lights (default intensity sqrt(3)/6 each), view (512x512,
         45 degrees), sky-blue background and its two materials: 0 = the beige matte floor,
         1 = the reflective spheres (Kd 0.5, Ks 0.5, Phong exponent 3.0827).
+
+    Raises:
+        SceneError: as :func:`sphereflake_spheres` (the size factor, the memory estimate).
     """
     spheres = sphereflake_spheres(size_factor)
     floor = np.stack([FLOOR[[0, 1, 2]], FLOOR[[0, 2, 3]]])

@@ -31,6 +31,7 @@ import math
 
 import numpy as np
 
+from .. import _memory
 from .. import tessellate as tess
 from ..scene import Camera, Materials, Scene, face_normals
 from ._size import check_size_factor
@@ -136,8 +137,19 @@ def tree(size_factor: int = DEFAULT_SIZE_FACTOR, *, tessellate: bool = True) -> 
         The scene. Triangles 0 and 1 are the ground (flat), then branch by branch in pre-order
         the cone's 24 triangles and, if tessellated, the sphere's 20. Materials: 0 = green
         matte ground, 1 = brown matte tree (both as SPD writes them, ior 0, T 0).
+
+    Raises:
+        SceneError: a size factor out of 0..16, or one whose generation would not fit the
+            machine's memory (:func:`jaxrt._memory.tree_scene_bytes`, checked before anything
+            is allocated).
     """
-    b = tree_branches(size_factor)
+    sf = check_size_factor("tree", size_factor, MAX_SIZE_FACTOR)
+    _memory.check(
+        _memory.tree_scene_bytes(branch_count(sf)),
+        f"tree at size factor {sf} ({branch_count(sf):,} branches)",
+        "choose a smaller size factor",
+    )
+    b = tree_branches(sf)
     k = b["base"].shape[0]
     cone_t, cone_n = tess.cones(
         b["base"], b["base_radius"], b["apex"], b["apex_radius"], CONE_SEGMENTS
