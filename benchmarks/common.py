@@ -371,6 +371,8 @@ def compile_probe(
 
 # ---- output helpers -------------------------------------------------------------------------
 
+GIB = 1024**3
+
 
 def fmt_s(x, digits=2) -> str:
     """Seconds as text: '4.58', '2 min 03 s', '13 h 46 min'."""

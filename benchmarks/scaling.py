@@ -1,11 +1,16 @@
-"""Build and render time against primitive count: balls at size factors 2..6 and tree at
-size factors 5, 7, 9, 11, for BSP, KD and brute force.
+"""Build time, render time and peak memory against primitive count: balls at size factors 2..7
+and tree at size factors 5, 7, 9, 11, for BSP, KD and brute force.
 
 Usage::
 
     python -m benchmarks.scaling [--quick] [--out DIR] [--size 256] [--repeats 1]
-        [--balls 2 3 4 5 6] [--tree 5 7 9 11] [--none-budget PAIRS] [--cache-dir DIR]
+        [--balls 2 3 4 5 6 7] [--tree 5 7 9 11] [--none-budget PAIRS] [--cache-dir DIR]
 
+* Every (scene, size factor, accel) point runs in a fresh process (``python -m
+  benchmarks.scaling --point NAME SF ACCEL --point-out FILE ...``), so that its peak resident
+  set size (``getrusage(RUSAGE_SELF).ru_maxrss`` at its end: scene, build, all its renders and
+  the JAX runtime) is its own; a point that fails (a memory refusal, a kill) is recorded with
+  its error and the sweep goes on.
 * Images are ``--size`` x ``--size`` (default 256x256, smaller than the paper's 1024 so that the
   sweep stays short), 3 reflection levels, shadow rays.
 * build: one ``jaxrt.build`` per point (its ``build_seconds``); render: median of ``--repeats``
@@ -14,15 +19,21 @@ Usage::
 * brute force: the full image when (primitives x pixels) is at most ``--none-budget``
   (default 4e8 ray-primitive pairs per primary ray pass), else a smaller image of the same
   camera holding about budget/primitives pixels (a uniform subsample of the directions), its
-  execute time scaled by the pixel ratio (marked "extrap.").
+  execute time scaled by the pixel ratio (marked "extrap."). Its peak memory is that of the
+  subsample's process, not extrapolated (brute force holds no per-pixel state beyond the
+  image's, so the full image would add the render's per-pixel buffers only).
 
-Outputs: DIR/scaling.md, DIR/scaling.json, DIR/scaling.png (log-log). Default DIR: bench_out.
+Outputs: DIR/scaling.md, DIR/scaling.json, DIR/scaling.png (log-log: build time, render time,
+peak memory). Default DIR: bench_out.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import resource
+import subprocess
 import sys
 import time
 
@@ -48,34 +59,42 @@ def parse(argv):
     ap.add_argument(
         "--cache-dir",
         default=None,
-        help="enable JAX's persistent compilation cache in this process",
+        help="enable JAX's persistent compilation cache (in every point's process)",
     )
+    ap.add_argument(
+        "--point",
+        nargs=3,
+        metavar=("NAME", "SF", "ACCEL"),
+        default=None,
+        help="internal: measure one point in this process, write JSON to --point-out",
+    )
+    ap.add_argument("--point-out", default=None)
     args = ap.parse_args(argv)
     q = args.quick
     args.size = args.size or (32 if q else 256)
     args.repeats = args.repeats if args.repeats is not None else (0 if q else 1)
     if args.balls is None:
-        args.balls = [1, 2] if q else [2, 3, 4, 5, 6]
+        args.balls = [1, 2] if q else [2, 3, 4, 5, 6, 7]
     if args.tree is None:
         args.tree = [] if q else [5, 7, 9, 11]
     return args
 
 
-def run_point(name, sf, args, log) -> dict:
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ACCELS = ("bsp", "kd", "none")
+
+
+def measure(name, sf, accel, args) -> dict:
+    """One point, in this process: generate the scene, build ``accel`` and render; the record
+    carries ``peak_rss`` (bytes, this process's peak so far) and ``scene_peak_rss`` (after the
+    scene's generation)."""
+    t0 = time.perf_counter()
     scene = common.get_scene(name, sf)
+    scene_seconds = time.perf_counter() - t0
+    scene_rss = _peak_rss()
     W = H = args.size
     n = scene.num_primitives
-    rec = dict(
-        scene=name,
-        size_factor=sf,
-        primitives=n,
-        triangles=scene.num_triangles,
-        spheres=scene.num_spheres,
-        width=W,
-        height=H,
-        accels={},
-    )
-    for accel in ("bsp", "kd"):
+    if accel != "none":
         times, tree = common.build_times(scene, accel, 1)
         r = common.timed_render(
             scene,
@@ -88,34 +107,126 @@ def run_point(name, sf, args, log) -> dict:
         )
         r["build"] = times[0]
         r["tree"] = common.tree_summary(tree.stats)
-        rec["accels"][accel] = r
-        log(
-            f"  {name} SF{sf} ({n} prims) {accel}: build {times[0]:.3f} s, compile "
-            f"{r['compile']:.1f} s, execute {r['execute']:.3f} s"
-        )
-    fraction = min(1.0, args.none_budget / max(1, n * W * H))
-    if fraction >= 1.0:
-        r = common.timed_render(
-            scene, "none", W, H, repeats=min(args.repeats, 1), max_depth=args.max_depth
-        )
-        r.update(
-            extrapolated=False, fraction=1.0, sub_width=W, sub_height=H, sub_execute=r["execute"]
-        )
     else:
-        r = common.brute_force(scene, W, H, fraction, max_depth=args.max_depth, repeats=0)
-        r["extrapolated"] = r["fraction"] < 1.0
-    r["build"] = 0.0
-    rec["accels"]["none"] = r
-    log(
-        f"  {name} SF{sf} none: {r['sub_width']}x{r['sub_height']}, execute "
-        f"{r['sub_execute']:.3f} s -> {fmt_s(r['execute'])}"
+        fraction = min(1.0, args.none_budget / max(1, n * W * H))
+        if fraction >= 1.0:
+            r = common.timed_render(
+                scene, "none", W, H, repeats=min(args.repeats, 1), max_depth=args.max_depth
+            )
+            r.update(
+                extrapolated=False,
+                fraction=1.0,
+                sub_width=W,
+                sub_height=H,
+                sub_execute=r["execute"],
+            )
+        else:
+            r = common.brute_force(scene, W, H, fraction, max_depth=args.max_depth, repeats=0)
+            r["extrapolated"] = r["fraction"] < 1.0
+        r["build"] = 0.0
+    r.update(
+        primitives=n,
+        triangles=scene.num_triangles,
+        spheres=scene.num_spheres,
+        scene_seconds=scene_seconds,
+        scene_peak_rss=scene_rss,
+        peak_rss=_peak_rss(),
     )
+    return r
+
+
+def _peak_rss() -> int:
+    """This process's peak resident set size in bytes (Linux reports KiB, macOS bytes)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(peak if sys.platform == "darwin" else peak * 1024)
+
+
+def _point_argv(name, sf, accel, args, out) -> list[str]:
+    argv = [sys.executable, "-m", "benchmarks.scaling", "--point", name, str(sf), accel]
+    argv += ["--point-out", out, "--size", str(args.size), "--repeats", str(args.repeats)]
+    argv += ["--none-budget", repr(args.none_budget), "--max-depth", str(args.max_depth)]
+    argv += ["--max-render-seconds", repr(args.max_render_seconds)]
+    if args.cache_dir:
+        argv += ["--cache-dir", args.cache_dir]
+    return argv
+
+
+def run_in_child(name, sf, accel, args) -> dict:
+    """:func:`measure` in a fresh process; a failure is returned as ``{"error": ...}``."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "point.json")
+        t0 = time.perf_counter()
+        p = subprocess.run(
+            _point_argv(name, sf, accel, args, out), cwd=ROOT, capture_output=True, text=True
+        )
+        wall = time.perf_counter() - t0
+        if os.path.exists(out):
+            with open(out) as f:
+                r = json.load(f)
+        else:
+            tail = (p.stderr or "").strip().splitlines()[-3:]
+            r = {"error": f"exit status {p.returncode}: " + " / ".join(tail)}
+    r["process_seconds"] = wall
+    return r
+
+
+def point_main(args) -> int:
+    """``--point``: measure one point and write it as JSON (an error as ``{"error": ...}``)."""
+    import jaxrt
+
+    name, sf, accel = args.point
+    if args.cache_dir:
+        common.enable_persistent_cache(args.cache_dir)
+    try:
+        r = measure(name, int(sf), accel, args)
+        status = 0
+    except jaxrt.errors.JaxrtError as exc:
+        r, status = {"error": str(exc), "peak_rss": _peak_rss()}, 3
+    with open(args.point_out, "w") as f:
+        json.dump(r, f, default=common._json_default)
+    return status
+
+
+def run_point(name, sf, args, log) -> dict:
+    rec = dict(scene=name, size_factor=sf, width=args.size, height=args.size, accels={})
+    for accel in ACCELS:
+        r = run_in_child(name, sf, accel, args)
+        rec["accels"][accel] = r
+        if "error" in r:
+            log(f"  {name} SF{sf} {accel}: failed: {r['error']}")
+            continue
+        for k in ("primitives", "triangles", "spheres"):
+            rec[k] = r[k]
+        mem = r["peak_rss"] / common.GIB
+        if accel == "none":
+            log(
+                f"  {name} SF{sf} none: {r['sub_width']}x{r['sub_height']}, execute "
+                f"{r['sub_execute']:.3f} s -> {fmt_s(r['execute'])}, peak RSS {mem:.2f} GiB"
+            )
+        else:
+            log(
+                f"  {name} SF{sf} ({r['primitives']} prims) {accel}: build {r['build']:.3f} s, "
+                f"compile {r['compile']:.1f} s, execute {r['execute']:.3f} s, "
+                f"peak RSS {mem:.2f} GiB"
+            )
     return rec
+
+
+def _get(p, accel, key, digits=3):
+    r = p["accels"][accel]
+    return "failed" if "error" in r else fmt_s(r[key], digits)
+
+
+def _gib(p, accel):
+    r = p["accels"][accel]
+    return "failed" if "error" in r else f"{r['peak_rss'] / common.GIB:.2f}"
 
 
 def markdown(data) -> str:
     a = data["args"]
-    out = ["# Build and render time against primitive count", ""]
+    out = ["# Build time, render time and peak memory against primitive count", ""]
     out += common.header_lines(data["machine"]) + [""]
     out.append(
         f"Images {a['size']}x{a['size']} (not the paper's 1024x1024), {a['max_depth']} "
@@ -127,33 +238,40 @@ def markdown(data) -> str:
         )
         + ". No tree: the full image where primitives x pixels <= "
         f"{a['none_budget']:.3g}, else a same-camera subsample (size given) scaled by the "
-        "pixel ratio (extrap.)."
+        "pixel ratio (extrap.). Peak RSS: each point's own fresh process (scene, build, its "
+        "renders, the JAX runtime), in GiB; for no tree, that of the rendered (subsample) image."
     )
+    if "wall_seconds" in data:
+        out.append(f"Sweep wall time: {data['wall_seconds']:.0f} s.")
     out.append("")
     rows = []
     for p in data["points"]:
         A = p["accels"]
         nr = A["none"]
-        none_txt = fmt_s(nr["execute"]) + (
-            f" (extrap. from {nr['sub_width']}x{nr['sub_height']})"
-            if nr.get("extrapolated")
-            else ""
-        )
+        if "error" in nr:
+            none_txt = "failed"
+        else:
+            none_txt = fmt_s(nr["execute"]) + (
+                f" (extrap. from {nr['sub_width']}x{nr['sub_height']})"
+                if nr.get("extrapolated")
+                else ""
+            )
         rows.append(
             [
                 p["scene"],
                 p["size_factor"],
-                p["primitives"],
-                fmt_s(A["bsp"]["build"], 3),
-                fmt_s(A["kd"]["build"], 3),
-                fmt_s(A["bsp"]["execute"], 3),
-                fmt_s(A["kd"]["execute"], 3),
+                p.get("primitives", "?"),
+                _get(p, "bsp", "build"),
+                _get(p, "kd", "build"),
+                _get(p, "bsp", "execute"),
+                _get(p, "kd", "execute"),
                 none_txt,
-                fmt_s(A["bsp"]["compile"], 1),
-                fmt_s(A["kd"]["compile"], 1),
-                f"{A['bsp']['mrays_per_s']:.3f}",
-                f"{A['kd']['mrays_per_s']:.3f}",
-                A["kd"]["rays"],
+                _get(p, "bsp", "compile", 1),
+                _get(p, "kd", "compile", 1),
+                _gib(p, "bsp"),
+                _gib(p, "kd"),
+                _gib(p, "none"),
+                A["kd"].get("rays", "—"),
             ]
         )
     out.append(
@@ -169,20 +287,31 @@ def markdown(data) -> str:
                 "render no tree s",
                 "compile BSP s",
                 "compile KD s",
-                "BSP Mrays/s",
-                "KD Mrays/s",
+                "peak RSS BSP GiB",
+                "peak RSS KD GiB",
+                "peak RSS no tree GiB",
                 "rays",
             ],
             rows,
-            ["---"] + ["---:"] * 12,
+            ["---"] + ["---:"] * 13,
         )
     )
+    errors = [
+        f"* {p['scene']} SF{p['size_factor']} {acc}: {r['error']}"
+        for p in data["points"]
+        for acc, r in p["accels"].items()
+        if "error" in r
+    ]
+    if errors:
+        out += ["", "Failed points:", ""] + errors
     out += ["", "## Trees", ""]
     rows = []
     for p in data["points"]:
         for acc in ("bsp", "kd"):
-            t = p["accels"][acc]["tree"]
-            pk = p["accels"][acc]["per_kind"]
+            r = p["accels"][acc]
+            if "error" in r:
+                continue
+            t, pk = r["tree"], r["per_kind"]
             rows.append(
                 [
                     p["scene"],
@@ -218,71 +347,77 @@ def markdown(data) -> str:
     return "\n".join(out)
 
 
+#: The plot's panels: (title, the value of a point's accel record, the accels drawn, y label).
+PANELS = (
+    ("build time", lambda r: max(r["build"], 1e-5), ("bsp", "kd"), "seconds"),
+    ("render time, {size}^2 px", lambda r: r["execute"], ACCELS, "seconds"),
+    ("peak memory (RSS)", lambda r: r["peak_rss"] / common.GIB, ACCELS, "GiB"),
+)
+
+
 def plot(data, path):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.5))
+    fig, axes = plt.subplots(1, len(PANELS), figsize=(14, 4.5))
     colors = {"bsp": "tab:blue", "kd": "tab:orange", "none": "tab:gray"}
     marks = {"balls": "o", "tree": "s"}
     for name in sorted({p["scene"] for p in data["points"]}):
-        pts = sorted(
-            (p for p in data["points"] if p["scene"] == name), key=lambda p: p["primitives"]
-        )
-        xs = [p["primitives"] for p in pts]
-        for acc in ("bsp", "kd"):
-            ax1.plot(
-                xs,
-                [max(p["accels"][acc]["build"], 1e-5) for p in pts],
-                marker=marks[name],
-                color=colors[acc],
-                label=f"{name} {acc.upper()}",
-                ls="-" if name == "balls" else "--",
-            )
-        for acc in ("bsp", "kd", "none"):
-            ax2.plot(
-                xs,
-                [p["accels"][acc]["execute"] for p in pts],
-                marker=marks[name],
-                color=colors[acc],
-                ls="-" if name == "balls" else "--",
-                label=f"{name} {'no tree' if acc == 'none' else acc.upper()}",
-            )
-            ext = [p for p in pts if acc == "none" and p["accels"]["none"].get("extrapolated")]
-            if ext:
-                ax2.scatter(
-                    [p["primitives"] for p in ext],
-                    [p["accels"]["none"]["execute"] for p in ext],
-                    s=80,
-                    facecolors="none",
-                    edgecolors="k",
-                    zorder=3,
+        pts = [p for p in data["points"] if p["scene"] == name and "primitives" in p]
+        pts.sort(key=lambda p: p["primitives"])
+        for ax, (_, value, accels, _) in zip(axes, PANELS, strict=True):
+            for acc in accels:
+                ok = [p for p in pts if "error" not in p["accels"][acc]]
+                ax.plot(
+                    [p["primitives"] for p in ok],
+                    [value(p["accels"][acc]) for p in ok],
+                    marker=marks.get(name, "^"),
+                    color=colors[acc],
+                    ls="-" if name == "balls" else "--",
+                    label=f"{name} {'no tree' if acc == 'none' else acc.upper()}",
                 )
-    for ax, title in ((ax1, "build time"), (ax2, f"render time, {data['args']['size']}^2 px")):
+                ext = [p for p in ok if acc == "none" and p["accels"]["none"].get("extrapolated")]
+                if ext:
+                    ax.scatter(
+                        [p["primitives"] for p in ext],
+                        [value(p["accels"]["none"]) for p in ext],
+                        s=80,
+                        facecolors="none",
+                        edgecolors="k",
+                        zorder=3,
+                    )
+    for ax, (title, _, _, unit) in zip(axes, PANELS, strict=True):
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("primitives")
-        ax.set_ylabel("seconds")
-        ax.set_title(title)
+        ax.set_ylabel(unit)
+        ax.set_title(title.format(size=data["args"]["size"]))
         ax.legend(fontsize=7)
-    ax2.text(
+    axes[1].text(
         0.02,
         0.02,
         "circled: no tree, extrapolated from a subsample",
-        transform=ax2.transAxes,
+        transform=axes[1].transAxes,
+        fontsize=7,
+    )
+    axes[2].text(
+        0.02,
+        0.02,
+        "circled: no tree, the subsample render's memory",
+        transform=axes[2].transAxes,
         fontsize=7,
     )
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
 
 
 def main(argv=None) -> dict:
     args = parse(argv)
-    if args.cache_dir:
-        common.enable_persistent_cache(args.cache_dir)
+    if args.point:
+        sys.exit(point_main(args))
     log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
     t0 = time.perf_counter()
     data = dict(machine=common.machine_info(), args=vars(args), points=[])

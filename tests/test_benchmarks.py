@@ -74,8 +74,30 @@ def test_scaling_quick(tmp_path, cache_dir):
         assert _positive(p["primitives"])
         for acc in ("bsp", "kd", "none"):
             assert _positive(p["accels"][acc]["execute"]), (p["scene"], acc)
+            # each point's own process: at least the interpreter and JAX
+            assert p["accels"][acc]["peak_rss"] > 2**24, (p["scene"], acc)
         for acc in ("bsp", "kd"):
             assert p["accels"][acc]["build"] >= 0
+    md = (tmp_path / "scaling.md").read_text()
+    assert "peak RSS KD GiB" in md and "peak RSS no tree GiB" in md
+
+
+def test_scaling_plot_has_memory_panel(tmp_path):
+    pytest.importorskip("matplotlib")
+    sys.path.insert(0, ROOT)
+    from benchmarks import scaling
+
+    rec = dict(build=0.1, execute=1.0, peak_rss=2**30, extrapolated=True)
+    point = dict(scene="balls", size_factor=1, primitives=12, accels={})
+    point["accels"] = {"bsp": dict(rec), "kd": dict(rec), "none": {"error": "refused"}}
+    big = dict(point, size_factor=2, primitives=93)
+    scaling.plot({"args": {"size": 32}, "points": [point, big]}, tmp_path / "s.png")
+    assert (tmp_path / "s.png").stat().st_size > 0
+    assert [t for t, *_ in scaling.PANELS] == [
+        "build time",
+        "render time, {size}^2 px",
+        "peak memory (RSS)",
+    ]
 
 
 def test_subsample_keeps_aspect_and_fraction():
