@@ -8,7 +8,7 @@ processes (``/usr/bin/time -v``, benchmarks/RESULTS.md, "Big scenes"): the spher
 factors 5..7 (66 432 .. 5 380 842 spheres) and the SPD tree at size factor 16 (5 767 126
 triangles), built with KD and BSP and, at size factor 7, rendered at 1024x1024. The peaks there
 were 0.83 GiB to generate balls SF7, 3.7 GiB to generate tree SF16, and 5.5 GiB (KD) and
-3.4 GiB (BSP) to build and render balls SF7; the estimates below give 1.6, 5.9, 8.4 and 5.3 GiB
+3.4 GiB (BSP) to build and render balls SF7; the estimates below give 2.0, 6.2, 8.8 and 5.6 GiB
 for those (:data:`MARGIN` on top of the fitted figures).
 
 This module imports nothing of jaxrt but its errors.
@@ -38,9 +38,10 @@ GIB = 1024**3
 #: parameters, other scenes' trees, allocator slack).
 MARGIN = 1.5
 
-#: A process with JAX started and the small programs of a build compiled (0.19 GiB measured
-#: at balls SF5 with BSP, all included).
-BASE_BYTES = 256 * 1024**2
+#: A process with JAX started and a render's programs compiled: 0.40 GiB measured for balls
+#: SF3 rendered at 64x64, 0.53-0.58 GiB for balls SF4 and SF5 with three 256x256 renders
+#: (benchmarks.scaling), all included.
+BASE_BYTES = 512 * 1024**2
 
 #: Generating the sphereflake, per sphere: 0.79 GiB above the bare process at SF7 (the
 #: finished scene keeps about 60 B of them: centre, radius, material).
