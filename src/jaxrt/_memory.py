@@ -8,7 +8,7 @@ processes (``/usr/bin/time -v``, benchmarks/RESULTS.md, "Big scenes"): the spher
 factors 5..7 (66 432 .. 5 380 842 spheres) and the SPD tree at size factor 16 (5 767 126
 triangles), built with KD and BSP and, at size factor 7, rendered at 1024x1024. The peaks there
 were 0.83 GiB to generate balls SF7, 3.7 GiB to generate tree SF16, and 5.5 GiB (KD) and
-3.4 GiB (BSP) to build and render balls SF7; the estimates below give 2.0, 6.2, 8.8 and 5.6 GiB
+3.4 GiB (BSP) to build and render balls SF7; the estimates below give 2.0, 6.2, 8.7 and 5.5 GiB
 for those (:data:`MARGIN` on top of the fitted figures).
 
 This module imports nothing of jaxrt but its errors.
@@ -58,8 +58,9 @@ ROW_BYTES = 224
 
 #: Building a tree and rendering it at 1024x1024, per primitive, beyond the scene, the rows
 #: and the base: balls SF7 peaked at 5.47 GiB with KD (9.0 M nodes, 2.70 references per
-#: primitive) and 3.38 GiB with BSP (2.1 M nodes, 1.75), the scene holding 0.31 GiB and
-#: 8 388 608 padded rows. Brute force builds nothing.
+#: primitive) and 3.38 GiB with BSP (2.1 M nodes, 1.75), from which the bare process
+#: (0.04 GiB), the RSS left by the scene's generation (0.31 GiB above it; its arrays hold
+#: 0.18 GiB) and 8 388 608 padded rows are taken. Brute force builds nothing.
 TREE_BYTES = {"kd": 680, "bsp": 260, "none": 0}
 
 #: On the device, per padded node of a frozen tree (axis, split, child, count, a float32 box

@@ -122,9 +122,10 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
     Raises:
         SceneError: an unknown ``accel``; or, before anything is allocated, a scene whose build
             and render would not fit the machine's memory (:func:`jaxrt._memory.build_bytes`:
-            the scene's arrays plus, per primitive, about 1.0 KB for KD, 0.4 KB for BSP and
-            0.3 KB per padded row of the primitive table, with a margin); or, before the tree
-            is moved to an accelerator, a tree and primitive table larger than its memory.
+            the scene's arrays plus, per primitive, about 1.0 KB for KD or 0.4 KB for BSP,
+            0.3 KB per padded row of the primitive table and 0.75 GiB for the runtime, margin
+            included); or, before the tree is moved to an accelerator, a tree and primitive
+            table larger than its memory.
 
     Example:
         >>> import jaxrt
