@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import jaxrt
-from jaxrt import whitted
+from jaxrt import _memory, whitted
 from jaxrt.cli import main
 from jaxrt.errors import MAX_IMAGE_SIDE, SceneError, SceneFileError
 from jaxrt.io import _files, load, load_mesh, load_nff, parse_nff, read_image
@@ -116,13 +116,13 @@ def test_memory_estimate():
     assert whitted._render_memory(16384, 16384, 0, 1) < est  # fewer ray kinds, less memory
     assert whitted._render_memory(16384, 16384, 3, 7) > est  # each light's shadow statistics
     assert whitted._render_memory(64, 64, 3) < 2**24
-    have = whitted._machine_memory()
+    have = _memory.machine_memory()
     assert have is None or have > 2**26
 
 
 def test_render_over_memory_is_refused_before_allocating(monkeypatch):
     scene = parse_nff(VIEW.format(w=64, h=64) + BALL)
-    monkeypatch.setattr(whitted, "_machine_memory", lambda: 2**30)
+    monkeypatch.setattr(_memory, "machine_memory", lambda: 2**30)
 
     def no_build(*args, **kwargs):
         raise AssertionError("the accel was built before the memory check")
@@ -154,9 +154,10 @@ def test_a_whole_frame_over_memory_is_refused_by_run_but_not_one_written_as_it_g
     frame = whitted._render_memory(1024, 1024, 0, 1, stats=False)
     chunks = whitted._render_memory(1024, 1024, 0, 1, stats=False, frame=False)
     assert frame - chunks == 24 * 1024 * 1024
-    monkeypatch.setattr(whitted, "_machine_memory", lambda: chunks + 1)
+    acc = jaxrt.build(scene, "none")  # (a build's own estimate is checked apart)
+    monkeypatch.setattr(_memory, "machine_memory", lambda: chunks + 1)
     job = jaxrt.prepare_render(
-        scene, accel="none", width=1024, height=1024, max_depth=0, shadows=False, progress=False
+        scene, accel=acc, width=1024, height=1024, max_depth=0, shadows=False, progress=False
     )
 
     def no_compile(*args, **kwargs):
@@ -166,8 +167,8 @@ def test_a_whole_frame_over_memory_is_refused_by_run_but_not_one_written_as_it_g
     with pytest.raises(SceneError, match=r"needs about .*-o FILE\.exr"):
         job.run()
     monkeypatch.undo()
-    monkeypatch.setattr(whitted, "_machine_memory", lambda: chunks + 1)
-    small = jaxrt.prepare_render(scene, accel="none", width=16, height=16, progress=False)
+    monkeypatch.setattr(_memory, "machine_memory", lambda: chunks + 1)
+    small = jaxrt.prepare_render(scene, accel=acc, width=16, height=16, progress=False)
     assert small.run(output=tmp_path / "small.exr").image is None
 
 
@@ -202,7 +203,7 @@ def test_cli_size_at_the_limit_is_parsed():
 
 
 def test_cli_refuses_a_render_over_memory(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(whitted, "_machine_memory", lambda: 2**30)
+    monkeypatch.setattr(_memory, "machine_memory", lambda: 2**30)
     scene = tmp_path / "s.nff"
     scene.write_text(VIEW.format(w=64, h=64) + BALL)
     line = _cli_fails(tmp_path, capsys, [str(scene), "--size", "8192"])

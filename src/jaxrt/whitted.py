@@ -42,7 +42,7 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from . import devices
+from . import _memory, devices
 from ._padding import bucket_size
 from .accel import ACCELS, Accel, TraceConfig, build, cast, outside_pass
 from .camera import TILE, camera_basis, primary_rays, tile_order
@@ -1287,27 +1287,6 @@ def _render_memory(
     return pixels * per_pixel + tiles * 96 + 4 * chunk_pixels * per_chunk_pixel
 
 
-def _machine_memory() -> int | None:
-    """Physical memory in bytes, or a smaller cgroup (container) limit; None if unknown."""
-    import os
-
-    limits = []
-    try:
-        limits.append(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-    except (AttributeError, ValueError, OSError):
-        pass
-    for name in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
-        try:
-            with open(name) as fh:
-                text = fh.read(64).strip()
-        except OSError:
-            continue
-        if text.isdigit():
-            limits.append(int(text))
-    limits = [m for m in limits if m > 0]
-    return min(limits) if limits else None
-
-
 def _check_memory(
     width: int,
     height: int,
@@ -1318,11 +1297,11 @@ def _check_memory(
     stats: bool = True,
     frame: bool = True,
 ) -> None:
-    """Refuse a render whose :func:`_render_memory` exceeds :func:`_machine_memory`."""
+    """Refuse a render whose :func:`_render_memory` exceeds :func:`jaxrt._memory.machine_memory`."""
     need = _render_memory(
         width, height, max_depth, num_lights, chunk_tiles, stats=stats, frame=frame
     )
-    have = _machine_memory()
+    have = _memory.machine_memory()
     if have is not None and need > have:
         gib = 1024**3
         held = "image and per-pixel ray statistics" if stats else "the image"
