@@ -189,7 +189,7 @@ def launch(args: list[str], processes: int, *, timeout: int = TIMEOUT) -> int:
     Process 0's output and error lines are shown as they come; the others' standard output
     is dropped, and their error output is shown only when one of them fails. When a process
     fails, the others are stopped at once and its status is returned (with one line saying
-    which process failed, when it was not process 0, which prints its own error).
+    which process failed, unless it was process 0 and printed its own error).
     """
     if processes < 1:
         raise ProcessError(f"--processes must be at least 1, got {processes}")
@@ -236,7 +236,7 @@ def launch(args: list[str], processes: int, *, timeout: int = TIMEOUT) -> int:
                     if codes[0] not in (None, 0):
                         i = 0
                 _stop(children)
-                if i != 0:
+                if i != 0 or codes[i] < 0:  # (process 0 prints its own errors, unless killed)
                     last = _last_line(logs[i])
                     print(
                         f"jaxrt: error: process {i} of {processes} exited with status "
