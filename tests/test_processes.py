@@ -156,3 +156,18 @@ def test_no_cpu_device_count_is_forced_where_jax_will_use_an_accelerator(
         monkeypatch.delenv("JAX_NUM_CPU_DEVICES", raising=False)
         assert devices.configure() is None
         assert "JAX_NUM_CPU_DEVICES" not in os.environ
+
+
+def test_a_launched_process_gets_its_share_of_cores_or_one_accelerator():
+    from jaxrt.processes import _child_env
+
+    env, cores = _child_env({}, 1, 2, [0, 1, 2, 3], accelerated=False)
+    assert cores == (1, 3) and env["JAXRT_CPU_DEVICES"] == "2"
+    assert env["TF_CPP_MIN_LOG_LEVEL"] == "2" and "JAX_LOCAL_DEVICE_IDS" not in env
+    env, cores = _child_env({}, 2, 3, [0, 1], accelerated=False)
+    assert cores == (0, 1)  # fewer cores than processes: they share all
+    env, _ = _child_env({"TF_CPP_MIN_LOG_LEVEL": "0"}, 1, 2, [0, 1], accelerated=True)
+    assert env["JAX_LOCAL_DEVICE_IDS"] == "1" and "JAXRT_CPU_DEVICES" not in env
+    assert env["TF_CPP_MIN_LOG_LEVEL"] == "0"  # the user's own choice stays
+    env, _ = _child_env({"CUDA_VISIBLE_DEVICES": "3"}, 1, 2, [0, 1], accelerated=True)
+    assert "JAX_LOCAL_DEVICE_IDS" not in env

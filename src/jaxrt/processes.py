@@ -184,7 +184,9 @@ def launch(args: list[str], processes: int, *, timeout: int = TIMEOUT) -> int:
     """Run ``jaxrt <args>`` as a job of ``processes`` processes on this machine, each with
     ``--coordinator 127.0.0.1:PORT --num-processes N --process-id I`` added and its share of
     this process's cores (its CPU affinity, so that jaxrt gives it one device per core of
-    its own); returns the job's exit status.
+    its own; where JAX will use GPUs, process i gets local GPU i through
+    ``JAX_LOCAL_DEVICE_IDS``, unless that or ``CUDA_VISIBLE_DEVICES`` is set); returns the
+    job's exit status.
 
     Process 0's output and error lines are shown as they come; the others' standard output
     is dropped, and their error output is shown only when one of them fails. When a process
@@ -196,16 +198,14 @@ def launch(args: list[str], processes: int, *, timeout: int = TIMEOUT) -> int:
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     address = f"127.0.0.1:{free_port()}"
     env = dict(os.environ)
+    from .devices import _accelerated
+
+    accelerated = _accelerated()
     children = []
     logs = []
     try:
         for i in range(processes):
-            mine = cores[i::processes] if len(cores) >= processes else cores
-            child_env = dict(env)
-            child_env.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # XLA's info and warning lines
-            if mine:
-                # jaxrt in the child chooses one device per core of its own affinity mask.
-                child_env["JAXRT_CPU_DEVICES"] = str(len(mine))
+            child_env, mine = _child_env(env, i, processes, cores, accelerated)
             log = None if i == 0 else _log_file()
             logs.append(log)
             cmd = [sys.executable, "-m", "jaxrt", *args, "--coordinator", address]
@@ -217,7 +217,7 @@ def launch(args: list[str], processes: int, *, timeout: int = TIMEOUT) -> int:
                     env=child_env,
                     stdout=subprocess.PIPE if i == 0 else subprocess.DEVNULL,
                     stderr=None if i == 0 else log,
-                    preexec_fn=(lambda m=tuple(mine): os.sched_setaffinity(0, m)) if mine else None,
+                    preexec_fn=(lambda m=mine: os.sched_setaffinity(0, m)) if mine else None,
                 )
             )
         echo = threading.Thread(target=_echo, args=(children[0].stdout,), daemon=True)
@@ -255,6 +255,26 @@ def launch(args: list[str], processes: int, *, timeout: int = TIMEOUT) -> int:
         for log in logs:
             if log is not None:
                 log.close()
+
+
+def _child_env(
+    env: dict, i: int, processes: int, cores: list[int], accelerated: bool
+) -> tuple[dict, tuple[int, ...]]:
+    """Process ``i``'s environment and cores in a job of ``processes`` on this machine: cores
+    dealt out in turn (all of them when there are fewer cores than processes), one jaxrt
+    CPU device per core of its own, or on accelerators local device ``i``."""
+    mine = tuple(cores[i::processes] if len(cores) >= processes else cores)
+    child = dict(env)
+    child.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # XLA's info and warning lines
+    if accelerated:
+        # One accelerator per process, as JAX's multi-process GPU jobs run (unless the user
+        # chose the devices).
+        if not {"JAX_LOCAL_DEVICE_IDS", "CUDA_VISIBLE_DEVICES"} & set(env):
+            child["JAX_LOCAL_DEVICE_IDS"] = str(i)
+    elif mine:
+        # jaxrt in the child chooses one device per core of its own affinity mask.
+        child["JAXRT_CPU_DEVICES"] = str(len(mine))
+    return child, mine
 
 
 def _echo(stream) -> None:
