@@ -171,3 +171,28 @@ def test_a_launched_process_gets_its_share_of_cores_or_one_accelerator():
     assert env["TF_CPP_MIN_LOG_LEVEL"] == "0"  # the user's own choice stays
     env, _ = _child_env({"CUDA_VISIBLE_DEVICES": "3"}, 1, 2, [0, 1], accelerated=True)
     assert "JAX_LOCAL_DEVICE_IDS" not in env
+
+
+def test_a_job_ends_cleanly_when_process_0_finishes_first(tmp_path):
+    """Process 0 hosts the coordination service: leaving first, it made the others abort on
+    their way out (a fatal error, status 134). At exit the processes now wait for each other
+    and process 0 leaves last."""
+    script = tmp_path / "end.py"
+    script.write_text(
+        textwrap.dedent(
+            """
+            import sys, time
+            import numpy as np
+            from jaxrt import processes
+            processes.initialize(sys.argv[1], 2, int(sys.argv[2]), timeout=30)
+            processes.gather(np.zeros(1))
+            if processes.index() == 1:
+                time.sleep(2)  # process 0 reaches its exit first
+            """
+        )
+    )
+    address = f"127.0.0.1:{free_port()}"
+    procs = [_start([str(script), address, str(i)]) for i in range(2)]
+    for p in procs:
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, err

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import re
 import sys
 from pathlib import Path
@@ -368,6 +369,17 @@ def _stats(args) -> int:
     return 0
 
 
+def _leave_job_now(status: int) -> None:
+    """In a multi-process job, a failed process exits at once: its output flushed, without
+    waiting for the others at exit (they see it gone and report it themselves)."""
+    from . import processes
+
+    if processes.joined():
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+
+
 def _json_number(x):
     import numpy as np
 
@@ -515,6 +527,7 @@ def _main(argv: list[str]) -> int:
         else:
             msg = str(e)
         print(f"jaxrt: error: {' '.join(msg.split())}", file=sys.stderr)  # always one line
+        _leave_job_now(2)
         return 2
     except KeyboardInterrupt:
         print("jaxrt: interrupted", file=sys.stderr)

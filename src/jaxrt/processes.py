@@ -19,6 +19,7 @@ nothing: images are written to a temporary file and renamed only when complete).
 
 from __future__ import annotations
 
+import atexit
 import os
 import signal
 import socket
@@ -35,6 +36,7 @@ __all__ = [
     "ProcessError",
     "TIMEOUT",
     "initialize",
+    "joined",
     "index",
     "count",
     "share",
@@ -105,6 +107,42 @@ def initialize(
         jax.devices()
     except RuntimeError as e:
         raise ProcessError(f"the job's devices could not start: {_first_line(e)}") from None
+    _JOB["timeout"] = int(timeout)
+    atexit.register(_leave)  # runs before JAX's own shutdown (atexit is last in, first out)
+
+
+# The job this process joined through initialize(): its timeout.
+_JOB: dict = {}
+
+
+def _leave() -> None:
+    """Leave the job together, at exit: every process waits for the others to finish, then
+    the others disconnect first and process 0, whose coordination service they talk to,
+    last. (JAX's recoverable mode has no shutdown barrier of its own: process 0 leaving
+    first made the others abort with a fatal error on their way out.)"""
+    import jax
+    from jax._src.distributed import global_state
+
+    client = global_state.client
+    if client is None or not _JOB:
+        return
+    n = jax.process_count()
+    try:
+        client.wait_at_barrier("jaxrt-leave", _JOB["timeout"] * 1000)
+        if jax.process_index() == 0:
+            # Blocks until every other process has disconnected (or died).
+            client.get_live_nodes(list(range(n)))
+    except Exception:  # noqa: BLE001 (a process died: leave anyway)
+        pass
+    try:
+        jax.distributed.shutdown()
+    except Exception:  # noqa: BLE001
+        pass
+
+
+def joined() -> bool:
+    """Whether this process joined a job through :func:`initialize`."""
+    return bool(_JOB)
 
 
 def _first_line(e: BaseException) -> str:
