@@ -22,6 +22,18 @@ SIZE = (40, 28)
 ENV = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2", JAXRT_CACHE_DIR="")
 
 
+def _jobs_supported() -> bool:
+    import jax
+
+    return hasattr(jax.config, "jax_enable_recoverability")
+
+
+# Tests that start a job (jax.distributed): a JAX without recoverability is refused.
+job = pytest.mark.skipif(
+    not _jobs_supported(), reason="this JAX is refused for multi-process jobs (too old)"
+)
+
+
 def _reference(**kw):
     scene = jaxrt.scenes.get(SCENE[0], size_factor=SCENE[1])
     return jaxrt.render(scene, width=SIZE[0], height=SIZE[1], progress=False, **kw)
@@ -70,6 +82,7 @@ def _start(args, **kw):
     )
 
 
+@job
 def test_two_processes_render_the_picture_and_statistics_of_one_bit_for_bit(tmp_path):
     out = tmp_path / "job.npz"
     script = tmp_path / "job.py"
@@ -89,6 +102,7 @@ def test_two_processes_render_the_picture_and_statistics_of_one_bit_for_bit(tmp_
     assert got["packets"][0] == ref.stats.shadow.packets[0]  # packets traced, summed
 
 
+@job
 def test_render_processes_2_writes_the_image_one_process_renders(tmp_path):
     out = tmp_path / "job.exr"
     w, h = SIZE
@@ -101,6 +115,7 @@ def test_render_processes_2_writes_the_image_one_process_renders(tmp_path):
     np.testing.assert_array_equal(jaxrt.read_image(out), _reference().image)
 
 
+@job
 def test_a_process_that_dies_is_a_one_line_error_on_the_other_and_no_file(tmp_path):
     out = tmp_path / "job.png"
     address = f"127.0.0.1:{free_port()}"
@@ -173,6 +188,7 @@ def test_a_launched_process_gets_its_share_of_cores_or_one_accelerator():
     assert "JAX_LOCAL_DEVICE_IDS" not in env
 
 
+@job
 def test_a_job_ends_cleanly_when_process_0_finishes_first(tmp_path):
     """Process 0 hosts the coordination service: leaving first, it made the others abort on
     their way out (a fatal error, status 134). At exit the processes now wait for each other
@@ -196,3 +212,11 @@ def test_a_job_ends_cleanly_when_process_0_finishes_first(tmp_path):
     for p in procs:
         _, err = p.communicate(timeout=120)
         assert p.returncode == 0, err
+
+
+@pytest.mark.skipif(_jobs_supported(), reason="this JAX runs jobs")
+def test_a_jax_without_recoverability_is_refused_for_jobs_with_one_line():
+    from jaxrt.processes import ProcessError, initialize
+
+    with pytest.raises(ProcessError, match="newer JAX"):
+        initialize("127.0.0.1:1", 2, 0)

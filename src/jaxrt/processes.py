@@ -20,6 +20,7 @@ nothing: images are written to a temporary file and renamed only when complete).
 from __future__ import annotations
 
 import atexit
+import inspect
 import os
 import signal
 import socket
@@ -86,20 +87,24 @@ def initialize(
     if process_id is not None and num_processes is not None:
         if not 0 <= process_id < num_processes:
             raise ProcessError(f"process id must be in 0..{num_processes - 1}, got {process_id}")
-    if getattr(jax.config, "jax_cpu_collectives_implementation", "") is None:
-        jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    try:
-        jax.config.update("jax_enable_recoverability", True)
-    except AttributeError:  # an older JAX: a dead process aborts the others
-        pass
-    try:
-        jax.distributed.initialize(
-            coordinator,
-            num_processes,
-            process_id,
-            initialization_timeout=int(timeout),
-            heartbeat_timeout_seconds=int(timeout),
+    if not hasattr(jax.config, "jax_enable_recoverability"):
+        # jax 0.6.1 (the lowest jaxrt supports) has it not; its jobs hung in the first gather.
+        raise ProcessError(
+            f"rendering with several processes needs a newer JAX than {jax.__version__} (one "
+            "with the jax_enable_recoverability option; jaxrt's jobs are tested with 0.10.2)"
         )
+    if jax.config.jax_cpu_collectives_implementation is None:
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.config.update("jax_enable_recoverability", True)
+    # The timeouts this JAX takes (older ones have no heartbeat timeout argument).
+    accepted = inspect.signature(jax.distributed.initialize).parameters
+    timeouts = {
+        name: int(timeout)
+        for name in ("initialization_timeout", "heartbeat_timeout_seconds")
+        if name in accepted
+    }
+    try:
+        jax.distributed.initialize(coordinator, num_processes, process_id, **timeouts)
     except (ValueError, RuntimeError) as e:
         where = coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS", "?")
         raise ProcessError(f"cannot join the job at {where}: {_first_line(e)}") from None
@@ -192,19 +197,26 @@ def gather(tree):
     if n == 1:
         return jax.tree.map(lambda a: np.asarray(a)[None], tree)
     live_devices = getattr(mh, "live_devices", None)
-    if live_devices is None:  # an older JAX: no check (a dead process aborts the others)
+    if live_devices is None:  # a JAX without it: no check (a dead process aborts the others)
         return jax.tree.map(np.asarray, mh.process_allgather(tree))
     everyone = jax.devices()
+
+    def exchange(live):
+        lost = sorted({d.process_index for d in everyone} - {d.process_index for d in live})
+        if lost:
+            raise ProcessError(
+                f"process {', '.join(map(str, lost))} of {n} stopped before finishing "
+                "its share of the image (no heartbeat within the timeout); nothing was "
+                "written"
+            )
+        return jax.tree.map(np.asarray, mh.process_allgather(tree))
+
     try:
-        with live_devices(everyone) as live:
-            lost = sorted({d.process_index for d in everyone} - {d.process_index for d in live})
-            if lost:
-                raise ProcessError(
-                    f"process {', '.join(map(str, lost))} of {n} stopped before finishing "
-                    "its share of the image (no heartbeat within the timeout); nothing was "
-                    "written"
-                )
-            return jax.tree.map(np.asarray, mh.process_allgather(tree))
+        live = live_devices(everyone)
+        if not hasattr(live, "__enter__"):  # an older JAX: a function returning the list
+            return exchange(live)
+        with live as devices_alive:
+            return exchange(devices_alive)
     except ProcessError:
         raise
     except Exception as e:  # noqa: BLE001 (XLA raises its own runtime error type)
