@@ -141,6 +141,7 @@ def test_a_process_that_dies_is_a_one_line_error_on_the_other_and_no_file(tmp_pa
     assert list(tmp_path.iterdir()) == []  # no image, no temporary file
 
 
+@job
 def test_bad_input_in_a_job_of_processes_is_one_line_from_process_0(tmp_path):
     p = _start(["-m", "jaxrt", "render", str(tmp_path / "missing.nff"), "--processes", "2"])
     _, err = p.communicate(timeout=120)
