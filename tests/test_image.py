@@ -137,3 +137,19 @@ def test_written_files_get_the_usual_permissions(tmp_path):
         os.umask(umask)
     for name in ("a.png", "a.nff"):
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o644
+
+
+def test_an_exr_written_in_blocks_of_scanlines_reads_back_whole(tmp_path):
+    from jaxrt.io import ScanlineWriter
+
+    img = np.random.default_rng(1).random((21, 13, 3)).astype(np.float32)
+    path = tmp_path / "lines.exr"
+    with ScanlineWriter(path, 13, 21) as out:
+        out.write(img[:8])
+        out.write(img[8:16])
+        with pytest.raises(ValueError, match="scanlines"):
+            out.write(img[16:, :12])  # a wrong width is refused, nothing written
+        out.write(img[16:])
+        with pytest.raises(ValueError, match="more than"):
+            out.write(img[:1])
+    np.testing.assert_array_equal(read_image(path), img)

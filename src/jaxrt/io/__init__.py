@@ -7,7 +7,7 @@ from pathlib import Path
 from ..errors import SceneError, SceneFileError
 from ..scene import Scene
 from ._files import check_file
-from .image import read_image, write_image
+from .image import ScanlineWriter, read_image, write_image
 from .mesh import load_mesh
 from .nff import format_nff, load_nff, parse_nff, save_nff
 
@@ -21,6 +21,7 @@ __all__ = [
     "load_mesh",
     "write_image",
     "read_image",
+    "ScanlineWriter",
     "mesh_extensions",
 ]
 
