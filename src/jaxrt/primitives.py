@@ -71,8 +71,10 @@ class PrimTable(NamedTuple):
         """The table's entries of primitives ``prim`` ((N,) ids; -1 or any id out of range
         reads a valid row whose values do not matter)."""
         pid = jnp.clip(prim, 0, self.rows.shape[0] - 1)
+        # Gathered column-major, so that shading reads each column contiguously (from (N, 12)
+        # rows its kernels read with a stride: a 1024x1024 level's shading 1.4-1.6x longer).
         normals = self.normals[:, :, pid].reshape(9, -1)
-        return HitPrims(self.rows[pid], jnp.transpose(normals), self.material[pid])
+        return HitPrims(jnp.transpose(self.rows)[:, pid], normals, self.material[pid])
 
 
 class HitPrims(NamedTuple):
@@ -82,13 +84,13 @@ class HitPrims(NamedTuple):
     only the traversal and this gather.
 
     Arguments:
-        rows: (N, ROW) the hit primitives' rows.
-        normals: (N, 9) their corner normals, corner c's axis k in column 3 c + k.
+        rows: (ROW, N) the hit primitives' rows, as columns.
+        normals: (9, N) their corner normals, corner c's axis k in row 3 c + k.
         material: (N,) int32 their material index.
     """
 
-    rows: Float[Array, "N 12"]
-    normals: Float[Array, "N 9"]
+    rows: Float[Array, "12 N"]
+    normals: Float[Array, "9 N"]
     material: Array
 
 
@@ -246,7 +248,7 @@ def surface_at(prims: PrimTable, prim, ox, oy, oz, dx, dy, dz, t) -> Surface:
 
 def surface_of(hit: HitPrims, ox, oy, oz, dx, dy, dz, t) -> Surface:
     """:func:`surface_at` from the hit primitives' entries (:meth:`PrimTable.at`)."""
-    cols = [hit.rows[:, k] for k in range(ROW)]
+    cols = [hit.rows[k] for k in range(ROW)]
     is_sph = cols[11] == KIND_SPHERE
     _, u, v = hit_row(cols, ox, oy, oz, dx, dy, dz, -jnp.inf, jnp.inf)
     tt = jnp.where(jnp.isfinite(t), t, 0.0)
@@ -267,7 +269,7 @@ def surface_of(hit: HitPrims, ox, oy, oz, dx, dy, dz, t) -> Surface:
     pz = jnp.where(is_sph, cols[2] + r * gz, hz)
     # Shading normal: interpolated corner normals for triangles.
     w0 = 1.0 - u - v
-    nrm = [hit.normals[:, k] for k in range(9)]  # corner c, axis k: 3 c + k
+    nrm = [hit.normals[k] for k in range(9)]  # corner c, axis k: 3 c + k
     sn = [w0 * nrm[k] + u * nrm[3 + k] + v * nrm[6 + k] for k in range(3)]
     sx_ = jnp.where(is_sph, gx, sn[0])
     sy_ = jnp.where(is_sph, gy, sn[1])

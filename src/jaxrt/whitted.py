@@ -216,7 +216,7 @@ _REP, _SPLIT, _SPLIT3 = P(), P(devices.AXIS), P(None, devices.AXIS)
 _RAYS = Rays(*(_SPLIT for _ in Rays._fields))
 _PASS = _KIND = _SPLIT  # every field (counters None without statistics) split alike
 _BOUNCE = _Bounce((_SPLIT,) * 3, (_SPLIT,) * 3, _SPLIT, _SPLIT)
-_HIT = HitPrims(_SPLIT, _SPLIT, _SPLIT)
+_HIT = HitPrims(_SPLIT3, _SPLIT3, _SPLIT)
 _POINT = ShadingPoint(
     Surface(*(_SPLIT for _ in Surface._fields)),
     (_SPLIT,) * 3,
@@ -237,6 +237,7 @@ def _program(body, in_specs, out_specs, *, shading=True):
     )
     if shading:
         _SHADING.add(fn)
+    _OUT_SPECS[fn] = out_specs
     return fn
 
 
@@ -247,6 +248,7 @@ def _program(body, in_specs, out_specs, *, shading=True):
 #: traversal keeps the newer emitter: its loop runs 1.7x slower with the older one.
 _SHADING_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 _SHADING: set = set()
+_OUT_SPECS: dict = {}  # each program's out_specs (the split of its outputs)
 
 
 def _compile(lowered, shading: bool):
@@ -486,7 +488,7 @@ def _program_for(fn, *args):
         traced = fn.trace(*args)
         # Traced.out_info is newer than jit(...).trace; older JAX traces once more for it.
         info = getattr(traced, "out_info", None)
-        outs = _abstract(jax.eval_shape(fn, *args) if info is None else info)
+        outs = _abstract(jax.eval_shape(fn, *args) if info is None else info, _OUT_SPECS[fn])
         lowered = traced.lower()
         if _compile_pool is None:
             from concurrent.futures import ThreadPoolExecutor
@@ -497,16 +499,18 @@ def _program_for(fn, *args):
     return entry
 
 
-def _abstract(out_info):
+def _abstract(out_info, out_specs):
     """Outputs' shapes and dtypes with the devices' split (what the next program of a chain is
-    compiled for): (3, P, 64) arrays split along their second axis, all others their first."""
+    compiled for): ``out_specs`` is the program's (a prefix of the outputs' tree)."""
     mesh = devices.mesh()
 
-    def typed(a):
-        spec = _SPLIT3 if len(a.shape) == 3 else _SPLIT
-        return jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=NamedSharding(mesh, spec))
+    def typed(spec, sub):
+        return jax.tree.map(
+            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=NamedSharding(mesh, spec)),
+            sub,
+        )
 
-    return jax.tree.map(typed, out_info)
+    return jax.tree.map(typed, out_specs, out_info, is_leaf=lambda x: isinstance(x, P))
 
 
 def _finish(future):
