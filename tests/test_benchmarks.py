@@ -157,3 +157,22 @@ def test_lanes_small(tmp_path):
         else:
             assert r["steps_per_packet"] >= r["live_iterations_per_ray"] - 1e-9
     assert (tmp_path / "lanes-ships.md").stat().st_size > 0
+
+
+def test_frame_profile_quick(tmp_path, cache_dir):
+    """Every program a render runs is timed: the traversals and the shading programs appear
+    with their calls (balls: camera rays, 3 reflection levels, 3 lights per level)."""
+    _run("benchmarks.frame_profile", tmp_path, cache_dir)
+    data = json.loads((tmp_path / "frame-profile.json").read_text())
+    (scene,) = data["scenes"]
+    progs = {p["program"]: p for p in scene["programs"]}
+    assert {"primary", "trace_primary", "hit", "shade", "light", "composite"} <= set(progs)
+    assert progs["primary"]["calls"] == 1 and progs["trace_primary"]["calls"] == 1
+    levels = progs["shade"]["calls"]
+    assert 1 <= levels <= 4 and progs["composite"]["calls"] == levels
+    assert progs["light"]["calls"] == 3 * levels  # the sphereflake's 3 lights
+    assert progs["trace_shadow"]["calls"] == 3 * levels
+    assert all(_positive(p["seconds"]) for p in progs.values())
+    assert sum(p["share"] for p in progs.values()) == pytest.approx(1.0)
+    assert _positive(scene["execute"]) and _positive(scene["waited"])
+    assert (tmp_path / "frame-profile.md").stat().st_size > 0
