@@ -108,6 +108,32 @@ def test_shadowed_pixel_has_no_diffuse_from_the_blocked_light(shadow_scene):
     np.testing.assert_allclose(unshadowed[c, c], [both] * 3, rtol=2e-4)
 
 
+@pytest.mark.parametrize("packets", [False, True])
+def test_an_occluder_next_to_the_light_shadows_the_point(packets):
+    """A shadow ray covers the whole way between the point and the light: a small ball just
+    below light 0 shadows the floor as the big ball near the floor does, whether the shadow
+    rays are traced one by one (from the point) or in packets (from the light)."""
+    mats = Materials.concat(
+        [Materials.single((1, 1, 1), kd=1.0), Materials.single((0.5, 0.5, 0.5), kd=1.0)]
+    )
+    scene = Scene.build(
+        triangles=quad(0.0, 10),
+        triangle_material=[0, 0],
+        spheres=[[0, 0, 9.5, 0.2]],  # 0.5 below light 0, far from the floor
+        sphere_material=[1],
+        materials=mats,
+        lights=[[0, 0, 10], [8, 0, 6]],
+        light_colors=[[0.7] * 3, [0.2] * 3],
+        camera=camera([0, -5, 5], [0, 0, 0], up=(0, 0, 1)),
+    )
+    c = SIZE // 2
+    l2 = scene.light_position[:, 1] / np.linalg.norm(scene.light_position[:, 1])
+    only_second = 0.2 * l2[2]
+    for accel in ("none", "kd", "bsp"):
+        img = jaxrt.render(scene, accel=accel, shadow_packets=packets).image
+        np.testing.assert_allclose(img[c, c], [only_second] * 3, rtol=2e-4)
+
+
 @pytest.fixture(scope="module")
 def mirror_scene():
     mats = Materials.concat(

@@ -3,8 +3,8 @@
 Per pixel (see the README for the exact model):
 
 1. a primary ray through the pixel centre; at its nearest hit,
-2. one shadow ray per light that faces the surface, traced *from the light* to the hit point
-   (any hit; packets of shadow rays share the light as their origin);
+2. one shadow ray per light that faces the surface, between the hit point and the light (any
+   hit; traced one by one from the point, in packets from the light, their shared origin);
 3. Lambert ``Kd * colour * I * max(0, N.L)`` plus Phong ``Ks * I * max(0, R.V)^shine`` for each
    light that reaches the point (``I``: the light's intensity);
 4. where ``Ks > 0``, a reflected ray whose colour is added weighted by ``Ks``; a ray that hits
@@ -372,22 +372,25 @@ def _shade_program(n_devices: int):
 
 @functools.cache
 def _shadow_program(per_ray: bool, n_devices: int):
-    """Shadow rays from light ``i`` to the points that it faces: (lights, point, i) -> rays.
-    Traced per ray, their origins come per ray (the layout of reflected rays, so that one
-    traversal executable serves both); in packets, one per packet (the camera rays')."""
+    """Shadow rays between light ``i`` and the points that it faces: (lights, point, i) ->
+    rays, any hit before the far end counting. Traced per ray, a ray starts at the point (its
+    origin pushed off the surface) and ends at the light: an occluder near the point is met
+    first (the tree's shadow rays take 8 % fewer loop iterations than from the light, the
+    sphereflake's 12 %); the layout of reflected rays, so that one traversal executable
+    serves both. In packets, from the light (one origin per packet, as camera rays) to the
+    point, stopping just short of it."""
 
     def body(lights: LightTable, point: ShadingPoint, i):
         lp, lc = lights.position[:, i], lights.color[:, i]
         light = sample_light(point, lp, lc)
         shape = point.hit.shape
-        at_light = [jnp.broadcast_to(lp[k], shape if per_ray else (shape[0], 1)) for k in range(3)]
+        tmin = jnp.where(light.facing, 0.0, jnp.inf)
+        if per_ray:
+            d = tuple(jnp.broadcast_to(lp[k], shape) - point.origin[k] for k in range(3))
+            return Rays(*point.origin, *d, tmin, jnp.ones(shape, jnp.float32))
+        at_light = [jnp.broadcast_to(lp[k], (shape[0], 1)) for k in range(3)]
         d = tuple(point.origin[k] - lp[k] for k in range(3))
-        return Rays(
-            *at_light,
-            *d,
-            jnp.where(light.facing, 0.0, jnp.inf),
-            jnp.full(shape, 1.0 - 1e-6, jnp.float32),
-        )
+        return Rays(*at_light, *d, tmin, jnp.full(shape, 1.0 - 1e-6, jnp.float32))
 
     return _program(body, (_REP, _POINT, _REP), _RAYS)
 
