@@ -334,7 +334,8 @@ def _primary_program(per_ray: bool, n_devices: int):
 @functools.cache
 def _hit_program(n_devices: int):
     """The primitive table's entries at a pass's hits: (prims, prim) -> :class:`HitPrims`,
-    one row per ray ((P * 64, ...) per field). The one shading step that reads the table: a
+    one column per ray ((12 or 9, P * 64); the material (P * 64,)), split over the devices
+    along the rays. The one shading step that reads the table: a
     scene of another size recompiles only this gather (and the traversal), not the shading."""
 
     def body(prims: PrimTable, prim):
