@@ -330,6 +330,56 @@ def test_binned_sah_in_blocks_builds_the_same_tree(style, monkeypatch):
         np.testing.assert_array_equal(getattr(blocks, name), getattr(whole, name))
 
 
+def _binned(r_lo, r_hi, stride, bins=16):
+    """The binned SAH's choice for one node holding the references (3, R), box [0, 10]^3."""
+    sah = SahCost(15.0, 20.0, 0.8)
+    box_lo, box_hi = np.zeros((3, 1)), np.full((3, 1), 10.0)
+    n = np.array([r_lo.shape[1]])
+    sa = _level.surface_area(box_lo, box_hi)
+    best, axis, split = kd._choose_binned(
+        sah, np.array([0]), np.array([bins]), np.array([3]), n, box_lo, box_hi, sa,
+        r_lo.astype(np.float32), r_hi.astype(np.float32), stride,
+    )  # fmt: skip
+    return float(best[0]), int(axis[0]), float(split[0])
+
+
+def test_binned_sah_on_a_sample_counts_every_reference():
+    """Every reference repeated ``stride`` times in a row: the sample is each reference once,
+    and with its counts scaled the choice is the one of all the references."""
+    rng = np.random.default_rng(5)
+    lo = rng.uniform(0, 9, (3, 300))
+    hi = lo + rng.uniform(0.01, 1.0, (3, 300))
+    stride = 7
+    whole = _binned(np.repeat(lo, stride, axis=1), np.repeat(hi, stride, axis=1), 1)
+    sampled = _binned(np.repeat(lo, stride, axis=1), np.repeat(hi, stride, axis=1), stride)
+    assert sampled == pytest.approx(whole, rel=1e-6)
+
+
+def test_binned_sah_on_a_sample_sees_no_empty_side_where_a_reference_lies():
+    """A lone reference far on one side that the sample skips: the side is not empty, so
+    the split there gets no empty-space bonus (the sample alone would take one)."""
+    x = np.linspace(0.0, 4.9, 1400)
+    lo = np.stack([x, np.zeros_like(x), np.zeros_like(x)])
+    hi = np.stack([x + 0.1, np.full_like(x, 10.0), np.full_like(x, 10.0)])  # only x splits
+    lo[:, 701], hi[:, 701] = [9.5, 0, 0], [9.9, 10, 10]  # not a multiple of the stride
+    whole = _binned(lo, hi, 1)
+    sampled = _binned(lo, hi, 5)
+    assert sampled[1] == whole[1] == 0
+    assert sampled[0] == pytest.approx(whole[0], rel=0.02)
+
+
+def test_kd_build_on_samples_is_a_valid_tree():
+    """Nodes of many references bin a sample of them: the tree still holds every primitive
+    where it lies, and ``sample=0`` bins them all."""
+    scene = random_scene(8, 3000, 2000, "random")
+    tree = build_kd(scene, sample=64)
+    check_tree(scene, tree, "kd")
+    assert tree.stats.params["sample"] == 64
+    assert build_kd(scene, sample=0).stats.params["sample"] == 0
+    with pytest.raises(ValueError, match="sample"):
+        build_kd(scene, sample=-1)
+
+
 @pytest.mark.parametrize("kind", ["bsp", "kd"])
 def test_packed_nodes_match_the_tree(kind):
     """The per-ray loop reads nodes packed in one row: the same axis, split, child and count,

@@ -66,6 +66,10 @@ BINNED_BLOCK = 131072
 #: * ``longest_axis_below=32``: binned nodes with at most this many references bin only their
 #:   longest axis (about half the split-selection time on the sphereflake; SAH cost +0.6 % there,
 #:   +0.1 % on the tree scene; longest-axis-only everywhere costs +24 % / +7 %).
+#: * ``sample=4096``: a block of binned nodes that all hold at least twice this many references
+#:   bins a sample of them (every k-th, at least this many per node; counts scaled back, and a
+#:   side is empty only where no reference lies): the sphereflake's build 1.87 -> 1.69 s with
+#:   the same SAH cost, the tree scene's tree unchanged. 0 bins every reference.
 #: * ``clip_triangles=True``: perfect splits for triangles.
 KD_DEFAULTS = dict(
     traversal_cost=15.0,
@@ -76,8 +80,18 @@ KD_DEFAULTS = dict(
     bins=32,
     exact_below=4,
     longest_axis_below=32,
+    sample=4096,
     clip_triangles=True,
 )
+
+
+def _sample_stride(k: int) -> int:
+    """A sampling stride of about ``k`` that is odd and no multiple of 3 (so that it does not
+    follow a scene's 2-, 3- or 9-fold order, such as the sphereflake's nine children)."""
+    k = max(1, int(k))
+    while k > 1 and (k % 2 == 0 or k % 3 == 0):
+        k -= 1
+    return k
 
 
 def _seg_argmin(cost, seg_start):
@@ -89,9 +103,15 @@ def _seg_argmin(cost, seg_start):
     return seg_min, np.minimum.reduceat(idx, seg_start)
 
 
-def _choose_binned(sah: SahCost, nodes, nbk, nax, n, node_lo, node_hi, sa, r_lo, r_hi):
+def _choose_binned(
+    sah: SahCost, nodes, nbk, nax, n, node_lo, node_hi, sa, r_lo, r_hi, stride: int = 1
+):
     """Min-max binned SAH for ``nodes`` (node i: ``nbk[i]`` bins on ``nax[i]`` axes: all
     three, or only its longest one when ``nax[i] == 1``).
+
+    ``stride`` > 1 bins every ``stride``-th reference only (a sample of each node, in the
+    references' order) and scales each node's counts to its number of references; a side is
+    empty (for the empty-space bonus) only where no reference of the node lies, sampled or not.
 
     Everything is one ragged flat layout: a *segment* is one (node, axis) pair with
     ``nbk + 1`` count slots (the last one catches bounds at the node's upper face), so that one
@@ -102,6 +122,24 @@ def _choose_binned(sah: SahCost, nodes, nbk, nax, n, node_lo, node_hi, sa, r_lo,
     k = nodes.size
     lo = node_lo[:, nodes]
     hi = node_hi[:, nodes]
+    full = None
+    if stride > 1:
+        # Node i's references are [start, end) of the block; its sample the multiples of
+        # ``stride`` in that range. Each node's extreme bounds come from all of them.
+        end = np.cumsum(n)
+        start = end - n
+        sampled = (end + stride - 1) // stride - (start + stride - 1) // stride
+        # Segments [start, end) of the binned nodes only (others of the block lie between).
+        at = np.stack([start[nodes], end[nodes]], axis=1).reshape(-1)
+        if at[-1] == r_lo.shape[1]:
+            at = at[:-1]  # the last segment runs to the end
+        full = (
+            (n[nodes] / sampled[nodes]).astype(f32),
+            np.minimum.reduceat(r_lo, at, axis=1)[:, 0::2],
+            np.maximum.reduceat(r_hi, at, axis=1)[:, 0::2],
+        )
+        n = sampled
+        r_lo, r_hi = r_lo[:, ::stride], r_hi[:, ::stride]
     ext = hi - lo
     longest = np.argmax(ext, axis=0)
     # Segments: node-major, axis-minor.
@@ -166,6 +204,19 @@ def _choose_binned(sah: SahCost, nodes, nbk, nax, n, node_lo, node_hi, sa, r_lo,
     nl = (cl - np.repeat(cl[first] - hl[first], s_len)).astype(f32)
     nr = (np.repeat(s_cnt, s_len) - (ch - np.repeat(ch[first] - hh[first], s_len))).astype(f32)
     within = np.arange(total) - np.repeat(s_start, s_len)
+    if full is not None:
+        # Scale the sample's counts; a side the sample saw empty keeps one reference unless
+        # no reference of the node lies there (the slot of its lowest lower bound, and of its
+        # highest upper bound, binned as the keys are).
+        weight, min_lo, max_hi = full
+        w = np.repeat(weight[seg_node], s_len)
+        nl *= w
+        nr *= w
+        off = lo[seg_axis, seg_node].astype(f32)
+        b_lo = ((min_lo[seg_axis, seg_node] - off) * s_scale).astype(np.int64)
+        b_hi = ((max_hi[seg_axis, seg_node] - off) * s_scale).astype(np.int64)
+        nl[(nl == 0) & (within >= np.repeat(b_lo, s_len))] = 1.0
+        nr[(nr == 0) & (within < np.repeat(b_hi, s_len))] = 1.0
     frac = ((within + 1) / np.repeat(s_nb, s_len)).astype(f32)
     e_a = s_ext
     e_b = ext[(seg_axis + 1) % 3, seg_node]
@@ -313,18 +364,23 @@ class SahSplits:
         exact_below: nodes with at most this many references get an exact sweep.
         longest_axis_below: binned nodes with at most this many references bin their longest
             axis only.
+        sample: a block of binned nodes that all hold at least twice this many references
+            bins every k-th of them, at least this many per node (0: all of them).
     """
 
     sah: SahCost
     bins: int
     exact_below: int
     longest_axis_below: int
+    sample: int = 0
 
     def __post_init__(self):
-        for name in ("bins", "exact_below", "longest_axis_below"):
+        for name in ("bins", "exact_below", "longest_axis_below", "sample"):
             object.__setattr__(self, name, int(getattr(self, name)))
         if self.bins < 2:
             raise ValueError("bins must be at least 2")
+        if self.sample < 0:
+            raise ValueError("sample must be 0 (off) or positive")
 
     def __call__(self, level, cand, sa):
         n, node_lo, node_hi, r_node = level.n, level.lo, level.hi, level.r_node
@@ -381,6 +437,11 @@ class SahSplits:
             for i1 in cuts:
                 j0, j1 = nodes[i0], nodes[i1 - 1] + 1
                 s0, s1 = start[j0], start[j1 - 1] + n[j1 - 1]
+                # A block of large nodes only bins a sample, of at least ``sample`` per node.
+                fewest = int(nc[pos[i0:i1]].min())
+                stride = 1
+                if self.sample and fewest >= 2 * self.sample:
+                    stride = _sample_stride(fewest // self.sample)
                 put(
                     pos[i0:i1],
                     _choose_binned(
@@ -394,6 +455,7 @@ class SahSplits:
                         sa[j0:j1],
                         r_lo[:, s0:s1],
                         r_hi[:, s0:s1],
+                        stride,
                     ),
                 )
                 i0 = i1
@@ -416,6 +478,8 @@ def build_kd(scene, **kwargs) -> TreeArrays:
         exact_below: nodes with at most this many references use an exact sweep.
         longest_axis_below: binned nodes with at most this many references consider only
             their longest axis (0: all three axes everywhere).
+        sample: binned nodes of at least twice this many references bin a sample of at least
+            this many of them (0: every reference).
         clip_triangles: clip straddling triangles to the split plane ("perfect splits").
 
     Returns:
@@ -423,8 +487,9 @@ def build_kd(scene, **kwargs) -> TreeArrays:
 
     Raises:
         TypeError: for an unknown keyword.
-        ValueError: for ``bins < 2``, a negative or non-finite traversal_cost, an
-            intersection_cost that is not positive and finite, or an empty_bonus outside (0, 1].
+        ValueError: for ``bins < 2``, a negative ``sample``, a negative or non-finite
+            traversal_cost, an intersection_cost that is not positive and finite, or an
+            empty_bonus outside (0, 1].
     """
     t0 = time.perf_counter()
     params = check_kwargs("build_kd", kwargs, KD_DEFAULTS)
@@ -433,6 +498,7 @@ def build_kd(scene, **kwargs) -> TreeArrays:
         bins=params["bins"],
         exact_below=params["exact_below"],
         longest_axis_below=params["longest_axis_below"],
+        sample=params["sample"],
     )
     prep = Prepared(scene)
     n = prep.num_prims
