@@ -74,21 +74,27 @@ def test_miss_equals_background(lambert_scene):
     np.testing.assert_array_equal(img[-1, -1], np.float32([0.1, 0.2, 0.3]))
 
 
-@pytest.fixture(scope="module")
-def shadow_scene():
+def _floor_ball_two_lights(ball) -> Scene:
+    """A white floor, one grey ball (x, y, z, r), light 0 straight above the origin and a
+    dimmer light 1 off to the side; the camera looks at the origin."""
     mats = Materials.concat(
         [Materials.single((1, 1, 1), kd=1.0), Materials.single((0.5, 0.5, 0.5), kd=1.0)]
     )
     return Scene.build(
         triangles=quad(0.0, 10),
         triangle_material=[0, 0],
-        spheres=[[0, 0, 1, 0.5]],
+        spheres=[ball],
         sphere_material=[1],
         materials=mats,
         lights=[[0, 0, 10], [8, 0, 6]],
         light_colors=[[0.7] * 3, [0.2] * 3],
         camera=camera([0, -5, 5], [0, 0, 0], up=(0, 0, 1)),
     )
+
+
+@pytest.fixture(scope="module")
+def shadow_scene():
+    return _floor_ball_two_lights([0, 0, 1, 0.5])
 
 
 def test_shadowed_pixel_has_no_diffuse_from_the_blocked_light(shadow_scene):
@@ -113,19 +119,7 @@ def test_an_occluder_next_to_the_light_shadows_the_point(packets):
     """A shadow ray covers the whole way between the point and the light: a small ball just
     below light 0 shadows the floor as the big ball near the floor does, whether the shadow
     rays are traced one by one (from the point) or in packets (from the light)."""
-    mats = Materials.concat(
-        [Materials.single((1, 1, 1), kd=1.0), Materials.single((0.5, 0.5, 0.5), kd=1.0)]
-    )
-    scene = Scene.build(
-        triangles=quad(0.0, 10),
-        triangle_material=[0, 0],
-        spheres=[[0, 0, 9.5, 0.2]],  # 0.5 below light 0, far from the floor
-        sphere_material=[1],
-        materials=mats,
-        lights=[[0, 0, 10], [8, 0, 6]],
-        light_colors=[[0.7] * 3, [0.2] * 3],
-        camera=camera([0, -5, 5], [0, 0, 0], up=(0, 0, 1)),
-    )
+    scene = _floor_ball_two_lights([0, 0, 9.5, 0.2])  # 0.5 below light 0, far from the floor
     c = SIZE // 2
     l2 = scene.light_position[:, 1] / np.linalg.norm(scene.light_position[:, 1])
     only_second = 0.2 * l2[2]
