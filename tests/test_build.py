@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from jaxrt import Scene
 from jaxrt.builders import BSP_DEFAULTS, KD_DEFAULTS, _level, build_bsp, build_kd, kd
 from jaxrt.builders._level import SahCost
-from jaxrt.tree import LEAF, LEFT_EMPTY, RIGHT_EMPTY, TreeStats, freeze, pack_nodes
+from jaxrt.tree import LEAF, TreeStats, freeze, node_boxes, node_ropes, pack_nodes
 
 BUILDERS = {"bsp": build_bsp, "kd": build_kd}
 
@@ -383,22 +383,52 @@ def test_kd_build_on_samples_is_a_valid_tree():
 @pytest.mark.parametrize("kind", ["bsp", "kd"])
 def test_packed_nodes_match_the_tree(kind):
     """The per-ray loop reads nodes packed in one row: the same axis, split, child and count,
-    and the flags of interior nodes whose children are empty leaves."""
+    then the node's box and its ropes."""
     tree = BUILDERS[kind](random_scene(3, 300, 100, STYLES[0]))
-    packed = pack_nodes(tree.axis, tree.split, tree.child, tree.count)
-    assert np.array_equal(packed[:, 0] & 3, tree.axis)
+    boxes, ropes = node_boxes(tree), node_ropes(tree)
+    packed = pack_nodes(tree.axis, tree.split, tree.child, tree.count, boxes, ropes)
+    assert np.array_equal(packed[:, 0], tree.axis)
     assert np.array_equal(packed[:, 1].view(np.float32), tree.split.astype(np.float32))
     assert np.array_equal(packed[:, 2], tree.child) and np.array_equal(packed[:, 3], tree.count)
-    empty = (tree.axis == LEAF) & (tree.count == 0)
-    inner = np.flatnonzero(tree.axis != LEAF)
-    left = tree.child[inner]
-    assert np.array_equal((packed[inner, 0] & LEFT_EMPTY) != 0, empty[left])
-    assert np.array_equal((packed[inner, 0] & RIGHT_EMPTY) != 0, empty[left + 1])
-    assert np.all(packed[tree.axis == LEAF, 0] == LEAF)
-    if kind == "kd":  # the SAH cuts off empty space: there are flags to check
-        assert empty[left].any() and empty[left + 1].any()
+    assert np.array_equal(packed[:, 4:10].view(np.float32), boxes.astype(np.float32))
+    assert np.array_equal(packed[:, 10:], ropes)
     frozen = freeze(tree)
     assert np.array_equal(np.asarray(frozen.nodes)[: tree.num_nodes], packed)
+    assert np.all(np.asarray(frozen.nodes)[tree.num_nodes :, 10:] == -1)  # padding: no ropes
+
+
+@pytest.mark.parametrize("kind", ["bsp", "kd"])
+@pytest.mark.parametrize("style", STYLES)
+def test_each_rope_is_the_smallest_node_beyond_its_whole_face(kind, style):
+    """A leaf's rope for a face: -1 on the scene box's boundary; otherwise a node whose box
+    starts where the face is, holds all of the face, and whose children do not (so a ray
+    leaving by the face walks down from as deep as it can start)."""
+    tree = BUILDERS[kind](random_scene(5, 200, 60, style))
+    box, ropes = node_boxes(tree), node_ropes(tree)
+    root = box[0]
+
+    def holds(n, leaf, a, side):
+        """Node n's box starts at the leaf's face (axis a, side) and holds all of it."""
+        others = [k for k in range(3) if k != a]
+        covers = all(
+            box[n, k] <= box[leaf, k] and box[n, 3 + k] >= box[leaf, 3 + k] for k in others
+        )
+        return covers and box[n, 3 * (1 - side) + a] == box[leaf, 3 * side + a]
+
+    checked = 0
+    for leaf in np.flatnonzero(tree.axis == LEAF):
+        for face in range(6):
+            a, side = face // 2, face % 2
+            r = ropes[leaf, face]
+            if r < 0:
+                assert box[leaf, 3 * side + a] == root[3 * side + a]
+                continue
+            checked += 1
+            assert holds(r, leaf, a, side)
+            if tree.axis[r] != LEAF:
+                c = tree.child[r]
+                assert not holds(c, leaf, a, side) and not holds(c + 1, leaf, a, side)
+    assert checked > 0
 
 
 @pytest.mark.parametrize("kind", ["bsp", "kd"])

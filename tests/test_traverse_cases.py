@@ -319,3 +319,40 @@ def test_zero_direction_rays_miss(accel):
         shadow = jaxrt.intersect(tree, o, d, any_hit=True, t_max=10.0, packet_width=width)
         np.testing.assert_array_equal(shadow.prim[zero], -1)
         check_any_hit(scene, o, d, shadow, t_max=10.0)
+
+
+def test_a_ray_meeting_a_split_where_it_enters_a_node_goes_to_the_side_it_comes_from():
+    """Rays one by one walk down a node to the child they are in where they enter it: a ray
+    that meets the split plane within a few ulps of that point goes to the child it comes
+    from (it then leaves that child by the split face: a step more, never a skipped cell);
+    one that met the plane clearly before goes to the far child; a ray parallel to the plane
+    goes by its origin's side."""
+    import jax.numpy as jnp
+
+    from jaxrt.traverse import _descend, _inv
+    from jaxrt.tree import pack_nodes
+
+    row = jnp.asarray(pack_nodes([0], [1.0], [5], [0]))  # split x = 1; children 5 and 6
+    one = np.float32(1.0)
+    near = [np.nextafter(one, np.float32(0)), one, np.nextafter(one, np.float32(2))]
+
+    def child(o, d, t):
+        o = [jnp.asarray([c], jnp.float32) for c in o]
+        d = [jnp.asarray([c], jnp.float32) for c in d]
+        inner, down = _descend(row, o, d, [_inv(c) for c in d], jnp.float32([t]), lambda x: x)
+        assert bool(inner[0])
+        return int(down[0])
+
+    # Moving up x from x = 0, the ray meets the plane at t = 1 (left to right).
+    for t in near:
+        assert child([0, 0, 0], [1, 0.3, 0], t) == 5
+    assert child([0, 0, 0], [1, 0.3, 0], 0.5) == 5
+    assert child([0, 0, 0], [1, 0.3, 0], 1.01) == 6
+    # Moving down x from x = 2: right to left.
+    for t in near:
+        assert child([2, 0, 0], [-1, 0.3, 0], t) == 6
+    assert child([2, 0, 0], [-1, 0.3, 0], 1.01) == 5
+    # Parallel to the plane: the origin's side (on the plane: the left child).
+    assert child([1, 0, 0], [0, 1, 0], 3.0) == 5
+    assert child([1.001, 0, 0], [0, 1, 0], 3.0) == 6
+    assert child([0.999, 0, 0], [0, 1, 0], 3.0) == 5

@@ -32,10 +32,20 @@ from .primitives import (
     surface_at,
 )
 from .scene import Scene
-from .traverse import Counters, Rays, TraceResult, trace_rays
+from .traverse import Counters, Rays, TraceResult, locate, trace_rays
 from .tree import FrozenTree, TreeArrays, TreeStats, freeze, stack_depth
 
-__all__ = ["ACCELS", "Accel", "TraceConfig", "Hits", "build", "intersect", "cast", "outside_pass"]
+__all__ = [
+    "ACCELS",
+    "Accel",
+    "TraceConfig",
+    "Hits",
+    "build",
+    "intersect",
+    "cast",
+    "locate",
+    "outside_pass",
+]
 
 
 #: Trees of scenes up to this many primitives (and nodes, and leaf references) are padded to
@@ -247,6 +257,7 @@ def cast(
     slots: int = 64,
     counters: bool = True,
     prior=None,
+    start=None,
 ) -> TraceResult:
     """Trace rays through a tree, or brute force when ``config.brute_force``; inside jit.
 
@@ -263,6 +274,9 @@ def cast(
         counters: count the per-ray statistics (False: the result's ``stats`` is None).
         prior: with ``config.outside``, what :func:`outside_pass` returned for these rays
             (``rays`` then being the rays it returned); None runs it here.
+        start: rays traced one by one start in their origin's leaf: None finds it here
+            (:func:`locate`); or those leaves, in the rays' shape (-1: start at the root),
+            found once for all the rays from the same points.
 
     Returns:
         A :class:`~jaxrt.traverse.TraceResult` whose per-ray fields have the rays' (P, W) shape.
@@ -297,6 +311,10 @@ def cast(
         rays, prior = outside_pass(tree, rows, rays, config)
     if width != shape[1]:
         rays = Rays(*(c.reshape(-1, width) for c in rays))
+    if width == 1:
+        # One by one, rays start in their origin's leaf (given, or found here).
+        o = (rays.ox, rays.oy, rays.oz)
+        start = locate(tree, *o) if start is None else start.reshape(-1, 1)
     r = trace_rays(
         tree,
         tree.prim_rows if tree.prim_rows.size else rows,  # a tree of one kind: narrow rows
@@ -307,6 +325,7 @@ def cast(
         triangles=config.triangles,
         spheres=config.spheres,
         counters=counters,
+        start=start if width == 1 else None,
     )
     t, prim = r.t.reshape(shape), r.prim.reshape(shape)
     stats = Counters(*(c.reshape(shape) for c in r.stats)) if counters else None

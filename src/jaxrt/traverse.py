@@ -12,12 +12,14 @@ one step. Packets of W > 1 rays walk the tree together:
   ray's interval in that node is recomputed by clipping the ray to the node's box, cut at
   the ray's best hit so far (so cells beyond a found hit are skipped).
 
-Packets of one ray (W = 1) have a loop of their own, closer to TA_B^rec: a stack entry holds
-the far child *and the ray's interval in it*, so a pop gathers three numbers instead of a box
-to clip; entries lie front to back along the ray, so a closest-hit ray ends as soon as the
-next cell starts beyond its best hit; empty leaves are never visited (a packed node's flags
-say which children are empty); each iteration pops, visits one node and tests one primitive,
-in that order.
+Packets of one ray (W = 1) have a loop of their own, with no stack: a ray goes from leaf to
+leaf along the leaves' *ropes* (the node beyond each face of a leaf's box, see
+:func:`jaxrt.tree.node_ropes`): it leaves a leaf by the face it exits through and walks down
+from that face's rope to the leaf it is in there. Leaves come front to back along the ray, so
+a closest-hit ray ends as soon as the next cell starts beyond its best hit. A ray from a
+point whose leaf is known (:func:`locate`, one descent per point shared by all the rays from
+it) starts there instead of at the root. Each iteration leaves a finished leaf, visits one
+node and tests one primitive, in that order.
 
 Every ``refill`` iterations, slots whose packet is finished write their results and load the
 next packets from the queue (persistent slots), so the long tail of a few slow packets does not
@@ -25,12 +27,14 @@ keep the whole batch waiting.
 
 Hits are accepted anywhere in the ray's global range ``(tmin, best)``, not only inside the
 current cell, and all cell decisions are conservative (intervals and boxes are grown by a
-few ulps), so rounding can cost an extra visit but never a missed hit. Rays parallel to a split
-plane and rays starting on one are decided by their origin's coordinate, with no division.
+few ulps; a ray one by one that meets a split plane within a few ulps of where it enters a
+node goes to the side it comes from, and leaves it by the split face), so rounding can cost
+an extra visit but never a missed hit. Rays parallel to a split plane and rays starting on one
+are decided by their origin's coordinate, with no division.
 
 Statistics, per ray (counted only on iterations where the ray was live in its packet's step):
-``interior`` nodes visited, ``leaves`` entered (for W = 1, non-empty ones: empty leaves are
-skipped), primitive ``tests``, and ``iterations``. Per packet: ``steps`` (loop iterations
+``interior`` nodes visited, ``leaves`` entered (empty ones included), primitive ``tests``,
+and ``iterations``. Per packet: ``steps`` (loop iterations
 from load to finish). Per call: ``idle`` slot-iterations (slots with no packet while others
 ran).
 """
@@ -45,9 +49,9 @@ import jax.numpy as jnp
 from jax import lax
 
 from .primitives import hit_row, row_columns
-from .tree import LEAF, LEFT_EMPTY, RIGHT_EMPTY, FrozenTree
+from .tree import LEAF, FrozenTree
 
-__all__ = ["Rays", "Counters", "COUNTERS", "TraceResult", "trace", "trace_rays"]
+__all__ = ["Rays", "Counters", "COUNTERS", "TraceResult", "trace", "trace_rays", "locate"]
 
 _REL = 4e-6  # relative slack for interval and box decisions (about 32 float32 ulps)
 
@@ -240,6 +244,44 @@ def _select_axis(ax, x, y, z):
     return jnp.where(ax == 0, x, jnp.where(ax == 1, y, z))
 
 
+#: :func:`locate` walks down at most this many levels: the loop's steps take the deeper
+#: points the rest of the way (a descent for all the points lasts as long as its deepest
+#: one's: all the way, the tree's shadow rays ran 5-10 % slower). A fixed depth, not a share
+#: of the points, so that a point's start does not depend on the points beside it.
+LOCATE_DEPTH = 16
+
+
+def locate(tree: FrozenTree, x, y, z):
+    """The leaf whose cell holds each point (any shape; a point on a split plane goes left),
+    or for points deeper than :data:`LOCATE_DEPTH` a node on the way there; -1 for points
+    outside the tree's box or not finite. Rays from those points start there (:func:`trace`'s
+    ``start``), so that the loop need not walk down to it for each of them.
+
+    Any node whose closed cell holds a ray's origin is a correct start for it: a ray starting
+    on a face of its leaf and leaving at once goes on through that face's rope.
+    """
+    p = tuple(jnp.ravel(c) for c in (x, y, z))
+    inside = functools.reduce(
+        jnp.logical_and, [(p[k] >= tree.lo[k]) & (p[k] <= tree.hi[k]) for k in range(3)]
+    )
+    narrow = tree.nodes[:, :3]  # the words a descent reads
+
+    def deeper(carry):
+        node, level, _ = carry
+        row = narrow[node]
+        ax = row[:, 0]
+        split = lax.bitcast_convert_type(row[:, 1], jnp.float32)
+        inner = inside & (ax != LEAF)
+        right = _select_axis(ax, *p) > split
+        node = jnp.where(inner, row[:, 2] + right.astype(jnp.int32), node)
+        return node, level + 1, jnp.any(inner)
+
+    zero = jnp.zeros(p[0].shape, jnp.int32)
+    go_on = lambda c: c[2] & (c[1] < LOCATE_DEPTH)  # noqa: E731
+    node, _, _ = lax.while_loop(go_on, deeper, (zero, 0, jnp.asarray(True)))
+    return jnp.where(inside, node, -1).reshape(jnp.shape(x))
+
+
 @functools.partial(
     jax.jit,
     static_argnames=("any_hit", "slots", "stack", "refill", "triangles", "spheres", "counters"),
@@ -256,6 +298,7 @@ def trace(
     triangles: bool = True,
     spheres: bool = True,
     counters: bool = True,
+    start=None,
 ) -> TraceResult:
     """Trace packets of rays through a frozen tree.
 
@@ -271,6 +314,8 @@ def trace(
             for an absent kind is left out of the loop).
         counters: count the per-ray statistics (False leaves them out of the loop: the
             result's ``stats`` is None, and ``steps`` and ``idle`` are zeros).
+        start: rays one by one (W = 1): None, or each ray's first leaf, (P, 1) int32, as
+            :func:`locate` gives it for the rays' origins (-1: start at the root).
 
     Returns:
         A :class:`TraceResult`: ``t`` (+inf on a miss) and ``prim`` (-1 on a miss) per ray,
@@ -287,6 +332,7 @@ def trace(
         triangles=triangles,
         spheres=spheres,
         counters=counters,
+        start=start,
     )
 
 
@@ -302,6 +348,7 @@ def trace_rays(
     triangles: bool = True,
     spheres: bool = True,
     counters: bool = True,
+    start=None,
 ) -> TraceResult:
     """:func:`trace` inside a jitted function, with ``any_hit`` either a Python bool (the loop
     is specialised for it) or a boolean scalar array (one compiled loop serves closest-hit
@@ -319,6 +366,7 @@ def trace_rays(
             triangles=triangles,
             spheres=spheres,
             counters=counters,
+            start=start,
         )
     S, W, D, P = slots, width, stack, num_packets
     f32, i32 = jnp.float32, jnp.int32
@@ -526,20 +574,19 @@ def trace_rays(
 
 
 class _Lanes(NamedTuple):
-    """Rays in flight one per lane (packet width 1): every field is (S,), the stack (S, D, 3).
+    """Rays in flight one per lane (packet width 1): every field is (S,).
 
-    A stack entry is a far child with the ray's interval in it, so a pop needs no box."""
+    A lane walks its ray from leaf to leaf along the leaves' ropes: no stack."""
 
     ray_id: jax.Array  # the ray's index, P when the lane holds none
     ray: Rays
     inv: tuple  # reciprocal directions x, y, z
     node: jax.Array  # node to visit next, -1 when none, _DONE when the ray is finished
-    lo: jax.Array  # the ray's interval in that node (or in the current leaf)
-    hi: jax.Array
+    t_in: jax.Array  # where the ray enters that node (or the current leaf)
+    t_out: jax.Array  # where it leaves the current leaf
+    rope: jax.Array  # the node beyond the face it leaves the current leaf by (-1: none)
     cur: jax.Array  # next primitive of the current leaf in leaf_prims
     end: jax.Array  # end of the current leaf
-    sp: jax.Array
-    stack: jax.Array  # (S, D, 3) int32: far child, the float32 bits of its lo and hi
     best: jax.Array
     prim: jax.Array
     steps: jax.Array | None  # None without counters
@@ -555,6 +602,45 @@ class _Lanes(NamedTuple):
 _DONE = -2
 
 
+def _descend(row, o, d, inv, t, once):
+    """At interior nodes (packed rows, (S, NODE_WORDS)), the child a ray is in at ``t``:
+    (whether the node is interior, that child). Conservative: a ray that meets the split
+    plane within a few ulps of ``t`` goes to the child it comes from (it then leaves it by
+    the split face: a step more, never a skipped cell); a ray parallel to the plane, by its
+    origin's side."""
+    f32 = jnp.float32
+    ax, child = row[:, 0], row[:, 2]
+    split = lax.bitcast_convert_type(row[:, 1], f32)
+    oa = _select_axis(ax, *o)
+    da = _select_axis(ax, *d)
+    ia = _select_axis(ax, *inv)
+    ts = (split - oa) * ia
+    slack = _REL * (jnp.abs(ts) + (jnp.abs(split) + jnp.abs(oa)) * jnp.abs(ia))
+    moving = da != 0.0
+    crossed = moving & (once(ts + slack) < t)
+    near_left = (da > 0.0) | (~moving & (oa <= split))
+    return ax != LEAF, jnp.where(near_left != crossed, child, child + 1)
+
+
+def _leave(row, o, d, inv):
+    """A leaf's exit (packed rows): where the ray leaves its box, and the rope of that face."""
+    f32 = jnp.float32
+    box = lax.bitcast_convert_type(row[:, 4:10], f32)
+    t_best, rope = None, None
+    for k in range(3):
+        up = d[k] > 0.0
+        t_k = jnp.where(
+            d[k] == 0.0, jnp.inf, (jnp.where(up, box[:, 3 + k], box[:, k]) - o[k]) * inv[k]
+        )
+        r_k = jnp.where(up, row[:, 11 + 2 * k], row[:, 10 + 2 * k])
+        if t_best is None:
+            t_best, rope = t_k, r_k
+        else:
+            nearer = t_k < t_best
+            t_best, rope = jnp.minimum(t_best, t_k), jnp.where(nearer, r_k, rope)
+    return t_best, rope
+
+
 class _SingleLoop(NamedTuple):
     lanes: _Lanes
     next: jax.Array
@@ -563,25 +649,33 @@ class _SingleLoop(NamedTuple):
 
 
 def _trace_single(
-    tree, rows, rays, any_hit, *, slots, stack, refill, triangles, spheres, counters
+    tree, rows, rays, any_hit, *, slots, stack, refill, triangles, spheres, counters, start
 ) -> TraceResult:
-    """:func:`trace_rays` for packets of one ray: each lane walks its own ray.
+    """:func:`trace_rays` for packets of one ray: each lane walks its own ray along ropes.
 
-    Each iteration, every lane in turn pops its stack (when it has nothing left to do),
-    visits one node (descends an interior node, or enters a leaf) and tests one primitive of
-    its leaf; all three use the state as the previous step left it, so the compiled step has
-    short chains. Stack entries are ordered front to back along the ray: a closest-hit ray ends
-    as soon as the next cell starts beyond its best hit.
+    A ray starts at the root, or in its ``start`` leaf (:func:`locate` of its origin: -1 for
+    the root), which saves the loop the steps down to it. Each iteration, every lane in turn
+    leaves its leaf by the rope of its exit face (when its primitives are tested), visits one
+    node (descends an interior node, or enters a leaf and finds where the ray leaves it) and
+    tests one primitive of its leaf; all three use the state as the previous step left it.
+    Leaves come front to back along the ray: a closest-hit ray ends as soon as the next cell
+    starts beyond its best hit. ``stack`` is not used (there is none).
     """
     P = rays.dx.shape[0]
-    S, D = slots, stack
+    S = slots
     f32, i32 = jnp.float32, jnp.int32
     flat = Rays(*(c[:, 0] for c in rays))
-    lane_ids = jnp.arange(S)
-    queue, queued = _queue(flat.tmin < flat.tmax)
     root_box = tree.box[0]
     n_refs = tree.leaf_prims.shape[0]
     num_nodes = tree.nodes.shape[0]
+    once, bits = _once(flat.tmin)  # shared values computed once per step (see _once)
+
+    # Clip the rays to the root box; each starts in its ``start`` leaf, or at the root.
+    o3, d3 = (flat.ox, flat.oy, flat.oz), (flat.dx, flat.dy, flat.dz)
+    inv3 = tuple(_inv(c) for c in d3)
+    lo0, hi0 = _clip_box(root_box, o3, d3, inv3, flat.tmin, flat.tmax)
+    first = jnp.zeros((P,), i32) if start is None else jnp.maximum(start.reshape(-1), 0)
+    queue, queued = _queue((flat.tmin < flat.tmax) & (lo0 <= hi0))
 
     def write(loop: _SingleLoop) -> _Outputs:
         s = loop.lanes
@@ -595,30 +689,24 @@ def _trace_single(
         rid, gets, nxt = _assign(free, loop.next, queue, queued, s.ray_id)
         src = jnp.clip(rid, 0, P - 1)
         ray = Rays(*(jnp.where(gets, c[src], old) for c, old in zip(flat, s.ray, strict=True)))
-        o3, d3 = (ray.ox, ray.oy, ray.oz), (ray.dx, ray.dy, ray.dz)
-        inv = tuple(jnp.where(gets, _inv(c), old) for c, old in zip(d3, s.inv, strict=True))
-        # Clip the new rays to the root box (a ray missing it has nothing to visit).
-        lo0, hi0 = _clip_box(root_box, o3, d3, inv, ray.tmin, ray.tmax)
+        inv = tuple(jnp.where(gets, c[src], old) for c, old in zip(inv3, s.inv, strict=True))
         zero = jnp.zeros((S,), i32)
         lanes = _Lanes(
             ray_id=rid,
             ray=ray,
             inv=inv,
-            node=jnp.where(gets, jnp.where(lo0 <= hi0, 0, -1), s.node),
-            lo=jnp.where(gets, lo0, s.lo),
-            hi=jnp.where(gets, hi0, s.hi),
+            node=jnp.where(gets, first[src], s.node),
+            t_in=jnp.where(gets, lo0[src], s.t_in),
+            t_out=s.t_out,
+            rope=s.rope,
             cur=jnp.where(gets, 0, s.cur),
             end=jnp.where(gets, 0, s.end),
-            sp=jnp.where(gets, 0, s.sp),
-            stack=s.stack,
             best=jnp.where(gets, ray.tmax, s.best),
             prim=jnp.where(gets, -1, s.prim),
             steps=jnp.where(gets, 0, s.steps) if counters else None,
             stats=Counters(*(jnp.where(gets, zero, c) for c in s.stats)) if counters else None,
         )
         return _SingleLoop(lanes, nxt, loop.idle, out)
-
-    once, bits = _once(flat.tmin)  # shared values computed once per step (see _once)
 
     def step(_, loop: _SingleLoop) -> _SingleLoop:
         s = loop.lanes
@@ -627,75 +715,37 @@ def _trace_single(
         d = (ray.dx, ray.dy, ray.dz)
         active = ~s.done
         cap = s.best + _REL * jnp.abs(s.best)
-        # Pop when the lane has nothing left to do. A cell starting beyond the best hit ends
-        # the ray: the cells below it on the stack start further along the ray still (and
-        # so does the rest of a leaf whose cell starts there).
+        # Leave a leaf whose primitives are all tested, by its exit face's rope. The ray ends
+        # where that is the scene's boundary, or where the next cell starts beyond its best
+        # hit (and so does the rest of a leaf whose cell starts there).
         in_leaf = s.cur < s.end
-        idle = active & ~in_leaf & (s.node < 0)
-        top = jnp.clip(s.sp - 1, 0)
-        entry = s.stack[lane_ids, top]
-        t_node = entry[:, 0]
-        t_lo = lax.bitcast_convert_type(entry[:, 1], f32)
-        t_hi = lax.bitcast_convert_type(entry[:, 2], f32)
-        beyond = jnp.where(in_leaf, s.lo, t_lo) > cap
-        finished = active & ((idle & (s.sp == 0)) | ((idle | in_leaf) & beyond))
-        popping = idle & ~finished
-        at_node = active & ~finished & ~in_leaf & ((s.node >= 0) | popping)
-        word = bits(finished, popping, at_node)
-        finished, popping, at_node = _bit(word, 0), _bit(word, 1), _bit(word, 2)
-        node = once(jnp.where(popping, t_node, s.node), num_nodes)
-        lo = jnp.where(popping, t_lo, s.lo)
-        hi = jnp.where(popping, t_hi, s.hi)
-        sp = jnp.where(popping, s.sp - 1, s.sp)
-        # Visit the node: descend an interior node (near child first; push the far one with
-        # the ray's interval in it), or enter a leaf. Empty leaves are never visited.
-        packed = tree.nodes[jnp.clip(node, 0)]
-        flags, child, count = packed[:, 0], packed[:, 2], packed[:, 3]
-        split = lax.bitcast_convert_type(packed[:, 1], f32)
-        ax = flags & 3  # the axis (or LEAF) in the low two bits, the empty-child flags above
-        oa = _select_axis(ax, *o)
-        da = _select_axis(ax, *d)
-        ia = _select_axis(ax, *inv)
-        ts = (split - oa) * ia
-        slack = _REL * (jnp.abs(ts) + (jnp.abs(split) + jnp.abs(oa)) * jnp.abs(ia))
-        moving = da != 0.0
-        ts_lo = once(jnp.where(moving, ts - slack, -jnp.inf))
-        ts_hi = once(jnp.where(moving, ts + slack, jnp.inf))
-        # The near child is the one the ray starts in: the left one when the ray moves up
-        # the axis or, parallel to the plane, starts on its left. A parallel ray enters the
-        # far child only when it lies on the plane.
-        near_left = (da > 0.0) | (~moving & (oa <= split))
-        n_hi = jnp.minimum(hi, ts_hi)
-        f_lo = jnp.maximum(lo, ts_lo)
-        near_empty = (flags & jnp.where(near_left, LEFT_EMPTY, RIGHT_EMPTY)) != 0
-        far_empty = (flags & jnp.where(near_left, RIGHT_EMPTY, LEFT_EMPTY)) != 0
-        go_near = (lo <= jnp.minimum(n_hi, cap)) & ~near_empty
-        go_far = (f_lo <= jnp.minimum(hi, cap)) & (moving | (oa == split)) & ~far_empty
-        word = bits(at_node & (ax != LEAF), at_node & (ax == LEAF), go_near, go_far, near_left)
+        leaving = active & ~in_leaf & (s.node < 0)
+        beyond = jnp.where(in_leaf, s.t_in, s.t_out) > cap
+        finished = active & ((leaving & (s.rope < 0)) | ((leaving | in_leaf) & beyond))
+        following = leaving & ~finished
+        at_node = active & ~finished & ~in_leaf & ((s.node >= 0) | following)
+        word = bits(finished, following, at_node)
+        finished, following, at_node = _bit(word, 0), _bit(word, 1), _bit(word, 2)
+        node = once(jnp.where(following, s.rope, s.node), num_nodes)
+        t_in = jnp.where(following, s.t_out, s.t_in)
+        # Visit the node: descend an interior node to the child the ray is in, or enter a
+        # leaf and find where the ray leaves it.
+        row = tree.nodes[jnp.clip(node, 0)]
+        inner, down = _descend(row, o, d, inv, t_in, once)
+        t_exit, rope = _leave(row, o, d, inv)
+        count = row[:, 3]
+        word = bits(at_node & inner, at_node & ~inner)
         interior, entering = _bit(word, 0), _bit(word, 1)
-        go_near, go_far, near_left = _bit(word, 2), _bit(word, 3), _bit(word, 4)
-        near = jnp.where(near_left, child, child + 1)
-        far = jnp.where(near_left, child + 1, child)
-        push = interior & go_near & go_far
-        at = jnp.where(push, sp, D)
-        as_bits = lambda x: lax.bitcast_convert_type(x, i32)  # noqa: E731
-        entry = jnp.stack([far, as_bits(f_lo), as_bits(hi)], axis=1)
-        stack_ = s.stack.at[lane_ids, at].set(entry, mode="drop")
-        sp = jnp.where(push, sp + 1, sp)
-        lo = jnp.where(interior & ~go_near, f_lo, lo)
-        hi = jnp.where(interior & go_near, n_hi, hi)
-        node = jnp.where(
-            interior,
-            jnp.where(go_near, near, jnp.where(go_far, far, -1)),
-            jnp.where(entering, -1, node),
-        )
-        cur = once(jnp.where(entering, child, s.cur), n_refs)
-        end = jnp.where(entering, child + count, s.end)
+        node = jnp.where(interior, down, jnp.where(entering, -1, node))
+        cur = once(jnp.where(entering, row[:, 2], s.cur), n_refs)
+        end = jnp.where(entering, row[:, 2] + count, s.end)
+        t_out = jnp.where(entering, jnp.maximum(t_exit, t_in), s.t_out)
+        rope = jnp.where(entering, rope, s.rope)
         # Test one primitive of the current leaf.
         testing = active & ~finished & (cur < end)
         pid = tree.leaf_prims[jnp.clip(cur, 0, n_refs - 1)]
-        row = rows[pid]
-        cols = row_columns(row, triangles=triangles, spheres=spheres)
+        prow = rows[pid]
+        cols = row_columns(prow, triangles=triangles, spheres=spheres)
         th, _, _ = hit_row(cols, *o, *d, ray.tmin, s.best, triangles=triangles, spheres=spheres)
         better = _bit(bits(testing & (th < s.best)), 0)
         best = jnp.where(better, th, s.best)
@@ -718,12 +768,11 @@ def _trace_single(
             )
         lanes = s._replace(
             node=node,
-            lo=lo,
-            hi=hi,
+            t_in=t_in,
+            t_out=t_out,
+            rope=rope,
             cur=cur,
             end=end,
-            sp=sp,
-            stack=stack_,
             best=best,
             prim=prim,
             steps=s.steps + i(live) if counters else None,
@@ -740,12 +789,11 @@ def _trace_single(
             ray=Rays(*(zf for _ in flat)),
             inv=(zf, zf, zf),
             node=zi + _DONE,
-            lo=zf,
-            hi=zf,
+            t_in=zf,
+            t_out=zf,
+            rope=zi - 1,
             cur=zi,
             end=zi,
-            sp=zi,
-            stack=jnp.zeros((S, D, 3), i32),
             best=zf,
             prim=zi - 1,
             steps=zi if counters else None,

@@ -13,9 +13,9 @@ entry of four parallel arrays:
 :mod:`jaxrt.scene`). Brute force (``accel="none"``) uses no tree: see
 :func:`jaxrt.primitives.brute_force`.
 
-For the per-ray loop, :func:`freeze` also packs each node into one row of four words
-(:func:`pack_nodes`), read with one gather, whose first word flags the children that are
-empty leaves.
+For the per-ray loop, :func:`freeze` also packs each node into one row of
+:data:`NODE_WORDS` words (:func:`pack_nodes`), read with one gather: the four fields, the
+node's box, and a leaf's *ropes* (:func:`node_ropes`), the node beyond each face of its box.
 
 :func:`freeze` pads the arrays to size buckets (powers of two) so that scenes of similar size
 reuse one compiled traversal, and returns a :class:`FrozenTree`, a JAX pytree.
@@ -34,15 +34,15 @@ from ._padding import bucket_size
 
 __all__ = [
     "LEAF",
-    "LEFT_EMPTY",
-    "RIGHT_EMPTY",
     "TreeArrays",
     "TreeStats",
     "FrozenTree",
     "freeze",
+    "NODE_WORDS",
     "pack_nodes",
     "stack_depth",
     "node_boxes",
+    "node_ropes",
 ]
 
 LEAF = 3
@@ -112,30 +112,28 @@ class FrozenTree(NamedTuple):
     lo: Float[Array, 3]
     hi: Float[Array, 3]
     box: Float[Array, "N 6"]
-    nodes: Int[Array, "N 4"]  # the same nodes packed for one gather: see pack_nodes
+    nodes: Int[Array, "N 16"]  # the same nodes packed for one gather: see pack_nodes
     outside: Int[Array, " K"]  # primitives every ray tests besides the tree (K may be 0)
     prim_rows: Float[Array, "P C"]  # a tree of one kind: the rows its test reads (else 0 x 0)
 
 
-#: Bits of a packed node's first word above its axis: the left / the right child is an
-#: empty leaf (a ray need not visit it).
-LEFT_EMPTY, RIGHT_EMPTY = 4, 8
+#: Words of a packed node (:func:`pack_nodes`): flags, split, child, count, the box (lo x,
+#: y, z, hi x, y, z) and the ropes (:func:`node_ropes`).
+NODE_WORDS = 16
 
 
-def pack_nodes(axis, split, child, count) -> Int[np.ndarray, "N 4"]:
-    """Each node as one row of four int32 words, read by one gather in the per-ray loop:
-    ``axis | LEFT_EMPTY | RIGHT_EMPTY`` (flags for interior nodes whose child is an empty
-    leaf), the split's float32 bits, ``child``, ``count``."""
-    axis = np.asarray(axis, np.int32)
-    child = np.asarray(child, np.int32)
-    count = np.asarray(count, np.int32)
-    empty = (axis == LEAF) & (count == 0)
-    word = axis.copy()
-    inner = np.flatnonzero(axis != LEAF)
-    left = child[inner]
-    word[inner] |= np.where(empty[left], LEFT_EMPTY, 0) | np.where(empty[left + 1], RIGHT_EMPTY, 0)
+def pack_nodes(axis, split, child, count, boxes=None, ropes=None) -> Int[np.ndarray, "N 16"]:
+    """Each node as one row of :data:`NODE_WORDS` int32 words, read by one gather in the
+    per-ray loop: ``axis``, the split's float32 bits, ``child``, ``count``, the float32 bits
+    of the node's box (``boxes``, (N, 6) as :func:`node_boxes` gives them; zeros if None) and
+    its ropes (``ropes``, (N, 6) as :func:`node_ropes` gives them; -1 if None)."""
+    n = np.shape(axis)[0]
+    words = [np.asarray(a, np.int32) for a in (axis, child, count)]
     bits = np.asarray(split, np.float32).view(np.int32)
-    return np.stack([word, bits, child, count], axis=1)
+    boxes = np.zeros((n, 6), np.float32) if boxes is None else np.asarray(boxes, np.float32)
+    ropes = np.full((n, 6), -1, np.int32) if ropes is None else np.asarray(ropes, np.int32)
+    head = np.stack([words[0], bits, words[1], words[2]], axis=1)
+    return np.concatenate([head, boxes.view(np.int32), ropes], axis=1)
 
 
 def stack_depth(tree: TreeArrays) -> int:
@@ -161,6 +159,9 @@ def freeze(tree: TreeArrays, minimum: int = 1024, outside=(), prim_rows=None) ->
 
     boxes = np.zeros((nb, 6), np.float64)
     boxes[:n] = node_boxes(tree)
+    ropes = np.full((nb, 6), -1, np.int32)
+    ropes[:n] = node_ropes(tree, boxes[:n])
+    exact = boxes.astype(np.float32)  # the cells the per-ray loop leaves by their ropes
     # Grow every box a little so that rays grazing a cell still enter it after rounding.
     extent = float(np.max(np.asarray(tree.hi) - np.asarray(tree.lo))) if n else 1.0
     slack = 1e-6 * max(extent, 1e-30) + 1e-6 * np.abs(boxes).max(initial=0.0)
@@ -180,7 +181,7 @@ def freeze(tree: TreeArrays, minimum: int = 1024, outside=(), prim_rows=None) ->
         lo=jax.device_put(np.asarray(tree.lo, np.float32)),
         hi=jax.device_put(np.asarray(tree.hi, np.float32)),
         box=jax.device_put(boxes.astype(np.float32)),
-        nodes=jax.device_put(pack_nodes(axis, split, child, count)),
+        nodes=jax.device_put(pack_nodes(axis, split, child, count, exact, ropes)),
         outside=jax.device_put(np.asarray(outside, np.int32).reshape(-1)),
         prim_rows=jax.device_put(
             np.zeros((0, 0), np.float32) if prim_rows is None else np.asarray(prim_rows, np.float32)
@@ -208,3 +209,61 @@ def node_boxes(tree: TreeArrays) -> Float[np.ndarray, "N 6"]:
         boxes[right, ax] = np.maximum(boxes[right, ax], split)
         frontier = np.concatenate([left, right])
     return boxes
+
+
+def node_ropes(tree: TreeArrays, boxes=None) -> Int[np.ndarray, "N 6"]:
+    """Each leaf's *ropes*: for each face of its box, in the order lo x, hi x, lo y, hi y,
+    lo z, hi z (``2 * axis + side``), the smallest node whose cell holds all of the face and
+    lies beyond it (-1 where the face is on the scene box's boundary). A ray leaving a leaf
+    by a face goes on in that node's subtree, without a stack (Havran's rope trees; Popov et
+    al., "Stackless kd-tree traversal for high performance GPU ray tracing", 2007).
+    Interior nodes' rows hold the ropes of their own box (the ropes their leaves start from).
+
+    ``boxes``: :func:`node_boxes` of the tree, if already computed.
+    """
+    n = tree.num_nodes
+    box = node_boxes(tree) if boxes is None else np.asarray(boxes)
+    axis, child = np.asarray(tree.axis), np.asarray(tree.child, np.int64)
+    split = np.asarray(tree.split, np.float64)
+    ropes = np.full((n, 6), -1, np.int64)
+    # Walk down level by level: a child keeps its parent's ropes, except the one on the
+    # split face, which is its sibling.
+    frontier = np.array([0], np.int64)
+    while frontier.size:
+        inner = frontier[axis[frontier] != LEAF]
+        if not inner.size:
+            break
+        ax = axis[inner].astype(np.int64)
+        left = child[inner]
+        right = left + 1
+        ropes[left] = ropes[inner]
+        ropes[right] = ropes[inner]
+        ropes[left, 2 * ax + 1] = right
+        ropes[right, 2 * ax] = left
+        frontier = np.concatenate([left, right])
+    # Push each leaf's ropes down the subtree they point to while one child holds the whole
+    # face: the child next to the face where the split is parallel to it, the side the face
+    # lies in where the split cuts across its plane but not across the face.
+    leaves = np.flatnonzero(axis == LEAF)
+    for face in range(6):
+        fa, side = face // 2, face % 2
+        at = leaves
+        rope = ropes[at, face]
+        while at.size:
+            inner = rope >= 0
+            inner[inner] = axis[rope[inner]] != LEAF
+            at, rope = at[inner], rope[inner]
+            if not at.size:
+                break
+            ax = axis[rope].astype(np.int64)
+            s, c = split[rope], child[rope]
+            lo, hi = box[at, ax], box[at, 3 + ax]
+            down = np.where(
+                ax == fa,
+                c + (1 - side),  # the hi face looks into the left child, the lo face the right
+                np.where(hi <= s, c, np.where(lo >= s, c + 1, -1)),
+            )
+            keep = down >= 0
+            at, rope = at[keep], down[keep]
+            ropes[at, face] = rope
+    return ropes.astype(np.int32)

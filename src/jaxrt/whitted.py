@@ -44,7 +44,7 @@ from jax.sharding import PartitionSpec as P
 
 from . import _memory, devices
 from ._padding import bucket_size
-from .accel import ACCELS, Accel, TraceConfig, build, cast, outside_pass
+from .accel import ACCELS, Accel, TraceConfig, build, cast, locate, outside_pass
 from .camera import TILE, camera_basis, primary_rays, tile_order
 from .errors import MAX_IMAGE_SIDE, SceneError
 from .primitives import HitPrims, PrimTable, Surface, surface_of
@@ -207,10 +207,12 @@ class _ChunkOut(NamedTuple):
 
 # The programs of a render, each compiled once and shared by every pass and level that needs
 # it: the traversal (one executable per packet width, closest-hit or any-hit chosen at run
-# time) and six small shading programs. Each runs split over the devices (shard_map): a
+# time) and six small shading programs (and, for rays from points traced one by one, the one
+# that finds the points' leaves). Each runs split over the devices (shard_map): a
 # device traces and shades its share of the chunk's tiles, dealt out in turn, on its core.
-# Only the traversal and the hits' gather (_hit_program) read the tree or the primitive table,
-# so only they are compiled again for a scene of another size bucket.
+# Only the traversal, the hits' gather (_hit_program) and the points' leaves (_locate_program)
+# read the tree or the primitive table, so only they are compiled again for a scene of another
+# size bucket.
 
 _REP, _SPLIT, _SPLIT3 = P(), P(devices.AXIS), P(None, devices.AXIS)
 _RAYS = Rays(*(_SPLIT for _ in Rays._fields))
@@ -274,9 +276,13 @@ def _trace_program(
     ``any_hit`` None takes closest-hit or any-hit from the ``any_hit`` argument at run time (one
     executable for reflected and shadow rays; measured at 1-2 % slower per ray than a loop
     specialised for one or the other); True or False specialises the loop (packets: a run-time
-    choice cost 15 % on camera rays) and ignores the argument."""
+    choice cost 15 % on camera rays) and ignores the argument. Traced one by one, the rays
+    also take the leaf each starts in (``start``: :func:`_locate_program`, or -1 for the root)
+    after ``any_hit``."""
 
-    def body(tree, rows, rays, flag, *prior):
+    def body(tree, rows, rays, flag, *extra):
+        start = extra[0] if width == 1 else None
+        prior = extra[1:] if width == 1 else extra
         r = cast(
             tree,
             rows,
@@ -287,6 +293,7 @@ def _trace_program(
             slots=lanes // width,
             counters=counters,
             prior=prior[0] if prior else None,
+            start=start,
         )
         if counters:
             steps = r.steps
@@ -295,8 +302,22 @@ def _trace_program(
             packets = jnp.zeros((3,), jnp.int32)
         return _Pass(r.t, r.prim, r.stats, packets[None])
 
-    specs = (_REP, _REP, _RAYS, _REP) + (((_SPLIT, _SPLIT),) if config.outside else ())
+    specs = (_REP, _REP, _RAYS, _REP) + ((_SPLIT,) if width == 1 else ())
+    specs += ((_SPLIT, _SPLIT),) if config.outside else ()
     return _program(body, specs, _PASS, shading=False)
+
+
+@functools.cache
+def _locate_program(n_devices: int):
+    """The leaf that holds each of a level's points, where its reflected and shadow rays
+    start: (tree, point origins) -> (P, 64) int32 (-1 outside the tree). One descent per
+    point serves every ray from it (each light's shadow ray and the reflected ray), instead
+    of a loop step per level for each ray."""
+
+    def body(tree, origin):
+        return locate(tree, *origin)
+
+    return _program(body, (_REP, (_SPLIT,) * 3), _SPLIT)
 
 
 @functools.cache
@@ -458,6 +479,7 @@ class _Programs(NamedTuple):
     outside_shadow: object | None  # primitive, or no such rays)
     hit: object
     shade: object
+    locate: object | None  # None: no tree, or no rays from the points traced one by one
     shadow: object | None
     light: object
     composite: object
@@ -470,6 +492,7 @@ class _Zeros(NamedTuple):
 
     color: jax.Array  # (3, P, 64) float32
     kind: _KindOut
+    root: jax.Array  # (P, 64) int32, -1: rays traced one by one start at the root
 
 
 # Programs compiled in this process, by program and argument shapes: the compile (running
@@ -663,6 +686,7 @@ class PreparedRender:
                     np.zeros((self._n_dev, 3), np.int32),
                 )
             ),
+            devices.split(np.full((packets, PACKET), -1, np.int32)),
         )
 
     def compile(self) -> float:
@@ -691,7 +715,7 @@ class PreparedRender:
         s, n = self.settings, self._n_dev
         frame, chunk, flag = self._frame, self._chunks[0], self._any_hit[False]
         tree, rows = frame.tree, frame.prims.rows
-        color, kind = self._zeros
+        color, kind, root = self._zeros
 
         def tracer(width, any_hit):
             return _trace_program(s.trace, width, self._lanes[width], any_hit, s.stats, n)
@@ -704,11 +728,12 @@ class PreparedRender:
             d = rays.dx
             return (d, jax.ShapeDtypeStruct(d.shape, jnp.int32, sharding=d.sharding))
 
-        def traced(kind, fn, rays):
-            """Queue the traversal of ``rays``, then (when the tree leaves primitives outside)
-            their test against those, which runs first but is a small compile; the hits'
-            shapes."""
-            extra = (prior_like(rays),) if s.trace.outside else ()
+        def traced(kind, fn, rays, width):
+            """Queue the traversal of ``rays`` (in packets of ``width``), then (when the tree
+            leaves primitives outside) their test against those, which runs first but is a
+            small compile; the hits' shapes."""
+            extra = (root,) if width == 1 else ()
+            extra += (prior_like(rays),) if s.trace.outside else ()
             programs["trace_" + kind], out = _program_for(fn, tree, rows, rays, flag, *extra)
             if s.trace.outside:
                 programs["outside_" + kind], _ = _program_for(
@@ -726,20 +751,25 @@ class PreparedRender:
             # The per-ray traversal (reflected and shadow rays: (P, 64) per field) is queued
             # next, before the camera rays' packets: the two largest compiles start together.
             like = Rays(*(rays.dx for _ in Rays._fields))
-            extra = (prior_like(like),) if s.trace.outside else ()
+            extra = (root,) + ((prior_like(like),) if s.trace.outside else ())
             programs["trace_per_ray"], _ = _program_for(
                 tracer(1, None), tree, rows, like, flag, *extra
             )
         hits = traced(
-            "primary", tracer(s.camera_width, None if s.camera_width == 1 else False), rays
+            "primary",
+            tracer(s.camera_width, None if s.camera_width == 1 else False),
+            rays,
+            s.camera_width,
         )
         programs["hit"], at = _program_for(_hit_program(n), frame.prims, hits.prim)
         programs["shade"], (point, _, reflected, _, _) = _program_for(
             _shade_program(n), frame.surfaces, bounce, hits, at
         )
+        if per_ray and tree is not None:  # the leaves the points' rays start in
+            programs["locate"], _ = _program_for(_locate_program(n), tree, point.origin)
         if s.depth > 0:
             fn = tracer(s.reflection_width, None if s.reflection_width == 1 else False)
-            traced("reflected", fn, reflected)
+            traced("reflected", fn, reflected, s.reflection_width)
         light_args = ()
         if s.shadows and self._num_lights:
             ids = self._light_ids[0]
@@ -750,7 +780,7 @@ class PreparedRender:
             # the same executable, so no compile of their own (ships: 2.59 s against 2.69 s
             # with an any-hit packet loop). The first hit before the point shadows it.
             fn = tracer(s.shadow_width, None if s.shadow_width == 1 else False)
-            shits = traced("shadow", fn, srays)
+            shits = traced("shadow", fn, srays, s.shadow_width)
             light_args = (shits, kind)
         if self._num_lights:
             programs["light"], _ = _program_for(
@@ -776,17 +806,18 @@ class PreparedRender:
         pr, s, f = self._programs, self.settings, self._frame
         tree, rows = f.tree, f.prims.rows
         closest, any_hit = self._any_hit[False], self._any_hit[True]
-        zero_color, zero_kind = self._zeros
+        zero_color, zero_kind, root = self._zeros
         color = zero_color
         rays, bounce = pr.primary(f.view, chunk)
 
-        def trace(fn, outside, rays, flag):
-            if outside is None:
-                return fn(tree, rows, rays, flag)
-            rays, prior = outside(tree, rows, rays)
-            return fn(tree, rows, rays, flag, prior)
+        def trace(fn, outside, rays, flag, width, start=root):
+            extra = (start,) if width == 1 else ()
+            if outside is not None:
+                rays, prior = outside(tree, rows, rays)
+                extra += (prior,)
+            return fn(tree, rows, rays, flag, *extra)
 
-        hits = trace(pr.trace_primary, pr.outside_primary, rays, closest)
+        hits = trace(pr.trace_primary, pr.outside_primary, rays, closest, s.camera_width)
         passes = [hits.packets]
         traced = []
         lights = [zero_kind] * (self._num_lights if s.shadows else 0)
@@ -794,13 +825,22 @@ class PreparedRender:
             at = pr.hit(f.prims, hits.prim)
             point, reflected, reflected_rays, kind, alive = pr.shade(f.surfaces, bounce, hits, at)
             traced.append(kind)
+            # The leaves the points' rays start in (rays traced one by one).
+            start = root if pr.locate is None else pr.locate(tree, point.origin)
             # Each light's direct light at the level's hits (its shadow rays traced first).
             direct = zero_color
             for i in range(self._num_lights):
                 light_id = self._light_ids[i]
                 if s.shadows:
                     shadow_rays = pr.shadow(f.lights, point, light_id)
-                    shadow_hits = trace(pr.trace_shadow, pr.outside_shadow, shadow_rays, any_hit)
+                    shadow_hits = trace(
+                        pr.trace_shadow,
+                        pr.outside_shadow,
+                        shadow_rays,
+                        any_hit,
+                        s.shadow_width,
+                        start,
+                    )
                     passes.append(shadow_hits.packets)
                     direct, lights[i] = pr.light(
                         f.lights, point, light_id, direct, shadow_hits, lights[i]
@@ -817,7 +857,14 @@ class PreparedRender:
                 break
             # The next level: the reflected rays.
             bounce = reflected
-            hits = trace(pr.trace_reflected, pr.outside_reflected, reflected_rays, closest)
+            hits = trace(
+                pr.trace_reflected,
+                pr.outside_reflected,
+                reflected_rays,
+                closest,
+                s.reflection_width,
+                start,
+            )
             passes.append(hits.packets)
         return _ChunkOut(color, tuple(traced), tuple(lights)), passes
 
