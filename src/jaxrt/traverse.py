@@ -264,16 +264,13 @@ def locate(tree: FrozenTree, x, y, z):
     inside = functools.reduce(
         jnp.logical_and, [(p[k] >= tree.lo[k]) & (p[k] <= tree.hi[k]) for k in range(3)]
     )
-    narrow = tree.nodes[:, :3]  # the words a descent reads
 
     def deeper(carry):
         node, level, _ = carry
-        row = narrow[node]
-        ax = row[:, 0]
-        split = lax.bitcast_convert_type(row[:, 1], jnp.float32)
+        ax = tree.axis[node]
         inner = inside & (ax != LEAF)
-        right = _select_axis(ax, *p) > split
-        node = jnp.where(inner, row[:, 2] + right.astype(jnp.int32), node)
+        right = _select_axis(ax, *p) > tree.split[node]
+        node = jnp.where(inner, tree.child[node] + right.astype(jnp.int32), node)
         return node, level + 1, jnp.any(inner)
 
     zero = jnp.zeros(p[0].shape, jnp.int32)
