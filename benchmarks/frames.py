@@ -4,7 +4,8 @@ Absolute times on these machines drift by up to 1.5x from hour to hour, so a cha
 against the commit before it measured in the same minutes: give that commit's ``src`` (a
 ``git worktree``) as ``--before``. Each run is a fresh process: build (``--accel``, kd by
 default, or bsp), compile, then ``--runs`` timed renders at 1024x1024, depth 3, shadows,
-compile kept apart. Medians over all runs of both rounds. A benchmark measures; it never
+compile kept apart; the build is the wall time of the whole ``jaxrt.build`` call (freeze
+included, whatever each version's ``build_seconds`` counts). Medians over all runs of both rounds. A benchmark measures; it never
 passes or fails on a time.
 
     git worktree add /tmp/prev HEAD~1
@@ -24,13 +25,15 @@ from . import common
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 _FRAME = """
-import json, sys, jaxrt
+import json, sys, time, jaxrt
 scene = jaxrt.scenes.get(sys.argv[1])
+t0 = time.perf_counter()
 acc = jaxrt.build(scene, sys.argv[3])
+build = time.perf_counter() - t0  # the whole of jaxrt.build, whatever each version counts
 job = jaxrt.prepare_render(scene, accel=acc, width=1024, height=1024, progress=False)
 c = job.compile()
 runs = [job.run().timings["execute"] for _ in range(int(sys.argv[2]))]
-print(json.dumps(dict(build=acc.stats.build_seconds, compile=c, execute=runs)))
+print(json.dumps(dict(build=build, compile=c, execute=runs)))
 """
 
 

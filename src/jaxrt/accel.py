@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import time
 from typing import NamedTuple
 
 import jax
@@ -189,14 +190,24 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
         outside[rare:] = outside[rare - 1]
         narrow = _narrow(prims, config)
         _check_device_memory(arrays, prims, narrow)
+        start = time.perf_counter()
         tree = freeze(arrays, SMALL_SCENE, outside, narrow)
-        return Accel(accel, prims, tree, arrays, arrays.stats, config)
+        return Accel(accel, prims, tree, arrays, _frozen_in(arrays.stats, start), config)
     arrays = builder(scene, **params)
     config = TraceConfig(False, stack_depth(arrays), tri > 0, n > tri)
     narrow = _narrow(prims, config)
     _check_device_memory(arrays, prims, narrow)
+    start = time.perf_counter()
     tree = freeze(arrays, SMALL_SCENE, prim_rows=narrow)
-    return Accel(accel, prims, tree, arrays, arrays.stats, config)
+    return Accel(accel, prims, tree, arrays, _frozen_in(arrays.stats, start), config)
+
+
+def _frozen_in(stats: TreeStats, start: float) -> TreeStats:
+    """The builder's figures with the freeze (started at ``start``) counted in the build time:
+    the nodes' boxes and ropes are part of making the tree (the sphereflake's ropes: ~0.5 s)."""
+    return dataclasses.replace(
+        stats, build_seconds=stats.build_seconds + time.perf_counter() - start
+    )
 
 
 def _check_memory(scene: Scene, accel: str) -> None:

@@ -56,7 +56,9 @@ class TreeStats:
     ``sah_cost`` is the expected cost of a random ray that hits the scene box under the SAH
     cost model with the builder's C_T and C_I: C_T * sum_interior SA(n)/SA(root) +
     C_I * sum_leaves |l| * SA(l)/SA(root). ``build_seconds`` is the builder's wall time, from
-    the start of its call to the end; ``params`` its parameters, defaults filled in.
+    the start of its call to the end (through :func:`jaxrt.build`, the freeze too: the nodes'
+    boxes and ropes, the padding, the copy to the device); ``params`` its parameters,
+    defaults filled in.
     """
 
     kind: str
@@ -245,25 +247,36 @@ def node_ropes(tree: TreeArrays, boxes=None) -> Int[np.ndarray, "N 6"]:
     # face: the child next to the face where the split is parallel to it, the side the face
     # lies in where the split cuts across its plane but not across the face.
     leaves = np.flatnonzero(axis == LEAF)
-    for face in range(6):
+    flat_box = box.reshape(-1)
+    axis6 = axis.astype(np.int64)
+
+    def push_down(face):
+        """The face's rope of every leaf, pushed down (NumPy releases the GIL: two threads)."""
         fa, side = face // 2, face % 2
-        at = leaves
-        rope = ropes[at, face]
+        final = ropes[leaves, face]
+        at = np.flatnonzero(final >= 0)  # positions in ``leaves`` still going down
+        rope = final[at]
         while at.size:
-            inner = rope >= 0
-            inner[inner] = axis[rope[inner]] != LEAF
-            at, rope = at[inner], rope[inner]
+            ax = axis6[rope]
+            inner = ax != LEAF
+            at, rope, ax = at[inner], rope[inner], ax[inner]
             if not at.size:
                 break
-            ax = axis[rope].astype(np.int64)
             s, c = split[rope], child[rope]
-            lo, hi = box[at, ax], box[at, 3 + ax]
+            base = leaves[at] * 6 + ax
+            lo, hi = flat_box[base], flat_box[base + 3]
+            # The hi face looks into the left child, the lo face into the right one.
             down = np.where(
-                ax == fa,
-                c + (1 - side),  # the hi face looks into the left child, the lo face the right
-                np.where(hi <= s, c, np.where(lo >= s, c + 1, -1)),
+                ax == fa, c + (1 - side), np.where(hi <= s, c, np.where(lo >= s, c + 1, -1))
             )
             keep = down >= 0
             at, rope = at[keep], down[keep]
-            ropes[at, face] = rope
+            final[at] = rope
+        return final
+
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(2) as pool:
+        for face, final in enumerate(pool.map(push_down, range(6))):
+            ropes[leaves, face] = final
     return ropes.astype(np.int32)
