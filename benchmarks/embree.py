@@ -14,7 +14,9 @@ through ``jaxrt.intersect`` with the KD tree, throughput and agreement.
   ``any_hit=True, packet_width=64``, Embree ``query="OCCLUDED"``.
 * Per ray: the same primary rays in row order and the same shadow rays, traced by jaxrt one
   by one (``packet_width=1``, the mode the renderer uses for secondary rays), against the same
-  Embree times.
+  Embree times; and the same segments from the point (pushed 1e-4 of the scene's extent off
+  the surface, towards the eye) to the light, as the renderer traces shadow rays one by one,
+  through both (Embree timed again on those rays).
 * Timing: median wall time of ``repeats`` calls of ``EmbreeScene.run`` (closest hit, default
   output = primitive ids; occlusion flags for shadows), with 1 thread and with 2 Python threads
   each running half of the rays (``run`` is a serial loop that releases the GIL). jaxrt: median
@@ -240,6 +242,43 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
             **_speeds(ns, s1, s2, sr, dict(embree_1t=s1_all, embree_2t=s2_all, jaxrt=sr_all)),
             hit_miss_disagree=int((eo != ro).sum()),
             jaxrt_mode="jaxrt.intersect, KD, any_hit, packet_width=1, same order",
+        )
+        # The same segments the other way, as the renderer traces them one by one: from the
+        # point (pushed off the surface towards the eye) to the light.
+        extent = float(
+            np.max(
+                tri_scene.tri_vertices.max(axis=(0, 2)) - tri_scene.tri_vertices.min(axis=(0, 2))
+            )
+        )
+        po, pd, pm = [], [], []
+        for L in tri_scene.light_position.T:
+            v = p - L[None]
+            dist = np.linalg.norm(v, axis=1)
+            facing = (np.sum(ng * -v, axis=1) > 0) & (dist > 0)
+            start = p[facing] + ng[facing] * (1e-4 * extent)
+            w = L[None] - start
+            length = np.linalg.norm(w, axis=1)
+            po.append(start)
+            pd.append(w / length[:, None])
+            pm.append(length * (1 - 1e-4))
+        po, pd, pm = (np.ascontiguousarray(np.concatenate(a), np.float32) for a in (po, pd, pm))
+        f1, f1_all, focc = _time(
+            lambda: run_embree(es, po, pd, dists=pm, query="OCCLUDED", threads=1), repeats
+        )
+        f2, f2_all, _ = _time(
+            lambda: run_embree(es, po, pd, dists=pm, query="OCCLUDED", threads=2), repeats
+        )
+        kwp = dict(any_hit=True, t_max=pm, packet_width=1)
+        jaxrt.intersect(tree, po, pd, **kwp)
+        fr, fr_all, fres = _time(lambda: jaxrt.intersect(tree, po, pd, **kwp), repeats)
+        fe, fj = np.asarray(focc) >= 0, np.asarray(fres.prim) >= 0
+        out["rays"]["shadow per ray, from the point"] = dict(
+            out["rays"]["shadow"],
+            embree_occluded=int(fe.sum()),
+            jaxrt_occluded=int(fj.sum()),
+            **_speeds(ns, f1, f2, fr, dict(embree_1t=f1_all, embree_2t=f2_all, jaxrt=fr_all)),
+            hit_miss_disagree=int((fe != fj).sum()),
+            jaxrt_mode="jaxrt.intersect, KD, any_hit, packet_width=1, from the point",
         )
     return out
 
