@@ -5,8 +5,8 @@ against the commit before it measured in the same minutes: give that commit's ``
 ``git worktree``) as ``--before``. Each run is a fresh process: build (``--accel``, kd by
 default, or bsp), compile, then ``--runs`` timed renders at 1024x1024, depth 3, shadows,
 compile kept apart; the build is the wall time of the whole ``jaxrt.build`` call (freeze
-included, whatever each version's ``build_seconds`` counts). Medians over all runs of both rounds. A benchmark measures; it never
-passes or fails on a time.
+included, whatever each version's ``build_seconds`` counts). Medians over all runs of both
+rounds. A benchmark measures; it never passes or fails on a time.
 
     git worktree add /tmp/prev HEAD~1
     python -m benchmarks.frames --before /tmp/prev/src

@@ -420,7 +420,9 @@ def main(argv=None) -> dict:
         sys.exit(point_main(args))
     log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
     t0 = time.perf_counter()
-    data = dict(machine=common.machine_info(), args=vars(args), points=[])
+    # The output folder is left out of the record (a path of the machine it ran on).
+    record = {k: v for k, v in vars(args).items() if k != "out"}
+    data = dict(machine=common.machine_info(), args=record, points=[])
     for name, sfs in (("balls", args.balls), ("tree", args.tree)):
         for sf in sfs:
             data["points"].append(run_point(name, sf, args, log))

@@ -468,7 +468,8 @@ def main(argv=None) -> dict:
     log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
     info = common.machine_info()
     t0 = time.perf_counter()
-    data = dict(machine=info, args={k: v for k, v in vars(args).items()}, scenes=[])
+    # The output folder is left out of the record (a path of the machine it ran on).
+    data = dict(machine=info, args={k: v for k, v in vars(args).items() if k != "out"}, scenes=[])
     if args.no_embree:
         data["embree_note"] = "Skipped (--no-embree)."
     elif not args.embree_ok:

@@ -305,7 +305,8 @@ def trace(
         rays: the rays, (packets, W) per field.
         any_hit: stop each ray at its first hit inside (tmin, tmax) (shadow rays) instead of
             finding the closest one.
-        slots: packets in flight at once. stack: stack entries per slot (> tree depth).
+        slots: packets in flight at once. stack: stack entries per slot (> tree depth; W > 1
+            only: rays one by one need none).
         refill: iterations between refills of finished slots.
         triangles, spheres: whether the scene has primitives of that kind (static: the test
             for an absent kind is left out of the loop).
