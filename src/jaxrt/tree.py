@@ -227,7 +227,7 @@ def node_ropes(tree: TreeArrays, boxes=None) -> Int[np.ndarray, "N 6"]:
     box = node_boxes(tree) if boxes is None else np.asarray(boxes)
     axis, child = np.asarray(tree.axis), np.asarray(tree.child, np.int64)
     split = np.asarray(tree.split, np.float64)
-    ropes = np.full((n, 6), -1, np.int64)
+    ropes = np.full((n, 6), -1, np.int32)
     # Walk down level by level: a child keeps its parent's ropes, except the one on the
     # split face, which is its sibling.
     frontier = np.array([0], np.int64)
@@ -247,30 +247,30 @@ def node_ropes(tree: TreeArrays, boxes=None) -> Int[np.ndarray, "N 6"]:
     # face: the child next to the face where the split is parallel to it, the side the face
     # lies in where the split cuts across its plane but not across the face.
     leaves = np.flatnonzero(axis == LEAF)
-    flat_box = box.reshape(-1)
-    axis6 = axis.astype(np.int64)
+    leaf_box = box[leaves].reshape(-1)  # the leaves' boxes, row by row
+    axis8 = axis.astype(np.int8)
+    child32 = child.astype(np.int32)
 
     def push_down(face):
         """The face's rope of every leaf, pushed down (NumPy releases the GIL: two threads)."""
         fa, side = face // 2, face % 2
         final = ropes[leaves, face]
-        at = np.flatnonzero(final >= 0)  # positions in ``leaves`` still going down
+        at = np.flatnonzero(final >= 0).astype(np.int32)  # positions in ``leaves`` going down
         rope = final[at]
         while at.size:
-            ax = axis6[rope]
+            ax = axis8[rope]
             inner = ax != LEAF
             at, rope, ax = at[inner], rope[inner], ax[inner]
             if not at.size:
                 break
-            s, c = split[rope], child[rope]
-            base = leaves[at] * 6 + ax
-            lo, hi = flat_box[base], flat_box[base + 3]
+            s, c = split[rope], child32[rope]
+            base = at * 6 + ax
+            lo, hi = leaf_box[base], leaf_box[base + 3]
             # The hi face looks into the left child, the lo face into the right one.
-            down = np.where(
-                ax == fa, c + (1 - side), np.where(hi <= s, c, np.where(lo >= s, c + 1, -1))
-            )
-            keep = down >= 0
-            at, rope = at[keep], down[keep]
+            parallel = ax == fa
+            left = np.where(parallel, side == 1, hi <= s)
+            keep = parallel | left | (lo >= s)
+            at, rope = at[keep], c[keep] + ~left[keep]
             final[at] = rope
         return final
 
@@ -279,4 +279,4 @@ def node_ropes(tree: TreeArrays, boxes=None) -> Int[np.ndarray, "N 6"]:
     with ThreadPoolExecutor(2) as pool:
         for face, final in enumerate(pool.map(push_down, range(6))):
             ropes[leaves, face] = final
-    return ropes.astype(np.int32)
+    return ropes
