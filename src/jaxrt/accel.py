@@ -204,7 +204,7 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
 
 def _frozen_in(stats: TreeStats, start: float) -> TreeStats:
     """The builder's figures with the freeze (started at ``start``) counted in the build time:
-    the nodes' boxes and ropes are part of making the tree (the sphereflake's ropes: ~0.5 s)."""
+    the nodes' boxes and ropes are part of making the tree (the sphereflake's ropes: ~0.4 s)."""
     return dataclasses.replace(
         stats, build_seconds=stats.build_seconds + time.perf_counter() - start
     )
