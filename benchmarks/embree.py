@@ -130,6 +130,14 @@ def _speeds(count, e1, e2, jx, times) -> dict:
     )
 
 
+def _occluded(es, o, d, dists, repeats):
+    """Embree's any-hit query on these rays, timed with 1 thread (with its answers) and with 2:
+    ((seconds, all times, occluded ids), (seconds, all times))."""
+    one = _time(lambda: run_embree(es, o, d, dists=dists, query="OCCLUDED", threads=1), repeats)
+    two = _time(lambda: run_embree(es, o, d, dists=dists, query="OCCLUDED", threads=2), repeats)
+    return one, two[:2]
+
+
 def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
     """Embree vs jaxrt.intersect (KD) on the scene's primary and shadow rays (see module doc)."""
     import jaxrt
@@ -211,12 +219,7 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
     sm = np.ascontiguousarray(np.concatenate(sm), np.float32)
     ns = so.shape[0]
     if ns:
-        s1, s1_all, eocc = _time(
-            lambda: run_embree(es, so, sd, dists=sm, query="OCCLUDED", threads=1), repeats
-        )
-        s2, s2_all, _ = _time(
-            lambda: run_embree(es, so, sd, dists=sm, query="OCCLUDED", threads=2), repeats
-        )
+        (s1, s1_all, eocc), (s2, s2_all) = _occluded(es, so, sd, sm, repeats)
         kw = dict(any_hit=True, t_max=sm, packet_width=64)
         jaxrt.intersect(tree, so, sd, **kw)
         sj, sj_all, sres = _time(lambda: jaxrt.intersect(tree, so, sd, **kw), repeats)
@@ -262,12 +265,7 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
             pd.append(w / length[:, None])
             pm.append(length * (1 - 1e-4))
         po, pd, pm = (np.ascontiguousarray(np.concatenate(a), np.float32) for a in (po, pd, pm))
-        f1, f1_all, focc = _time(
-            lambda: run_embree(es, po, pd, dists=pm, query="OCCLUDED", threads=1), repeats
-        )
-        f2, f2_all, _ = _time(
-            lambda: run_embree(es, po, pd, dists=pm, query="OCCLUDED", threads=2), repeats
-        )
+        (f1, f1_all, focc), (f2, f2_all) = _occluded(es, po, pd, pm, repeats)
         kwp = dict(any_hit=True, t_max=pm, packet_width=1)
         jaxrt.intersect(tree, po, pd, **kwp)
         fr, fr_all, fres = _time(lambda: jaxrt.intersect(tree, po, pd, **kwp), repeats)
