@@ -359,7 +359,6 @@ def trace_rays(
             rays,
             any_hit,
             slots=slots,
-            stack=stack,
             refill=refill,
             triangles=triangles,
             spheres=spheres,
@@ -647,7 +646,7 @@ class _SingleLoop(NamedTuple):
 
 
 def _trace_single(
-    tree, rows, rays, any_hit, *, slots, stack, refill, triangles, spheres, counters, start
+    tree, rows, rays, any_hit, *, slots, refill, triangles, spheres, counters, start
 ) -> TraceResult:
     """:func:`trace_rays` for packets of one ray: each lane walks its own ray along ropes.
 
@@ -657,7 +656,7 @@ def _trace_single(
     node (descends an interior node, or enters a leaf and finds where the ray leaves it) and
     tests one primitive of its leaf; all three use the state as the previous step left it.
     Leaves come front to back along the ray: a closest-hit ray ends as soon as the next cell
-    starts beyond its best hit. ``stack`` is not used (there is none).
+    starts beyond its best hit. There is no stack.
     """
     P = rays.dx.shape[0]
     S = slots

@@ -821,12 +821,15 @@ class PreparedRender:
         passes = [hits.packets]
         traced = []
         lights = [zero_kind] * (self._num_lights if s.shadows else 0)
+        shadow_per_ray = bool(lights) and s.shadow_width == 1
         for level in range(s.depth + 1):
             at = pr.hit(f.prims, hits.prim)
             point, reflected, reflected_rays, kind, alive = pr.shade(f.surfaces, bounce, hits, at)
             traced.append(kind)
-            # The leaves the points' rays start in (rays traced one by one).
-            start = root if pr.locate is None else pr.locate(tree, point.origin)
+            # The leaves the points' rays start in, where rays traced one by one leave them
+            # (the last level's reflections are not traced).
+            from_points = shadow_per_ray or (level < s.depth and s.reflection_width == 1)
+            start = pr.locate(tree, point.origin) if pr.locate and from_points else root
             # Each light's direct light at the level's hits (its shadow rays traced first).
             direct = zero_color
             for i in range(self._num_lights):
