@@ -191,25 +191,31 @@ def freeze(tree: TreeArrays, minimum: int = 1024, outside=(), prim_rows=None) ->
     )
 
 
-def node_boxes(tree: TreeArrays) -> Float[np.ndarray, "N 6"]:
-    """The box of every node, (N, 6) rows (lo x, y, z, hi x, y, z), walking level by level."""
-    n = tree.num_nodes
-    boxes = np.zeros((n, 6), np.float64)
-    boxes[0, :3], boxes[0, 3:] = tree.lo, tree.hi
+def _interior_levels(tree: TreeArrays):
+    """The tree's interior nodes level by level from the root: (nodes, their axes, their left
+    children) per level, int64 (a node's right child is its left one + 1)."""
+    axis, child = np.asarray(tree.axis), np.asarray(tree.child, np.int64)
     frontier = np.array([0], np.int64)
     while frontier.size:
-        inner = frontier[tree.axis[frontier] != LEAF]
+        inner = frontier[axis[frontier] != LEAF]
         if not inner.size:
-            break
-        ax = tree.axis[inner].astype(np.int64)
+            return
+        left = child[inner]
+        yield inner, axis[inner].astype(np.int64), left
+        frontier = np.concatenate([left, left + 1])
+
+
+def node_boxes(tree: TreeArrays) -> Float[np.ndarray, "N 6"]:
+    """The box of every node, (N, 6) rows (lo x, y, z, hi x, y, z), walking level by level."""
+    boxes = np.zeros((tree.num_nodes, 6), np.float64)
+    boxes[0, :3], boxes[0, 3:] = tree.lo, tree.hi
+    for inner, ax, left in _interior_levels(tree):
         split = tree.split[inner].astype(np.float64)
-        left = tree.child[inner].astype(np.int64)
         right = left + 1
         boxes[left] = boxes[inner]
         boxes[right] = boxes[inner]
         boxes[left, 3 + ax] = np.minimum(boxes[left, 3 + ax], split)
         boxes[right, ax] = np.maximum(boxes[right, ax], split)
-        frontier = np.concatenate([left, right])
     return boxes
 
 
@@ -230,19 +236,12 @@ def node_ropes(tree: TreeArrays, boxes=None) -> Int[np.ndarray, "N 6"]:
     ropes = np.full((n, 6), -1, np.int32)
     # Walk down level by level: a child keeps its parent's ropes, except the one on the
     # split face, which is its sibling.
-    frontier = np.array([0], np.int64)
-    while frontier.size:
-        inner = frontier[axis[frontier] != LEAF]
-        if not inner.size:
-            break
-        ax = axis[inner].astype(np.int64)
-        left = child[inner]
+    for inner, ax, left in _interior_levels(tree):
         right = left + 1
         ropes[left] = ropes[inner]
         ropes[right] = ropes[inner]
         ropes[left, 2 * ax + 1] = right
         ropes[right, 2 * ax] = left
-        frontier = np.concatenate([left, right])
     # Push each leaf's ropes down the subtree they point to while one child holds the whole
     # face: the child next to the face where the split is parallel to it, the side the face
     # lies in where the split cuts across its plane but not across the face.
