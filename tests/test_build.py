@@ -398,6 +398,22 @@ def test_packed_nodes_match_the_tree(kind):
 
 
 @pytest.mark.parametrize("kind", ["bsp", "kd"])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_builder_boxes_are_the_boxes_the_splits_cut(kind, threads, monkeypatch):
+    """The builder hands on every node's box (one thread or two, whose halves' nodes are
+    reordered when joined): the boxes found by walking the splits down from the root box."""
+    monkeypatch.setattr(_level, "BUILD_THREADS", threads)
+    monkeypatch.setattr(_level, "PARALLEL_FROM", (2, 0))
+    tree = BUILDERS[kind](random_scene(7, 400, 200, STYLES[1]))
+    assert tree.boxes is not None and tree.boxes.dtype == np.float32
+    walked = node_boxes(dataclasses.replace(tree, boxes=None))
+    assert walked.shape == tree.boxes.shape == (tree.num_nodes, 6)
+    assert np.array_equal(tree.boxes, walked)
+    assert np.array_equal(node_boxes(tree), walked)
+    assert build_kd(Scene.build(lights=[[0, 0, 1]])).boxes.shape == (1, 6)  # an empty scene
+
+
+@pytest.mark.parametrize("kind", ["bsp", "kd"])
 @pytest.mark.parametrize("style", STYLES)
 def test_each_rope_is_the_smallest_node_beyond_its_whole_face(kind, style):
     """A leaf's rope for a face: -1 on the scene box's boundary; otherwise a node whose box

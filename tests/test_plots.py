@@ -190,7 +190,7 @@ def test_real_trees(real_trees, scene, kind):
     assert math.isclose(cost, st.sah_cost, rel_tol=1e-6)
     assert math.isclose(sum(lv.sah_cost for lv in prof), st.sah_cost, rel_tol=1e-6)
     # The walk's boxes are node_boxes': the per-level areas agree with them.
-    boxes = node_boxes(tree)
+    boxes = node_boxes(tree).astype(np.float64)  # (float32 values; areas in float64)
     e = boxes[:, 3:] - boxes[:, :3]
     sa = (
         2

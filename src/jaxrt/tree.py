@@ -94,6 +94,9 @@ class TreeArrays:
     lo: Float[np.ndarray, 3]
     hi: Float[np.ndarray, 3]
     stats: TreeStats
+    #: Every node's box (N, 6) float32, as the builder cut it; None: :func:`node_boxes` walks
+    #: the splits down from the root box to find them.
+    boxes: Float[np.ndarray, "N 6"] | None = None
 
     @property
     def num_nodes(self) -> int:
@@ -159,14 +162,15 @@ def freeze(tree: TreeArrays, minimum: int = 1024, outside=(), prim_rows=None) ->
         out[: a.shape[0]] = a
         return jax.device_put(out)  # (jnp.asarray would compile a program per shape)
 
-    boxes = np.zeros((nb, 6), np.float64)
-    boxes[:n] = node_boxes(tree)
+    exact = np.zeros((nb, 6), np.float32)  # the cells the per-ray loop leaves by their ropes
+    exact[:n] = node_boxes(tree)
     ropes = np.full((nb, 6), -1, np.int32)
-    ropes[:n] = node_ropes(tree, boxes[:n])
-    exact = boxes.astype(np.float32)  # the cells the per-ray loop leaves by their ropes
+    ropes[:n] = node_ropes(tree, exact[:n])
     # Grow every box a little so that rays grazing a cell still enter it after rounding.
     extent = float(np.max(np.asarray(tree.hi) - np.asarray(tree.lo))) if n else 1.0
-    slack = 1e-6 * max(extent, 1e-30) + 1e-6 * np.abs(boxes).max(initial=0.0)
+    largest = max(-float(exact.min(initial=0.0)), float(exact.max(initial=0.0)))  # max |x|
+    slack = 1e-6 * max(extent, 1e-30) + 1e-6 * largest
+    boxes = exact.astype(np.float64)
     boxes[:n, :3] -= slack
     boxes[:n, 3:] += slack
     axis = np.full(nb, LEAF, np.int32)
@@ -206,7 +210,10 @@ def _interior_levels(tree: TreeArrays):
 
 
 def node_boxes(tree: TreeArrays) -> Float[np.ndarray, "N 6"]:
-    """The box of every node, (N, 6) rows (lo x, y, z, hi x, y, z), walking level by level."""
+    """The box of every node, (N, 6) float32 rows (lo x, y, z, hi x, y, z): the builder's
+    (``tree.boxes``), or else found walking the splits down level by level."""
+    if tree.boxes is not None:
+        return np.asarray(tree.boxes, np.float32)
     boxes = np.zeros((tree.num_nodes, 6), np.float64)
     boxes[0, :3], boxes[0, 3:] = tree.lo, tree.hi
     for inner, ax, left in _interior_levels(tree):
@@ -216,7 +223,7 @@ def node_boxes(tree: TreeArrays) -> Float[np.ndarray, "N 6"]:
         boxes[right] = boxes[inner]
         boxes[left, 3 + ax] = np.minimum(boxes[left, 3 + ax], split)
         boxes[right, ax] = np.maximum(boxes[right, ax], split)
-    return boxes
+    return boxes.astype(np.float32)  # float32 values: the root box's and the splits'
 
 
 def node_ropes(tree: TreeArrays, boxes=None) -> Int[np.ndarray, "N 6"]:
@@ -232,7 +239,7 @@ def node_ropes(tree: TreeArrays, boxes=None) -> Int[np.ndarray, "N 6"]:
     n = tree.num_nodes
     box = node_boxes(tree) if boxes is None else np.asarray(boxes)
     axis, child = np.asarray(tree.axis), np.asarray(tree.child, np.int64)
-    split = np.asarray(tree.split, np.float64)
+    split = np.asarray(tree.split, np.float32)  # (boxes and splits are float32 values)
     ropes = np.full((n, 6), -1, np.int32)
     # Walk down level by level: a child keeps its parent's ropes, except the one on the
     # split face, which is its sibling.

@@ -309,6 +309,7 @@ class LevelTree:
     leaf_prims: np.ndarray
     lo: np.ndarray
     hi: np.ndarray
+    boxes: np.ndarray  # (N, 6) float32: every node's box, as the levels cut it
     leaves: int
     empty_leaves: int
     depth: int
@@ -338,6 +339,7 @@ class LevelTree:
             lo=self.lo,
             hi=self.hi,
             stats=stats,
+            boxes=self.boxes,
         )
 
 
@@ -346,6 +348,7 @@ class _Output:
 
     def __init__(self):
         self.axis, self.split, self.child, self.count, self.leaf_prims = [], [], [], [], []
+        self.boxes = []  # (M, 6) float32 per level (lo x, y, z, hi x, y, z)
         self.base = 0  # global index of the current level's first node
         self.references = 0  # entries of leaf_prims so far (next free offset)
         self.leaves = 0
@@ -373,6 +376,9 @@ class _Output:
         self.split.append(split.astype(np.float32))
         self.child.append(child.astype(np.int32))
         self.count.append(cnt_leaf.astype(np.int32))
+        boxes = np.empty((m, 6), np.float32)
+        boxes[:, :3], boxes[:, 3:] = level.lo.T, level.hi.T
+        self.boxes.append(boxes)
         self.base += m
 
     def join(self, a: _Output, b: _Output, k: int, m: int):
@@ -392,14 +398,16 @@ class _Output:
             # into leaf_prims.
             child = np.concatenate(o.child).astype(np.int64)
             child = np.where(axis != LEAF, child - n0 + deep, child + refs).astype(np.int32)
-            parts.append((axis, np.concatenate(o.split), child, np.concatenate(o.count), n0))
+            boxes = np.concatenate(o.boxes)
+            parts.append((axis, np.concatenate(o.split), child, np.concatenate(o.count), boxes, n0))
         for first in (True, False):
-            for axis, split, child, count, n0 in parts:
+            for axis, split, child, count, boxes, n0 in parts:
                 sl = slice(None, n0) if first else slice(n0, None)
                 self.axis.append(axis[sl])
                 self.split.append(split[sl])
                 self.child.append(child[sl])
                 self.count.append(count[sl])
+                self.boxes.append(boxes[sl])
         for o in (a, b):
             self.leaf_prims.extend(o.leaf_prims)
             self.references += o.references
@@ -517,6 +525,7 @@ class LevelBuilder:
             leaf_prims=np.concatenate(out.leaf_prims).astype(np.int32),
             lo=prep.lo.copy(),
             hi=prep.hi.copy(),
+            boxes=np.concatenate(out.boxes),
             leaves=out.leaves,
             empty_leaves=out.empty_leaves,
             depth=depth,
@@ -795,6 +804,7 @@ def empty_tree(prep: Prepared) -> LevelTree:
         leaf_prims=np.zeros(0, np.int32),
         lo=prep.lo,
         hi=prep.hi,
+        boxes=np.concatenate([prep.lo, prep.hi]).astype(np.float32)[None],
         leaves=1,
         empty_leaves=1,
         depth=0,
