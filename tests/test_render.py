@@ -687,3 +687,31 @@ def test_chunks_are_bands_of_tile_rows_in_order_and_the_progress_bar_counts_tile
     job = jaxrt.prepare_render(scene, width=100, height=50, chunk_tiles=26, progress=False)
     with job._progress_bar() as bar:
         assert bar.total == 13 * 7
+
+
+def test_phong_highlight_follows_the_exponent():
+    """direct_light's Phong term is Ks * I * (R.V)^shine (R: the light's mirror direction about
+    the normal), at oblique angles and a range of exponents, under jit."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxrt.primitives import Surface
+    from jaxrt.shade import LightSample, MaterialTable, ShadingPoint, direct_light
+
+    angles = np.linspace(0.0, 1.4, 8)  # the view's angle from the light's mirror direction
+    shines = np.array([0.5, 1.0, 3.0, 20.0, 50.0, 100.0, 7.5, 2.0])
+    n = angles.size
+    zero, one = np.zeros(n, np.float32), np.ones(n, np.float32)
+    # Normal +z; light straight above (L = +z, so R = +z); the view tilted by the angle.
+    view = (np.sin(angles).astype(np.float32), zero, np.cos(angles).astype(np.float32))
+    surface = Surface(zero, zero, zero, zero, zero, one, zero, zero, one, zero, zero, zero)
+    mat = MaterialTable(np.stack([one] * 3), zero, one * 0.8, shines.astype(np.float32))
+    point = ShadingPoint(surface, (zero,) * 3, view, mat, one > 0)
+    light = LightSample((zero, zero, one), one, one > 0)
+
+    @jax.jit
+    def spec(point, light):
+        return direct_light(point, light, jnp.ones(3, jnp.float32), light.facing)[0]
+
+    got = np.asarray(spec(point, light))
+    np.testing.assert_allclose(got, 0.8 * np.cos(angles) ** shines, rtol=1e-5, atol=1e-9)
