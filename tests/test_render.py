@@ -715,3 +715,41 @@ def test_phong_highlight_follows_the_exponent():
 
     got = np.asarray(spec(point, light))
     np.testing.assert_allclose(got, 0.8 * np.cos(angles) ** shines, rtol=1e-5, atol=1e-9)
+
+
+def test_shadows_seen_in_a_mirror_are_traced_one_by_one_where_camera_hits_use_packets():
+    """With shadow packets on, only the camera hits' shadow rays go in packets: the mirror
+    shows a ball whose lower side a small ball shadows (rays of level 1), traced one by one
+    by the reflected rays' executable, and the picture is brute force's."""
+    mats = Materials.concat(
+        [
+            Materials.single((1, 1, 1), kd=0.0, ks=0.8, shine=50.0),  # the mirror
+            Materials.single((1.0, 0.2, 0.1), kd=0.5, ks=0.0, shine=1.0),
+        ]
+    )
+    scene = Scene.build(
+        triangles=quad(0.0, 10),
+        triangle_material=[0, 0],
+        spheres=[[0, 0, 10, 1], [0.3, 0, 8, 0.3]],  # behind the eye: a ball and its occluder
+        sphere_material=[1, 1],
+        materials=mats,
+        lights=[[0, 0, 7]],
+        light_colors=[[1.0, 1.0, 1.0]],
+        background=(0.3, 0.3, 0.9),
+        camera=camera([0, 0, 5], [0, 0, 0]),
+    )
+    kw = dict(accel="kd", max_depth=1, camera_packets=True, shadow_packets=True, progress=False)
+    job = jaxrt.prepare_render(scene, **kw, stats=True)
+    result = job.run()
+    image = result.image
+    pr = job._programs
+    assert pr.trace_shadow is pr.trace_primary  # the camera hits' shadow rays: packets
+    assert pr.trace_deep_shadow is pr.trace_reflected  # the mirror's: one by one
+    # In packets, each level's shadow rays would be at most one packet per 8x8 tile; one by
+    # one, each of the mirror's shadow rays counts as a packet.
+    tiles = ((SIZE + 7) // 8) ** 2
+    assert result.stats.shadow.packets.packets > 2 * tiles
+    unshadowed = jaxrt.render(scene, **kw, shadows=False).image
+    assert np.sum(np.abs(image - unshadowed).max(axis=-1) > 0.05) > 5  # shadows in the mirror
+    oracle = jaxrt.render(scene, accel="none", max_depth=1).image
+    np.testing.assert_allclose(image, oracle, atol=1e-5)

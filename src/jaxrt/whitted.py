@@ -78,6 +78,10 @@ CAMERA_PACKETS_FROM = 512 * 512
 #: 5.17 s, but SF4 (7,383) 6.39 -> 8.93 s and the tree at SF11 (180,182) 4.45 -> 5.56 s.
 #: (The tree wins at SF9, 45,014 primitives, 3.77 -> 3.33 s: its shadow rays cross foliage
 #: only near the tree; no single count fits both scenes, so the rule stays on the safe side.)
+#: Only the camera hits' shadow rays go in packets: the hits of reflected rays are sparse
+#: (ships: 56, 12 and 3 % of the pixels at levels 1 to 3) and a packet of a few live rays
+#: walks the tree as one of 64; one by one, ships' shadow rays of levels 2 and 3 took 0.08
+#: and 0.06 s against 0.16 and 0.13 s in packets (level 1: 0.26 s either way).
 SHADOW_PACKETS_PIXELS = 1024
 
 
@@ -483,6 +487,11 @@ class _Programs(NamedTuple):
     shadow: object | None
     light: object
     composite: object
+    # The reflections' shadow rays, one by one where the camera hits' go in packets (None:
+    # the camera hits' programs serve, or there are no such rays): see SHADOW_PACKETS_PIXELS.
+    deep_shadow: object | None = None
+    trace_deep_shadow: object | None = None
+    outside_deep_shadow: object | None = None
 
 
 class _Zeros(NamedTuple):
@@ -744,8 +753,10 @@ class PreparedRender:
         programs["primary"], (rays, bounce) = _program_for(
             _primary_program(s.camera_width == 1, n), frame.view, chunk
         )
+        shadows = s.shadows and self._num_lights
+        deep_per_ray = shadows and s.depth > 0 and s.shadow_width != 1  # see _Programs
         per_ray = (s.depth > 0 and s.reflection_width == 1) or (
-            s.shadows and self._num_lights and s.shadow_width == 1
+            shadows and (s.shadow_width == 1 or deep_per_ray)
         )
         if per_ray and s.camera_width != 1:
             # The per-ray traversal (reflected and shadow rays: (P, 64) per field) is queued
@@ -782,6 +793,11 @@ class PreparedRender:
             fn = tracer(s.shadow_width, None if s.shadow_width == 1 else False)
             shits = traced("shadow", fn, srays, s.shadow_width)
             light_args = (shits, kind)
+            if deep_per_ray:  # the reflections' shadow rays, one by one
+                programs["deep_shadow"], drays = _program_for(
+                    _shadow_program(True, n), frame.lights, point, ids
+                )
+                traced("deep_shadow", tracer(1, None), drays, 1)
         if self._num_lights:
             programs["light"], _ = _program_for(
                 _light_program(s.shadows, n),
@@ -821,13 +837,21 @@ class PreparedRender:
         passes = [hits.packets]
         traced = []
         lights = [zero_kind] * (self._num_lights if s.shadows else 0)
-        shadow_per_ray = bool(lights) and s.shadow_width == 1
         for level in range(s.depth + 1):
             at = pr.hit(f.prims, hits.prim)
             point, reflected, reflected_rays, kind, alive = pr.shade(f.surfaces, bounce, hits, at)
             traced.append(kind)
+            # Shadow rays in packets only from the camera hits (see SHADOW_PACKETS_PIXELS).
+            deep = level > 0 and pr.deep_shadow is not None
+            shadow_width = 1 if deep else s.shadow_width
+            shadow_program, shadow_trace, shadow_outside = (
+                (pr.deep_shadow, pr.trace_deep_shadow, pr.outside_deep_shadow)
+                if deep
+                else (pr.shadow, pr.trace_shadow, pr.outside_shadow)
+            )
             # The leaves the points' rays start in, where rays traced one by one leave them
             # (the last level's reflections are not traced).
+            shadow_per_ray = bool(lights) and shadow_width == 1
             from_points = shadow_per_ray or (level < s.depth and s.reflection_width == 1)
             start = pr.locate(tree, point.origin) if pr.locate and from_points else root
             # Each light's direct light at the level's hits (its shadow rays traced first).
@@ -835,14 +859,9 @@ class PreparedRender:
             for i in range(self._num_lights):
                 light_id = self._light_ids[i]
                 if s.shadows:
-                    shadow_rays = pr.shadow(f.lights, point, light_id)
+                    shadow_rays = shadow_program(f.lights, point, light_id)
                     shadow_hits = trace(
-                        pr.trace_shadow,
-                        pr.outside_shadow,
-                        shadow_rays,
-                        any_hit,
-                        s.shadow_width,
-                        start,
+                        shadow_trace, shadow_outside, shadow_rays, any_hit, shadow_width, start
                     )
                     passes.append(shadow_hits.packets)
                     direct, lights[i] = pr.light(
@@ -1117,8 +1136,10 @@ def render(
         reflection_packets: trace reflected rays as 8x8 packets instead of one by one (ships
             at 1024x1024 with shadow packets: 2.68 -> 2.43 s; but the sphereflake at size
             factor 3: 5.17 -> 6.08 s, as reflections off curved surfaces diverge).
-        shadow_packets: trace shadow rays as 8x8 packets (all from the light, through the
-            camera rays' closest-hit traversal) or one by one. The default, None, uses packets
+        shadow_packets: trace the camera hits' shadow rays as 8x8 packets (all from the
+            light, through the camera rays' closest-hit traversal) or one by one; the
+            reflections' hits are sparse, and their shadow rays go one by one either way
+            (:data:`SHADOW_PACKETS_PIXELS`). The default, None, uses packets
             when camera rays are in packets and the image has at least
             :data:`SHADOW_PACKETS_PIXELS` (1024) pixels per primitive: the ships at 1024x1024
             render in 2.7 s instead of 3.5 s, while on scenes of many small primitives a
