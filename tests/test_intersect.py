@@ -3,7 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import jaxrt
@@ -24,6 +24,7 @@ def f32(a):
 
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**31), scale=st.sampled_from([1e-3, 1.0, 100.0]))
+@example(seed=612517, scale=100.0)  # a sliver seen at a slant: t off by 1.3e-4 in float32
 def test_triangle_hits_at_barycentric_targets(seed, scale):
     rng = np.random.default_rng(seed)
     tri = rng.uniform(-1, 1, (N, 3, 3)) * scale
@@ -46,7 +47,13 @@ def test_triangle_hits_at_barycentric_targets(seed, scale):
     t, u, v = (np.asarray(a) for a in _hit(rows, f32(o.T), f32(d.T)))
     hit = np.isfinite(t)
     assert np.all(hit[ok & inside]) and not np.any(hit[ok & ~inside])
-    np.testing.assert_allclose(t[ok & inside], 1.0, rtol=1e-4)
+    # t to float32's rounding, amplified by the test's conditioning: |o - v0| |e1| |e2| over
+    # |det| (long rays at slivers seen at a slant; at most 4.3 ulps of it in 450 scenes).
+    s = o - tri[:, 0]
+    norms = np.linalg.norm(s, axis=1) * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
+    cond = norms / np.abs(np.sum(normal * d, 1))
+    sel = ok & inside
+    assert np.all(np.abs(t[sel] - 1.0) <= 1e-5 + 16 * 2.0**-24 * cond[sel])
     np.testing.assert_allclose(u[ok & inside], b[ok & inside, 1], atol=1e-3)
     np.testing.assert_allclose(v[ok & inside], b[ok & inside, 2], atol=1e-3)
 
