@@ -8,9 +8,11 @@
    CPU affinity must be fixed before JAX starts.
 2. **Secondary rays per ray or in packets**: the full Whitted render (KD tree) of ships, the
    sphereflake (balls) and the tree with reflected and shadow rays traced one by one
-   (``shadow_packets=False``), reflected rays in 8x8 packets (``reflection_packets=True``), or
-   shadow rays in 8x8 packets (``shadow_packets=True``). (By default shadow rays go in packets
-   when the image has at least 1024 pixels per primitive: the ships at 1024x1024.)
+   (``shadow_packets=False, reflection_packets=False``), the camera hits' reflected rays in
+   8x8 packets (``reflection_packets=True``), or their shadow rays in 8x8 packets
+   (``shadow_packets=True``); the reflections' own rays go one by one in every mode. (By
+   default shadow rays go in packets when the image has at least 1024 pixels per primitive,
+   and reflected rays too where few of those are spheres: the ships at 1024x1024.)
 
 Times are medians of ``--repeats`` steady-state runs (compile excluded and reported apart).
 """
@@ -83,9 +85,9 @@ def devices_variants(size: int, repeats: int, factor: int) -> list[dict]:
 
 #: Secondary-ray modes measured by :func:`packet_variants`: label -> render() keywords.
 PACKET_MODES = {
-    "per ray": {"shadow_packets": False},
+    "per ray": {"shadow_packets": False, "reflection_packets": False},
     "reflections in 8x8 packets": {"reflection_packets": True, "shadow_packets": False},
-    "shadows in 8x8 packets": {"shadow_packets": True},
+    "shadows in 8x8 packets": {"shadow_packets": True, "reflection_packets": False},
 }
 
 

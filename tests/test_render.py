@@ -311,6 +311,39 @@ def mirror_chain_levels(scene):
     return np.array(locals_), np.array(weights)
 
 
+def test_camera_hits_reflect_in_packets_and_the_reflections_one_by_one(mirror_chain, monkeypatch):
+    """reflection_packets: the camera hits' reflected rays go in 8x8 packets (the camera
+    rays' executable), the reflections' own one by one; the chain's picture is the same. By
+    default, packets where shadow packets are and few primitives are spheres."""
+    from jaxrt import whitted
+
+    kw = dict(accel="kd", camera_packets=True, progress=False, stats=True)
+    job = jaxrt.prepare_render(mirror_chain, reflection_packets=True, **kw)
+    result = job.run()
+    pr = job._programs
+    assert pr.trace_deep_reflected not in (None, pr.trace_reflected)
+    tiles = ((SIZE + 7) // 8) ** 2
+    first, second, third = result.stats.reflections
+    assert 0 < first.packets.packets <= tiles < first.totals.rays  # in packets
+    assert second.packets.packets == second.totals.rays > 0  # one by one
+    assert third.packets.packets == third.totals.rays > 0
+    per_ray = jaxrt.render(mirror_chain, **{**kw, "stats": False}, reflection_packets=False)
+    np.testing.assert_allclose(result.image, per_ray.image, atol=1e-5)
+
+    def reflection_width(scene):
+        return jaxrt.prepare_render(scene, progress=False).settings.reflection_width
+
+    monkeypatch.setattr(whitted, "CAMERA_PACKETS_FROM", 1)
+    monkeypatch.setattr(whitted, "SHADOW_PACKETS_PIXELS", 1)
+    flat = mirror_chain.replace(sph_center=np.zeros((3, 0)), sph_radius=[], sph_material=[])
+    assert reflection_width(flat) == 64
+    assert reflection_width(mirror_chain) == 1  # 1 sphere in 5 primitives
+    monkeypatch.setattr(whitted, "REFLECTION_PACKETS_SPHERES", 5)
+    assert reflection_width(mirror_chain) == 64
+    monkeypatch.setattr(whitted, "SHADOW_PACKETS_PIXELS", SIZE * SIZE)
+    assert reflection_width(flat) == 1  # too few pixels per primitive
+
+
 def test_mirror_chain_weights_multiply_at_depths_2_and_3(mirror_chain):
     local, weight = mirror_chain_levels(mirror_chain)
     np.testing.assert_allclose(weight, [1.0, 0.5, 0.4, 0.2])  # Ks_A, Ks_A Ks_B, Ks_A Ks_B Ks_A

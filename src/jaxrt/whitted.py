@@ -84,6 +84,18 @@ CAMERA_PACKETS_FROM = 512 * 512
 #: and 0.06 s against 0.16 and 0.13 s in packets (level 1: 0.26 s either way).
 SHADOW_PACKETS_PIXELS = 1024
 
+#: The camera hits' reflected rays go in 8x8 packets by default (``render(reflection_packets=
+#: None)``) where shadow packets do and at most one primitive in this many is a sphere: a
+#: tile's rays reflected off one flat triangle stay together, off a sphere they spread.
+#: 1024x1024, KD, every call waited for (2026-12-14): ships (13 spheres of 1,017 primitives)
+#: 2.21-2.30 -> 2.08 s (its first reflections 0.42 -> 0.25 s); but the sphereflake at size
+#: factor 3 (822 primitives, 820 spheres) 3.04 -> 3.15 s (0.21 -> 0.43 s), at 2 (93, 91
+#: spheres) 2.39-2.49 -> 2.33 s. Deeper reflections are sparse: one by one on ships' levels
+#: 2 and 3 0.09 + 0.04 s, in packets 0.16 + 0.12 s. The price is a traversal program of its
+#: own (packets whose rays have origins of their own): ships' frame compiles in 6.9 s cold
+#: instead of 4.8 s, 1.26 s instead of 1.03 s from the persistent cache.
+REFLECTION_PACKETS_SPHERES = 16
+
 
 @dataclasses.dataclass
 class RenderResult:
@@ -487,11 +499,13 @@ class _Programs(NamedTuple):
     shadow: object | None
     light: object
     composite: object
-    # The reflections' shadow rays, one by one where the camera hits' go in packets (None:
+    # The rays from reflections' hits, one by one where the camera hits' go in packets (None:
     # the camera hits' programs serve, or there are no such rays): see SHADOW_PACKETS_PIXELS.
     deep_shadow: object | None = None
     trace_deep_shadow: object | None = None
     outside_deep_shadow: object | None = None
+    trace_deep_reflected: object | None = None
+    outside_deep_reflected: object | None = None
 
 
 class _Zeros(NamedTuple):
@@ -755,8 +769,11 @@ class PreparedRender:
         )
         shadows = s.shadows and self._num_lights
         deep_per_ray = shadows and s.depth > 0 and s.shadow_width != 1  # see _Programs
-        per_ray = (s.depth > 0 and s.reflection_width == 1) or (
-            shadows and (s.shadow_width == 1 or deep_per_ray)
+        deep_reflected = s.depth > 1 and s.reflection_width != 1
+        per_ray = (
+            (s.depth > 0 and s.reflection_width == 1)
+            or deep_reflected
+            or (shadows and (s.shadow_width == 1 or deep_per_ray))
         )
         if per_ray and s.camera_width != 1:
             # The per-ray traversal (reflected and shadow rays: (P, 64) per field) is queued
@@ -781,6 +798,8 @@ class PreparedRender:
         if s.depth > 0:
             fn = tracer(s.reflection_width, None if s.reflection_width == 1 else False)
             traced("reflected", fn, reflected, s.reflection_width)
+            if deep_reflected:  # the reflections' reflected rays, one by one
+                traced("deep_reflected", tracer(1, None), reflected, 1)
         light_args = ()
         if s.shadows and self._num_lights:
             ids = self._light_ids[0]
@@ -841,9 +860,11 @@ class PreparedRender:
             at = pr.hit(f.prims, hits.prim)
             point, reflected, reflected_rays, kind, alive = pr.shade(f.surfaces, bounce, hits, at)
             traced.append(kind)
-            # Shadow rays in packets only from the camera hits (see SHADOW_PACKETS_PIXELS).
+            # Rays in packets only from the camera hits (see SHADOW_PACKETS_PIXELS).
             deep = level > 0 and pr.deep_shadow is not None
             shadow_width = 1 if deep else s.shadow_width
+            deep_reflected = level > 0 and pr.trace_deep_reflected is not None
+            reflection_width = 1 if deep_reflected else s.reflection_width
             shadow_program, shadow_trace, shadow_outside = (
                 (pr.deep_shadow, pr.trace_deep_shadow, pr.outside_deep_shadow)
                 if deep
@@ -852,7 +873,7 @@ class PreparedRender:
             # The leaves the points' rays start in, where rays traced one by one leave them
             # (the last level's reflections are not traced).
             shadow_per_ray = bool(lights) and shadow_width == 1
-            from_points = shadow_per_ray or (level < s.depth and s.reflection_width == 1)
+            from_points = shadow_per_ray or (level < s.depth and reflection_width == 1)
             start = pr.locate(tree, point.origin) if pr.locate and from_points else root
             # Each light's direct light at the level's hits (its shadow rays traced first).
             direct = zero_color
@@ -880,11 +901,11 @@ class PreparedRender:
             # The next level: the reflected rays.
             bounce = reflected
             hits = trace(
-                pr.trace_reflected,
-                pr.outside_reflected,
+                pr.trace_deep_reflected if deep_reflected else pr.trace_reflected,
+                pr.outside_deep_reflected if deep_reflected else pr.outside_reflected,
                 reflected_rays,
                 closest,
-                s.reflection_width,
+                reflection_width,
                 start,
             )
             passes.append(hits.packets)
@@ -1037,7 +1058,7 @@ def prepare_render(
     ambient: float = 0.0,
     chunk_tiles: int = 16384,
     camera_packets: bool | None = None,
-    reflection_packets: bool = False,
+    reflection_packets: bool | None = None,
     shadow_packets: bool | None = None,
     slots: int = 128,
     stats: bool = False,
@@ -1081,9 +1102,12 @@ def prepare_render(
     build_seconds = acc.stats.build_seconds if isinstance(accel, str) else 0.0
     if camera_packets is None:
         camera_packets = width * height >= CAMERA_PACKETS_FROM
+    few = width * height >= SHADOW_PACKETS_PIXELS * max(scene.num_primitives, 1)
     if shadow_packets is None:
-        few = width * height >= SHADOW_PACKETS_PIXELS * max(scene.num_primitives, 1)
         shadow_packets = bool(camera_packets) and few
+    if reflection_packets is None:
+        flat = scene.num_spheres * REFLECTION_PACKETS_SPHERES <= scene.num_primitives
+        reflection_packets = bool(camera_packets) and few and flat
     settings = RenderSettings(
         trace=acc.config,
         depth=int(max_depth),
@@ -1111,7 +1135,7 @@ def render(
     ambient: float = 0.0,
     chunk_tiles: int = 16384,
     camera_packets: bool | None = None,
-    reflection_packets: bool = False,
+    reflection_packets: bool | None = None,
     shadow_packets: bool | None = None,
     slots: int = 128,
     stats: bool = False,
@@ -1133,9 +1157,11 @@ def render(
             on: packets trace camera rays about twice as fast, but need a traversal program
             of their own, which costs about 2 s to compile; below that size one program,
             compiled once, traces every ray of the frame.
-        reflection_packets: trace reflected rays as 8x8 packets instead of one by one (ships
-            at 1024x1024 with shadow packets: 2.68 -> 2.43 s; but the sphereflake at size
-            factor 3: 5.17 -> 6.08 s, as reflections off curved surfaces diverge).
+        reflection_packets: trace the camera hits' reflected rays as 8x8 packets (True) or
+            one by one (False); the reflections' own reflected rays go one by one either way.
+            The default, None, uses packets where shadow packets are the default too and at
+            most one primitive in :data:`REFLECTION_PACKETS_SPHERES` is a sphere (rays off
+            flat triangles stay as coherent as the camera rays; off spheres they diverge).
         shadow_packets: trace the camera hits' shadow rays as 8x8 packets (all from the
             light, through the camera rays' closest-hit traversal) or one by one; the
             reflections' hits are sparse, and their shadow rays go one by one either way
