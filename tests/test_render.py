@@ -311,6 +311,28 @@ def mirror_chain_levels(scene):
     return np.array(locals_), np.array(weights)
 
 
+def test_camera_packets_by_default_from_a_size_and_enough_pixels_per_primitive(
+    shadow_scene, monkeypatch
+):
+    from jaxrt import whitted
+
+    def camera_width(**kw):
+        return jaxrt.prepare_render(shadow_scene, progress=False, **kw).settings.camera_width
+
+    pixels = SIZE * SIZE  # 3 primitives
+    assert camera_width() == 1  # below CAMERA_PACKETS_FROM
+    monkeypatch.setattr(whitted, "CAMERA_PACKETS_FROM", pixels)
+    monkeypatch.setattr(whitted, "CAMERA_PACKETS_PIXELS", pixels // 3)
+    assert camera_width() == 64
+    assert camera_width(camera_packets=False) == 1
+    monkeypatch.setattr(whitted, "CAMERA_PACKETS_PIXELS", pixels // 3 + 1)  # too many primitives
+    assert camera_width() == 1
+    assert camera_width(camera_packets=True) == 64
+    monkeypatch.setattr(whitted, "CAMERA_PACKETS_PIXELS", 1)
+    monkeypatch.setattr(whitted, "CAMERA_PACKETS_FROM", pixels + 1)
+    assert camera_width() == 1
+
+
 def test_camera_hits_reflect_in_packets_and_the_reflections_one_by_one(mirror_chain, monkeypatch):
     """reflection_packets: the camera hits' reflected rays go in 8x8 packets (the camera
     rays' executable), the reflections' own one by one; the chain's picture is the same. By
@@ -334,6 +356,7 @@ def test_camera_hits_reflect_in_packets_and_the_reflections_one_by_one(mirror_ch
         return jaxrt.prepare_render(scene, progress=False).settings.reflection_width
 
     monkeypatch.setattr(whitted, "CAMERA_PACKETS_FROM", 1)
+    monkeypatch.setattr(whitted, "CAMERA_PACKETS_PIXELS", 1)
     monkeypatch.setattr(whitted, "SHADOW_PACKETS_PIXELS", 1)
     flat = mirror_chain.replace(sph_center=np.zeros((3, 0)), sph_radius=[], sph_material=[])
     assert reflection_width(flat) == 64

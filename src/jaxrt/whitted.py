@@ -71,6 +71,15 @@ PACKET = TILE * TILE
 #: (``render(camera_packets=None)``); smaller ones per ray, with the other rays' program.
 CAMERA_PACKETS_FROM = 512 * 512
 
+#: ... and only where the image has at least this many pixels per primitive: where a tile's
+#: rays meet many primitives, a packet walks the union of their paths. 1024x1024, KD, the
+#: camera rays' traversal in a frame, packets against one by one (2026-12-14): the
+#: sphereflake at size factor 6 (1.75 pixels per primitive) 1.10 against 0.85 s (frame 6.3
+#: -> 5.9 s one by one), the tree at size factor 13 (1.45) 1.34 against 0.95 s; but the tree
+#: at 12 (2.9) 0.93 against 0.98 s, at 11 (5.8) 0.69 against 0.92 s, the sphereflake at 5 (16)
+#: 0.52 against 0.78 s.
+CAMERA_PACKETS_PIXELS = 2
+
 #: Shadow rays go in 8x8 packets by default (``render(shadow_packets=None)``) when camera rays
 #: do and the image has at least this many pixels per primitive: few primitives, large on
 #: screen, keep a tile's shadow rays together. At 1024x1024 (execute, KD, 2026-12-13): ships
@@ -1101,7 +1110,9 @@ def prepare_render(
     acc = _resolve_accel(scene, accel)
     build_seconds = acc.stats.build_seconds if isinstance(accel, str) else 0.0
     if camera_packets is None:
-        camera_packets = width * height >= CAMERA_PACKETS_FROM
+        pixels = width * height
+        many = pixels >= CAMERA_PACKETS_PIXELS * scene.num_primitives
+        camera_packets = pixels >= CAMERA_PACKETS_FROM and many
     few = width * height >= SHADOW_PACKETS_PIXELS * max(scene.num_primitives, 1)
     if shadow_packets is None:
         shadow_packets = bool(camera_packets) and few
@@ -1154,9 +1165,11 @@ def render(
         chunk_tiles: 8x8 tiles per chunk (bounds memory; larger is faster).
         camera_packets: trace camera rays as 8x8 packets (True) or one by one (False). The
             default, None, uses packets from :data:`CAMERA_PACKETS_FROM` pixels (512x512)
-            on: packets trace camera rays about twice as fast, but need a traversal program
-            of their own, which costs about 2 s to compile; below that size one program,
-            compiled once, traces every ray of the frame.
+            on, where the image has at least :data:`CAMERA_PACKETS_PIXELS` (2) pixels per
+            primitive: packets trace camera rays up to twice as fast, but need a traversal
+            program of their own, which costs about 2 s to compile (below that size one
+            program, compiled once, traces every ray of the frame), and where a tile's rays
+            meet many primitives they lose (the sphereflake at 1024x1024: 1.10 against 0.85 s).
         reflection_packets: trace the camera hits' reflected rays as 8x8 packets (True) or
             one by one (False); the reflections' own reflected rays go one by one either way.
             The default, None, uses packets where shadow packets are the default too and at
