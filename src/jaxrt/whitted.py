@@ -342,19 +342,26 @@ def _locate_program(n_devices: int):
     def body(tree, origin):
         return locate(tree, *origin)
 
-    return _program(body, (_REP, (_SPLIT,) * 3), _SPLIT)
+    # XLA's newer kernel emitter (as the traversal): a descent 15 % faster (balls 0.175 ->
+    # 0.145 s a frame), a small compile either way.
+    return _program(body, (_REP, (_SPLIT,) * 3), _SPLIT, shading=False)
 
 
 @functools.cache
 def _outside_program(config: TraceConfig, n_devices: int):
     """The rays' test against the primitives outside the tree (``config.outside``):
-    (tree, rows, rays) -> (the rays cut at their hit, the hits) for the traversal to merge.
-    A program of its own, compiled for a short compile, not part of the traversal's."""
+    (tree, rows, rays) -> (the rays' far ends cut at their hits, the hits) for the traversal
+    to merge. A program of its own, so that the traversal's loop compiles one test only."""
 
     def body(tree, rows, rays):
-        return outside_pass(tree, rows, rays, config)
+        cut, prior = outside_pass(tree, rows, rays, config)
+        # Only the new far ends: the other fields are the rays' own (a copy of each cost the
+        # sphereflake's frame ~0.1 s).
+        return cut.tmax, prior
 
-    return _program(body, (_REP, _REP, _RAYS), (_RAYS, (_SPLIT, _SPLIT)))
+    # XLA's newer kernel emitter (as the traversal): the test runs in half the time (the
+    # sphereflake's frame: 0.22 -> 0.12 s over its 12 shadow passes), a small compile.
+    return _program(body, (_REP, _REP, _RAYS), (_SPLIT, (_SPLIT, _SPLIT)), shading=False)
 
 
 @functools.cache
@@ -857,7 +864,8 @@ class PreparedRender:
         def trace(fn, outside, rays, flag, width, start=root):
             extra = (start,) if width == 1 else ()
             if outside is not None:
-                rays, prior = outside(tree, rows, rays)
+                tmax, prior = outside(tree, rows, rays)
+                rays = rays._replace(tmax=tmax)
                 extra += (prior,)
             return fn(tree, rows, rays, flag, *extra)
 
