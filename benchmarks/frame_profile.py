@@ -5,7 +5,9 @@ traversals (``trace_primary``, ``trace_reflected``, ``trace_shadow``; ``outside_
 the tree leaves a few primitives outside), and the shading programs (``hit``, ``shade``,
 ``shadow``, ``light``, ``composite``). This benchmark renders each scene once as usual
 (``execute``), then once more with every program call waited for and timed, and prints each
-program's seconds, calls and share of the timed run.
+program's seconds, calls and share of the timed run, and its seconds at each level (level 0:
+the camera rays and all rays from their hits; level k: the k-th reflected rays and all rays
+from theirs).
 
 Waiting after every call removes the overlap of the two devices' work (one device may start
 shading while the other still traces), so the timed run is a little longer than ``execute``
@@ -28,6 +30,14 @@ from . import common
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
+#: The programs that trace a level's reflected rays: they run at the end of the level before.
+REFLECTED_TRACES = {
+    "trace_reflected",
+    "outside_reflected",
+    "trace_deep_reflected",
+    "outside_deep_reflected",
+}
+
 
 def profile(scene_name: str, size: int, accel: str = "kd") -> dict:
     """One scene's frame: build, compile and execute seconds, and per program the seconds
@@ -45,12 +55,21 @@ def profile(scene_name: str, size: int, accel: str = "kd") -> dict:
     execute = job.run().timings["execute"]
 
     seconds, calls = collections.Counter(), collections.Counter()
+    by_level = collections.defaultdict(collections.Counter)  # program -> level -> seconds
+    hits = [0]  # ``hit`` calls so far: each level's shading starts with one
 
     def timed(name, fn):
         def call(*args):
+            if name == "hit":
+                hits[0] += 1
+            # Level 0: the camera rays and everything from their hits; level k: the k-th
+            # reflected rays (traced at the end of level k - 1) and everything from theirs.
+            level = max(hits[0] - 1, 0) + (name in REFLECTED_TRACES)
             start = time.perf_counter()
             out = jax.block_until_ready(fn(*args))
-            seconds[name] += time.perf_counter() - start
+            took = time.perf_counter() - start
+            seconds[name] += took
+            by_level[name][level] += took
             calls[name] += 1
             return out
 
@@ -69,8 +88,15 @@ def profile(scene_name: str, size: int, accel: str = "kd") -> dict:
     finally:
         job._programs = programs
     total = sum(seconds.values())
+    levels = 1 + max((max(lv) for lv in by_level.values()), default=0)
     rows = [
-        dict(program=name, seconds=s, calls=calls[name], share=s / total if total else 0.0)
+        dict(
+            program=name,
+            seconds=s,
+            calls=calls[name],
+            share=s / total if total else 0.0,
+            levels=[by_level[name][k] for k in range(levels)],
+        )
         for name, s in seconds.most_common()
     ]
     return dict(
@@ -95,9 +121,11 @@ def markdown(results) -> str:
             f"({r['waited']:.2f} s with every call waited for)",
             "",
             common.md_table(
-                ["program", "seconds", "calls", "share"],
+                ["program", "seconds", "calls", "share"]
+                + [f"level {k}" for k in range(len(r["programs"][0]["levels"]))],
                 [
                     [p["program"], f"{p['seconds']:.3f}", p["calls"], f"{100 * p['share']:.0f} %"]
+                    + [f"{x:.3f}" for x in p["levels"]]
                     for p in r["programs"]
                 ],
             ),
@@ -121,7 +149,8 @@ def main(argv=None):
         scenes, size = ["balls"], 32
     results = [profile(name, size, args.accel) for name in scenes]
     md = "\n".join([*common.header_lines(common.machine_info()), markdown(results)])
-    common.write_outputs(args.out, "frame-profile", md, dict(args=vars(args), scenes=results))
+    recorded = {k: v for k, v in vars(args).items() if k not in ("out", "cache_dir")}  # paths
+    common.write_outputs(args.out, "frame-profile", md, dict(args=recorded, scenes=results))
     print(md)
     return results
 

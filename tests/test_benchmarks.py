@@ -173,6 +173,15 @@ def test_frame_profile_quick(tmp_path, cache_dir):
     assert progs["light"]["calls"] == 3 * levels  # the sphereflake's 3 lights
     assert progs["trace_shadow"]["calls"] == 3 * levels
     assert all(_positive(p["seconds"]) for p in progs.values())
+    # Each program's seconds split by level: the camera rays at level 0 only, a level's
+    # reflected rays at that level (traced at the end of the one before), shading at each.
+    for p in progs.values():
+        assert len(p["levels"]) == levels and sum(p["levels"]) == pytest.approx(p["seconds"])
+    assert progs["trace_primary"]["levels"][1:] == [0.0] * (levels - 1)
+    assert all(x > 0 for x in progs["shade"]["levels"])
+    if levels > 1:
+        assert progs["trace_reflected"]["levels"][0] == 0.0
+        assert all(x > 0 for x in progs["trace_reflected"]["levels"][1:])
     assert sum(p["share"] for p in progs.values()) == pytest.approx(1.0)
     assert _positive(scene["execute"]) and _positive(scene["waited"])
     assert (tmp_path / "frame-profile.md").stat().st_size > 0
