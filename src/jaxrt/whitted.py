@@ -213,6 +213,23 @@ class _Bounce(NamedTuple):
     weight: jax.Array  # product of the Ks of the reflections that led here
 
 
+class _Next(NamedTuple):
+    """The next level's rays as the shading program gives them: their origins are the
+    level's points (``ShadingPoint.origin``) and their far ends +inf (``_Zeros.far``), which
+    :func:`_next_level` adds on the host, so that no program writes an array twice."""
+
+    d: tuple  # (x, y, z) unit directions, (P, 64)
+    active: jax.Array  # the ray is cast
+    weight: jax.Array  # product of the Ks of the reflections that lead to it
+    tmin: jax.Array  # 0 where cast, +inf where not
+
+
+def _next_level(point: ShadingPoint, nxt: _Next, far) -> tuple[_Bounce, Rays]:
+    """The next level's :class:`_Bounce` and rays (arrays, or their shapes)."""
+    bounce = _Bounce(point.origin, nxt.d, nxt.active, nxt.weight)
+    return bounce, Rays(*point.origin, *nxt.d, nxt.tmin, far)
+
+
 class _KindOut(NamedTuple):
     """One ray kind's statistics from a chunk: per-ray counters and rays cast, (P, 64), and
     the packet counters, (1, 3) per device (so that the devices' rows stack up)."""
@@ -243,6 +260,7 @@ _REP, _SPLIT, _SPLIT3 = P(), P(devices.AXIS), P(None, devices.AXIS)
 _RAYS = Rays(*(_SPLIT for _ in Rays._fields))
 _PASS = _KIND = _SPLIT  # every field (counters None without statistics) split alike
 _BOUNCE = _Bounce((_SPLIT,) * 3, (_SPLIT,) * 3, _SPLIT, _SPLIT)
+_NEXT = _Next((_SPLIT,) * 3, _SPLIT, _SPLIT, _SPLIT)
 _HIT = HitPrims(_SPLIT3, _SPLIT3, _SPLIT)
 _POINT = ShadingPoint(
     Surface(*(_SPLIT for _ in Surface._fields)),
@@ -400,8 +418,8 @@ def _hit_program(n_devices: int):
 @functools.cache
 def _shade_program(n_devices: int):
     """A level's hits ready for shading, and the reflected rays of the next level:
-    (surfaces, bounce, pass, its :class:`HitPrims`) -> (point, next bounce, next rays, the
-    level's :class:`_KindOut`, whether any reflected ray is cast (1,) per device)."""
+    (surfaces, bounce, pass, its :class:`HitPrims`) -> (point, :class:`_Next`, the level's
+    :class:`_KindOut`, whether any reflected ray is cast (1,) per device)."""
 
     def body(surfaces: _Surfaces, b: _Bounce, r: _Pass, at: HitPrims):
         shape = r.t.shape
@@ -414,13 +432,12 @@ def _shade_program(n_devices: int):
         active = hit & (point.material.ks > 0.0)
         weight = b.weight * jnp.where(active, point.material.ks, 0.0)
         d = reflect(*b.d, surf.nx, surf.ny, surf.nz)
-        inf = jnp.full(shape, jnp.inf, jnp.float32)
-        rays = Rays(*point.origin, *d, jnp.where(active, 0.0, jnp.inf), inf)
+        nxt = _Next(d, active, weight, jnp.where(active, 0.0, jnp.inf))
         kind = _KindOut(r.stats, b.active.astype(jnp.int32), r.packets)
         alive = jnp.any(active)[None]
-        return point, _Bounce(point.origin, d, active, weight), rays, kind, alive
+        return point, nxt, kind, alive
 
-    outs = (_POINT, _BOUNCE, _RAYS, _KIND, _SPLIT)
+    outs = (_POINT, _NEXT, _KIND, _SPLIT)
     return _program(body, (_REP, _BOUNCE, _PASS, _HIT), outs)
 
 
@@ -532,6 +549,7 @@ class _Zeros(NamedTuple):
     color: jax.Array  # (3, P, 64) float32
     kind: _KindOut
     root: jax.Array  # (P, 64) int32, -1: rays traced one by one start at the root
+    far: jax.Array  # (P, 64) float32 +inf: the reflected rays' far ends
 
 
 # Programs compiled in this process, by program and argument shapes: the compile (running
@@ -726,6 +744,7 @@ class PreparedRender:
                 )
             ),
             devices.split(np.full((packets, PACKET), -1, np.int32)),
+            devices.split(np.full((packets, PACKET), np.inf, np.float32)),
         )
 
     def compile(self) -> float:
@@ -754,7 +773,7 @@ class PreparedRender:
         s, n = self.settings, self._n_dev
         frame, chunk, flag = self._frame, self._chunks[0], self._any_hit[False]
         tree, rows = frame.tree, frame.prims.rows
-        color, kind, root = self._zeros
+        color, kind, root, _ = self._zeros
 
         def tracer(width, any_hit):
             return _trace_program(s.trace, width, self._lanes[width], any_hit, s.stats, n)
@@ -806,9 +825,10 @@ class PreparedRender:
             s.camera_width,
         )
         programs["hit"], at = _program_for(_hit_program(n), frame.prims, hits.prim)
-        programs["shade"], (point, _, reflected, _, _) = _program_for(
+        programs["shade"], (point, nxt, _, _) = _program_for(
             _shade_program(n), frame.surfaces, bounce, hits, at
         )
+        _, reflected = _next_level(point, nxt, self._zeros.far)
         if per_ray and tree is not None:  # the leaves the points' rays start in
             programs["locate"], _ = _program_for(_locate_program(n), tree, point.origin)
         if s.depth > 0:
@@ -857,7 +877,7 @@ class PreparedRender:
         pr, s, f = self._programs, self.settings, self._frame
         tree, rows = f.tree, f.prims.rows
         closest, any_hit = self._any_hit[False], self._any_hit[True]
-        zero_color, zero_kind, root = self._zeros
+        zero_color, zero_kind, root, _ = self._zeros
         color = zero_color
         rays, bounce = pr.primary(f.view, chunk)
 
@@ -875,7 +895,8 @@ class PreparedRender:
         lights = [zero_kind] * (self._num_lights if s.shadows else 0)
         for level in range(s.depth + 1):
             at = pr.hit(f.prims, hits.prim)
-            point, reflected, reflected_rays, kind, alive = pr.shade(f.surfaces, bounce, hits, at)
+            point, nxt, kind, alive = pr.shade(f.surfaces, bounce, hits, at)
+            reflected, reflected_rays = _next_level(point, nxt, self._zeros.far)
             traced.append(kind)
             # Rays in packets only from the camera hits (see SHADOW_PACKETS_PIXELS).
             deep = level > 0 and pr.deep_shadow is not None
