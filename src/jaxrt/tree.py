@@ -238,7 +238,7 @@ def node_ropes(tree: TreeArrays, boxes=None) -> Int[np.ndarray, "N 6"]:
     """
     n = tree.num_nodes
     box = node_boxes(tree) if boxes is None else np.asarray(boxes)
-    axis, child = np.asarray(tree.axis), np.asarray(tree.child, np.int64)
+    axis, child32 = np.asarray(tree.axis), np.asarray(tree.child, np.int32)
     split = np.asarray(tree.split, np.float32)  # (boxes and splits are float32 values)
     ropes = np.full((n, 6), -1, np.int32)
     # Walk down level by level: a child keeps its parent's ropes, except the one on the
@@ -255,7 +255,6 @@ def node_ropes(tree: TreeArrays, boxes=None) -> Int[np.ndarray, "N 6"]:
     leaves = np.flatnonzero(axis == LEAF)
     leaf_box = box[leaves].reshape(-1)  # the leaves' boxes, row by row
     axis8 = axis.astype(np.int8)
-    child32 = child.astype(np.int32)
 
     def push_down(face):
         """The face's rope of every leaf, pushed down (NumPy releases the GIL: two threads)."""

@@ -773,7 +773,7 @@ class PreparedRender:
         s, n = self.settings, self._n_dev
         frame, chunk, flag = self._frame, self._chunks[0], self._any_hit[False]
         tree, rows = frame.tree, frame.prims.rows
-        color, kind, root, _ = self._zeros
+        color, kind, root, far = self._zeros
 
         def tracer(width, any_hit):
             return _trace_program(s.trace, width, self._lanes[width], any_hit, s.stats, n)
@@ -828,7 +828,7 @@ class PreparedRender:
         programs["shade"], (point, nxt, _, _) = _program_for(
             _shade_program(n), frame.surfaces, bounce, hits, at
         )
-        _, reflected = _next_level(point, nxt, self._zeros.far)
+        _, reflected = _next_level(point, nxt, far)
         if per_ray and tree is not None:  # the leaves the points' rays start in
             programs["locate"], _ = _program_for(_locate_program(n), tree, point.origin)
         if s.depth > 0:
@@ -837,7 +837,7 @@ class PreparedRender:
             if deep_reflected:  # the reflections' reflected rays, one by one
                 traced("deep_reflected", tracer(1, None), reflected, 1)
         light_args = ()
-        if s.shadows and self._num_lights:
+        if shadows:
             ids = self._light_ids[0]
             programs["shadow"], srays = _program_for(
                 _shadow_program(s.shadow_width == 1, n), frame.lights, point, ids
@@ -877,7 +877,7 @@ class PreparedRender:
         pr, s, f = self._programs, self.settings, self._frame
         tree, rows = f.tree, f.prims.rows
         closest, any_hit = self._any_hit[False], self._any_hit[True]
-        zero_color, zero_kind, root, _ = self._zeros
+        zero_color, zero_kind, root, far = self._zeros
         color = zero_color
         rays, bounce = pr.primary(f.view, chunk)
 
@@ -896,7 +896,7 @@ class PreparedRender:
         for level in range(s.depth + 1):
             at = pr.hit(f.prims, hits.prim)
             point, nxt, kind, alive = pr.shade(f.surfaces, bounce, hits, at)
-            reflected, reflected_rays = _next_level(point, nxt, self._zeros.far)
+            reflected, reflected_rays = _next_level(point, nxt, far)
             traced.append(kind)
             # Rays in packets only from the camera hits (see SHADOW_PACKETS_PIXELS).
             deep = level > 0 and pr.deep_shadow is not None
