@@ -809,3 +809,97 @@ def test_shadows_seen_in_a_mirror_are_traced_one_by_one_where_camera_hits_use_pa
     assert np.sum(np.abs(image - unshadowed).max(axis=-1) > 0.05) > 5  # shadows in the mirror
     oracle = jaxrt.render(scene, accel="none", max_depth=1).image
     np.testing.assert_allclose(image, oracle, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def mirror_floor():
+    """Forty glossy balls on a mirror floor: nearly every camera hit reflects (level 1 too
+    dense for the compact chunk), and a third of the pixels' rays reach level 2."""
+    rng = np.random.default_rng(4)
+    spheres = np.concatenate([rng.uniform(-2, 2, (40, 2)), rng.uniform(0.3, 1, (40, 1))], 1)
+    spheres = np.concatenate([spheres, rng.uniform(0.2, 0.5, (40, 1))], 1)
+    mats = Materials.concat(
+        [
+            Materials.single((1, 1, 1), kd=0.5, ks=0.5),
+            Materials.single((0.8, 0.4, 0.2), kd=0.7, ks=0.3),
+        ]
+    )
+    return Scene.build(
+        triangles=quad(0.0, 10),
+        triangle_material=[0, 0],
+        spheres=spheres,
+        sphere_material=[1] * 40,
+        materials=mats,
+        lights=[[0, 0, 10], [6, -4, 5]],
+        light_colors=[[0.7] * 3, [0.4] * 3],
+        camera=camera([0, -7, 4], [0, 0, 0.5], up=(0, 0, 1)),
+    )
+
+
+def _count_compactions(job) -> list:
+    """Compile ``job`` and count its calls of the compaction program (one entry each)."""
+    job.compile()
+    pr = job._programs
+    calls = []
+
+    def compact(*args):
+        calls.append(1)
+        return pr.compact.compact(*args)
+
+    job._programs = pr._replace(compact=pr.compact._replace(compact=compact))
+    return calls
+
+
+@pytest.mark.parametrize("accel", ["kd", "outside", "none"])
+def test_sparse_deep_levels_in_a_compact_chunk_give_the_same_picture_and_statistics(
+    mirror_floor, accel, monkeypatch
+):
+    """compaction=True: the first level whose reflected rays fit in a quarter of the chunk
+    (here level 2) goes, with level 3, into the compact chunk; the picture is the full
+    chunk's (and brute force's), and every per-pixel statistic the same, ray for ray."""
+    from jaxrt import accel as accel_module
+
+    if accel == "outside":  # the floor outside the tree, tested by every ray first
+        monkeypatch.setattr(accel_module, "OUTSIDE_FROM", 16)
+    acc = jaxrt.build(mirror_floor, "none" if accel == "none" else "kd")
+    assert acc.config.outside == (accel == "outside")
+    kw = dict(accel=acc, progress=False, stats=accel == "kd")
+    job = jaxrt.prepare_render(mirror_floor, compaction=True, **kw)
+    calls = _count_compactions(job)
+    result = job.run()
+    assert calls == [1]
+    full = jaxrt.render(mirror_floor, compaction=False, **kw)
+    np.testing.assert_allclose(result.image, full.image, atol=1e-6)
+    assert result.rays == full.rays
+    if accel == "kd":
+        reflections = [k.totals.rays for k in result.stats.reflections]
+        assert reflections[0] > 0.9 * SIZE * SIZE and 0 < reflections[2] < reflections[1]
+        kinds = (result.stats.primary, *result.stats.reflections, *result.stats.shadow_per_light)
+        others = (full.stats.primary, *full.stats.reflections, *full.stats.shadow_per_light)
+        for got, want in zip(kinds, others, strict=True):
+            np.testing.assert_array_equal(got.rays, want.rays)
+            for a, b in zip(got.counters, want.counters, strict=True):
+                np.testing.assert_array_equal(a, b)
+            assert got.packets[:2] == want.packets[:2]  # rays traced and their iterations
+    else:
+        oracle = jaxrt.render(mirror_floor, accel="none", compaction=False, progress=False)
+        np.testing.assert_allclose(result.image, oracle.image, atol=1e-5)
+
+
+def test_compaction_by_default_from_a_size_with_reflections_below_the_camera_hits(
+    mirror_floor, lambert_scene, monkeypatch
+):
+    from jaxrt import whitted
+
+    def compacts(scene, **kw):
+        return jaxrt.prepare_render(scene, progress=False, **kw).settings.compact
+
+    assert not compacts(mirror_floor)  # below CAMERA_PACKETS_FROM
+    monkeypatch.setattr(whitted, "CAMERA_PACKETS_FROM", SIZE * SIZE)
+    assert compacts(mirror_floor)
+    assert not compacts(mirror_floor, compaction=False)
+    assert not compacts(mirror_floor, max_depth=1)  # one level below the camera hits
+    assert not compacts(lambert_scene)  # nothing reflects
+    assert compacts(lambert_scene, compaction=True)
+    monkeypatch.setattr(whitted, "CAMERA_PACKETS_FROM", SIZE * SIZE + 1)
+    assert not compacts(mirror_floor)

@@ -106,6 +106,15 @@ SHADOW_PACKETS_PIXELS = 1024
 REFLECTION_PACKETS_SPHERES = 16
 
 
+#: A level whose reflected rays (traced one by one) number at most this fraction of a chunk's
+#: pixels on every device goes, with every level below it, into a chunk this many times
+#: smaller (``render(compaction=None)``): the shading programs run over a chunk's every lane,
+#: cast or not, and a per-ray traversal deals out every lane, so that ships' level 3 (3 % of
+#: the pixels) cost as much shading as level 0. The compact chunk's colour and statistics
+#: are added back into the chunk's at the end.
+COMPACT_FRACTION = 4
+
+
 @dataclasses.dataclass
 class RenderResult:
     """What :func:`render` returns.
@@ -156,6 +165,7 @@ class RenderSettings(NamedTuple):
     slots: int  # at most this many packets of 64 rays in flight per device (see _lanes)
     stats: bool  # count the per-ray traversal statistics
     progress: bool  # show a progress bar
+    compact: bool = False  # sparse deep levels in a compact chunk (COMPACT_FRACTION)
 
 
 class _View(NamedTuple):
@@ -419,7 +429,7 @@ def _hit_program(n_devices: int):
 def _shade_program(n_devices: int):
     """A level's hits ready for shading, and the reflected rays of the next level:
     (surfaces, bounce, pass, its :class:`HitPrims`) -> (point, :class:`_Next`, the level's
-    :class:`_KindOut`, whether any reflected ray is cast (1,) per device)."""
+    :class:`_KindOut`, how many reflected rays are cast (1,) per device)."""
 
     def body(surfaces: _Surfaces, b: _Bounce, r: _Pass, at: HitPrims):
         shape = r.t.shape
@@ -434,8 +444,7 @@ def _shade_program(n_devices: int):
         d = reflect(*b.d, surf.nx, surf.ny, surf.nz)
         nxt = _Next(d, active, weight, jnp.where(active, 0.0, jnp.inf))
         kind = _KindOut(r.stats, b.active.astype(jnp.int32), r.packets)
-        alive = jnp.any(active)[None]
-        return point, nxt, kind, alive
+        return point, nxt, kind, jnp.sum(active.astype(jnp.int32))[None]
 
     outs = (_POINT, _NEXT, _KIND, _SPLIT)
     return _program(body, (_REP, _BOUNCE, _PASS, _HIT), outs)
@@ -514,6 +523,74 @@ def _composite_program(n_devices: int):
     return _program(body, (_REP, _POINT, _BOUNCE, _SPLIT3, _SPLIT3), _SPLIT3)
 
 
+@functools.cache
+def _compact_program(capacity: int, n_devices: int):
+    """A level's reflected rays that are cast, moved to the front of a smaller chunk:
+    (bounce, start leaves) of (P, 64) per device -> the same of (``capacity`` / 64, 64),
+    the rays' near ends (0, +inf for padding), and each lane's place in the chunk it came
+    from (:func:`_merge_program`'s ``lanes``; the chunk's lane count for padding). The caller
+    checks that no device has more than ``capacity`` rays cast (more would be dropped); the
+    rays' origins and directions are the bounce's, their far ends +inf (:func:`_next_level`)."""
+
+    def body(b: _Bounce, start):
+        cast_ = b.active.reshape(-1)
+        n = cast_.shape[0]
+        # Where each cast ray goes, and which ray each compact lane takes (then one gather
+        # per array: cheaper than a scatter each).
+        dest = jnp.where(cast_, jnp.cumsum(cast_.astype(jnp.int32)) - 1, capacity)
+        lanes = jnp.full((capacity,), n, jnp.int32)
+        lanes = lanes.at[dest].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
+        shape = (capacity // PACKET, PACKET)
+        active = (lanes < n).reshape(shape)
+
+        def take(a):
+            return a.reshape(-1)[jnp.minimum(lanes, n - 1)].reshape(shape)
+
+        weight = jnp.where(active, take(b.weight), 0.0)
+        bounce = _Bounce(tuple(map(take, b.o)), tuple(map(take, b.d)), active, weight)
+        tmin = jnp.where(active, 0.0, jnp.inf)
+        return bounce, tmin, jnp.where(active, take(start), -1), lanes.reshape(shape)
+
+    return _program(body, (_BOUNCE, _SPLIT), (_BOUNCE, _SPLIT, _SPLIT, _SPLIT))
+
+
+@functools.cache
+def _merge_program(spec, n_devices: int):
+    """What compact levels left (colour, or a :class:`_KindOut`), added into the chunk's:
+    (chunk's, compact, lanes) -> chunk's. ``spec``: the split of the arrays (the colour's
+    leads with its 3 channels). Per-lane arrays add at ``lanes`` (from
+    :func:`_compact_program`), arrays of the same shape (packet counters) as they are."""
+
+    def body(full, part, lanes):
+        def add(f, c):
+            if f.shape == c.shape:
+                return f + c
+            lead = f.shape[: f.ndim - 2]
+            flat = f.reshape(*lead, -1).at[..., lanes.reshape(-1)]
+            return flat.add(c.reshape(*lead, -1), mode="drop").reshape(f.shape)
+
+        return jax.tree.map(add, full, part)
+
+    return _program(body, (spec, spec, _SPLIT), spec)
+
+
+class _Compact(NamedTuple):
+    """The programs of the compact levels (:data:`COMPACT_FRACTION`): the same programs as
+    the full chunk's, compiled for the compact chunk's shape, with rays one by one."""
+
+    compact: object  # _compact_program
+    trace: object  # reflected and shadow rays, one by one
+    outside: object | None
+    hit: object
+    shade: object
+    locate: object | None
+    shadow: object | None
+    light: object
+    composite: object
+    merge_color: object
+    merge_kind: object
+
+
 class _Programs(NamedTuple):
     """The compiled programs of one render (see :meth:`PreparedRender.compile`); the three
     traversals are often one and the same executable (shadow rays in packets trace like camera
@@ -539,6 +616,8 @@ class _Programs(NamedTuple):
     outside_deep_shadow: object | None = None
     trace_deep_reflected: object | None = None
     outside_deep_reflected: object | None = None
+    # The compact levels' programs (None: no compact levels; see COMPACT_FRACTION).
+    compact: _Compact | None = None
 
 
 class _Zeros(NamedTuple):
@@ -550,6 +629,27 @@ class _Zeros(NamedTuple):
     kind: _KindOut
     root: jax.Array  # (P, 64) int32, -1: rays traced one by one start at the root
     far: jax.Array  # (P, 64) float32 +inf: the reflected rays' far ends
+
+    @classmethod
+    def make(cls, packets: int, n_dev: int, counted: bool) -> _Zeros:
+        """The zeros of a chunk of ``packets`` rows of 64 lanes, split over ``n_dev``
+        devices; ``counted``: with the per-ray counters."""
+        zero = np.zeros((packets, PACKET), np.int32)
+        return cls(
+            jax.device_put(
+                np.zeros((3, packets, PACKET), np.float32),
+                NamedSharding(devices.mesh(), _SPLIT3),
+            ),
+            devices.split(
+                _KindOut(
+                    Counters(*(zero for _ in COUNTERS)) if counted else None,
+                    zero,
+                    np.zeros((n_dev, 3), np.int32),
+                )
+            ),
+            devices.split(np.full((packets, PACKET), -1, np.int32)),
+            devices.split(np.full((packets, PACKET), np.inf, np.float32)),
+        )
 
 
 # Programs compiled in this process, by program and argument shapes: the compile (running
@@ -595,6 +695,12 @@ def _abstract(out_info, out_specs):
         )
 
     return jax.tree.map(typed, out_specs, out_info, is_leaf=lambda x: isinstance(x, P))
+
+
+def _prior_like(rays):
+    """The shapes of the outside hits of ``rays`` (t, prim), as the traversal takes them."""
+    d = rays.dx
+    return (d, jax.ShapeDtypeStruct(d.shape, jnp.int32, sharding=d.sharding))
 
 
 def _finish(future):
@@ -730,22 +836,14 @@ class PreparedRender:
         packets = self._host_chunks[0].shape[0]
         per_device = packets * PACKET // self._n_dev
         self._lanes = {w: _lanes(w, per_device, settings.slots) for w in (1, PACKET)}
-        mesh = devices.mesh()
-        zero = np.zeros((packets, PACKET), np.int32)
-        self._zeros = _Zeros(
-            jax.device_put(
-                np.zeros((3, packets, PACKET), np.float32), NamedSharding(mesh, _SPLIT3)
-            ),
-            devices.split(
-                _KindOut(
-                    Counters(*(zero for _ in COUNTERS)) if settings.stats else None,
-                    zero,
-                    np.zeros((self._n_dev, 3), np.int32),
-                )
-            ),
-            devices.split(np.full((packets, PACKET), -1, np.int32)),
-            devices.split(np.full((packets, PACKET), np.inf, np.float32)),
-        )
+        self._zeros = _Zeros.make(packets, self._n_dev, settings.stats)
+        # The compact levels' chunk (COMPACT_FRACTION): its lanes per device, and its zeros.
+        self._capacity = packets // self._n_dev // COMPACT_FRACTION * PACKET
+        self._compact_zeros = None
+        if settings.compact and self._capacity:
+            compact = self._capacity // PACKET * self._n_dev
+            self._compact_zeros = _Zeros.make(compact, self._n_dev, settings.stats)
+            self._lanes["compact"] = _lanes(1, self._capacity, settings.slots)
 
     def compile(self) -> float:
         """Compile the render's programs, or find them compiled in this process (then ~0 s).
@@ -781,17 +879,12 @@ class PreparedRender:
         # Queue each program (traced here, compiled in the background), in the order of use.
         programs = {}
 
-        def prior_like(rays):
-            """The shapes of the outside hits of ``rays`` (t, prim), as the traversal takes."""
-            d = rays.dx
-            return (d, jax.ShapeDtypeStruct(d.shape, jnp.int32, sharding=d.sharding))
-
         def traced(kind, fn, rays, width):
             """Queue the traversal of ``rays`` (in packets of ``width``), then (when the tree
             leaves primitives outside) their test against those, which runs first but is a
             small compile; the hits' shapes."""
             extra = (root,) if width == 1 else ()
-            extra += (prior_like(rays),) if s.trace.outside else ()
+            extra += (_prior_like(rays),) if s.trace.outside else ()
             programs["trace_" + kind], out = _program_for(fn, tree, rows, rays, flag, *extra)
             if s.trace.outside:
                 programs["outside_" + kind], _ = _program_for(
@@ -803,8 +896,12 @@ class PreparedRender:
             _primary_program(s.camera_width == 1, n), frame.view, chunk
         )
         shadows = s.shadows and self._num_lights
-        deep_per_ray = shadows and s.depth > 0 and s.shadow_width != 1  # see _Programs
-        deep_reflected = s.depth > 1 and s.reflection_width != 1
+        # The reflections' rays one by one where the camera hits' go in packets (see
+        # _Programs); with compact levels, those take the rays one by one, and a level too
+        # dense for them is dense enough for packets.
+        compacts = self._compacts()
+        deep_per_ray = shadows and s.depth > 0 and s.shadow_width != 1 and not compacts
+        deep_reflected = s.depth > 1 and s.reflection_width != 1 and not compacts
         per_ray = (
             (s.depth > 0 and s.reflection_width == 1)
             or deep_reflected
@@ -814,7 +911,7 @@ class PreparedRender:
             # The per-ray traversal (reflected and shadow rays: (P, 64) per field) is queued
             # next, before the camera rays' packets: the two largest compiles start together.
             like = Rays(*(rays.dx for _ in Rays._fields))
-            extra = (root,) + ((prior_like(like),) if s.trace.outside else ())
+            extra = (root,) + ((_prior_like(like),) if s.trace.outside else ())
             programs["trace_per_ray"], _ = _program_for(
                 tracer(1, None), tree, rows, like, flag, *extra
             )
@@ -828,7 +925,7 @@ class PreparedRender:
         programs["shade"], (point, nxt, _, _) = _program_for(
             _shade_program(n), frame.surfaces, bounce, hits, at
         )
-        _, reflected = _next_level(point, nxt, far)
+        next_bounce, reflected = _next_level(point, nxt, far)
         if per_ray and tree is not None:  # the leaves the points' rays start in
             programs["locate"], _ = _program_for(_locate_program(n), tree, point.origin)
         if s.depth > 0:
@@ -865,23 +962,78 @@ class PreparedRender:
         programs["composite"], _ = _program_for(
             _composite_program(n), frame.sky, point, bounce, color, color
         )
+        if compacts:
+            self._compile_compact(programs, next_bounce)
         done = {name: _finish(future) for name, future in programs.items()}
+        compact = None
+        if "c_compact" in done:
+            compact = _Compact(**{name: done.get("c_" + name) for name in _Compact._fields})
+        done["compact"] = compact
         return _Programs(**{name: done.get(name) for name in _Programs._fields})
+
+    def _compacts(self) -> bool:
+        """Whether sparse levels may go to a compact chunk (:data:`COMPACT_FRACTION`)."""
+        return self._compact_zeros is not None and self.settings.depth >= 1
+
+    def _compile_compact(self, programs: dict, bounce) -> None:
+        """Queue the compact levels' programs into ``programs`` ("c_" and a
+        :class:`_Compact` field): ``bounce`` is a full chunk's reflected rays (their
+        shapes)."""
+        s, n, frame = self.settings, self._n_dev, self._frame
+        tree, rows, flag = frame.tree, frame.prims.rows, self._any_hit[False]
+        color, kind, root, _ = self._zeros
+        zeros = self._compact_zeros
+        programs["c_compact"], (bounce, tmin, start, lanes) = _program_for(
+            _compact_program(self._capacity, n), bounce, root
+        )
+        rays = Rays(*bounce.o, *bounce.d, tmin, zeros.far)
+        trace = _trace_program(s.trace, 1, self._lanes["compact"], None, s.stats, n)
+        extra = (start,) + ((_prior_like(rays),) if s.trace.outside else ())
+        programs["c_trace"], hits = _program_for(trace, tree, rows, rays, flag, *extra)
+        if s.trace.outside:
+            programs["c_outside"], _ = _program_for(_outside_program(s.trace, n), tree, rows, rays)
+        programs["c_hit"], at = _program_for(_hit_program(n), frame.prims, hits.prim)
+        programs["c_shade"], (point, _, level_kind, _) = _program_for(
+            _shade_program(n), frame.surfaces, bounce, hits, at
+        )
+        if tree is not None:
+            programs["c_locate"], _ = _program_for(_locate_program(n), tree, point.origin)
+        ids = self._light_ids[0]
+        light_args = ()
+        if s.shadows and self._num_lights:
+            programs["c_shadow"], _ = _program_for(
+                _shadow_program(True, n), frame.lights, point, ids
+            )
+            light_args = (hits, zeros.kind)  # shadow rays trace like the reflected (c_trace)
+        if self._num_lights:
+            programs["c_light"], _ = _program_for(
+                _light_program(s.shadows, n), frame.lights, point, ids, zeros.color, *light_args
+            )
+        programs["c_composite"], _ = _program_for(
+            _composite_program(n), frame.sky, point, bounce, zeros.color, zeros.color
+        )
+        programs["c_merge_color"], _ = _program_for(
+            _merge_program(_SPLIT3, n), color, zeros.color, lanes
+        )
+        programs["c_merge_kind"], _ = _program_for(
+            _merge_program(_KIND, n), kind, level_kind, lanes
+        )
 
     def _render_chunk(self, chunk) -> tuple[_ChunkOut, list]:
         """Queue one chunk's passes; returns its :class:`_ChunkOut` and the packet counters of
         its traversal passes, in order (for the progress bar; None for a pass not needed).
 
-        The only wait: after queueing a level's shadow rays, whether any of its hits reflects
-        a ray; when none does, the deeper levels are not traced (their statistics are zero)."""
+        The only wait: after queueing a level's shadow rays, how many of its hits reflect a
+        ray; when none does, the deeper levels are not traced (their statistics are zero),
+        and when few do, the deeper levels run in a compact chunk (COMPACT_FRACTION)."""
         pr, s, f = self._programs, self.settings, self._frame
         tree, rows = f.tree, f.prims.rows
         closest, any_hit = self._any_hit[False], self._any_hit[True]
-        zero_color, zero_kind, root, far = self._zeros
-        color = zero_color
+        zeros = self._zeros
+        color = zeros.color
         rays, bounce = pr.primary(f.view, chunk)
 
-        def trace(fn, outside, rays, flag, width, start=root):
+        def trace(fn, outside, rays, flag, width, start):
             extra = (start,) if width == 1 else ()
             if outside is not None:
                 tmax, prior = outside(tree, rows, rays)
@@ -889,32 +1041,49 @@ class PreparedRender:
                 extra += (prior,)
             return fn(tree, rows, rays, flag, *extra)
 
-        hits = trace(pr.trace_primary, pr.outside_primary, rays, closest, s.camera_width)
+        hits = trace(
+            pr.trace_primary, pr.outside_primary, rays, closest, s.camera_width, zeros.root
+        )
         passes = [hits.packets]
         traced = []
-        lights = [zero_kind] * (self._num_lights if s.shadows else 0)
+        lights = [zeros.kind] * (self._num_lights if s.shadows else 0)
+        # The compact levels' programs, once the levels go compact (then lanes: where each
+        # compact lane's pixel is in the chunk; their colour and statistics are added into
+        # the chunk's at the end).
+        cp, lanes = None, None
         for level in range(s.depth + 1):
-            at = pr.hit(f.prims, hits.prim)
-            point, nxt, kind, alive = pr.shade(f.surfaces, bounce, hits, at)
-            reflected, reflected_rays = _next_level(point, nxt, far)
-            traced.append(kind)
-            # Rays in packets only from the camera hits (see SHADOW_PACKETS_PIXELS).
-            deep = level > 0 and pr.deep_shadow is not None
-            shadow_width = 1 if deep else s.shadow_width
-            deep_reflected = level > 0 and pr.trace_deep_reflected is not None
-            reflection_width = 1 if deep_reflected else s.reflection_width
-            shadow_program, shadow_trace, shadow_outside = (
-                (pr.deep_shadow, pr.trace_deep_shadow, pr.outside_deep_shadow)
-                if deep
-                else (pr.shadow, pr.trace_shadow, pr.outside_shadow)
-            )
+            q = cp or pr
+            at = q.hit(f.prims, hits.prim)
+            point, nxt, kind, cast_ = q.shade(f.surfaces, bounce, hits, at)
+            reflected, reflected_rays = _next_level(point, nxt, zeros.far)
+            traced.append(kind if cp is None else cp.merge_kind(self._zeros.kind, kind, lanes))
+            if cp is not None:  # rays one by one, from the compact chunk
+                shadow_width = reflection_width = 1
+                shadow_program, shadow_trace, shadow_outside = cp.shadow, cp.trace, cp.outside
+                reflected_trace, reflected_outside = cp.trace, cp.outside
+            else:
+                # Rays in packets only from the camera hits (see SHADOW_PACKETS_PIXELS).
+                deep = level > 0 and pr.deep_shadow is not None
+                shadow_width = 1 if deep else s.shadow_width
+                deep_reflected = level > 0 and pr.trace_deep_reflected is not None
+                reflection_width = 1 if deep_reflected else s.reflection_width
+                shadow_program, shadow_trace, shadow_outside = (
+                    (pr.deep_shadow, pr.trace_deep_shadow, pr.outside_deep_shadow)
+                    if deep
+                    else (pr.shadow, pr.trace_shadow, pr.outside_shadow)
+                )
+                reflected_trace, reflected_outside = (
+                    (pr.trace_deep_reflected, pr.outside_deep_reflected)
+                    if deep_reflected
+                    else (pr.trace_reflected, pr.outside_reflected)
+                )
             # The leaves the points' rays start in, where rays traced one by one leave them
             # (the last level's reflections are not traced).
             shadow_per_ray = bool(lights) and shadow_width == 1
             from_points = shadow_per_ray or (level < s.depth and reflection_width == 1)
-            start = pr.locate(tree, point.origin) if pr.locate and from_points else root
+            start = q.locate(tree, point.origin) if q.locate and from_points else zeros.root
             # Each light's direct light at the level's hits (its shadow rays traced first).
-            direct = zero_color
+            direct = zeros.color
             for i in range(self._num_lights):
                 light_id = self._light_ids[i]
                 if s.shadows:
@@ -923,30 +1092,44 @@ class PreparedRender:
                         shadow_trace, shadow_outside, shadow_rays, any_hit, shadow_width, start
                     )
                     passes.append(shadow_hits.packets)
-                    direct, lights[i] = pr.light(
+                    direct, lights[i] = q.light(
                         f.lights, point, light_id, direct, shadow_hits, lights[i]
                     )
                 else:
-                    direct = pr.light(f.lights, point, light_id, direct)
-            color = pr.composite(f.sky, point, bounce, direct, color)
+                    direct = q.light(f.lights, point, light_id, direct)
+            color = q.composite(f.sky, point, bounce, direct, color)
             if level == s.depth:
                 break
-            if not np.any(np.asarray(alive)):  # no reflected ray: the deeper levels are dark
+            cast_ = np.asarray(cast_)  # reflected rays cast, per device
+            if not cast_.any():  # no reflected ray: the deeper levels are dark
                 skipped = s.depth - level
-                traced += [zero_kind] * skipped
+                traced += [self._zeros.kind] * skipped
                 passes += [None] * (skipped * (1 + len(lights)))
                 break
-            # The next level: the reflected rays.
+            # The next level: the reflected rays, in the compact chunk (one by one) from the
+            # first level whose reflected rays all fit in it.
             bounce = reflected
+            if cp is None and pr.compact is not None and cast_.max() <= self._capacity:
+                cp = pr.compact
+                bounce, tmin, start, lanes = cp.compact(bounce, start)
+                full_color, full_lights = color, lights
+                zeros = self._compact_zeros
+                reflected_rays = Rays(*bounce.o, *bounce.d, tmin, zeros.far)
+                color, lights = zeros.color, [zeros.kind] * len(lights)
+                reflected_trace, reflected_outside = cp.trace, cp.outside
+                reflection_width = 1
             hits = trace(
-                pr.trace_deep_reflected if deep_reflected else pr.trace_reflected,
-                pr.outside_deep_reflected if deep_reflected else pr.outside_reflected,
+                reflected_trace,
+                reflected_outside,
                 reflected_rays,
                 closest,
                 reflection_width,
                 start,
             )
             passes.append(hits.packets)
+        if cp is not None:  # the compact levels' colour and shadow statistics, added back
+            color = cp.merge_color(full_color, color, lanes)
+            lights = [cp.merge_kind(a, b, lanes) for a, b in zip(full_lights, lights, strict=True)]
         return _ChunkOut(color, tuple(traced), tuple(lights)), passes
 
     def run(self, output=None) -> RenderResult:
@@ -1098,6 +1281,7 @@ def prepare_render(
     camera_packets: bool | None = None,
     reflection_packets: bool | None = None,
     shadow_packets: bool | None = None,
+    compaction: bool | None = None,
     slots: int = 128,
     stats: bool = False,
     progress: bool | None = None,
@@ -1148,6 +1332,9 @@ def prepare_render(
     if reflection_packets is None:
         flat = scene.num_spheres * REFLECTION_PACKETS_SPHERES <= scene.num_primitives
         reflection_packets = bool(camera_packets) and few and flat
+    if compaction is None:
+        mirrors = bool(np.any(scene.materials.ks > 0))
+        compaction = width * height >= CAMERA_PACKETS_FROM and max_depth >= 2 and mirrors
     settings = RenderSettings(
         trace=acc.config,
         depth=int(max_depth),
@@ -1158,6 +1345,7 @@ def prepare_render(
         slots=int(slots),
         stats=bool(stats),
         progress=bool(sys.stderr.isatty() if progress is None else progress),
+        compact=bool(compaction),
     )
     return PreparedRender(
         scene, acc, build_seconds, width, height, settings, ambient, int(chunk_tiles)
@@ -1177,6 +1365,7 @@ def render(
     camera_packets: bool | None = None,
     reflection_packets: bool | None = None,
     shadow_packets: bool | None = None,
+    compaction: bool | None = None,
     slots: int = 128,
     stats: bool = False,
     progress: bool | None = None,
@@ -1213,6 +1402,14 @@ def render(
             render in 2.7 s instead of 3.5 s, while on scenes of many small primitives a
             tile's shadow rays diverge and packets lose (the sphereflake at size factor 4: 8.9 s
             against 6.4 s; benchmarks/RESULTS.md).
+        compaction: move the reflected rays of the first level whose rays all fit in a
+            chunk :data:`COMPACT_FRACTION` times smaller into one, where they and every
+            deeper level are shaded and traced (one by one) over fewer lanes; the picture
+            and the statistics are the same. The default, None, compacts from
+            :data:`CAMERA_PACKETS_FROM` pixels on, with ``max_depth`` at least 2 and some
+            material reflecting: at 1024x1024 the ships render in 1.80 s instead of 2.07 s,
+            the sphereflake 5.17 s instead of 5.53 s, for the compact chunk's programs'
+            compile (1.5-3.5 s cold, 0.4-0.8 s from the persistent cache).
         stats: count the per-ray traversal statistics (``result.stats``); without them
             (the default) the counters are left out of the compiled traversal, which then
             compiles about 10 % faster and runs up to 4 % faster, and ``result.stats`` is None
@@ -1247,6 +1444,7 @@ def render(
         camera_packets=camera_packets,
         reflection_packets=reflection_packets,
         shadow_packets=shadow_packets,
+        compaction=compaction,
         slots=slots,
         stats=stats,
         progress=progress,
