@@ -744,6 +744,11 @@ def _trace_single(
         prow = rows[pid]
         cols = row_columns(prow, triangles=triangles, spheres=spheres)
         th, _, _ = hit_row(cols, *o, *d, ray.tmin, s.best, triangles=triangles, spheres=spheres)
+        if spheres:
+            # Read by the new best and by the flag word: XLA-CPU would test twice (the
+            # sphereflake's compiled step 377 -> 340 ops, its frame 0.96-0.97x). With
+            # triangles only it lost (the tree's step 480 -> 381 ops, its frame 1.02-1.03x).
+            th = once(th)
         better = _bit(bits(testing & (th < s.best)), 0)
         best = jnp.where(better, th, s.best)
         prim = jnp.where(better, pid, s.prim)
