@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import jax
@@ -149,8 +150,8 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
         raise SceneError(f"unknown accel {accel!r}; choose one of {', '.join(ACCELS)}")
     n, tri = scene.num_primitives, scene.num_triangles
     _check_memory(scene, accel)
-    prims = pack_primitives(scene) if accel == "none" else pack_primitives(scene, SMALL_SCENE)
     if accel == "none":
+        prims = pack_primitives(scene)
         if params:
             raise TypeError(f"accel 'none' takes no parameters, got {sorted(params)}")
         stats = TreeStats(
@@ -169,10 +170,36 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
     builder = build_kd if accel == "kd" else build_bsp
     sph = n - tri
     rare = min(tri, sph)
-    if 0 < rare <= OUTSIDE_MAX and max(tri, sph) >= OUTSIDE_FROM:
+    outside = 0 < rare <= OUTSIDE_MAX and max(tri, sph) >= OUTSIDE_FROM
+    # The kinds in the tree: the more common one, or both.
+    kinds = (tri > sph, sph > tri) if outside else (tri > 0, n > tri)
+    # The primitive table is packed on a thread of its own while the tree builds (the
+    # builder leaves a core idle in its first levels and between them): the sphereflake's
+    # KD build 2.28-2.43 -> 2.16-2.18 s, the tree's 0.75-0.77 -> 0.72-0.76 s.
+    with ThreadPoolExecutor(1, thread_name_prefix="jaxrt-pack") as pool:
+        tables = pool.submit(_tables, scene, kinds)
+        return _build_tree(scene, accel, builder, params, outside, kinds, tables)
+
+
+def _tables(scene: Scene, kinds: tuple[bool, bool]):
+    """The primitive table of a tree's scene, and for a tree of one kind the columns of the
+    rows its test reads (else None)."""
+    prims = pack_primitives(scene, SMALL_SCENE)
+    if kinds[0] == kinds[1]:
+        return prims, None
+    return prims, narrow_rows(np.asarray(prims.rows), "triangles" if kinds[0] else "spheres")
+
+
+def _build_tree(scene: Scene, accel: str, builder, params, outside, kinds, tables) -> Accel:
+    """:func:`build` of a tree: ``kinds`` (triangles, spheres) are in it, ``outside``: the
+    rarer kind is left out; ``tables`` is the future of :func:`_tables`."""
+    n, tri = scene.num_primitives, scene.num_triangles
+    sph = n - tri
+    rare = min(tri, sph)
+    if outside:
         # The rarer kind stays outside the tree: build it over the other kind only
         if sph > tri:
-            outside, none = np.arange(tri), np.zeros((3, 3, 0))
+            ids, none = np.arange(tri), np.zeros((3, 3, 0))
             part = scene.replace(
                 tri_vertices=none, tri_normals=none, tri_smooth=[], tri_material=[]
             )
@@ -180,22 +207,22 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
             # The spheres' ids follow the triangles'
             arrays = dataclasses.replace(arrays, leaf_prims=arrays.leaf_prims + tri)
         else:
-            outside = np.arange(tri, n)
+            ids = np.arange(tri, n)
             part = scene.replace(sph_center=np.zeros((3, 0)), sph_radius=[], sph_material=[])
             arrays = builder(part, **params)
-        config = TraceConfig(False, stack_depth(arrays), tri > sph, sph > tri, outside=True)
+        config = TraceConfig(False, stack_depth(arrays), *kinds, outside=True)
         # Padded to a power of two with the last id again (testing it twice changes nothing),
         # so that such scenes share compiles.
-        outside = np.resize(outside, bucket_size(rare, 1))
-        outside[rare:] = outside[rare - 1]
-        narrow = _narrow(prims, config)
+        ids = np.resize(ids, bucket_size(rare, 1))
+        ids[rare:] = ids[rare - 1]
+        prims, narrow = tables.result()
         _check_device_memory(arrays, prims, narrow)
         start = time.perf_counter()
-        tree = freeze(arrays, SMALL_SCENE, outside, narrow)
+        tree = freeze(arrays, SMALL_SCENE, ids, narrow)
         return Accel(accel, prims, tree, arrays, _frozen_in(arrays.stats, start), config)
     arrays = builder(scene, **params)
-    config = TraceConfig(False, stack_depth(arrays), tri > 0, n > tri)
-    narrow = _narrow(prims, config)
+    config = TraceConfig(False, stack_depth(arrays), *kinds)
+    prims, narrow = tables.result()
     _check_device_memory(arrays, prims, narrow)
     start = time.perf_counter()
     tree = freeze(arrays, SMALL_SCENE, prim_rows=narrow)
@@ -248,13 +275,6 @@ def _check_device_memory(arrays: TreeArrays, prims: PrimTable, narrow) -> None:
         have=have,
         where="the device's",
     )
-
-
-def _narrow(prims: PrimTable, config: TraceConfig):
-    """For a tree of one kind, the columns of the rows its test reads; else None."""
-    if config.triangles == config.spheres:
-        return None
-    return narrow_rows(np.asarray(prims.rows), "triangles" if config.triangles else "spheres")
 
 
 def cast(

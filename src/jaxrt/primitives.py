@@ -100,7 +100,8 @@ def pack_primitives(scene, minimum: int = BRUTE_FORCE_BLOCK) -> PrimTable:
     it keeps the smallest; a tree only gathers the rows it names, so it may pad further)."""
     t, s = scene.num_triangles, scene.num_spheres
     n = bucket_size(t + s, minimum)
-    rows = np.zeros((n, ROW), np.float64)
+    # float32 rows, the values computed in float64 and rounded once as they are stored.
+    rows = np.zeros((n, ROW), np.float32)
     rows[:, 11] = KIND_PAD
     v = scene.tri_vertices
     rows[:t, 0:3] = v[0].T
@@ -118,7 +119,7 @@ def pack_primitives(scene, minimum: int = BRUTE_FORCE_BLOCK) -> PrimTable:
     material[:t] = scene.tri_material
     material[t : t + s] = scene.sph_material
     # jax.device_put, not jnp.asarray: the latter compiles a small program per new shape.
-    return PrimTable(*jax.device_put((rows.astype(np.float32), normals, material)))
+    return PrimTable(*jax.device_put((rows, normals, material)))
 
 
 #: The columns of a row that a tree of one kind keeps for its traversal (:func:`narrow_rows`):
