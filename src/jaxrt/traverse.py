@@ -23,7 +23,9 @@ node and tests one primitive, in that order.
 
 Every ``refill`` iterations, slots whose packet is finished write their results and load the
 next packets from the queue (persistent slots), so the long tail of a few slow packets does not
-keep the whole batch waiting.
+keep the whole batch waiting. Rays one by one that look for any hit (shadow rays) refill
+sooner, as soon as :data:`REFILL_FREE` of the lanes are free (and at least
+:data:`REFILL_MIN` iterations apart).
 
 Hits are accepted anywhere in the ray's global range ``(tmin, best)``, not only inside the
 current cell, and all cell decisions are conservative (intervals and boxes are grown by a
@@ -598,6 +600,19 @@ class _Lanes(NamedTuple):
 #: ``_Lanes.node`` of a finished lane.
 _DONE = -2
 
+#: Rays one by one with any-hit refill their free lanes as soon as one lane in
+#: ``REFILL_FREE`` is free, at least ``REFILL_MIN`` and at most ``refill`` iterations apart,
+#: instead of every ``refill`` (8) iterations: shadow rays are short (the tree's: 5.6 to 20.8
+#: iterations a ray, by light), and with a fixed period a finished lane waits ~4 iterations
+#: for its next ray. 1024x1024 frames, KD (2026-12-14): tree 0.94x, sphereflake 0.99-1.01x,
+#: ships 1.00x. Every
+#: ray so (closest-hit too): tree 0.93x but sphereflake 1.03x (its camera and reflected rays
+#: slower); a lane in 2 or 4, or at least 1, 3 or 4 iterations apart: no better on the
+#: tree's shadow rays; refilling every 4 iterations instead of 8 for all rays: the tree's
+#: shadow rays 0.98x, the sphereflake's frame 1.05x.
+REFILL_FREE = 3
+REFILL_MIN = 2
+
 
 def _descend(row, o, d, inv, t, once):
     """At interior nodes (packed rows, (S, NODE_WORDS)), the child a ray is in at ``t``:
@@ -811,8 +826,27 @@ def _trace_single(
         # kernel a tenth the size of an any() of booleans).
         return (jnp.max(loop.lanes.node) > _DONE) | (loop.next < queued)
 
-    def body(loop: _SingleLoop) -> _SingleLoop:
-        return lax.fori_loop(0, refill, step, load(loop))
+    if any_hit is False:
+
+        def body(loop: _SingleLoop) -> _SingleLoop:
+            return lax.fori_loop(0, refill, step, load(loop))
+
+    else:
+        # Refill when enough lanes are free (see REFILL_FREE); a closest-hit call of an
+        # executable that takes any-hit at run time keeps the fixed period.
+        free_enough = S // REFILL_FREE
+        if any_hit is not True:
+            free_enough = jnp.where(any_hit, free_enough, S + 1)
+
+        def stepping(c):
+            i, loop = c
+            free = jnp.sum((loop.lanes.node == _DONE).astype(i32))
+            wait = (free < free_enough) | (loop.next >= queued)
+            return (i < REFILL_MIN) | ((i < refill) & wait & (free < S))
+
+        def body(loop: _SingleLoop) -> _SingleLoop:
+            c = (jnp.asarray(0, i32), load(loop))
+            return lax.while_loop(stepping, lambda c: (c[0] + 1, step(c[0], c[1])), c)[1]
 
     state = lax.while_loop(cond, body, state)
     o = write(state)
