@@ -605,11 +605,10 @@ _DONE = -2
 #: instead of every ``refill`` (8) iterations: shadow rays are short (the tree's: 5.6 to 20.8
 #: iterations a ray, by light), and with a fixed period a finished lane waits ~4 iterations
 #: for its next ray. 1024x1024 frames, KD (2026-12-14): tree 0.94x, sphereflake 0.99-1.01x,
-#: ships 1.00x. Every
-#: ray so (closest-hit too): tree 0.93x but sphereflake 1.03x (its camera and reflected rays
-#: slower); a lane in 2 or 4, or at least 1, 3 or 4 iterations apart: no better on the
-#: tree's shadow rays; refilling every 4 iterations instead of 8 for all rays: the tree's
-#: shadow rays 0.98x, the sphereflake's frame 1.05x.
+#: ships 1.00x. Every ray so (closest-hit too): tree 0.93x but sphereflake 1.03x (its camera
+#: and reflected rays slower); a lane in 2 or 4, or at least 1, 3 or 4 iterations apart: no
+#: better on the tree's shadow rays; refilling every 4 iterations instead of 8 for all rays:
+#: the tree's shadow rays 0.98x, the sphereflake's frame 1.05x.
 REFILL_FREE = 3
 REFILL_MIN = 2
 
