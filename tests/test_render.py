@@ -508,19 +508,19 @@ def test_shadow_packets_by_default_where_each_primitive_has_many_pixels(shadow_s
     np.testing.assert_allclose(image[c, c], [0.2 * l2[2]] * 3, rtol=2e-4)
 
 
-def test_a_floor_outside_the_tree_renders_the_same_picture(monkeypatch):
-    """Many spheres on a two-triangle floor: with the floor left out of the tree (tested by
-    every ray first), camera, reflected and shadow rays, per ray and in packets, give the
-    picture of the tree that holds everything."""
-    from jaxrt import accel as accel_module
-
+def balls_on_a_mirror_floor(ball_ks: float = 0.0) -> Scene:
+    """Forty random balls (Ks ``ball_ks``) on a two-triangle floor that reflects (Ks 0.5),
+    two lights."""
     rng = np.random.default_rng(4)
     spheres = np.concatenate([rng.uniform(-2, 2, (40, 2)), rng.uniform(0.3, 1, (40, 1))], 1)
     spheres = np.concatenate([spheres, rng.uniform(0.2, 0.5, (40, 1))], 1)
     mats = Materials.concat(
-        [Materials.single((1, 1, 1), kd=0.5, ks=0.5), Materials.single((0.8, 0.4, 0.2), kd=0.7)]
+        [
+            Materials.single((1, 1, 1), kd=0.5, ks=0.5),
+            Materials.single((0.8, 0.4, 0.2), kd=0.7, ks=ball_ks),
+        ]
     )
-    scene = Scene.build(
+    return Scene.build(
         triangles=quad(0.0, 10),
         triangle_material=[0, 0],
         spheres=spheres,
@@ -530,6 +530,15 @@ def test_a_floor_outside_the_tree_renders_the_same_picture(monkeypatch):
         light_colors=[[0.7] * 3, [0.4] * 3],
         camera=camera([0, -7, 4], [0, 0, 0.5], up=(0, 0, 1)),
     )
+
+
+def test_a_floor_outside_the_tree_renders_the_same_picture(monkeypatch):
+    """Many spheres on a two-triangle floor: with the floor left out of the tree (tested by
+    every ray first), camera, reflected and shadow rays, per ray and in packets, give the
+    picture of the tree that holds everything."""
+    from jaxrt import accel as accel_module
+
+    scene = balls_on_a_mirror_floor()
     images = {}
     for outside in (True, False):
         monkeypatch.setattr(accel_module, "OUTSIDE_FROM", 16 if outside else 10**9)
@@ -815,25 +824,7 @@ def test_shadows_seen_in_a_mirror_are_traced_one_by_one_where_camera_hits_use_pa
 def mirror_floor():
     """Forty glossy balls on a mirror floor: nearly every camera hit reflects (level 1 too
     dense for the compact chunk), and a third of the pixels' rays reach level 2."""
-    rng = np.random.default_rng(4)
-    spheres = np.concatenate([rng.uniform(-2, 2, (40, 2)), rng.uniform(0.3, 1, (40, 1))], 1)
-    spheres = np.concatenate([spheres, rng.uniform(0.2, 0.5, (40, 1))], 1)
-    mats = Materials.concat(
-        [
-            Materials.single((1, 1, 1), kd=0.5, ks=0.5),
-            Materials.single((0.8, 0.4, 0.2), kd=0.7, ks=0.3),
-        ]
-    )
-    return Scene.build(
-        triangles=quad(0.0, 10),
-        triangle_material=[0, 0],
-        spheres=spheres,
-        sphere_material=[1] * 40,
-        materials=mats,
-        lights=[[0, 0, 10], [6, -4, 5]],
-        light_colors=[[0.7] * 3, [0.4] * 3],
-        camera=camera([0, -7, 4], [0, 0, 0.5], up=(0, 0, 1)),
-    )
+    return balls_on_a_mirror_floor(ball_ks=0.3)
 
 
 def _count_compactions(job) -> list:
