@@ -840,10 +840,10 @@ class PreparedRender:
         # The compact levels' chunk (COMPACT_FRACTION): its lanes per device, and its zeros.
         self._capacity = packets // self._n_dev // COMPACT_FRACTION * PACKET
         self._compact_zeros = None
+        self._compact_lanes = _lanes(1, self._capacity, settings.slots)
         if settings.compact and self._capacity:
             compact = self._capacity // PACKET * self._n_dev
             self._compact_zeros = _Zeros.make(compact, self._n_dev, settings.stats)
-            self._lanes["compact"] = _lanes(1, self._capacity, settings.slots)
 
     def compile(self) -> float:
         """Compile the render's programs, or find them compiled in this process (then ~0 s).
@@ -987,7 +987,7 @@ class PreparedRender:
             _compact_program(self._capacity, n), bounce, root
         )
         rays = Rays(*bounce.o, *bounce.d, tmin, zeros.far)
-        trace = _trace_program(s.trace, 1, self._lanes["compact"], None, s.stats, n)
+        trace = _trace_program(s.trace, 1, self._compact_lanes, None, s.stats, n)
         extra = (start,) + ((_prior_like(rays),) if s.trace.outside else ())
         programs["c_trace"], hits = _program_for(trace, tree, rows, rays, flag, *extra)
         if s.trace.outside:
@@ -1389,14 +1389,17 @@ def render(
             program, compiled once, traces every ray of the frame), and where a tile's rays
             meet many primitives they lose (the sphereflake at 1024x1024: 1.10 against 0.85 s).
         reflection_packets: trace the camera hits' reflected rays as 8x8 packets (True) or
-            one by one (False); the reflections' own reflected rays go one by one either way.
+            one by one (False); the reflections' own reflected rays go one by one (with
+            ``compaction``, a level too dense for the compact chunk goes like the camera
+            hits').
             The default, None, uses packets where shadow packets are the default too and at
             most one primitive in :data:`REFLECTION_PACKETS_SPHERES` is a sphere (rays off
             flat triangles stay as coherent as the camera rays; off spheres they diverge).
         shadow_packets: trace the camera hits' shadow rays as 8x8 packets (all from the
             light, through the camera rays' closest-hit traversal) or one by one; the
-            reflections' hits are sparse, and their shadow rays go one by one either way
-            (:data:`SHADOW_PACKETS_PIXELS`). The default, None, uses packets
+            reflections' hits are sparse, and their shadow rays go one by one (with
+            ``compaction``, a level too dense for the compact chunk goes like the camera
+            hits'; :data:`SHADOW_PACKETS_PIXELS`). The default, None, uses packets
             when camera rays are in packets and the image has at least
             :data:`SHADOW_PACKETS_PIXELS` (1024) pixels per primitive: the ships at 1024x1024
             render in 2.7 s instead of 3.5 s, while on scenes of many small primitives a
