@@ -161,27 +161,38 @@ def test_lanes_small(tmp_path):
 
 def test_frame_profile_quick(tmp_path, cache_dir):
     """Every program a render runs is timed: the traversals and the shading programs appear
-    with their calls (balls: camera rays, 3 reflection levels, 3 lights per level)."""
+    with their calls (balls: camera rays, 3 reflection levels, 3 lights per level), those of
+    the compact levels too (quick mode turns them on)."""
     _run("benchmarks.frame_profile", tmp_path, cache_dir)
     data = json.loads((tmp_path / "frame-profile.json").read_text())
     (scene,) = data["scenes"]
     progs = {p["program"]: p for p in scene["programs"]}
+    calls = lambda name: progs.get(name, {"calls": 0})["calls"]  # noqa: E731
     assert {"primary", "trace_primary", "hit", "shade", "light", "composite"} <= set(progs)
     assert progs["primary"]["calls"] == 1 and progs["trace_primary"]["calls"] == 1
-    levels = progs["shade"]["calls"]
-    assert 1 <= levels <= 4 and progs["composite"]["calls"] == levels
-    assert progs["light"]["calls"] == 3 * levels  # the sphereflake's 3 lights
-    assert progs["trace_shadow"]["calls"] == 3 * levels
+    # The sphereflake's deep levels fit a compact chunk: moved there once, shaded there
+    assert calls("compact") == 1 and calls("compact_shade") >= 1
+    full = progs["shade"]["calls"]
+    levels = full + calls("compact_shade")
+    assert 2 <= levels <= 4 and calls("hit") == full and calls("compact_hit") == levels - full
+    assert progs["composite"]["calls"] + calls("compact_composite") == levels
+    assert calls("light") == 3 * full and calls("compact_light") == 3 * (levels - full)
+    assert calls("trace_shadow") == 3 * full
+    assert calls("compact_trace_shadow") == 3 * (levels - full)
+    # The compact chunk's reflections: the level moved there and each deeper one
+    assert calls("compact_trace_reflected") == levels - full
     assert all(_positive(p["seconds"]) for p in progs.values())
     # Each program's seconds split by level: the camera rays at level 0 only, a level's
     # reflected rays at that level (traced at the end of the one before), shading at each.
     for p in progs.values():
         assert len(p["levels"]) == levels and sum(p["levels"]) == pytest.approx(p["seconds"])
     assert progs["trace_primary"]["levels"][1:] == [0.0] * (levels - 1)
-    assert all(x > 0 for x in progs["shade"]["levels"])
-    if levels > 1:
+    assert all(x > 0 for x in progs["shade"]["levels"][:full])
+    assert all(x > 0 for x in progs["compact_shade"]["levels"][full:])
+    assert progs["compact_trace_reflected"]["levels"][:full] == [0.0] * full
+    if full > 1:
         assert progs["trace_reflected"]["levels"][0] == 0.0
-        assert all(x > 0 for x in progs["trace_reflected"]["levels"][1:])
+        assert all(x > 0 for x in progs["trace_reflected"]["levels"][1:full])
     assert sum(p["share"] for p in progs.values()) == pytest.approx(1.0)
     assert _positive(scene["execute"]) and _positive(scene["waited"])
     assert (tmp_path / "frame-profile.md").stat().st_size > 0
