@@ -18,8 +18,9 @@ leaf along the leaves' *ropes* (the node beyond each face of a leaf's box, see
 from that face's rope to the leaf it is in there. Leaves come front to back along the ray, so
 a closest-hit ray ends as soon as the next cell starts beyond its best hit. A ray from a
 point whose leaf is known (:func:`locate`, one descent per point shared by all the rays from
-it) starts there instead of at the root. Each iteration leaves a finished leaf, visits one
-node and tests one primitive, in that order.
+it) starts there instead of at the root. Each iteration leaves a finished leaf, visits up to
+:data:`DESCENTS` nodes on the way down (an interior node, then the child the ray is in) and
+tests one primitive, in that order.
 
 Every ``refill`` iterations, slots whose packet is finished write their results and load the
 next packets from the queue (persistent slots), so the long tail of a few slow packets does not
@@ -612,6 +613,16 @@ _DONE = -2
 REFILL_FREE = 3
 REFILL_MIN = 2
 
+#: Nodes a ray one by one visits per iteration on its way down from a rope (or the root): an
+#: interior node's child is visited in the same iteration (its axis, split and child are
+#: gathered, three words of the packed row, then the whole row of the node it goes to). The
+#: KD trees' iterations per ray: tree camera rays 28.6 -> 20.4, sphereflake 31.0 -> 19.2, for
+#: ~30 % more work per iteration (the step's compiled ops 393 -> 462 on the sphereflake).
+#: In-process A/B on 512x512 rays (medians of 10, 2026-12-18): sphereflake camera 0.86x,
+#: shadow 0.86x; tree 0.73x (noisy), shadow 0.85x. Three nodes per iteration: 15-20 % fewer
+#: iterations again but no faster (0.90-1.06x, noise).
+DESCENTS = 2
+
 
 def _descend(row, o, d, inv, t, once):
     """At interior nodes (packed rows, (S, NODE_WORDS)), the child a ray is in at ``t``:
@@ -631,6 +642,15 @@ def _descend(row, o, d, inv, t, once):
     crossed = moving & (once(ts + slack) < t)
     near_left = (da > 0.0) | (~moving & (oa <= split))
     return ax != LEAF, jnp.where(near_left != crossed, child, child + 1)
+
+
+def _head(nodes, at):
+    """The first words of the packed rows ``at`` (axis, split, child), (S, 3): the gather
+    costs by the element, and a descent needs no more of the row."""
+    dims = lax.GatherDimensionNumbers(
+        offset_dims=(1,), collapsed_slice_dims=(0,), start_index_map=(0,)
+    )
+    return lax.gather(nodes, at[:, None], dims, (1, 3), mode=lax.GatherScatterMode.CLIP)
 
 
 def _leave(row, o, d, inv):
@@ -739,14 +759,22 @@ def _trace_single(
         finished, following, at_node = _bit(word, 0), _bit(word, 1), _bit(word, 2)
         node = once(jnp.where(following, s.rope, s.node), num_nodes)
         t_in = jnp.where(following, s.t_out, s.t_in)
-        # Visit the node: descend an interior node to the child the ray is in, or enter a
-        # leaf and find where the ray leaves it.
+        # Visit the node: at an interior node go down to the child the ray is in, and visit
+        # that one in the same step (descend it too, or enter it and find where the ray
+        # leaves it).
+        descents = []
+        for _ in range(DESCENTS - 1):
+            inner, down = _descend(_head(tree.nodes, jnp.clip(node, 0)), o, d, inv, t_in, once)
+            deeper = at_node & inner
+            node = once(jnp.where(deeper, down, node), num_nodes)
+            descents.append(deeper)
         row = tree.nodes[jnp.clip(node, 0)]
         inner, down = _descend(row, o, d, inv, t_in, once)
         t_exit, rope = _leave(row, o, d, inv)
         count = row[:, 3]
-        word = bits(at_node & inner, at_node & ~inner)
+        word = bits(at_node & inner, at_node & ~inner, *descents)
         interior, entering = _bit(word, 0), _bit(word, 1)
+        descents = [_bit(word, 2 + k) for k in range(len(descents))]
         node = jnp.where(interior, down, jnp.where(entering, -1, node))
         cur = once(jnp.where(entering, row[:, 2], s.cur), n_refs)
         end = jnp.where(entering, row[:, 2] + count, s.end)
@@ -777,7 +805,7 @@ def _trace_single(
         c = s.stats
         if counters:
             c = Counters(
-                interior=c.interior + i(interior),
+                interior=c.interior + sum(map(i, descents)) + i(interior),
                 leaves=c.leaves + i(entering),
                 tests=c.tests + i(testing),
                 iterations=c.iterations + i(live),
