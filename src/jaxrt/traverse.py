@@ -617,10 +617,11 @@ REFILL_MIN = 2
 #: interior node's child is visited in the same iteration (its axis, split and child are
 #: gathered, three words of the packed row, then the whole row of the node it goes to). The
 #: KD trees' iterations per ray: tree camera rays 28.6 -> 20.4, sphereflake 31.0 -> 19.2, for
-#: ~30 % more work per iteration (the step's compiled ops 393 -> 462 on the sphereflake).
+#: 30-40 % more time per iteration (the step's compiled ops 393 -> 462 on the sphereflake).
 #: In-process A/B on 512x512 rays (medians of 10, 2026-12-18): sphereflake camera 0.86x,
 #: shadow 0.86x; tree 0.73x (noisy), shadow 0.85x. Three nodes per iteration: 15-20 % fewer
-#: iterations again but no faster (0.90-1.06x, noise).
+#: iterations again but no faster (0.90-1.06x, noise). 1024x1024 frames: sphereflake 0.92x,
+#: ships 0.94x, tree 1.00x (its shadow rays start in their point's leaf); BSP tree 0.80x.
 DESCENTS = 2
 
 
