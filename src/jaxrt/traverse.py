@@ -626,7 +626,8 @@ DESCENTS = 2
 
 
 def _descend(row, o, d, inv, t, once):
-    """At interior nodes (packed rows, (S, NODE_WORDS)), the child a ray is in at ``t``:
+    """At interior nodes (packed rows, (S, NODE_WORDS), or their first three words as
+    :func:`_head` gathers them), the child a ray is in at ``t``:
     (whether the node is interior, that child). Conservative: a ray that meets the split
     plane within a few ulps of ``t`` goes to the child it comes from (it then leaves it by
     the split face: a step more, never a skipped cell); a ray parallel to the plane, by its
