@@ -237,45 +237,52 @@ def node_ropes(tree: TreeArrays, boxes=None) -> Int[np.ndarray, "N 6"]:
     ``boxes``: :func:`node_boxes` of the tree, if already computed.
     """
     n = tree.num_nodes
-    box = node_boxes(tree) if boxes is None else np.asarray(boxes)
-    axis, child32 = np.asarray(tree.axis), np.asarray(tree.child, np.int32)
-    split = np.asarray(tree.split, np.float32)  # (boxes and splits are float32 values)
+    box = node_boxes(tree) if boxes is None else np.asarray(boxes, np.float32)
+    axis = np.asarray(tree.axis)
     ropes = np.full((n, 6), -1, np.int32)
     # Walk down level by level: a child keeps its parent's ropes, except the one on the
-    # split face, which is its sibling.
+    # split face, which is its sibling. (A row copied as one 24-byte item: 2.5x faster than
+    # six int32 columns on the sphereflake's 1 M nodes.)
+    rows, flat = ropes.view(np.dtype((np.void, 24))).reshape(n), ropes.reshape(-1)
     for inner, ax, left in _interior_levels(tree):
         right = left + 1
-        ropes[left] = ropes[inner]
-        ropes[right] = ropes[inner]
-        ropes[left, 2 * ax + 1] = right
-        ropes[right, 2 * ax] = left
+        parents = rows[inner]
+        rows[left] = parents
+        rows[right] = parents
+        flat[left * 6 + 2 * ax + 1] = right
+        flat[right * 6 + 2 * ax] = left
     # Push each leaf's ropes down the subtree they point to while one child holds the whole
     # face: the child next to the face where the split is parallel to it, the side the face
     # lies in where the split cuts across its plane but not across the face.
     leaves = np.flatnonzero(axis == LEAF)
-    leaf_box = box[leaves].reshape(-1)  # the leaves' boxes, row by row
-    axis8 = axis.astype(np.int8)
+    # Per leaf and axis its box's lo and hi side by side, and per node its child, axis and
+    # split in one int64 word: one gather each per step down (on the sphereflake's 0.5 M
+    # leaves the six faces' walks take 0.35 -> 0.19 s on one thread).
+    leaf_box = box[leaves]
+    sides = np.stack([leaf_box[:, :3], leaf_box[:, 3:]], axis=2).view(np.int64).reshape(-1)
+    head = np.asarray(tree.child, np.int64) << 2 | axis
+    head = head << 32 | np.asarray(tree.split, np.float32).view(np.uint32)
 
     def push_down(face):
         """The face's rope of every leaf, pushed down (NumPy releases the GIL: two threads)."""
         fa, side = face // 2, face % 2
         final = ropes[leaves, face]
-        at = np.flatnonzero(final >= 0).astype(np.int32)  # positions in ``leaves`` going down
+        at = np.flatnonzero(final >= 0)  # positions in ``leaves`` going down
         rope = final[at]
+        at = at.astype(np.int32)
         while at.size:
-            ax = axis8[rope]
-            inner = ax != LEAF
-            at, rope, ax = at[inner], rope[inner], ax[inner]
-            if not at.size:
-                break
-            s, c = split[rope], child32[rope]
-            base = at * 6 + ax
-            lo, hi = leaf_box[base], leaf_box[base + 3]
+            word = head[rope]
+            high = (word >> 32).astype(np.int32)
+            ax = high & 3
+            s = word.astype(np.uint32).view(np.float32)
+            # The leaf's lo and hi on the node's axis (a leaf's: any axis, not read).
+            lo_hi = sides[at * 3 + np.minimum(ax, 2)].view(np.float32)
+            lo, hi = lo_hi[0::2], lo_hi[1::2]
             # The hi face looks into the left child, the lo face into the right one.
             parallel = ax == fa
             left = np.where(parallel, side == 1, hi <= s)
-            keep = parallel | left | (lo >= s)
-            at, rope = at[keep], c[keep] + ~left[keep]
+            keep = np.flatnonzero((ax != LEAF) & (parallel | left | (lo >= s)))
+            at, rope = at[keep], (high[keep] >> 2) + ~left[keep]
             final[at] = rope
         return final
 
