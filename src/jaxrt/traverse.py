@@ -589,8 +589,7 @@ class _Lanes(NamedTuple):
     end: jax.Array  # end of the current leaf
     best: jax.Array
     prim: jax.Array
-    steps: jax.Array | None  # None without counters
-    stats: Counters | None
+    stats: Counters | None  # None without counters (a lane's steps are its iterations)
 
     @property
     def done(self):
@@ -678,7 +677,22 @@ class _SingleLoop(NamedTuple):
     lanes: _Lanes
     next: jax.Array
     idle: jax.Array
-    out: _Outputs
+    out: jax.Array  # (P, _OUT_WORDS) int32: a row per ray, see _single_outputs
+
+
+#: Words of a per-ray result row: t's float32 bits, prim, then the counters if counted. The
+#: loop writes a finished lane's row with one scatter (refills are frequent for shadow rays,
+#: and one scatter per output cost ~12 us per 4096 lanes each).
+_T, _PRIM, _STATS = 0, 1, 2
+
+
+def _single_outputs(num_rays: int, counters: bool) -> jax.Array:
+    """The per-ray loop's result rows before any is written: misses."""
+    i32 = jnp.int32
+    inf = lax.bitcast_convert_type(jnp.float32(jnp.inf), i32)
+    first = jnp.stack([inf, jnp.asarray(-1, i32)])
+    words = _STATS + (len(COUNTERS) if counters else 0)
+    return jnp.zeros((num_rays, words), i32).at[:, :_STATS].set(first)
 
 
 def _trace_single(
@@ -710,9 +724,12 @@ def _trace_single(
     first = jnp.zeros((P,), i32) if start is None else jnp.maximum(start.reshape(-1), 0)
     queue, queued = _queue((flat.tmin < flat.tmax) & (lo0 <= hi0))
 
-    def write(loop: _SingleLoop) -> _Outputs:
+    def write(loop: _SingleLoop) -> jax.Array:
+        """The result rows with the finished lanes' rows written (an empty lane's: dropped)."""
         s = loop.lanes
-        return _write(loop.out, s.done, s.ray_id, s.best, s.prim, s.stats, s.steps)
+        t = lax.bitcast_convert_type(jnp.where(s.prim >= 0, s.best, jnp.inf), i32)
+        row = jnp.stack([t, s.prim, *(s.stats if counters else ())], axis=1)
+        return loop.out.at[jnp.where(s.done, s.ray_id, P)].set(row, mode="drop")
 
     def load(loop: _SingleLoop) -> _SingleLoop:
         """Write finished lanes' results, then give free lanes the next rays of the queue."""
@@ -722,21 +739,24 @@ def _trace_single(
         rid, gets, nxt = _assign(free, loop.next, queue, queued, s.ray_id)
         src = jnp.clip(rid, 0, P - 1)
         ray = Rays(*(jnp.where(gets, c[src], old) for c, old in zip(flat, s.ray, strict=True)))
-        inv = tuple(jnp.where(gets, c[src], old) for c, old in zip(inv3, s.inv, strict=True))
+        # The reciprocals and the root box entry again, from the ray (the same values bit for
+        # bit, and four gathers fewer per refill: shadow rays 0.92-0.97x in an A/B).
+        d = (ray.dx, ray.dy, ray.dz)
+        inv = tuple(_inv(c) for c in d)
+        lo, _ = _clip_box(root_box, (ray.ox, ray.oy, ray.oz), d, inv, ray.tmin, ray.tmax)
         zero = jnp.zeros((S,), i32)
         lanes = _Lanes(
             ray_id=rid,
             ray=ray,
             inv=inv,
             node=jnp.where(gets, first[src], s.node),
-            t_in=jnp.where(gets, lo0[src], s.t_in),
+            t_in=jnp.where(gets, lo, s.t_in),
             t_out=s.t_out,
             rope=s.rope,
             cur=jnp.where(gets, 0, s.cur),
             end=jnp.where(gets, 0, s.end),
             best=jnp.where(gets, ray.tmax, s.best),
             prim=jnp.where(gets, -1, s.prim),
-            steps=jnp.where(gets, 0, s.steps) if counters else None,
             stats=Counters(*(jnp.where(gets, zero, c) for c in s.stats)) if counters else None,
         )
         return _SingleLoop(lanes, nxt, loop.idle, out)
@@ -821,7 +841,6 @@ def _trace_single(
             end=end,
             best=best,
             prim=prim,
-            steps=s.steps + i(live) if counters else None,
             stats=c,
         )
         idle = loop.idle + jnp.sum(i(s.done)) if counters else loop.idle
@@ -842,12 +861,11 @@ def _trace_single(
             end=zi,
             best=zf,
             prim=zi - 1,
-            steps=zi if counters else None,
             stats=Counters(*(zi for _ in COUNTERS)) if counters else None,
         ),
         next=jnp.asarray(0, i32),
         idle=jnp.asarray(0, i32),
-        out=_no_outputs((P,), counters),
+        out=_single_outputs(P, counters),
     )
 
     def cond(loop: _SingleLoop):
@@ -878,12 +896,12 @@ def _trace_single(
             return lax.while_loop(stepping, lambda c: (c[0] + 1, step(c[0], c[1])), c)[1]
 
     state = lax.while_loop(cond, body, state)
-    o = write(state)
-    col = lambda a: a[:, None]  # noqa: E731
+    out = write(state)
+    stats = Counters(*(out[:, _STATS + k] for k in range(len(COUNTERS)))) if counters else None
     return TraceResult(
-        col(o.t),
-        col(o.prim),
-        Counters(*map(col, o.stats)) if counters else None,
-        o.steps if counters else jnp.zeros((P,), i32),
+        lax.bitcast_convert_type(out[:, _T:_PRIM], f32),
+        out[:, _PRIM : _PRIM + 1],
+        Counters(*(c[:, None] for c in stats)) if counters else None,
+        stats.iterations if counters else jnp.zeros((P,), i32),
         state.idle,
     )
