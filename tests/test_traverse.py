@@ -219,6 +219,19 @@ def test_a_tree_of_one_kind_gathers_only_the_columns_its_test_reads():
         o = rng.uniform(-2, 2, (N_RAYS, 3))
         d = rng.normal(size=(N_RAYS, 3))
         check_closest(scene, o, d, jaxrt.intersect(tree, o, d))
+        # Triangles only: the same rows in leaf order too, each with its id's bits last.
+        leaf_rows = np.asarray(tree.tree.leaf_rows)
+        if "spheres" in kw:
+            assert leaf_rows.size == 0
+            continue
+        refs = tree.arrays.leaf_prims
+        assert leaf_rows.shape == (np.asarray(tree.tree.leaf_prims).shape[0], columns + 1)
+        np.testing.assert_array_equal(leaf_rows[: refs.size, -1].view(np.int32), refs)
+        np.testing.assert_array_equal(
+            leaf_rows[: refs.size, :-1], np.asarray(tree.tree.prim_rows)[refs]
+        )
+        shadow = jaxrt.intersect(tree, o, d, any_hit=True, t_max=np.full(N_RAYS, 2.0))
+        check_any_hit(scene, o, d, shadow, t_max=np.full(N_RAYS, 2.0))
 
 
 def test_intersect_under_the_public_api_returns_numpy_per_ray():

@@ -64,10 +64,10 @@ ROW_BYTES = 224
 TREE_BYTES = {"kd": 680, "bsp": 260, "none": 0}
 
 #: On the device, per padded node of a frozen tree (axis, split, child, count, a float32 box
-#: and the packed node row), per padded leaf reference, and per padded primitive row (the row,
-#: the vertex normals and the material), as :func:`jaxrt.tree.freeze` and
+#: and the packed node row of 16 words), per padded leaf reference, and per padded primitive
+#: row (the row, the vertex normals and the material), as :func:`jaxrt.tree.freeze` and
 #: :func:`jaxrt.primitives.pack_primitives` lay them out.
-DEVICE_NODE_BYTES = 56
+DEVICE_NODE_BYTES = 104
 DEVICE_REFERENCE_BYTES = 4
 DEVICE_ROW_BYTES = 88
 
@@ -140,17 +140,21 @@ def build_bytes(kind: str, primitives: int, scene_bytes: int) -> int:
     return int(scene_bytes + MARGIN * work)
 
 
-def frozen_bytes(nodes: int, references: int, rows: int, narrow_columns: int = 0) -> int:
+def frozen_bytes(
+    nodes: int, references: int, rows: int, narrow_columns: int = 0, leaf_columns: int = 0
+) -> int:
     """Device bytes of a frozen tree and its primitive table, from their padded sizes.
 
     Arguments:
         nodes, references: the tree's node and leaf reference counts (padded here).
         rows: the primitive table's rows (already padded).
         narrow_columns: float32 columns per row of a one-kind tree's narrow rows, else 0.
+        leaf_columns: float32 columns per reference of the tree's rows in leaf order
+            (``FrozenTree.leaf_rows``), else 0.
     """
     return (
         DEVICE_NODE_BYTES * _bucket(nodes)
-        + DEVICE_REFERENCE_BYTES * _bucket(references)
+        + (DEVICE_REFERENCE_BYTES + 4 * leaf_columns) * _bucket(references)
         + (DEVICE_ROW_BYTES + 4 * narrow_columns) * rows
     )
 

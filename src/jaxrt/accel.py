@@ -216,17 +216,25 @@ def _build_tree(scene: Scene, accel: str, builder, params, outside, kinds, table
         ids = np.resize(ids, bucket_size(rare, 1))
         ids[rare:] = ids[rare - 1]
         prims, narrow = tables.result()
-        _check_device_memory(arrays, prims, narrow)
+        _check_device_memory(arrays, prims, narrow, _leaf_rows(kinds))
         start = time.perf_counter()
-        tree = freeze(arrays, SMALL_SCENE, ids, narrow)
+        tree = freeze(arrays, SMALL_SCENE, ids, narrow, _leaf_rows(kinds))
         return Accel(accel, prims, tree, arrays, _frozen_in(arrays.stats, start), config)
     arrays = builder(scene, **params)
     config = TraceConfig(False, stack_depth(arrays), *kinds)
     prims, narrow = tables.result()
-    _check_device_memory(arrays, prims, narrow)
+    _check_device_memory(arrays, prims, narrow, _leaf_rows(kinds))
     start = time.perf_counter()
-    tree = freeze(arrays, SMALL_SCENE, prim_rows=narrow)
+    tree = freeze(arrays, SMALL_SCENE, prim_rows=narrow, leaf_rows=_leaf_rows(kinds))
     return Accel(accel, prims, tree, arrays, _frozen_in(arrays.stats, start), config)
+
+
+def _leaf_rows(kinds: tuple[bool, bool]) -> bool:
+    """Whether a tree of these kinds (triangles, spheres) keeps its rows in leaf order too
+    (``FrozenTree.leaf_rows``): a tree of triangles only. Rays one by one through the tree
+    (1024x1024, KD, 2026-12-18): shadow passes 0.93-0.955x, frames 0.96-0.97x; through the
+    sphereflake's spheres (2.7 references per sphere) 1.01-1.05x, so not there."""
+    return kinds == (True, False)
 
 
 def _frozen_in(stats: TreeStats, start: float) -> TreeStats:
@@ -255,7 +263,7 @@ def _check_memory(scene: Scene, accel: str) -> None:
     )
 
 
-def _check_device_memory(arrays: TreeArrays, prims: PrimTable, narrow) -> None:
+def _check_device_memory(arrays: TreeArrays, prims: PrimTable, narrow, leaf_rows) -> None:
     """Refuse a frozen tree and primitive table larger than the accelerator's memory (none is
     checked on the CPU, whose arrays :func:`_check_memory` counted)."""
     have = _memory.device_memory()
@@ -266,6 +274,7 @@ def _check_device_memory(arrays: TreeArrays, prims: PrimTable, narrow) -> None:
         max(arrays.leaf_prims.shape[0], SMALL_SCENE),
         prims.rows.shape[0],
         0 if narrow is None else narrow.shape[1],
+        leaf_columns=narrow.shape[1] + 1 if leaf_rows else 0,
     )
     _memory.check(
         need,

@@ -802,16 +802,26 @@ def _trace_single(
         end = jnp.where(entering, row[:, 2] + count, s.end)
         t_out = jnp.where(entering, jnp.maximum(t_exit, t_in), s.t_out)
         rope = jnp.where(entering, rope, s.rope)
-        # Test one primitive of the current leaf.
+        # Test one primitive of the current leaf: its row, and its id, from the tree's rows in
+        # leaf order where it keeps them (a tree of triangles), else by id from the table.
         testing = active & ~finished & (cur < end)
-        pid = tree.leaf_prims[jnp.clip(cur, 0, n_refs - 1)]
-        prow = rows[pid]
+        ref = jnp.clip(cur, 0, n_refs - 1)
+        by_leaf = tree.leaf_rows.size > 0
+        if by_leaf:
+            got = tree.leaf_rows[ref]
+            pid, prow = lax.bitcast_convert_type(got[:, -1], i32), got[:, :-1]
+        else:
+            pid = tree.leaf_prims[ref]
+            prow = rows[pid]
         cols = row_columns(prow, triangles=triangles, spheres=spheres)
         th, _, _ = hit_row(cols, *o, *d, ray.tmin, s.best, triangles=triangles, spheres=spheres)
-        if spheres:
+        if spheres or by_leaf:
             # Read by the new best and by the flag word: XLA-CPU would test twice (the
-            # sphereflake's compiled step 377 -> 340 ops, its frame 0.96-0.97x). With
-            # triangles only it lost (the tree's step 480 -> 381 ops, its frame 1.02-1.03x).
+            # sphereflake's compiled step 377 -> 340 ops, its frame 0.96-0.97x). A gather that
+            # one fusion alone reads is fused into it, each column read then a gather of its
+            # own: with rows by id a triangle test computed once lost so (the tree's frame
+            # 1.02-1.03x); the leaf rows' id column is read apart, so their gather stays
+            # whole (the tree's shadow passes 0.93-0.955x).
             th = once(th)
         better = _bit(bits(testing & (th < s.best)), 0)
         best = jnp.where(better, th, s.best)

@@ -120,6 +120,9 @@ class FrozenTree(NamedTuple):
     nodes: Int[Array, "N 16"]  # the same nodes packed for one gather: see pack_nodes
     outside: Int[Array, " K"]  # primitives every ray tests besides the tree (K may be 0)
     prim_rows: Float[Array, "P C"]  # a tree of one kind: the rows its test reads (else 0 x 0)
+    #: A tree of triangles: those rows in leaf order (as ``leaf_prims`` lists them), each with
+    #: its primitive id's bits as a last column (else 0 x 0): see :func:`freeze`.
+    leaf_rows: Float[Array, "R D"]
 
 
 #: Words of a packed node (:func:`pack_nodes`): flags, split, child, count, the box (lo x,
@@ -147,13 +150,18 @@ def stack_depth(tree: TreeArrays) -> int:
     return bucket_size(tree.stats.depth + 2, 32)
 
 
-def freeze(tree: TreeArrays, minimum: int = 1024, outside=(), prim_rows=None) -> FrozenTree:
+def freeze(
+    tree: TreeArrays, minimum: int = 1024, outside=(), prim_rows=None, leaf_rows: bool = False
+) -> FrozenTree:
     """Pad a NumPy tree to bucket sizes (powers of two, at least ``minimum`` nodes and leaf
     references) and move it to the device; ``outside``: the ids of primitives left out of the
     tree, which every ray tests besides it; ``prim_rows``: for a tree of one kind, the columns
     of the primitive rows that its test reads (by primitive id), which the traversal gathers
-    instead of whole rows."""
+    instead of whole rows; ``leaf_rows``: also lay those rows out in leaf order, with their
+    ids (``FrozenTree.leaf_rows``), which rays traced one by one read with one gather per
+    test instead of two (used for trees of triangles: see :mod:`jaxrt.traverse`)."""
     n, r = tree.num_nodes, tree.leaf_prims.shape[0]
+    f32 = np.float32
     # Small trees all pad to the same sizes, so they share one compiled traversal.
     nb, rb = bucket_size(n, minimum), bucket_size(r, minimum)
 
@@ -192,7 +200,22 @@ def freeze(tree: TreeArrays, minimum: int = 1024, outside=(), prim_rows=None) ->
         prim_rows=jax.device_put(
             np.zeros((0, 0), np.float32) if prim_rows is None else np.asarray(prim_rows, np.float32)
         ),
+        leaf_rows=jax.device_put(
+            _leaf_rows(tree.leaf_prims, rb, prim_rows) if leaf_rows else np.zeros((0, 0), f32)
+        ),
     )
+
+
+def _leaf_rows(leaf_prims, size: int, prim_rows) -> Float[np.ndarray, "R D"]:
+    """``prim_rows`` (by primitive id) in the order of ``leaf_prims``, padded to ``size``
+    rows (with the row of id 0), each with its id's int32 bits as a last column."""
+    if prim_rows is None:
+        raise ValueError("leaf rows need the tree's prim_rows")
+    rows = np.asarray(prim_rows, np.float32)
+    own = np.arange(rows.shape[0], dtype=np.int32).view(np.float32)[:, None]
+    ids = np.zeros(size, np.int32)
+    ids[: leaf_prims.shape[0]] = leaf_prims
+    return np.take(np.concatenate([rows, own], axis=1), ids, axis=0)
 
 
 def _interior_levels(tree: TreeArrays):
