@@ -196,3 +196,23 @@ def test_frame_profile_quick(tmp_path, cache_dir):
     assert sum(p["share"] for p in progs.values()) == pytest.approx(1.0)
     assert _positive(scene["execute"]) and _positive(scene["waited"])
     assert (tmp_path / "frame-profile.md").stat().st_size > 0
+
+
+def test_thunk_profile_small(tmp_path):
+    """The profiler's trace is read back kernel by kernel: the traversal's gathers appear, each
+    kernel with its calls, and the loop step's kernels run more often than any refill's."""
+    cmd = [sys.executable, "-m", "benchmarks.thunk_profile", "--scene", "ships", "--size", "32"]
+    cmd += ["--rays", "shadow", "--out", str(tmp_path)]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    data = json.loads((tmp_path / "thunks-ships-shadow.json").read_text())
+    kernels = data["kernels"]
+    assert kernels and data["count"] > 0 and _positive(data["wall"])
+    assert all(k["calls"] >= 1 and k["ms"] >= 0 for k in kernels)
+    assert any("gather" in k["name"] for k in kernels)
+    # Calls of a loop step's kernels: at least the refill's (a refill comes every few steps).
+    scatter = max(k["calls"] for k in kernels if "scatter" in k["name"])
+    gather = max(k["calls"] for k in kernels if "gather" in k["name"])
+    assert gather >= scatter >= 1
+    assert sum(data["ms_by_calls"].values()) >= sum(k["ms"] for k in kernels) * (1 - 1e-9)
+    assert (tmp_path / "thunks-ships-shadow.md").stat().st_size > 0
