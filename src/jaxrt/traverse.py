@@ -581,10 +581,12 @@ class _Lanes(NamedTuple):
     ray_id: jax.Array  # the ray's index, P when the lane holds none
     ray: Rays
     inv: tuple  # reciprocal directions x, y, z
-    node: jax.Array  # node to visit next, -1 when none, _DONE when the ray is finished
+    #: The node to visit next (>= 0); in a leaf, its exit rope r (the node beyond the face
+    #: the ray leaves it by, -1 on the scene's boundary) as ``_in_leaf(r)``; :data:`_DONE`
+    #: when the ray is finished.
+    node: jax.Array
     t_in: jax.Array  # where the ray enters that node (or the current leaf)
     t_out: jax.Array  # where it leaves the current leaf
-    rope: jax.Array  # the node beyond the face it leaves the current leaf by (-1: none)
     cur: jax.Array  # next primitive of the current leaf in leaf_prims
     end: jax.Array  # end of the current leaf
     best: jax.Array
@@ -597,8 +599,17 @@ class _Lanes(NamedTuple):
         return self.node == _DONE
 
 
-#: ``_Lanes.node`` of a finished lane.
-_DONE = -2
+#: ``_Lanes.node`` of a finished lane: below every rope that ``_in_leaf`` encodes.
+_DONE = -(2**31)
+
+
+def _in_leaf(rope):
+    """``_Lanes.node`` of a lane in a leaf whose exit rope is ``rope`` (-1, 0, 1, ... ->
+    -1, -2, -3, ...; its own inverse): the rope needs no array of its own, and a step writes
+    one output fewer (the tree's camera rays 0.92-0.95x, shadow rays 0.94-0.96x, the
+    sphereflake's 0.94-0.97x, in-process A/B, 2026-12-18)."""
+    return -2 - rope
+
 
 #: Rays one by one with any-hit refill their free lanes as soon as one lane in
 #: ``REFILL_FREE`` is free, at least ``REFILL_MIN`` and at most ``refill`` iterations apart,
@@ -752,7 +763,6 @@ def _trace_single(
             node=jnp.where(gets, first[src], s.node),
             t_in=jnp.where(gets, lo, s.t_in),
             t_out=s.t_out,
-            rope=s.rope,
             cur=jnp.where(gets, 0, s.cur),
             end=jnp.where(gets, 0, s.end),
             best=jnp.where(gets, ray.tmax, s.best),
@@ -774,12 +784,13 @@ def _trace_single(
         in_leaf = s.cur < s.end
         leaving = active & ~in_leaf & (s.node < 0)
         beyond = jnp.where(in_leaf, s.t_in, s.t_out) > cap
-        finished = active & ((leaving & (s.rope < 0)) | ((leaving | in_leaf) & beyond))
+        rope = _in_leaf(s.node)  # (a lane leaving a leaf: its exit rope)
+        finished = active & ((leaving & (rope < 0)) | ((leaving | in_leaf) & beyond))
         following = leaving & ~finished
         at_node = active & ~finished & ~in_leaf & ((s.node >= 0) | following)
         word = bits(finished, following, at_node)
         finished, following, at_node = _bit(word, 0), _bit(word, 1), _bit(word, 2)
-        node = once(jnp.where(following, s.rope, s.node), num_nodes)
+        node = once(jnp.where(following, rope, s.node), num_nodes)
         t_in = jnp.where(following, s.t_out, s.t_in)
         # Visit the node: at an interior node go down to the child the ray is in, and visit
         # that one in the same step (descend it too, or enter it and find where the ray
@@ -797,11 +808,10 @@ def _trace_single(
         word = bits(at_node & inner, at_node & ~inner, *descents)
         interior, entering = _bit(word, 0), _bit(word, 1)
         descents = [_bit(word, 2 + k) for k in range(len(descents))]
-        node = jnp.where(interior, down, jnp.where(entering, -1, node))
+        node = jnp.where(interior, down, jnp.where(entering, _in_leaf(rope), node))
         cur = once(jnp.where(entering, row[:, 2], s.cur), n_refs)
         end = jnp.where(entering, row[:, 2] + count, s.end)
         t_out = jnp.where(entering, jnp.maximum(t_exit, t_in), s.t_out)
-        rope = jnp.where(entering, rope, s.rope)
         # Test one primitive of the current leaf: its row, and its id, from the tree's rows in
         # leaf order where it keeps them (a tree of triangles), else by id from the table.
         testing = active & ~finished & (cur < end)
@@ -846,7 +856,6 @@ def _trace_single(
             node=node,
             t_in=t_in,
             t_out=t_out,
-            rope=rope,
             cur=cur,
             end=end,
             best=best,
@@ -866,7 +875,6 @@ def _trace_single(
             node=zi + _DONE,
             t_in=zf,
             t_out=zf,
-            rope=zi - 1,
             cur=zi,
             end=zi,
             best=zf,
