@@ -11,6 +11,9 @@ hit point moves t by about e / |cos i|; seen: a ray at cos i = 0.007 gave t = 1.
 force and 1.00002 through the tree, for a true 1.0).
 """
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -232,6 +235,24 @@ def test_a_tree_of_one_kind_gathers_only_the_columns_its_test_reads():
         )
         shadow = jaxrt.intersect(tree, o, d, any_hit=True, t_max=np.full(N_RAYS, 2.0))
         check_any_hit(scene, o, d, shadow, t_max=np.full(N_RAYS, 2.0))
+
+
+def test_a_huge_negative_t_min_is_only_a_range():
+    """The loop's "computed once" divisor once read the first ray's t_min: a t_min of -1e30
+    made every loop run forever. In a subprocess, so that a regression fails, not hangs."""
+    code = (
+        "import numpy as np, jaxrt\n"
+        "scene = jaxrt.Scene.build(spheres=[[0, 0, 0, 1], [3, 0, 0, 1]], lights=[[0, 0, 9]])\n"
+        "tree = jaxrt.build(scene, 'kd')\n"
+        "o, d = np.tile([[0, 0, -5.0]], (8, 1)), np.tile([[0, 0, 1.0]], (8, 1))\n"
+        "for w in (1, 8):\n"
+        "    print(jaxrt.intersect(tree, o, d, t_min=-1e30, packet_width=w).t.tolist())\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.split() and all(
+        line == str([4.0] * 8) for line in p.stdout.strip().splitlines()
+    ), p.stdout
 
 
 def test_intersect_under_the_public_api_returns_numpy_per_ray():

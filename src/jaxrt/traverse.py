@@ -162,18 +162,20 @@ def _clip_box(box, o, d, inv, t0, t1):
     return t0 - _REL * jnp.abs(t0), t1 + _REL * jnp.abs(t1)
 
 
-def _once(data):
+def _once(count):
     """``once(x)``: x computed once per loop step, and ``bits(*flags)``: flags packed in one
     int32 computed once (read them back with :func:`_bit`).
 
     XLA-CPU gives every array a step writes a kernel of its own, which recomputes whatever
     that array depends on. A division is "expensive" to XLA and never duplicated, so a value
-    shared by several outputs is divided by a one that XLA cannot see through (it depends on
-    ``data``). Ints go through float32: x86 has no vector integer division, and LLVM would
+    shared by several outputs is divided by a one that XLA cannot see through: it depends on
+    ``count``, a count of the call's rays or packets, which is never negative. (It depended
+    on the first ray's ``tmin`` until 2026-12-18, and a ``tmin`` of -1e30 made the loop run
+    forever.) Ints go through float32: x86 has no vector integer division, and LLVM would
     emit one scalar division per lane. ``once(x, bound)`` needs ints below ``bound`` in
     magnitude, exact below 2**24 (larger bounds leave x as it is).
     """
-    one = jnp.where(jnp.ravel(data)[0] == -1.0e30, 2.0, 1.0).astype(jnp.float32)
+    one = jnp.where(count < 0, 2.0, 1.0).astype(jnp.float32)
 
     def once(x, bound=1 << 8):
         if x.dtype == jnp.float32:
@@ -375,7 +377,7 @@ def trace_rays(
     # The queue lists only packets with at least one ray: empty packets cost nothing.
     queue, queued = _queue(jnp.any(rays.tmin < rays.tmax, axis=1))
     root_box = jnp.broadcast_to(tree.box[0], (S, 6))
-    once, bits = _once(rays.tmin)
+    once, bits = _once(queued)
 
     def write(loop: _Loop) -> _Outputs:
         s = loop.slots
@@ -726,7 +728,6 @@ def _trace_single(
     root_box = tree.box[0]
     n_refs = tree.leaf_prims.shape[0]
     num_nodes = tree.nodes.shape[0]
-    once, bits = _once(flat.tmin)  # shared values computed once per step (see _once)
 
     # Clip the rays to the root box; each starts in its ``start`` leaf, or at the root.
     o3, d3 = (flat.ox, flat.oy, flat.oz), (flat.dx, flat.dy, flat.dz)
@@ -734,6 +735,7 @@ def _trace_single(
     lo0, hi0 = _clip_box(root_box, o3, d3, inv3, flat.tmin, flat.tmax)
     first = jnp.zeros((P,), i32) if start is None else jnp.maximum(start.reshape(-1), 0)
     queue, queued = _queue((flat.tmin < flat.tmax) & (lo0 <= hi0))
+    once, bits = _once(queued)  # shared values computed once per step (see _once)
 
     def write(loop: _SingleLoop) -> jax.Array:
         """The result rows with the finished lanes' rows written (an empty lane's: dropped)."""
