@@ -49,8 +49,9 @@ _NOT_KERNELS = (
 )
 
 
-def make_rays(scene, size: int, kind: str, light: int):
-    """(origins, directions, intersect keywords) of ``kind`` ("camera" or "shadow")."""
+def make_rays(scene, tree, size: int, kind: str, light: int):
+    """(origins, directions, intersect keywords) of ``kind`` ("camera" or "shadow");
+    ``tree``: the scene's accel (shadow rays start at its camera hits)."""
     import jaxrt
 
     o, d, pix = primary_rays(scene, size, size)
@@ -58,7 +59,6 @@ def make_rays(scene, size: int, kind: str, light: int):
     o, d = o[order], d[order]
     if kind == "camera":
         return o, d, {}
-    tree = jaxrt.build(scene, "kd")
     h = jaxrt.intersect(tree, o, d)
     hit = h.prim >= 0
     p = o[hit].astype(np.float64) + h.t[hit, None] * d[hit].astype(np.float64)
@@ -95,7 +95,7 @@ def measure(scene_name: str, size: int, kind: str, light: int, width: int) -> di
 
     scene = jaxrt.scenes.get(scene_name)
     tree = jaxrt.build(scene, "kd")
-    o, d, kw = make_rays(scene, size, kind, light)
+    o, d, kw = make_rays(scene, tree, size, kind, light)
     jaxrt.intersect(tree, o, d, packet_width=width, **kw)  # compile
     t0 = time.perf_counter()
     jaxrt.intersect(tree, o, d, packet_width=width, **kw)

@@ -216,20 +216,22 @@ def _build_tree(scene: Scene, accel: str, builder, params, outside, kinds, table
         ids = np.resize(ids, bucket_size(rare, 1))
         ids[rare:] = ids[rare - 1]
         prims, narrow = tables.result()
-        _check_device_memory(arrays, prims, narrow, _leaf_rows(kinds))
+        leaf_rows = _keeps_leaf_rows(kinds)
+        _check_device_memory(arrays, prims, narrow, leaf_rows)
         start = time.perf_counter()
-        tree = freeze(arrays, SMALL_SCENE, ids, narrow, _leaf_rows(kinds))
+        tree = freeze(arrays, SMALL_SCENE, ids, narrow, leaf_rows)
         return Accel(accel, prims, tree, arrays, _frozen_in(arrays.stats, start), config)
     arrays = builder(scene, **params)
     config = TraceConfig(False, stack_depth(arrays), *kinds)
     prims, narrow = tables.result()
-    _check_device_memory(arrays, prims, narrow, _leaf_rows(kinds))
+    leaf_rows = _keeps_leaf_rows(kinds)
+    _check_device_memory(arrays, prims, narrow, leaf_rows)
     start = time.perf_counter()
-    tree = freeze(arrays, SMALL_SCENE, prim_rows=narrow, leaf_rows=_leaf_rows(kinds))
+    tree = freeze(arrays, SMALL_SCENE, prim_rows=narrow, leaf_rows=leaf_rows)
     return Accel(accel, prims, tree, arrays, _frozen_in(arrays.stats, start), config)
 
 
-def _leaf_rows(kinds: tuple[bool, bool]) -> bool:
+def _keeps_leaf_rows(kinds: tuple[bool, bool]) -> bool:
     """Whether a tree of these kinds (triangles, spheres) keeps its rows in leaf order too
     (``FrozenTree.leaf_rows``): a tree of triangles only. Rays one by one through the tree
     (1024x1024, KD, 2026-12-18): shadow passes 0.93-0.955x, frames 0.96-0.97x; through the

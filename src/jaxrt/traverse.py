@@ -690,7 +690,7 @@ class _SingleLoop(NamedTuple):
     lanes: _Lanes
     next: jax.Array
     idle: jax.Array
-    out: jax.Array  # (P, _OUT_WORDS) int32: a row per ray, see _single_outputs
+    out: jax.Array  # (P, words) int32: a result row per ray, see _single_outputs
 
 
 #: Words of a per-ray result row: t's float32 bits, prim, then the counters if counted. The
@@ -786,13 +786,13 @@ def _trace_single(
         in_leaf = s.cur < s.end
         leaving = active & ~in_leaf & (s.node < 0)
         beyond = jnp.where(in_leaf, s.t_in, s.t_out) > cap
-        rope = _in_leaf(s.node)  # (a lane leaving a leaf: its exit rope)
-        finished = active & ((leaving & (rope < 0)) | ((leaving | in_leaf) & beyond))
+        exit_rope = _in_leaf(s.node)  # (a lane leaving a leaf: that leaf's exit rope)
+        finished = active & ((leaving & (exit_rope < 0)) | ((leaving | in_leaf) & beyond))
         following = leaving & ~finished
         at_node = active & ~finished & ~in_leaf & ((s.node >= 0) | following)
         word = bits(finished, following, at_node)
         finished, following, at_node = _bit(word, 0), _bit(word, 1), _bit(word, 2)
-        node = once(jnp.where(following, rope, s.node), num_nodes)
+        node = once(jnp.where(following, exit_rope, s.node), num_nodes)
         t_in = jnp.where(following, s.t_out, s.t_in)
         # Visit the node: at an interior node go down to the child the ray is in, and visit
         # that one in the same step (descend it too, or enter it and find where the ray

@@ -161,7 +161,6 @@ def freeze(
     ids (``FrozenTree.leaf_rows``), which rays traced one by one read with one gather per
     test instead of two (used for trees of triangles: see :mod:`jaxrt.traverse`)."""
     n, r = tree.num_nodes, tree.leaf_prims.shape[0]
-    f32 = np.float32
     # Small trees all pad to the same sizes, so they share one compiled traversal.
     nb, rb = bucket_size(n, minimum), bucket_size(r, minimum)
 
@@ -201,7 +200,9 @@ def freeze(
             np.zeros((0, 0), np.float32) if prim_rows is None else np.asarray(prim_rows, np.float32)
         ),
         leaf_rows=jax.device_put(
-            _leaf_rows(tree.leaf_prims, rb, prim_rows) if leaf_rows else np.zeros((0, 0), f32)
+            _leaf_rows(tree.leaf_prims, rb, prim_rows)
+            if leaf_rows
+            else np.zeros((0, 0), np.float32)
         ),
     )
 
