@@ -699,13 +699,18 @@ class _SingleLoop(NamedTuple):
 _T, _PRIM, _STATS = 0, 1, 2
 
 
-def _single_outputs(num_rays: int, counters: bool) -> jax.Array:
-    """The per-ray loop's result rows before any is written: misses."""
+def _single_outputs(num_rays: int, counters: bool, count) -> jax.Array:
+    """The per-ray loop's result rows before any is written: misses. ``count`` (the queued
+    rays, never negative) makes the rows a value of the run: as a constant, XLA folded them
+    into the program (4 M rays: 100 MB, a second of compile, copied every run)."""
     i32 = jnp.int32
     inf = lax.bitcast_convert_type(jnp.float32(jnp.inf), i32)
-    first = jnp.stack([inf, jnp.asarray(-1, i32)])
+    first = jnp.where(count < 0, 0, jnp.stack([inf, jnp.asarray(-1, i32)]))
     words = _STATS + (len(COUNTERS) if counters else 0)
-    return jnp.zeros((num_rays, words), i32).at[:, :_STATS].set(first)
+    rows = [jnp.broadcast_to(first, (num_rays, _STATS))]
+    if counters:
+        rows.append(jnp.zeros((num_rays, words - _STATS), i32))
+    return jnp.concatenate(rows, axis=1)
 
 
 def _trace_single(
@@ -885,7 +890,7 @@ def _trace_single(
         ),
         next=jnp.asarray(0, i32),
         idle=jnp.asarray(0, i32),
-        out=_single_outputs(P, counters),
+        out=_single_outputs(P, counters, queued),
     )
 
     def cond(loop: _SingleLoop):
