@@ -8,6 +8,8 @@ import threading
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 import jaxrt
 from jaxrt import _memory, whitted
@@ -428,3 +430,15 @@ def test_cli_memory_error_and_multi_line_messages_give_one_line(tmp_path, capsys
 
     monkeypatch.setattr(jaxrt.cli, "_render", two_lines)
     assert _cli_fails(tmp_path, capsys, []).endswith("first second")
+
+
+@given(st.integers(1, 1 << 40))
+def test_fine_buckets_pad_by_at_most_an_eighth_above_the_small_sizes(n):
+    from jaxrt._padding import FINE_FROM, bucket_size, fine_bucket_size
+
+    b = fine_bucket_size(n)
+    assert b >= n and fine_bucket_size(b) == b  # a bucket is its own bucket
+    if n <= FINE_FROM:
+        assert b == bucket_size(n)
+    else:
+        assert b - n < n / 8 and b <= bucket_size(n)

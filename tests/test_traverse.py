@@ -274,6 +274,48 @@ def test_intersect_under_the_public_api_returns_numpy_per_ray():
         np.testing.assert_allclose([hit.u[0], hit.v[0], hit.t[0]], [0.2, 0.3, 1.0], rtol=1e-6)
 
 
+@pytest.mark.parametrize("width", [1, 64])
+def test_each_ray_keeps_its_place_and_its_range_whatever_the_count(width):
+    """intersect deals packets to the devices in turn and pads the last ones: every ray's
+    hit, range and counters come back at its own index, for counts that end mid-packet and
+    mid-round (each ray meets the sphere at its own t; every third has a range too short)."""
+    scene = jaxrt.Scene.build(spheres=[[0, 0, 0, 1]], lights=[[0, 0, 9]])
+    tree = jaxrt.build(scene, "kd")
+    for n in (3, 130):
+        r = np.linspace(0.0, 0.95, n)
+        a = np.arange(n) * 2.4
+        o = np.stack([r * np.cos(a), r * np.sin(a), np.full(n, -5.0)], axis=1)
+        d = np.tile([0.0, 0.0, 1.0], (n, 1))
+        want = 5.0 - np.sqrt(1.0 - r**2)
+        short = np.arange(n) % 3 == 2
+        t_max = np.where(short, want - 0.1, np.inf)
+        hits = jaxrt.intersect(tree, o, d, t_max=t_max, packet_width=width)
+        assert hits.t.shape == hits.prim.shape == hits.stats.tests.shape == (n,)
+        np.testing.assert_allclose(hits.t[~short], want[~short], rtol=1e-5)
+        assert np.all(np.isinf(hits.t[short])) and np.all(hits.prim[short] == -1)
+        assert np.all(hits.prim[~short] == 0) and np.all(hits.stats.tests[~short] >= 1)
+        assert hits.steps.shape == (-(-n // width),)
+
+
+def test_intersect_refuses_bad_rays_with_a_scene_error():
+    scene = jaxrt.Scene.build(spheres=[[0, 0, 0, 1]], lights=[[0, 0, 9]])
+    tree = jaxrt.build(scene, "kd")
+    one, up = [[0, 0, -5]], [[0, 0, 1]]
+    with pytest.raises(jaxrt.SceneError, match="differ in shape"):
+        jaxrt.intersect(tree, one, [[0, 0, 1], [0, 0, 1]])
+    with pytest.raises(jaxrt.SceneError, match="finite"):
+        jaxrt.intersect(tree, [[np.nan, 0, -5]], up)
+    with pytest.raises(jaxrt.SceneError, match="finite"):  # finite in float64 only
+        jaxrt.intersect(tree, one, [[0, 0, 1e39]])
+    with pytest.raises(jaxrt.SceneError, match="t_max"):
+        jaxrt.intersect(tree, one * 2, up * 2, t_max=[1.0, 2.0, 3.0])
+    with pytest.raises(jaxrt.SceneError, match="packet_width"):
+        jaxrt.intersect(tree, one, up, packet_width=0)
+    # A ray without a direction is no ray; integer arrays are rays like any other.
+    assert jaxrt.intersect(tree, one, [[0, 0, 0]]).prim[0] == -1
+    assert jaxrt.intersect(tree, np.asarray(one), np.asarray(up)).t[0] == 4.0
+
+
 def test_renders_with_none_bsp_and_kd_agree():
     scene = jaxrt.scenes.get("balls", size_factor=1).replace(
         camera=jaxrt.scenes.get("balls", size_factor=1).camera.with_resolution(33, 33)

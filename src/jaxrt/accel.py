@@ -21,7 +21,7 @@ from jax.sharding import PartitionSpec as P
 
 from . import _memory, devices
 from ._kinds import ACCELS
-from ._padding import bucket_size
+from ._padding import bucket_size, fine_bucket_size
 from .errors import SceneError
 from .primitives import (
     BRUTE_FORCE_BLOCK,
@@ -31,7 +31,6 @@ from .primitives import (
     narrow_rows,
     pack_primitives,
     row_columns,
-    surface_at,
 )
 from .scene import Scene
 from .traverse import Counters, Rays, TraceResult, locate, trace_rays
@@ -432,34 +431,70 @@ class Hits(NamedTuple):
     idle: int
 
 
-def _as_rays(origins, directions, t_min, t_max, width):
-    origins = np.asarray(origins, np.float64).reshape(-1, 3)
-    directions = np.asarray(directions, np.float64).reshape(-1, 3)
+#: Columns of :func:`intersect`'s per-ray result table (int32; t, u and v as float32 bits),
+#: the counters after them: the devices send one table back, not one array per output.
+_T, _PRIM, _U, _V, _STATS = 0, 1, 2, 3, 4
+
+
+def _as_rays(origins, directions, t_min, t_max, width: int, n_dev: int):
+    """:func:`intersect`'s rays as one float32 block (8, n_dev, k, width): field by field
+    (:class:`~jaxrt.traverse.Rays` order), device d's packets, where packet j of device d holds
+    rays ``(j * n_dev + d) * width ...`` (neighbouring packets go to different devices, which
+    balances their work, as :func:`jaxrt.devices.interleave` deals them). Lanes past the last
+    ray carry none (tmin = +inf). Returns (number of rays, the block).
+
+    One pass per field from the caller's arrays into place (converting, padding and dealing
+    in separate steps took the tree's 4.4 M shadow rays 0.19 s, a fifth of their trace).
+    """
+    origins, directions = (_float_rows(a) for a in (origins, directions))
     if origins.shape != directions.shape:
         raise SceneError(
             f"origins {origins.shape} and directions {directions.shape} differ in shape"
         )
-    if not (np.all(np.isfinite(origins)) and np.all(np.isfinite(directions))):
-        raise SceneError("ray origins and directions must be finite")
     n = origins.shape[0]
-    tmin = np.broadcast_to(np.asarray(0.0 if t_min is None else t_min, np.float64), (n,))
-    tmax = np.broadcast_to(np.asarray(np.inf if t_max is None else t_max, np.float64), (n,))
-    zero_dir = ~np.any(directions != 0, axis=1)
-    packets = bucket_size(-(-n // width), devices.count())
-    total = packets * width
+    bounds = [
+        _per_ray(t, name, n, fill)
+        for t, name, fill in ((t_min, "t_min", 0.0), (t_max, "t_max", np.inf))
+    ]
+    k = -(-fine_bucket_size(-(-n // width), n_dev) // n_dev)
+    block = np.empty((8, n_dev, k, width), np.float32)
+    by_ray = block.transpose(0, 2, 1, 3)  # (8, k, n_dev, width): the rays in their order
+    group = n_dev * width  # rays per row of packets (one packet per device)
+    full = n // group
+    columns = [origins[:, c] for c in range(3)] + [directions[:, c] for c in range(3)] + bounds
+    fills = (0.0,) * 6 + (np.inf, 0.0)
+    with np.errstate(over="ignore"):  # float64 beyond float32's range: refused below
+        for field, (column, fill) in enumerate(zip(columns, fills, strict=True)):
+            by_ray[field, :full] = column[: full * group].reshape(full, n_dev, width)
+            tail = np.full((k - full) * group, fill, np.float32)
+            tail[: n - full * group] = column[full * group :]
+            by_ray[field, full:] = tail.reshape(k - full, n_dev, width)
+    # Checked in float32, as the rays are traced (a finite float64 may overflow).
+    if not np.isfinite(block[:6]).all():
+        raise SceneError("ray origins and directions must be finite (in float32)")
+    # A ray without a direction carries no ray.
+    no_dir = (block[3] == 0) & (block[4] == 0) & (block[5] == 0)
+    np.copyto(block[6], np.float32(np.inf), where=no_dir)
+    return n, block
 
-    def lanes(a, fill):
-        out = np.full(total, fill, np.float32)
-        out[:n] = a
-        return out.reshape(packets, width)
 
-    tmin_eff = np.where(zero_dir, np.inf, tmin)
-    return n, Rays(
-        *(lanes(origins[:, k], 0.0) for k in range(3)),
-        *(lanes(directions[:, k], 0.0) for k in range(3)),
-        lanes(tmin_eff, np.inf),
-        lanes(tmax, 0.0),
-    )
+def _float_rows(a) -> np.ndarray:
+    """An (N, 3) array of float32 or float64 (other dtypes become float64), without a copy
+    where it already is one."""
+    a = np.asarray(a)
+    if a.dtype not in (np.float32, np.float64):
+        a = a.astype(np.float64)
+    return a.reshape(-1, 3)
+
+
+def _per_ray(t, name: str, n: int, default: float) -> np.ndarray:
+    """``t_min`` / ``t_max`` as an (n,) array (a scalar broadcast without a copy)."""
+    t = np.asarray(default if t is None else t)
+    if t.dtype not in (np.float32, np.float64):
+        t = t.astype(np.float64)
+    if t.ndim > 1 or (t.ndim == 1 and t.shape[0] != n):
+        raise SceneError(f"{name} must be a scalar or one value per ray ({n},), got {t.shape}")
+    return np.broadcast_to(t, (n,))
 
 
 def intersect(
@@ -478,7 +513,7 @@ def intersect(
     Arguments:
         accel: from :func:`build`.
         origins, directions: (N, 3) arrays; directions need not be unit length (t is in units
-            of the direction's length).
+            of the direction's length). Rays are traced in float32.
         any_hit: shadow-ray mode: stop at the first hit with t_min < t < t_max.
         t_min, t_max: scalars or (N,) arrays; default 0 and +inf.
         packet_width: rays traced together as one packet (1: per ray; 64: for coherent rays
@@ -489,6 +524,10 @@ def intersect(
         :class:`Hits`: ``t``, ``prim``, ``u``, ``v``, the per-ray ``stats`` (see
         :mod:`jaxrt.traverse`), and per packet ``steps``, and ``idle``.
 
+    Raises:
+        SceneError: origins and directions of different shapes, not finite in float32, or
+            ``t_min`` / ``t_max`` of another shape than a scalar or (N,); ``packet_width`` < 1.
+
     Example:
         >>> import numpy as np, jaxrt
         >>> scene = jaxrt.Scene.build(spheres=[[0, 0, 0, 1]], lights=[[0, 0, 9]])
@@ -498,40 +537,58 @@ def intersect(
     """
     if packet_width < 1:
         raise SceneError("packet_width must be positive")
-    n, rays = _as_rays(origins, directions, t_min, t_max, packet_width)
+    n_dev = devices.count()
+    n, block = _as_rays(origins, directions, t_min, t_max, packet_width, n_dev)
     if slots is None:
         slots = max(1, 4096 // packet_width)
     from .cache import ensure_default
 
     ensure_default()
-    n_dev = devices.count()
-    fn = _sharded_cast(n_dev, accel.config, any_hit=any_hit, slots=slots)
-    dealt = devices.split(Rays(*(devices.interleave(c, n_dev) for c in rays)))
-    r = jax.device_get(fn(*devices.replicate((accel.tree, accel.prims.rows)), dealt))
-
-    def per_ray(a):
-        return devices.deinterleave(np.asarray(a), n_dev).reshape(-1)[:n]
-
-    t, prim = per_ray(r.t), per_ray(r.prim)
-    u, v = _barycentrics(accel.prims, rays, t, prim, n)
+    fn = _sharded_intersect(n_dev, accel.config, any_hit=any_hit, slots=slots)
+    rays = devices.split(Rays(*block))
+    results, steps, idle = fn(*devices.replicate((accel.tree, accel.prims.rows)), rays)
+    # Each device's rows of packets back in the rays' order, one copy per output.
+    table = _dealt_back(results, n_dev)  # (columns, rays)
+    column = lambda k: table[k, :n]  # noqa: E731
+    as_float = lambda k: column(k).view(np.float32)  # noqa: E731
     return Hits(
-        t=t,
-        prim=prim,
-        u=u,
-        v=v,
-        stats=Counters(*map(per_ray, r.stats)),
-        steps=devices.deinterleave(np.asarray(r.steps), n_dev)[: -(-n // packet_width)],
-        idle=int(np.sum(r.idle)),
+        t=as_float(_T),
+        prim=column(_PRIM),
+        u=as_float(_U),
+        v=as_float(_V),
+        stats=Counters(*(column(_STATS + k) for k in range(len(Counters._fields)))),
+        steps=_dealt_back(steps, n_dev)[: -(-n // packet_width)],
+        idle=int(np.sum(np.asarray(idle))),
     )
 
 
+def _dealt_back(out: jax.Array, n_dev: int) -> np.ndarray:
+    """A sharded output (n_dev, ..., k[, W]), device d's packet j being packet j * n_dev + d,
+    as NumPy (..., packets * W) in packet order."""
+    shape = out.shape[1:] + ((1,) if out.ndim == 2 else ())  # per packet: (n_dev, k)
+    lead, (k, w) = shape[:-2], shape[-2:]
+    result = np.empty((*lead, k, n_dev, w), out.dtype)
+    if result.size == 0:  # (brute force has no packets: its shards name no place)
+        return result.reshape(*lead, 0)
+    for shard in out.addressable_shards:
+        d = shard.index[0].start
+        result[..., d, :] = np.asarray(shard.data)[0].reshape(*lead, k, w)
+    return result.reshape(*lead, k * n_dev * w)
+
+
 @functools.cache
-def _sharded_cast(n_dev: int, config: TraceConfig, **statics):
-    """:func:`cast` with the packets split over the devices."""
+def _sharded_intersect(n_dev: int, config: TraceConfig, **statics):
+    """:func:`intersect`'s program: :func:`cast` of each device's packets and the hits'
+    barycentrics, the per-ray results as one int32 table (columns ``_T`` ...)."""
+    i32 = jnp.int32
+    bits = lambda x: jax.lax.bitcast_convert_type(x, i32)  # noqa: E731
 
     def body(tree, rows, rays):
+        rays = Rays(*(c[0] for c in rays))
         r = cast(tree, rows, rays, config, **statics)
-        return r._replace(idle=r.idle[None])
+        u, v = _barycentrics(rows, rays, r.prim)
+        table = jnp.stack([bits(r.t), r.prim, bits(u), bits(v), *r.stats])
+        return table[None], r.steps[None], r.idle[None]
 
     rep, split = P(), P(devices.AXIS)
     return jax.jit(
@@ -541,14 +598,13 @@ def _sharded_cast(n_dev: int, config: TraceConfig, **statics):
     )
 
 
-def _barycentrics(prims: PrimTable, rays: Rays, t, prim, n):
-    """u, v of each ray's hit (0 on a miss and for spheres), from one more test per ray."""
-    flat = [np.asarray(c).reshape(-1)[:n] for c in rays[:6]]
-    # NumPy arguments go straight to the jitted function (jnp.asarray would compile a small
-    # program for every new shape).
-    s = _surface(prims, prim, *flat, np.where(np.isfinite(t), t, 0.0).astype(np.float32))
+def _barycentrics(rows, rays: Rays, prim):
+    """u, v of each ray's hit (0 on a miss and for spheres), from one more test per ray
+    against its hit primitive's row; inside jit. Each column is gathered on its own, into the
+    kernel that reads it (gathered as rows, the primitives' rows were a buffer of 48 bytes per
+    ray, written and read once)."""
+    pid = jnp.clip(prim, 0, rows.shape[0] - 1)
+    columns = [rows[:, k][pid] for k in range(rows.shape[1])]
+    _, u, v = hit_row(columns, *rays[:6], -jnp.inf, jnp.inf)
     hit = prim >= 0
-    return tuple(np.where(hit, np.asarray(c), 0.0).astype(np.float32) for c in (s.u, s.v))
-
-
-_surface = jax.jit(surface_at)
+    return jnp.where(hit, u, 0.0), jnp.where(hit, v, 0.0)
