@@ -8,6 +8,8 @@ tests/test_traverse.py (512 rays) are reused.
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from oracle64 import all_hits, check_any_hit, check_closest, closest
 
 import jaxrt
@@ -356,3 +358,18 @@ def test_a_ray_meeting_a_split_where_it_enters_a_node_goes_to_the_side_it_comes_
     assert child([1, 0, 0], [0, 1, 0], 3.0) == 5
     assert child([1.001, 0, 0], [0, 1, 0], 3.0) == 6
     assert child([0.999, 0, 0], [0, 1, 0], 3.0) == 5
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 5000), st.floats(0.0, 1.0), st.integers(0, 2**31))
+def test_prefix_count_counts_the_set_flags_up_to_each_entry(n, share, seed):
+    """The loop's queue and refills place rays by this count (blocks of 16, then the blocks'
+    totals, recursively): every entry's count, under jit, whatever the length."""
+    import jax
+
+    from jaxrt.traverse import prefix_count
+
+    flags = np.random.default_rng(seed).random(n) < share
+    got = np.asarray(jax.jit(prefix_count)(flags))
+    assert got.dtype == np.int32
+    np.testing.assert_array_equal(got, np.cumsum(flags))

@@ -60,7 +60,7 @@ from .shade import (
     shading_point,
 )
 from .stats import KindStats, PacketCounts, RenderStats
-from .traverse import COUNTERS, Counters, Rays
+from .traverse import COUNTERS, Counters, Rays, prefix_count
 from .tree import FrozenTree, TreeStats
 
 __all__ = ["RenderResult", "PreparedRender", "render", "prepare_render"]
@@ -537,7 +537,7 @@ def _compact_program(capacity: int, n_devices: int):
         n = cast_.shape[0]
         # Where each cast ray goes, and which ray each compact lane takes (then one gather
         # per array: cheaper than a scatter each).
-        dest = jnp.where(cast_, jnp.cumsum(cast_.astype(jnp.int32)) - 1, capacity)
+        dest = jnp.where(cast_, prefix_count(cast_) - 1, capacity)
         lanes = jnp.full((capacity,), n, jnp.int32)
         lanes = lanes.at[dest].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
         shape = (capacity // PACKET, PACKET)
