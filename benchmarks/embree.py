@@ -20,8 +20,10 @@ through ``jaxrt.intersect`` with the KD tree, throughput and agreement.
 * Timing: median wall time of ``repeats`` calls of ``EmbreeScene.run`` (closest hit, default
   output = primitive ids; occlusion flags for shadows), with 1 thread and with 2 Python threads
   each running half of the rays (``run`` is a serial loop that releases the GIL). jaxrt: median
-  wall time of ``jaxrt.intersect`` after one warm-up call (which compiles), host arrays in and
-  out included.
+  wall time of ``jaxrt.intersect(..., stats=False)`` after one warm-up call (which compiles),
+  host arrays in and out included. Without its per-ray counters, which Embree does not keep
+  (with them the tree's rays one by one took 1.10x (camera) to 1.22x (shadow) as long,
+  2026-12-18; before that date this benchmark timed jaxrt with its counters).
 * Agreement: rays where the two disagree on hit/miss (occluded or not) and, for primary rays
   hit by both, on the primitive id. Ties at shared edges and grazing hits explain a few.
 """
@@ -106,6 +108,19 @@ def run_embree(es, o, d, *, dists=None, query="INTERSECT", threads=1, output=Non
     return np.concatenate(res)
 
 
+def _no_counters() -> dict:
+    """``stats=False`` for ``jaxrt.intersect`` where it takes it (a jaxrt before 2026-12-18
+    has none, and is timed with its counters)."""
+    import inspect
+
+    import jaxrt
+
+    return {"stats": False} if "stats" in inspect.signature(jaxrt.intersect).parameters else {}
+
+
+_MODE = "jaxrt.intersect (no counters where it can), "
+
+
 def _time(fn, repeats):
     times, out = [], None
     for _ in range(max(1, repeats)):
@@ -166,8 +181,10 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
     n = o.shape[0]
     e1, e1_all, eprim = _time(lambda: run_embree(es, o, d, threads=1), repeats)
     e2, e2_all, eprim2 = _time(lambda: run_embree(es, o, d, threads=2), repeats)
-    jaxrt.intersect(tree, o, d, packet_width=64)  # compile
-    jx, jx_all, jres = _time(lambda: jaxrt.intersect(tree, o, d, packet_width=64), repeats)
+    jaxrt.intersect(tree, o, d, packet_width=64, **_no_counters())  # compile
+    jx, jx_all, jres = _time(
+        lambda: jaxrt.intersect(tree, o, d, packet_width=64, **_no_counters()), repeats
+    )
     eprim = np.asarray(eprim).astype(np.int64)
     jprim = np.asarray(jres.prim).astype(np.int64)
     ehit, jhit = eprim >= 0, jprim >= 0
@@ -180,13 +197,15 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
         hit_miss_disagree=int((ehit != jhit).sum()),
         prim_disagree=int((both & (eprim != jprim)).sum()),
         threads_agree=int((np.asarray(eprim2) == eprim).sum()),
-        jaxrt_mode="jaxrt.intersect, KD, packet_width=64, tile order",
+        jaxrt_mode=_MODE + "KD, packet_width=64, tile order",
     )
     # The same rays one by one (packet_width=1), in row order (the order of the image).
     rows = np.argsort(pix, kind="stable")
     o_r, d_r = np.ascontiguousarray(o[rows]), np.ascontiguousarray(d[rows])
-    jaxrt.intersect(tree, o_r, d_r, packet_width=1)  # compile
-    jr, jr_all, rres = _time(lambda: jaxrt.intersect(tree, o_r, d_r, packet_width=1), repeats)
+    jaxrt.intersect(tree, o_r, d_r, packet_width=1, **_no_counters())  # compile
+    jr, jr_all, rres = _time(
+        lambda: jaxrt.intersect(tree, o_r, d_r, packet_width=1, **_no_counters()), repeats
+    )
     rprim = np.asarray(rres.prim).astype(np.int64)
     ehit_r, rhit = ehit[rows], rprim >= 0
     out["rays"]["primary per ray"] = dict(
@@ -195,7 +214,7 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
         **_speeds(n, e1, e2, jr, dict(embree_1t=e1_all, embree_2t=e2_all, jaxrt=jr_all)),
         hit_miss_disagree=int((ehit_r != rhit).sum()),
         prim_disagree=int((ehit_r & rhit & (eprim[rows] != rprim)).sum()),
-        jaxrt_mode="jaxrt.intersect, KD, packet_width=1, row order",
+        jaxrt_mode=_MODE + "KD, packet_width=1, row order",
     )
 
     # ---- shadow rays from the lights to Embree's primary hit points
@@ -220,7 +239,7 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
     ns = so.shape[0]
     if ns:
         (s1, s1_all, eocc), (s2, s2_all) = _occluded(es, so, sd, sm, repeats)
-        kw = dict(any_hit=True, t_max=sm, packet_width=64)
+        kw = dict(any_hit=True, t_max=sm, packet_width=64, **_no_counters())
         jaxrt.intersect(tree, so, sd, **kw)
         sj, sj_all, sres = _time(lambda: jaxrt.intersect(tree, so, sd, **kw), repeats)
         eo = np.asarray(eocc) >= 0
@@ -233,9 +252,9 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
             **_speeds(ns, s1, s2, sj, dict(embree_1t=s1_all, embree_2t=s2_all, jaxrt=sj_all)),
             hit_miss_disagree=int((eo != jo).sum()),
             prim_disagree=None,
-            jaxrt_mode="jaxrt.intersect, KD, any_hit, packet_width=64, per light in tile order",
+            jaxrt_mode=_MODE + "KD, any_hit, packet_width=64, per light in tile order",
         )
-        kw1 = dict(any_hit=True, t_max=sm, packet_width=1)
+        kw1 = dict(any_hit=True, t_max=sm, packet_width=1, **_no_counters())
         jaxrt.intersect(tree, so, sd, **kw1)
         sr, sr_all, rres = _time(lambda: jaxrt.intersect(tree, so, sd, **kw1), repeats)
         ro = np.asarray(rres.prim) >= 0
@@ -244,7 +263,7 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
             jaxrt_occluded=int(ro.sum()),
             **_speeds(ns, s1, s2, sr, dict(embree_1t=s1_all, embree_2t=s2_all, jaxrt=sr_all)),
             hit_miss_disagree=int((eo != ro).sum()),
-            jaxrt_mode="jaxrt.intersect, KD, any_hit, packet_width=1, same order",
+            jaxrt_mode=_MODE + "KD, any_hit, packet_width=1, same order",
         )
         # The same segments the other way, as the renderer traces them one by one: from the
         # point (pushed off the surface towards the eye) to the light.
@@ -266,7 +285,7 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
             pm.append(length * (1 - 1e-4))
         po, pd, pm = (np.ascontiguousarray(np.concatenate(a), np.float32) for a in (po, pd, pm))
         (f1, f1_all, focc), (f2, f2_all) = _occluded(es, po, pd, pm, repeats)
-        kwp = dict(any_hit=True, t_max=pm, packet_width=1)
+        kwp = dict(any_hit=True, t_max=pm, packet_width=1, **_no_counters())
         jaxrt.intersect(tree, po, pd, **kwp)
         fr, fr_all, fres = _time(lambda: jaxrt.intersect(tree, po, pd, **kwp), repeats)
         fe, fj = np.asarray(focc) >= 0, np.asarray(fres.prim) >= 0
@@ -276,7 +295,7 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
             jaxrt_occluded=int(fj.sum()),
             **_speeds(ns, f1, f2, fr, dict(embree_1t=f1_all, embree_2t=f2_all, jaxrt=fr_all)),
             hit_miss_disagree=int((fe != fj).sum()),
-            jaxrt_mode="jaxrt.intersect, KD, any_hit, packet_width=1, from the point",
+            jaxrt_mode=_MODE + "KD, any_hit, packet_width=1, from the point",
         )
     return out
 

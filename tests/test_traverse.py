@@ -297,6 +297,23 @@ def test_each_ray_keeps_its_place_and_its_range_whatever_the_count(width):
         assert hits.steps.shape == (-(-n // width),)
 
 
+def test_intersect_without_stats_finds_the_same_hits():
+    """stats=False compiles the counters out: the same t, prim, u and v, and no counters."""
+    scene = jaxrt.scenes.get("balls", size_factor=1)
+    rng = np.random.default_rng(5)
+    o = rng.uniform(-2, 2, (300, 3))
+    d = rng.normal(size=(300, 3))
+    for accel in ("kd", "none"):
+        tree = jaxrt.build(scene, accel)
+        for kw in (dict(), dict(packet_width=64), dict(any_hit=True, t_max=1.5)):
+            on = jaxrt.intersect(tree, o, d, **kw)
+            off = jaxrt.intersect(tree, o, d, stats=False, **kw)
+            assert on.stats is not None and off.stats is None
+            assert np.any(on.prim >= 0) and np.array_equal(on.prim, off.prim)
+            for f in ("t", "u", "v"):
+                np.testing.assert_array_equal(getattr(off, f), getattr(on, f))
+
+
 def test_intersect_refuses_bad_rays_with_a_scene_error():
     scene = jaxrt.Scene.build(spheres=[[0, 0, 0, 1]], lights=[[0, 0, 9]])
     tree = jaxrt.build(scene, "kd")

@@ -417,7 +417,8 @@ class Hits(NamedTuple):
         prim: the global primitive id, -1 on a miss.
         u, v: for triangles, the barycentric weights of the second and third corner at the
             hit; 0 for spheres and misses.
-        stats: the per-ray traversal counters (:class:`~jaxrt.traverse.Counters`).
+        stats: the per-ray traversal counters (:class:`~jaxrt.traverse.Counters`); None
+            when :func:`intersect` was told ``stats=False``.
         steps: per packet, loop iterations from load to finish (empty for brute force).
         idle: slot-iterations without a packet.
     """
@@ -426,7 +427,7 @@ class Hits(NamedTuple):
     prim: np.ndarray
     u: np.ndarray
     v: np.ndarray
-    stats: Counters
+    stats: Counters | None
     steps: np.ndarray
     idle: int
 
@@ -507,6 +508,7 @@ def intersect(
     t_max=None,
     packet_width: int = 1,
     slots: int | None = None,
+    stats: bool = True,
 ) -> Hits:
     """Intersect arbitrary rays with a scene through its acceleration structure.
 
@@ -519,6 +521,8 @@ def intersect(
         packet_width: rays traced together as one packet (1: per ray; 64: for coherent rays
             such as camera rays, given in 8x8 tile order).
         slots: packets in flight (default: 4096 rays' worth).
+        stats: count the per-ray statistics; False leaves the counters out of the traversal
+            (``stats`` is then None, and ``steps`` and ``idle`` zeros).
 
     Returns:
         :class:`Hits`: ``t``, ``prim``, ``u``, ``v``, the per-ray ``stats`` (see
@@ -544,7 +548,7 @@ def intersect(
     from .cache import ensure_default
 
     ensure_default()
-    fn = _sharded_intersect(n_dev, accel.config, any_hit=any_hit, slots=slots)
+    fn = _sharded_intersect(n_dev, accel.config, any_hit=any_hit, slots=slots, counters=stats)
     rays = devices.split(Rays(*block))
     results, steps, idle = fn(*devices.replicate((accel.tree, accel.prims.rows)), rays)
     # Each device's rows of packets back in the rays' order, one copy per output.
@@ -556,7 +560,9 @@ def intersect(
         prim=column(_PRIM),
         u=as_float(_U),
         v=as_float(_V),
-        stats=Counters(*(column(_STATS + k) for k in range(len(Counters._fields)))),
+        stats=Counters(*(column(_STATS + k) for k in range(len(Counters._fields))))
+        if stats
+        else None,
         steps=_dealt_back(steps, n_dev)[: -(-n // packet_width)],
         idle=int(np.sum(np.asarray(idle))),
     )
@@ -587,7 +593,7 @@ def _sharded_intersect(n_dev: int, config: TraceConfig, **statics):
         rays = Rays(*(c[0] for c in rays))
         r = cast(tree, rows, rays, config, **statics)
         u, v = _barycentrics(rows, rays, r.prim)
-        table = jnp.stack([bits(r.t), r.prim, bits(u), bits(v), *r.stats])
+        table = jnp.stack([bits(r.t), r.prim, bits(u), bits(v), *(r.stats or ())])
         return table[None], r.steps[None], r.idle[None]
 
     rep, split = P(), P(devices.AXIS)
