@@ -592,7 +592,7 @@ def _sharded_intersect(n_dev: int, config: TraceConfig, **statics):
     def body(tree, rows, rays):
         rays = Rays(*(c[0] for c in rays))
         r = cast(tree, rows, rays, config, **statics)
-        u, v = _barycentrics(rows, rays, r.prim)
+        u, v = _barycentrics(tree, rows, rays, r.prim, config)
         table = jnp.stack([bits(r.t), r.prim, bits(u), bits(v), *(r.stats or ())])
         return table[None], r.steps[None], r.idle[None]
 
@@ -604,13 +604,28 @@ def _sharded_intersect(n_dev: int, config: TraceConfig, **statics):
     )
 
 
-def _barycentrics(rows, rays: Rays, prim):
+def _barycentrics(tree, rows, rays: Rays, prim, config: TraceConfig):
     """u, v of each ray's hit (0 on a miss and for spheres), from one more test per ray
-    against its hit primitive's row; inside jit. Each column is gathered on its own, into the
-    kernel that reads it (gathered as rows, the primitives' rows were a buffer of 48 bytes per
-    ray, written and read once)."""
-    pid = jnp.clip(prim, 0, rows.shape[0] - 1)
-    columns = [rows[:, k][pid] for k in range(rows.shape[1])]
+    against its hit triangle's row; inside jit.
+
+    Through a tree of triangles each column is gathered on its own, into the kernel that
+    reads it (the rows gathered whole were a buffer of 48 bytes per ray, and the tree's
+    camera rays' barycentrics took 1.5-2x as long). Where the only triangles are the few
+    outside the tree (the sphereflake's floor), a ray that hit none of them reads row 0 of
+    a whole-row gather, which costs little: the sphereflake's shadow rays' barycentrics
+    ~330 -> ~190 ms (1 M rays, both devices' kernels; by columns the index did not matter)."""
+    outside_triangles = config.outside and not config.triangles
+    if not (config.triangles or outside_triangles):
+        zero = jnp.zeros(prim.shape, jnp.float32)
+        return zero, zero
+    if outside_triangles:
+        ids = tree.outside
+        triangle = functools.reduce(jnp.logical_or, [prim == ids[k] for k in range(ids.shape[0])])
+        got = rows[jnp.where(triangle, prim, 0)]
+        columns = [got[..., k] for k in range(rows.shape[1])]
+    else:
+        triangle = prim >= 0  # (a sphere's row gives 0: its kind says so)
+        pid = jnp.clip(prim, 0, rows.shape[0] - 1)
+        columns = [rows[:, k][pid] for k in range(rows.shape[1])]
     _, u, v = hit_row(columns, *rays[:6], -jnp.inf, jnp.inf)
-    hit = prim >= 0
-    return jnp.where(hit, u, 0.0), jnp.where(hit, v, 0.0)
+    return jnp.where(triangle, u, 0.0), jnp.where(triangle, v, 0.0)
