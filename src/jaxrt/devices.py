@@ -34,7 +34,6 @@ __all__ = [
     "platform",
     "mesh",
     "interleave",
-    "deinterleave",
     "replicate",
     "split",
 ]
@@ -141,12 +140,6 @@ def interleave(a: np.ndarray, n: int) -> np.ndarray:
     """
     k = a.shape[0] // n
     return a.reshape(k, n, *a.shape[1:]).swapaxes(0, 1).reshape(a.shape)
-
-
-def deinterleave(a: np.ndarray, n: int) -> np.ndarray:
-    """Undo :func:`interleave` (rows back in their original order)."""
-    k = a.shape[0] // n
-    return a.reshape(n, k, *a.shape[1:]).swapaxes(0, 1).reshape(a.shape)
 
 
 def replicate(tree):
