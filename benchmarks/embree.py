@@ -157,6 +157,7 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
     """Embree vs jaxrt.intersect (KD) on the scene's primary and shadow rays (see module doc)."""
     import jaxrt
 
+    quiet = _no_counters()  # looked up once, not inside the timed calls
     tri_scene = triangles_only(scene)
     t0 = time.perf_counter()
     es, _mesh = embree_scene(tri_scene)
@@ -181,10 +182,8 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
     n = o.shape[0]
     e1, e1_all, eprim = _time(lambda: run_embree(es, o, d, threads=1), repeats)
     e2, e2_all, eprim2 = _time(lambda: run_embree(es, o, d, threads=2), repeats)
-    jaxrt.intersect(tree, o, d, packet_width=64, **_no_counters())  # compile
-    jx, jx_all, jres = _time(
-        lambda: jaxrt.intersect(tree, o, d, packet_width=64, **_no_counters()), repeats
-    )
+    jaxrt.intersect(tree, o, d, packet_width=64, **quiet)  # compile
+    jx, jx_all, jres = _time(lambda: jaxrt.intersect(tree, o, d, packet_width=64, **quiet), repeats)
     eprim = np.asarray(eprim).astype(np.int64)
     jprim = np.asarray(jres.prim).astype(np.int64)
     ehit, jhit = eprim >= 0, jprim >= 0
@@ -202,9 +201,9 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
     # The same rays one by one (packet_width=1), in row order (the order of the image).
     rows = np.argsort(pix, kind="stable")
     o_r, d_r = np.ascontiguousarray(o[rows]), np.ascontiguousarray(d[rows])
-    jaxrt.intersect(tree, o_r, d_r, packet_width=1, **_no_counters())  # compile
+    jaxrt.intersect(tree, o_r, d_r, packet_width=1, **quiet)  # compile
     jr, jr_all, rres = _time(
-        lambda: jaxrt.intersect(tree, o_r, d_r, packet_width=1, **_no_counters()), repeats
+        lambda: jaxrt.intersect(tree, o_r, d_r, packet_width=1, **quiet), repeats
     )
     rprim = np.asarray(rres.prim).astype(np.int64)
     ehit_r, rhit = ehit[rows], rprim >= 0
@@ -239,7 +238,7 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
     ns = so.shape[0]
     if ns:
         (s1, s1_all, eocc), (s2, s2_all) = _occluded(es, so, sd, sm, repeats)
-        kw = dict(any_hit=True, t_max=sm, packet_width=64, **_no_counters())
+        kw = dict(any_hit=True, t_max=sm, packet_width=64, **quiet)
         jaxrt.intersect(tree, so, sd, **kw)
         sj, sj_all, sres = _time(lambda: jaxrt.intersect(tree, so, sd, **kw), repeats)
         eo = np.asarray(eocc) >= 0
@@ -254,7 +253,7 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
             prim_disagree=None,
             jaxrt_mode=_MODE + "KD, any_hit, packet_width=64, per light in tile order",
         )
-        kw1 = dict(any_hit=True, t_max=sm, packet_width=1, **_no_counters())
+        kw1 = dict(any_hit=True, t_max=sm, packet_width=1, **quiet)
         jaxrt.intersect(tree, so, sd, **kw1)
         sr, sr_all, rres = _time(lambda: jaxrt.intersect(tree, so, sd, **kw1), repeats)
         ro = np.asarray(rres.prim) >= 0
@@ -285,7 +284,7 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
             pm.append(length * (1 - 1e-4))
         po, pd, pm = (np.ascontiguousarray(np.concatenate(a), np.float32) for a in (po, pd, pm))
         (f1, f1_all, focc), (f2, f2_all) = _occluded(es, po, pd, pm, repeats)
-        kwp = dict(any_hit=True, t_max=pm, packet_width=1, **_no_counters())
+        kwp = dict(any_hit=True, t_max=pm, packet_width=1, **quiet)
         jaxrt.intersect(tree, po, pd, **kwp)
         fr, fr_all, fres = _time(lambda: jaxrt.intersect(tree, po, pd, **kwp), repeats)
         fe, fj = np.asarray(focc) >= 0, np.asarray(fres.prim) >= 0

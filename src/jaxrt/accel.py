@@ -214,19 +214,19 @@ def _build_tree(scene: Scene, accel: str, builder, params, outside, kinds, table
         # so that such scenes share compiles.
         ids = np.resize(ids, bucket_size(rare, 1))
         ids[rare:] = ids[rare - 1]
-        prims, narrow = tables.result()
-        leaf_rows = _keeps_leaf_rows(kinds)
-        _check_device_memory(arrays, prims, narrow, leaf_rows)
-        start = time.perf_counter()
-        tree = freeze(arrays, SMALL_SCENE, ids, narrow, leaf_rows)
-        return Accel(accel, prims, tree, arrays, _frozen_in(arrays.stats, start), config)
+        return _frozen_accel(accel, arrays, tables, config, ids)
     arrays = builder(scene, **params)
-    config = TraceConfig(False, stack_depth(arrays), *kinds)
+    return _frozen_accel(accel, arrays, tables, TraceConfig(False, stack_depth(arrays), *kinds))
+
+
+def _frozen_accel(accel: str, arrays: TreeArrays, tables, config: TraceConfig, outside=()):
+    """The :class:`Accel` of a built tree: frozen (once it fits the device) with the primitive
+    table of ``tables`` (the future of :func:`_tables`) and ``outside``'s ids."""
     prims, narrow = tables.result()
-    leaf_rows = _keeps_leaf_rows(kinds)
+    leaf_rows = _keeps_leaf_rows((config.triangles, config.spheres))
     _check_device_memory(arrays, prims, narrow, leaf_rows)
     start = time.perf_counter()
-    tree = freeze(arrays, SMALL_SCENE, prim_rows=narrow, leaf_rows=leaf_rows)
+    tree = freeze(arrays, SMALL_SCENE, outside, narrow, leaf_rows)
     return Accel(accel, prims, tree, arrays, _frozen_in(arrays.stats, start), config)
 
 
@@ -480,19 +480,20 @@ def _as_rays(origins, directions, t_min, t_max, width: int, n_dev: int):
 
 
 def _float_rows(a) -> np.ndarray:
-    """An (N, 3) array of float32 or float64 (other dtypes become float64), without a copy
-    where it already is one."""
+    """An (N, 3) array of :func:`_floats`."""
+    return _floats(a).reshape(-1, 3)
+
+
+def _floats(a) -> np.ndarray:
+    """``a`` as float32 or float64 (other dtypes become float64), without a copy where it
+    already is one."""
     a = np.asarray(a)
-    if a.dtype not in (np.float32, np.float64):
-        a = a.astype(np.float64)
-    return a.reshape(-1, 3)
+    return a if a.dtype in (np.float32, np.float64) else a.astype(np.float64)
 
 
 def _per_ray(t, name: str, n: int, default: float) -> np.ndarray:
     """``t_min`` / ``t_max`` as an (n,) array (a scalar broadcast without a copy)."""
-    t = np.asarray(default if t is None else t)
-    if t.dtype not in (np.float32, np.float64):
-        t = t.astype(np.float64)
+    t = _floats(default if t is None else t)
     if t.ndim > 1 or (t.ndim == 1 and t.shape[0] != n):
         raise SceneError(f"{name} must be a scalar or one value per ray ({n},), got {t.shape}")
     return np.broadcast_to(t, (n,))
@@ -612,8 +613,8 @@ def _barycentrics(tree, rows, rays: Rays, prim, config: TraceConfig):
     reads it (the rows gathered whole were a buffer of 48 bytes per ray, and the tree's
     camera rays' barycentrics took 1.5-2x as long). Where the only triangles are the few
     outside the tree (the sphereflake's floor), a ray that hit none of them reads row 0 of
-    a whole-row gather, which costs little: the sphereflake's shadow rays' barycentrics
-    ~330 -> ~190 ms (1 M rays, both devices' kernels; by columns the index did not matter)."""
+    a whole-row gather, which costs little: the sphereflake's shadow call's one-shot kernels
+    ~300 -> ~120 ms (1 M rays, both devices; by columns the index did not matter)."""
     outside_triangles = config.outside and not config.triangles
     if not (config.triangles or outside_triangles):
         zero = jnp.zeros(prim.shape, jnp.float32)

@@ -735,10 +735,9 @@ def _single_outputs(num_rays: int, counters: bool, count) -> jax.Array:
     i32 = jnp.int32
     inf = lax.bitcast_convert_type(jnp.float32(jnp.inf), i32)
     first = jnp.where(count < 0, 0, jnp.stack([inf, jnp.asarray(-1, i32)]))
-    words = _STATS + (len(COUNTERS) if counters else 0)
     rows = [jnp.broadcast_to(first, (num_rays, _STATS))]
     if counters:
-        rows.append(jnp.zeros((num_rays, words - _STATS), i32))
+        rows.append(jnp.zeros((num_rays, len(COUNTERS)), i32))
     return jnp.concatenate(rows, axis=1)
 
 
