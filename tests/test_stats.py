@@ -42,6 +42,32 @@ def test_counters_of_rays_through_a_two_leaf_tree(two_leaf_bsp, packet_width):
     assert hits.stats.iterations.tolist() == [1, 1, 2, 0]
 
 
+def test_a_ray_testing_a_leaf_walks_ahead_to_the_leaf_it_goes_on_to():
+    """Rays one by one walk their exit rope down while they test a leaf. The midpoint BSP
+    (min_prims=4) of four spheres near x = 0 and five near x = 20: the root splits at x = 10
+    (leaf 1: the four), node 2 at x = 15.5 (leaf 3: empty), node 4 at y = 3 (leaves 5 and 6,
+    three spheres each). A ray from (-5, 10, 0) to (20, 0, 0) misses leaf 1's spheres, crosses
+    y = 3 at x = 12.5 and hits sphere 4 in leaf 5. Iteration 1 enters leaf 1 and tests its
+    first sphere; while it tests the other three, the walk passes the empty leaf 3 (iteration
+    2) and goes down node 4 at leaf 3's exit (x = 15.5, y = 1.8: leaf 5, iteration 3); iteration
+    5 enters leaf 5 and iterations 5-7 test its spheres: 7 iterations (8 without the walk: the
+    empty leaf would take one of its own). Walking down node 4 where the ray leaves leaf 1
+    (y = 4) or enters it would go to leaf 6 and test its spheres too."""
+    left = [[0, 0, 0, 1], [0, 6, 0, 1], [0, 0, 4, 1], [0, 6, 4, 1]]
+    right = [[20, 0, 0, 1], [20, 6, 0, 1], [20, 0, 4, 1], [20, 6, 4, 1], [20, 3, 2, 0.5]]
+    scene = jaxrt.Scene.build(spheres=left + right, lights=[[5, 5, 5]])
+    accel = jaxrt.build(scene, "bsp", min_prims=4)
+    a = accel.arrays
+    assert a.axis.tolist() == [0, 3, 0, 3, 1, 3, 3]
+    assert a.split[[0, 2, 4]].tolist() == pytest.approx([10.0, 15.5, 3.0], rel=1e-5)
+    assert a.count.tolist() == [0, 4, 0, 0, 0, 3, 3]
+    hits = jaxrt.intersect(accel, [[-5, 10, 0]], [[25, -10, 0]], packet_width=1)
+    assert hits.prim.tolist() == [4]
+    s = hits.stats
+    assert (s.interior.tolist(), s.leaves.tolist(), s.tests.tolist()) == ([2], [3], [7])
+    assert s.iterations.tolist() == [7]
+
+
 def test_stats_command_writes_heatmaps_profiles_and_json(tmp_path, capsys):
     out = tmp_path / "st"
     args = ["stats", "balls", "--size-factor", "1", "--size", "16", "--depth", "1"]

@@ -20,7 +20,9 @@ a closest-hit ray ends as soon as the next cell starts beyond its best hit. A ra
 point whose leaf is known (:func:`locate`, one descent per point shared by all the rays from
 it) starts there instead of at the root. Each iteration leaves a finished leaf, visits up to
 :data:`DESCENTS` nodes on the way down (an interior node, then the child the ray is in) and
-tests one primitive, in that order.
+tests one primitive, in that order. While a ray tests a leaf's primitives, the same gathers
+*walk ahead*: down its exit face's rope to the leaf it goes on to there, through the empty
+leaves it meets, so that when the leaf is done the ray goes on from where the walk got to.
 
 Every ``refill`` iterations, slots whose packet is finished write their results and load the
 next packets from the queue (persistent slots), so the long tail of a few slow packets does not
@@ -37,7 +39,8 @@ are decided by their origin's coordinate, with no division.
 
 Statistics, per ray (counted only on iterations where the ray was live in its packet's step):
 ``interior`` nodes visited, ``leaves`` entered (empty ones included), primitive ``tests``,
-and ``iterations``. Per packet: ``steps`` (loop iterations
+and ``iterations``; rays one by one count the nodes and empty leaves they walk ahead through
+too, also when the ray then ends in its leaf. Per packet: ``steps`` (loop iterations
 from load to finish). Per call: ``idle`` slot-iterations (slots with no packet while others
 ran).
 """
@@ -612,12 +615,12 @@ class _Lanes(NamedTuple):
     ray_id: jax.Array  # the ray's index, P when the lane holds none
     ray: Rays
     inv: tuple  # reciprocal directions x, y, z
-    #: The node to visit next (>= 0); in a leaf, its exit rope r (the node beyond the face
-    #: the ray leaves it by, -1 on the scene's boundary) as ``_in_leaf(r)``; :data:`_DONE`
-    #: when the ray is finished.
+    #: The node to visit next (>= 0); in a leaf, its exit node r as ``_in_leaf(r)``: the rope
+    #: of the face the ray leaves it by (-1 on the scene's boundary), walked down ahead while
+    #: the leaf's primitives are tested; :data:`_DONE` when the ray is finished.
     node: jax.Array
     t_in: jax.Array  # where the ray enters that node (or the current leaf)
-    t_out: jax.Array  # where it leaves the current leaf
+    t_out: jax.Array  # where it enters its exit node (leaves the leaf and the empty ones after)
     cur: jax.Array  # next primitive of the current leaf in leaf_prims
     end: jax.Array  # end of the current leaf
     best: jax.Array
@@ -635,8 +638,8 @@ _DONE = -(2**31)
 
 
 def _in_leaf(rope):
-    """``_Lanes.node`` of a lane in a leaf whose exit rope is ``rope`` (-1, 0, 1, ... ->
-    -1, -2, -3, ...; its own inverse): the rope needs no array of its own, and a step writes
+    """``_Lanes.node`` of a lane in a leaf whose exit node is ``rope`` (-1, 0, 1, ... ->
+    -1, -2, -3, ...; its own inverse): the exit node needs no array of its own, and a step writes
     one output fewer (the tree's camera rays 0.92-0.95x, shadow rays 0.94-0.96x, the
     sphereflake's 0.94-0.97x, in-process A/B, 2026-12-18)."""
     return -2 - rope
@@ -748,11 +751,17 @@ def _trace_single(
 
     A ray starts at the root, or in its ``start`` leaf (:func:`locate` of its origin: -1 for
     the root), which saves the loop the steps down to it. Each iteration, every lane in turn
-    leaves its leaf by the rope of its exit face (when its primitives are tested), visits one
-    node (descends an interior node, or enters a leaf and finds where the ray leaves it) and
+    leaves its leaf for its exit node (when its primitives are tested), visits a node
+    (descends an interior node, or enters a leaf and finds where the ray leaves it) and
     tests one primitive of its leaf; all three use the state as the previous step left it.
-    Leaves come front to back along the ray: a closest-hit ray ends as soon as the next cell
-    starts beyond its best hit. There is no stack.
+    A lane still testing its leaf visits its exit node instead: it walks the rope of its exit
+    face down at the leaf's exit, and passes through an empty leaf there to that leaf's
+    rope, so the descent after a leaf overlaps its tests (the walk takes the decisions the
+    lane would take after the leaf: the same cells, in the same order, and the same hits;
+    the tree's camera rays 20.4 -> 18.6 iterations, its shadow rays from the point 11.0 ->
+    9.5, the sphereflake's 19.2 -> 18.3 and 11.6 -> 10.7; 2026-12-22). Leaves come front to
+    back along the ray: a closest-hit ray ends as soon as the next cell starts beyond its
+    best hit. There is no stack.
     """
     P = rays.dx.shape[0]
     S = slots
@@ -819,34 +828,44 @@ def _trace_single(
         in_leaf = s.cur < s.end
         leaving = active & ~in_leaf & (s.node < 0)
         beyond = jnp.where(in_leaf, s.t_in, s.t_out) > cap
-        exit_rope = _in_leaf(s.node)  # (a lane leaving a leaf: that leaf's exit rope)
-        finished = active & ((leaving & (exit_rope < 0)) | ((leaving | in_leaf) & beyond))
+        # A lane in a leaf holds the node it goes on to (its exit rope, walked down while it
+        # tests the leaf's primitives); -1 on the scene's boundary.
+        exit_node = _in_leaf(s.node)
+        finished = active & ((leaving & (exit_node < 0)) | ((leaving | in_leaf) & beyond))
         following = leaving & ~finished
         at_node = active & ~finished & ~in_leaf & ((s.node >= 0) | following)
-        word = bits(finished, following, at_node)
-        finished, following, at_node = _bit(word, 0), _bit(word, 1), _bit(word, 2)
-        node = once(jnp.where(following, exit_rope, s.node), num_nodes)
+        ahead = active & ~finished & in_leaf & (exit_node >= 0)
+        word = bits(finished, following, at_node, ahead)
+        finished, following = _bit(word, 0), _bit(word, 1)
+        at_node, ahead = _bit(word, 2), _bit(word, 3)
+        node = once(jnp.where(following | ahead, exit_node, s.node), num_nodes)
         t_in = jnp.where(following, s.t_out, s.t_in)
         # Visit the node: at an interior node go down to the child the ray is in, and visit
         # that one in the same step (descend it too, or enter it and find where the ray
-        # leaves it).
+        # leaves it). A lane testing a leaf walks its exit node down instead, towards the
+        # leaf where the ray goes on (at the leaf's exit t), with the same gathers.
+        walking = at_node | ahead
+        t_at = jnp.where(ahead, s.t_out, t_in)
         descents = []
         for _ in range(DESCENTS - 1):
-            inner, down = _descend(_head(tree.nodes, jnp.clip(node, 0)), o, d, inv, t_in, once)
-            deeper = at_node & inner
+            inner, down = _descend(_head(tree.nodes, jnp.clip(node, 0)), o, d, inv, t_at, once)
+            deeper = walking & inner
             node = once(jnp.where(deeper, down, node), num_nodes)
             descents.append(deeper)
         row = tree.nodes[jnp.clip(node, 0)]
-        inner, down = _descend(row, o, d, inv, t_in, once)
+        inner, down = _descend(row, o, d, inv, t_at, once)
         t_exit, rope = _leave(row, o, d, inv)
         count = row[:, 3]
-        word = bits(at_node & inner, at_node & ~inner, *descents)
-        interior, entering = _bit(word, 0), _bit(word, 1)
-        descents = [_bit(word, 2 + k) for k in range(len(descents))]
-        node = jnp.where(interior, down, jnp.where(entering, _in_leaf(rope), node))
+        # An empty leaf met walking ahead is passed through: its rope becomes the exit node
+        # and its exit the point where the ray goes on.
+        word = bits(walking & inner, at_node & ~inner, ahead & ~inner & (count == 0), *descents)
+        interior, entering, passed = _bit(word, 0), _bit(word, 1), _bit(word, 2)
+        descents = [_bit(word, 3 + k) for k in range(len(descents))]
+        node = jnp.where(interior, down, jnp.where(entering | passed, rope, node))
+        node = jnp.where(ahead | entering, _in_leaf(node), node)
         cur = once(jnp.where(entering, row[:, 2], s.cur), n_refs)
         end = jnp.where(entering, row[:, 2] + count, s.end)
-        t_out = jnp.where(entering, jnp.maximum(t_exit, t_in), s.t_out)
+        t_out = jnp.where(entering | passed, jnp.maximum(t_exit, t_at), s.t_out)
         # Test one primitive of the current leaf: its row, and its id, from the tree's rows in
         # leaf order where it keeps them (a tree of triangles), else by id from the table.
         testing = active & ~finished & (cur < end)
@@ -883,7 +902,7 @@ def _trace_single(
         if counters:
             c = Counters(
                 interior=c.interior + sum(map(i, descents)) + i(interior),
-                leaves=c.leaves + i(entering),
+                leaves=c.leaves + i(entering) + i(passed),
                 tests=c.tests + i(testing),
                 iterations=c.iterations + i(live),
             )
