@@ -637,12 +637,12 @@ class _Lanes(NamedTuple):
 _DONE = -(2**31)
 
 
-def _in_leaf(rope):
-    """``_Lanes.node`` of a lane in a leaf whose exit node is ``rope`` (-1, 0, 1, ... ->
-    -1, -2, -3, ...; its own inverse): the exit node needs no array of its own, and a step writes
-    one output fewer (the tree's camera rays 0.92-0.95x, shadow rays 0.94-0.96x, the
+def _in_leaf(exit_node):
+    """``_Lanes.node`` of a lane in a leaf whose exit node is ``exit_node`` (-1, 0, 1, ... ->
+    -1, -2, -3, ...; its own inverse): the exit node needs no array of its own, and a step
+    writes one output fewer (the tree's camera rays 0.92-0.95x, shadow rays 0.94-0.96x, the
     sphereflake's 0.94-0.97x, in-process A/B, 2026-12-18)."""
-    return -2 - rope
+    return -2 - exit_node
 
 
 #: Rays one by one with any-hit refill their free lanes as soon as one lane in
@@ -822,9 +822,9 @@ def _trace_single(
         d = (ray.dx, ray.dy, ray.dz)
         active = ~s.done
         cap = s.best + _REL * jnp.abs(s.best)
-        # Leave a leaf whose primitives are all tested, by its exit face's rope. The ray ends
-        # where that is the scene's boundary, or where the next cell starts beyond its best
-        # hit (and so does the rest of a leaf whose cell starts there).
+        # Leave a leaf whose primitives are all tested, for its exit node. The ray ends where
+        # that is the scene's boundary, or where the next cell starts beyond its best hit
+        # (and so does the rest of a leaf whose cell starts there).
         in_leaf = s.cur < s.end
         leaving = active & ~in_leaf & (s.node < 0)
         beyond = jnp.where(in_leaf, s.t_in, s.t_out) > cap
