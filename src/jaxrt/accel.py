@@ -458,7 +458,7 @@ def _as_rays(origins, directions, t_min, t_max, width: int, n_dev: int):
         for t, name, fill in ((t_min, "t_min", 0.0), (t_max, "t_max", np.inf))
     ]
     k = -(-fine_bucket_size(-(-n // width), n_dev) // n_dev)
-    block = np.empty((8, n_dev, k, width), np.float32)
+    block = devices.host_empty((8, n_dev, k, width), np.float32)  # split without a copy
     by_ray = block.transpose(0, 2, 1, 3)  # (8, k, n_dev, width): the rays in their order
     group = n_dev * width  # rays per row of packets (one packet per device)
     full = n // group

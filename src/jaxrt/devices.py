@@ -36,6 +36,9 @@ __all__ = [
     "interleave",
     "replicate",
     "split",
+    "host_empty",
+    "host_full",
+    "HOST_ALIGN",
 ]
 
 AXIS = "packets"
@@ -142,17 +145,76 @@ def interleave(a: np.ndarray, n: int) -> np.ndarray:
     return a.reshape(k, n, *a.shape[1:]).swapaxes(0, 1).reshape(a.shape)
 
 
-def replicate(tree):
-    """Put a pytree of arrays on every device."""
-    import jax
-    from jax.sharding import NamedSharding, PartitionSpec
+# ----------------------------------------------------------------------------------------------
+# Host buffers the CPU devices share instead of copying
+# ----------------------------------------------------------------------------------------------
+#: XLA's CPU client takes a NumPy array's buffer as a device buffer, without a copy, when the
+#: buffer is aligned to this many bytes (NumPy aligns its own to 16); every CPU device of a
+#: replicated array then shares that one buffer. Copying instead cost ~1 ms per MB (the
+#: sphereflake's 64 MB node table: 50-65 ms, and again for each device it was replicated on).
+HOST_ALIGN = 64
 
-    return jax.device_put(tree, NamedSharding(mesh(), PartitionSpec()))
+
+def host_empty(shape, dtype) -> np.ndarray:
+    """An uninitialised NumPy array whose buffer is :data:`HOST_ALIGN`-aligned, so that
+    ``jax.device_put`` on CPU devices (one, replicated or split, where each device's part is
+    aligned too) uses it in place. Write it before it is put on a device, never after: the
+    devices would see the change."""
+    dtype = np.dtype(dtype)
+    shape = (shape,) if isinstance(shape, int | np.integer) else tuple(shape)
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    raw = np.empty(nbytes + HOST_ALIGN, np.uint8)
+    skip = -raw.ctypes.data % HOST_ALIGN
+    return raw[skip : skip + nbytes].view(dtype).reshape(shape)
+
+
+def host_full(shape, value, dtype) -> np.ndarray:
+    """:func:`host_empty` filled with ``value``."""
+    out = host_empty(shape, dtype)
+    out.fill(value)
+    return out
+
+
+def _shareable(x, replicated: bool):
+    """A leaf of a pytree about to be put on the devices, in the form the CPU devices share
+    without a copy: a JAX array on one CPU device as a NumPy view of its (aligned) buffer;
+    and, to be ``replicated``, a NumPy array of a few kilobytes or more copied once into an
+    aligned buffer (instead of once per device)."""
+    import jax
+
+    if isinstance(x, jax.Array):
+        if len(x.sharding.device_set) == 1 and x.is_fully_addressable:
+            if next(iter(x.sharding.device_set)).platform == "cpu":
+                return np.asarray(x)
+        return x
+    big = isinstance(x, np.ndarray) and x.nbytes >= 4096
+    if replicated and big and x.ctypes.data % HOST_ALIGN:
+        out = host_empty(x.shape, x.dtype)
+        np.copyto(out, x)
+        return out
+    return x
+
+
+def _put(tree, spec, replicated: bool):
+    import jax
+    from jax.sharding import NamedSharding
+
+    if platform() == "cpu":
+        tree = jax.tree.map(lambda x: _shareable(x, replicated), tree)
+    return jax.device_put(tree, NamedSharding(mesh(), spec))
+
+
+def replicate(tree):
+    """Put a pytree of arrays on every device (CPU devices share one buffer: no copy of an
+    array already on a CPU device, or of an aligned NumPy array, see :func:`host_empty`)."""
+    from jax.sharding import PartitionSpec
+
+    return _put(tree, PartitionSpec(), True)
 
 
 def split(tree):
-    """Split a pytree of arrays over the devices along their first axis."""
-    import jax
-    from jax.sharding import NamedSharding, PartitionSpec
+    """Split a pytree of arrays over the devices along their first axis (on CPU devices
+    without a copy where each device's part of a NumPy array is aligned)."""
+    from jax.sharding import PartitionSpec
 
-    return jax.device_put(tree, NamedSharding(mesh(), PartitionSpec(AXIS)))
+    return _put(tree, PartitionSpec(AXIS), False)

@@ -24,6 +24,7 @@ from jax import lax
 from jaxtyping import Array, Float
 
 from ._padding import bucket_size
+from .devices import host_empty, host_full
 
 __all__ = [
     "ROW",
@@ -101,7 +102,8 @@ def pack_primitives(scene, minimum: int = BRUTE_FORCE_BLOCK) -> PrimTable:
     t, s = scene.num_triangles, scene.num_spheres
     n = bucket_size(t + s, minimum)
     # float32 rows, the values computed in float64 and rounded once as they are stored.
-    rows = np.zeros((n, ROW), np.float32)
+    # (in host buffers that CPU devices take without a copy: see host_empty)
+    rows = host_full((n, ROW), 0.0, np.float32)
     rows[:, 11] = KIND_PAD
     v = scene.tri_vertices
     rows[:t, 0:3] = v[0].T
@@ -113,9 +115,9 @@ def pack_primitives(scene, minimum: int = BRUTE_FORCE_BLOCK) -> PrimTable:
     rows[t : t + s, 3] = scene.sph_radius
     rows[t : t + s, 4] = scene.sph_radius**2
     rows[t : t + s, 11] = KIND_SPHERE
-    normals = np.zeros((3, 3, n), np.float32)
+    normals = host_full((3, 3, n), 0.0, np.float32)
     normals[:, :, :t] = scene.tri_normals
-    material = np.zeros(n, np.int32)
+    material = host_full(n, 0, np.int32)
     material[:t] = scene.tri_material
     material[t : t + s] = scene.sph_material
     # jax.device_put, not jnp.asarray: the latter compiles a small program per new shape.
@@ -131,7 +133,9 @@ def narrow_rows(rows: np.ndarray, kind: str) -> np.ndarray:
     """The columns of ``rows`` (P, ROW) that the test of ``kind`` ("triangles" or "spheres")
     reads, (P, C): gathering 4 floats per sphere instead of 12 made a spheres-only loop step
     about 9 % cheaper."""
-    return np.ascontiguousarray(np.asarray(rows)[:, list(NARROW_COLUMNS[kind])])
+    rows = np.asarray(rows)
+    columns = list(NARROW_COLUMNS[kind])
+    return np.take(rows, columns, axis=1, out=host_empty((rows.shape[0], len(columns)), rows.dtype))
 
 
 def row_columns(row, *, triangles=True, spheres=True, keep=()):

@@ -31,6 +31,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._padding import bucket_size
+from .devices import host_empty, host_full
 
 __all__ = [
     "LEAF",
@@ -141,7 +142,10 @@ def pack_nodes(axis, split, child, count, boxes=None, ropes=None) -> Int[np.ndar
     boxes = np.zeros((n, 6), np.float32) if boxes is None else np.asarray(boxes, np.float32)
     ropes = np.full((n, 6), -1, np.int32) if ropes is None else np.asarray(ropes, np.int32)
     head = np.stack([words[0], bits, words[1], words[2]], axis=1)
-    return np.concatenate([head, boxes.view(np.int32), ropes], axis=1)
+    # Into a buffer the CPU devices take without a copy (host_empty), in one pass.
+    out = host_empty((n, NODE_WORDS), np.int32)
+    np.concatenate([head, boxes.view(np.int32), ropes], axis=1, out=out)
+    return out
 
 
 def stack_depth(tree: TreeArrays) -> int:
@@ -164,10 +168,12 @@ def freeze(
     # Small trees all pad to the same sizes, so they share one compiled traversal.
     nb, rb = bucket_size(n, minimum), bucket_size(r, minimum)
 
+    # The arrays are made in host buffers that CPU devices take without a copy (host_empty):
+    # jax.device_put then costs nothing. (jnp.asarray would compile a program per shape.)
     def pad(a, size, value, dtype):
-        out = np.full(size, value, dtype)
+        out = host_full(size, value, dtype)
         out[: a.shape[0]] = a
-        return jax.device_put(out)  # (jnp.asarray would compile a program per shape)
+        return out
 
     exact = np.zeros((nb, 6), np.float32)  # the cells the per-ray loop leaves by their ropes
     exact[:n] = node_boxes(tree)
@@ -178,34 +184,34 @@ def freeze(
     largest = max(-float(exact.min(initial=0.0)), float(exact.max(initial=0.0)))  # max |x|
     slack = 1e-6 * max(extent, 1e-30) + 1e-6 * largest
     # (each bound computed in float64 and rounded once to float32)
-    boxes = np.zeros((nb, 6), np.float32)
+    boxes = host_full((nb, 6), 0.0, np.float32)
     grow = np.array([-slack] * 3 + [slack] * 3)
     np.add(exact[:n], grow, out=boxes[:n], dtype=np.float64, casting="same_kind")
-    axis = np.full(nb, LEAF, np.int32)
-    split = np.zeros(nb, np.float32)
-    child = np.zeros(nb, np.int32)
-    count = np.zeros(nb, np.int32)
-    axis[:n], split[:n], child[:n], count[:n] = tree.axis, tree.split, tree.child, tree.count
-    return FrozenTree(
-        axis=jax.device_put(axis),
-        split=jax.device_put(split),
-        child=jax.device_put(child),
-        count=jax.device_put(count),
+    axis = pad(tree.axis, nb, LEAF, np.int32)
+    split = pad(tree.split, nb, 0.0, np.float32)
+    child = pad(tree.child, nb, 0, np.int32)
+    count = pad(tree.count, nb, 0, np.int32)
+    host = FrozenTree(
+        axis=axis,
+        split=split,
+        child=child,
+        count=count,
         leaf_prims=pad(tree.leaf_prims, rb, 0, np.int32),
-        lo=jax.device_put(np.asarray(tree.lo, np.float32)),
-        hi=jax.device_put(np.asarray(tree.hi, np.float32)),
-        box=jax.device_put(boxes),
-        nodes=jax.device_put(pack_nodes(axis, split, child, count, exact, ropes)),
-        outside=jax.device_put(np.asarray(outside, np.int32).reshape(-1)),
-        prim_rows=jax.device_put(
+        lo=np.asarray(tree.lo, np.float32),
+        hi=np.asarray(tree.hi, np.float32),
+        box=boxes,
+        nodes=pack_nodes(axis, split, child, count, exact, ropes),
+        outside=np.asarray(outside, np.int32).reshape(-1),
+        prim_rows=(
             np.zeros((0, 0), np.float32) if prim_rows is None else np.asarray(prim_rows, np.float32)
         ),
-        leaf_rows=jax.device_put(
+        leaf_rows=(
             _leaf_rows(tree.leaf_prims, rb, prim_rows)
             if leaf_rows
             else np.zeros((0, 0), np.float32)
         ),
     )
+    return jax.device_put(host)
 
 
 def _leaf_rows(leaf_prims, size: int, prim_rows) -> Float[np.ndarray, "R D"]:
@@ -217,7 +223,8 @@ def _leaf_rows(leaf_prims, size: int, prim_rows) -> Float[np.ndarray, "R D"]:
     own = np.arange(rows.shape[0], dtype=np.int32).view(np.float32)[:, None]
     ids = np.zeros(size, np.int32)
     ids[: leaf_prims.shape[0]] = leaf_prims
-    return np.take(np.concatenate([rows, own], axis=1), ids, axis=0)
+    out = host_empty((size, rows.shape[1] + 1), np.float32)
+    return np.take(np.concatenate([rows, own], axis=1), ids, axis=0, out=out)
 
 
 def _interior_levels(tree: TreeArrays):
