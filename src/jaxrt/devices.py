@@ -155,21 +155,24 @@ def interleave(a: np.ndarray, n: int) -> np.ndarray:
 HOST_ALIGN = 64
 
 
-def host_empty(shape, dtype) -> np.ndarray:
+def host_empty(shape, dtype, *, zeros: bool = False) -> np.ndarray:
     """An uninitialised NumPy array whose buffer is :data:`HOST_ALIGN`-aligned, so that
     ``jax.device_put`` on CPU devices (one, replicated or split, where each device's part is
     aligned too) uses it in place. Write it before it is put on a device, never after: the
-    devices would see the change."""
+    devices would see the change. ``zeros``: zero-filled, by the allocator (the pages of a
+    large array are then only touched where written)."""
     dtype = np.dtype(dtype)
     shape = (shape,) if isinstance(shape, int | np.integer) else tuple(shape)
     nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-    raw = np.empty(nbytes + HOST_ALIGN, np.uint8)
+    raw = (np.zeros if zeros else np.empty)(nbytes + HOST_ALIGN, np.uint8)
     skip = -raw.ctypes.data % HOST_ALIGN
     return raw[skip : skip + nbytes].view(dtype).reshape(shape)
 
 
 def host_full(shape, value, dtype) -> np.ndarray:
     """:func:`host_empty` filled with ``value``."""
+    if value == 0:
+        return host_empty(shape, dtype, zeros=True)
     out = host_empty(shape, dtype)
     out.fill(value)
     return out
