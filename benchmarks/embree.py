@@ -23,7 +23,11 @@ through ``jaxrt.intersect`` with the KD tree, throughput and agreement.
   wall time of ``jaxrt.intersect(..., stats=False)`` after one warm-up call (which compiles),
   host arrays in and out included. Without its per-ray counters, which Embree does not keep
   (with them the tree's rays one by one took 1.10x (camera) to 1.22x (shadow) as long,
-  2026-12-18; before that date this benchmark timed jaxrt with its counters).
+  2026-12-18; before that date this benchmark timed jaxrt with its counters). The three are
+  timed in turn, round after round (the order rotated), and the *paired* ratios are the
+  medians of each round's ratio: this machine's speed drifts by 1.3x from one minute to the
+  next, jaxrt's loop more than Embree's, so ratios of medians taken apart mislead
+  (2026-12-22).
 * Agreement: rays where the two disagree on hit/miss (occluded or not) and, for primary rays
   hit by both, on the primitive id. Ties at shared edges and grazing hits explain a few.
 """
@@ -32,6 +36,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple
 
 import numpy as np
 
@@ -121,17 +126,35 @@ def _no_counters() -> dict:
 _MODE = "jaxrt.intersect (no counters where it can), "
 
 
-def _time(fn, repeats):
-    times, out = [], None
-    for _ in range(max(1, repeats)):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return median(times), times, out
+class _Timed(NamedTuple):
+    seconds: float  # the median
+    times: list
+    result: object  # the last call's
 
 
-def _speeds(count, e1, e2, jx, times) -> dict:
-    """One jaxrt timing against Embree's 1- and 2-thread ones: seconds, Mrays/s, ratios."""
+def _in_turn(repeats, **calls) -> dict[str, _Timed]:
+    """Each call timed ``repeats`` times, the calls in turn round after round (the order
+    rotated each round), so that their times and ratios come from the same minutes."""
+    names = list(calls)
+    times = {k: [] for k in names}
+    last = {}
+    for r in range(max(1, repeats)):
+        for k in names[r % len(names) :] + names[: r % len(names)]:
+            t0 = time.perf_counter()
+            last[k] = calls[k]()
+            times[k].append(time.perf_counter() - t0)
+    return {k: _Timed(median(times[k]), times[k], last[k]) for k in names}
+
+
+def _speeds(count, t: dict[str, _Timed]) -> dict:
+    """jaxrt's timing (``t["jaxrt"]``) against Embree's 1- and 2-thread ones (timed in turn
+    with it): seconds, Mrays/s, ratios of the medians and paired (the median of the rounds'
+    ratios)."""
+    e1, e2, jx = (t[k].seconds for k in ("embree_1t", "embree_2t", "jaxrt"))
+
+    def paired(k):
+        return median([a / b for a, b in zip(t[k].times, t["jaxrt"].times, strict=True)])
+
     return dict(
         embree_1t_s=e1,
         embree_2t_s=e2,
@@ -141,16 +164,21 @@ def _speeds(count, e1, e2, jx, times) -> dict:
         jaxrt_mrays=count / jx / 1e6,
         jaxrt_over_embree_1t=e1 / jx,
         jaxrt_over_embree_2t=e2 / jx,
-        times=times,
+        paired_over_embree_1t=paired("embree_1t"),
+        paired_over_embree_2t=paired("embree_2t"),
+        times={k: v.times for k, v in t.items()},
     )
 
 
-def _occluded(es, o, d, dists, repeats):
-    """Embree's any-hit query on these rays, timed with 1 thread (with its answers) and with 2:
-    ((seconds, all times, occluded ids), (seconds, all times))."""
-    one = _time(lambda: run_embree(es, o, d, dists=dists, query="OCCLUDED", threads=1), repeats)
-    two = _time(lambda: run_embree(es, o, d, dists=dists, query="OCCLUDED", threads=2), repeats)
-    return one, two[:2]
+def _beside_embree(es, o, d, repeats, jaxrt_call, *, dists=None, query="INTERSECT"):
+    """Embree's query on these rays with 1 and 2 threads, and ``jaxrt_call``, timed in turn."""
+    kw = dict(dists=dists, query=query)
+    return _in_turn(
+        repeats,
+        embree_1t=lambda: run_embree(es, o, d, threads=1, **kw),
+        embree_2t=lambda: run_embree(es, o, d, threads=2, **kw),
+        jaxrt=jaxrt_call,
+    )
 
 
 def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
@@ -180,10 +208,11 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
 
     # ---- primary
     n = o.shape[0]
-    e1, e1_all, eprim = _time(lambda: run_embree(es, o, d, threads=1), repeats)
-    e2, e2_all, eprim2 = _time(lambda: run_embree(es, o, d, threads=2), repeats)
     jaxrt.intersect(tree, o, d, packet_width=64, **quiet)  # compile
-    jx, jx_all, jres = _time(lambda: jaxrt.intersect(tree, o, d, packet_width=64, **quiet), repeats)
+    t = _beside_embree(
+        es, o, d, repeats, lambda: jaxrt.intersect(tree, o, d, packet_width=64, **quiet)
+    )
+    eprim, eprim2, jres = (t[k].result for k in ("embree_1t", "embree_2t", "jaxrt"))
     eprim = np.asarray(eprim).astype(np.int64)
     jprim = np.asarray(jres.prim).astype(np.int64)
     ehit, jhit = eprim >= 0, jprim >= 0
@@ -192,7 +221,7 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
         count=int(n),
         embree_hits=int(ehit.sum()),
         jaxrt_hits=int(jhit.sum()),
-        **_speeds(n, e1, e2, jx, dict(embree_1t=e1_all, embree_2t=e2_all, jaxrt=jx_all)),
+        **_speeds(n, t),
         hit_miss_disagree=int((ehit != jhit).sum()),
         prim_disagree=int((both & (eprim != jprim)).sum()),
         threads_agree=int((np.asarray(eprim2) == eprim).sum()),
@@ -202,15 +231,16 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
     rows = np.argsort(pix, kind="stable")
     o_r, d_r = np.ascontiguousarray(o[rows]), np.ascontiguousarray(d[rows])
     jaxrt.intersect(tree, o_r, d_r, packet_width=1, **quiet)  # compile
-    jr, jr_all, rres = _time(
-        lambda: jaxrt.intersect(tree, o_r, d_r, packet_width=1, **quiet), repeats
+    t = _beside_embree(
+        es, o_r, d_r, repeats, lambda: jaxrt.intersect(tree, o_r, d_r, packet_width=1, **quiet)
     )
+    rres = t["jaxrt"].result
     rprim = np.asarray(rres.prim).astype(np.int64)
     ehit_r, rhit = ehit[rows], rprim >= 0
     out["rays"]["primary per ray"] = dict(
         out["rays"]["primary"],
         jaxrt_hits=int(rhit.sum()),
-        **_speeds(n, e1, e2, jr, dict(embree_1t=e1_all, embree_2t=e2_all, jaxrt=jr_all)),
+        **_speeds(n, t),
         hit_miss_disagree=int((ehit_r != rhit).sum()),
         prim_disagree=int((ehit_r & rhit & (eprim[rows] != rprim)).sum()),
         jaxrt_mode=_MODE + "KD, packet_width=1, row order",
@@ -237,10 +267,13 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
     sm = np.ascontiguousarray(np.concatenate(sm), np.float32)
     ns = so.shape[0]
     if ns:
-        (s1, s1_all, eocc), (s2, s2_all) = _occluded(es, so, sd, sm, repeats)
+        occluded = dict(dists=sm, query="OCCLUDED")
         kw = dict(any_hit=True, t_max=sm, packet_width=64, **quiet)
         jaxrt.intersect(tree, so, sd, **kw)
-        sj, sj_all, sres = _time(lambda: jaxrt.intersect(tree, so, sd, **kw), repeats)
+        t = _beside_embree(
+            es, so, sd, repeats, lambda: jaxrt.intersect(tree, so, sd, **kw), **occluded
+        )
+        eocc, sres = t["embree_1t"].result, t["jaxrt"].result
         eo = np.asarray(eocc) >= 0
         jo = np.asarray(sres.prim) >= 0
         out["rays"]["shadow"] = dict(
@@ -248,19 +281,22 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
             lights=int(tri_scene.num_lights),
             embree_occluded=int(eo.sum()),
             jaxrt_occluded=int(jo.sum()),
-            **_speeds(ns, s1, s2, sj, dict(embree_1t=s1_all, embree_2t=s2_all, jaxrt=sj_all)),
+            **_speeds(ns, t),
             hit_miss_disagree=int((eo != jo).sum()),
             prim_disagree=None,
             jaxrt_mode=_MODE + "KD, any_hit, packet_width=64, per light in tile order",
         )
         kw1 = dict(any_hit=True, t_max=sm, packet_width=1, **quiet)
         jaxrt.intersect(tree, so, sd, **kw1)
-        sr, sr_all, rres = _time(lambda: jaxrt.intersect(tree, so, sd, **kw1), repeats)
+        t = _beside_embree(
+            es, so, sd, repeats, lambda: jaxrt.intersect(tree, so, sd, **kw1), **occluded
+        )
+        rres = t["jaxrt"].result
         ro = np.asarray(rres.prim) >= 0
         out["rays"]["shadow per ray"] = dict(
             out["rays"]["shadow"],
             jaxrt_occluded=int(ro.sum()),
-            **_speeds(ns, s1, s2, sr, dict(embree_1t=s1_all, embree_2t=s2_all, jaxrt=sr_all)),
+            **_speeds(ns, t),
             hit_miss_disagree=int((eo != ro).sum()),
             jaxrt_mode=_MODE + "KD, any_hit, packet_width=1, same order",
         )
@@ -283,16 +319,24 @@ def compare(scene, width, height, *, repeats=3, tree=None) -> dict:
             pd.append(w / length[:, None])
             pm.append(length * (1 - 1e-4))
         po, pd, pm = (np.ascontiguousarray(np.concatenate(a), np.float32) for a in (po, pd, pm))
-        (f1, f1_all, focc), (f2, f2_all) = _occluded(es, po, pd, pm, repeats)
         kwp = dict(any_hit=True, t_max=pm, packet_width=1, **quiet)
         jaxrt.intersect(tree, po, pd, **kwp)
-        fr, fr_all, fres = _time(lambda: jaxrt.intersect(tree, po, pd, **kwp), repeats)
+        t = _beside_embree(
+            es,
+            po,
+            pd,
+            repeats,
+            lambda: jaxrt.intersect(tree, po, pd, **kwp),
+            dists=pm,
+            query="OCCLUDED",
+        )
+        focc, fres = t["embree_1t"].result, t["jaxrt"].result
         fe, fj = np.asarray(focc) >= 0, np.asarray(fres.prim) >= 0
         out["rays"]["shadow per ray, from the point"] = dict(
             out["rays"]["shadow"],
             embree_occluded=int(fe.sum()),
             jaxrt_occluded=int(fj.sum()),
-            **_speeds(ns, f1, f2, fr, dict(embree_1t=f1_all, embree_2t=f2_all, jaxrt=fr_all)),
+            **_speeds(ns, t),
             hit_miss_disagree=int((fe != fj).sum()),
             jaxrt_mode=_MODE + "KD, any_hit, packet_width=1, from the point",
         )
@@ -306,7 +350,7 @@ def markdown(results) -> str:
     rows = []
     for name, e in results:
         if "error" in e:
-            rows.append([name, "error: " + e["error"], *[""] * 8])
+            rows.append([name, "error: " + e["error"], *[""] * 10])
             continue
         label = name + (f" ({e['triangles']} triangles only)" if e["spheres_dropped"] else "")
         for kind, d in e["rays"].items():
@@ -320,6 +364,8 @@ def markdown(results) -> str:
                     f"{d['jaxrt_mrays']:.3f}",
                     f"{d['jaxrt_over_embree_1t']:.3f}",
                     f"{d['jaxrt_over_embree_2t']:.3f}",
+                    _paired(d, "1t"),
+                    _paired(d, "2t"),
                     d["hit_miss_disagree"],
                     "—" if d["prim_disagree"] is None else d["prim_disagree"],
                 ]
@@ -334,12 +380,20 @@ def markdown(results) -> str:
             "jaxrt KD Mrays/s",
             "jaxrt/Embree 1t",
             "jaxrt/Embree 2t",
+            "paired 1t",
+            "paired 2t",
             "hit/miss disagree",
             "prim id disagree",
         ],
         rows,
-        ["---", "---"] + ["---:"] * 8,
+        ["---", "---"] + ["---:"] * 10,
     )
+
+
+def _paired(d: dict, threads: str) -> str:
+    """A row's paired ratio (results from before 2026-12-22 have none)."""
+    v = d.get(f"paired_over_embree_{threads}")
+    return "—" if v is None else f"{v:.3f}"
 
 
 def main(argv=None) -> int:
