@@ -1,4 +1,5 @@
-"""CPU devices: one JAX host device per core, and running work split across them.
+"""CPU devices: one JAX host device per core, running work split across them, and host
+buffers that the CPU devices share instead of copying (:func:`host_empty`).
 
 On XLA-CPU a single device runs the small operations of a traversal loop on a thread pool
 that spans every core, and the hand-offs between threads at each loop iteration cost more
