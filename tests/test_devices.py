@@ -21,11 +21,12 @@ def pointers(x: jax.Array) -> list[int]:
 def test_host_arrays_are_aligned_and_shaped(shape, dtype):
     a = host_empty(shape, dtype)
     b = host_full(shape, 3, dtype)
+    z = host_full(shape, 0, dtype)  # zeroed by the allocator
     want = (shape,) if isinstance(shape, int) else shape
-    for x in (a, b):
+    for x in (a, b, z):
         assert x.shape == want and x.dtype == dtype and x.flags.c_contiguous
         assert x.size == 0 or x.ctypes.data % HOST_ALIGN == 0
-    assert (b == 3).all()
+    assert (b == 3).all() and (z == 0).all()
 
 
 @pytest.fixture(scope="module")
