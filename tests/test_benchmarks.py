@@ -216,3 +216,26 @@ def test_thunk_profile_small(tmp_path):
     assert gather >= scatter >= 1
     assert sum(data["ms_by_calls"].values()) >= sum(k["ms"] for k in kernels) * (1 - 1e-9)
     assert (tmp_path / "thunks-ships-shadow.md").stat().st_size > 0
+
+
+def test_ab_runs_two_copies_in_one_process(tmp_path):
+    # The same src twice: both copies import side by side and give the same trees and hits.
+    src = os.path.join(ROOT, "src")
+    cmd = [sys.executable, "-m", "benchmarks.ab", "--before", src, "--after", src]
+    cmd += ["--scenes", "ships", "--what", "build,intersect", "--rounds", "2", "--size", "32"]
+    p = subprocess.run(
+        [*cmd, "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=600
+    )
+    assert p.returncode == 0, p.stderr[-3000:]
+    data = json.loads((tmp_path / "ab.json").read_text())
+    cases = data["results"]["ships"]
+    assert [c["case"] for c in cases] == [
+        "build",
+        "intersect camera rays one by one",
+        "intersect shadow rays one by one",
+    ]
+    for c in cases:
+        assert c["same"] is True and c["rounds"] == 2
+        assert all(_positive(t) for k in ("before", "after") for t in c["times"][k])
+        assert _positive(c["paired"]) and c["paired_q1"] <= c["paired"] <= c["paired_q3"]
+    assert "| ships | build |" in (tmp_path / "ab.md").read_text()
