@@ -78,6 +78,10 @@ def _tree_hash(acc) -> str:
     return h.hexdigest()
 
 
+def _same_hits(a, b) -> bool:
+    return np.array_equal(a.t, b.t) and np.array_equal(a.prim, b.prim)
+
+
 def _cases(mods, scene_name: str, what: list[str], size: int, accel: str) -> list[Case]:
     from .thunk_profile import make_rays
 
@@ -101,8 +105,7 @@ def _cases(mods, scene_name: str, what: list[str], size: int, accel: str) -> lis
 
             for k in mods:
                 call(k)  # compile
-            same = lambda a, b: np.array_equal(a.t, b.t) and np.array_equal(a.prim, b.prim)  # noqa: E731
-            cases.append(Case(f"intersect {kind} rays one by one", call, same))
+            cases.append(Case(f"intersect {kind} rays one by one", call, _same_hits))
     if "frame" in what:
         jobs = {
             k: m.prepare_render(scenes[k], accel=trees[k], width=size, height=size, progress=False)

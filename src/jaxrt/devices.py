@@ -191,8 +191,7 @@ def _shareable(x, replicated: bool):
             if next(iter(x.sharding.device_set)).platform == "cpu":
                 return np.asarray(x)
         return x
-    big = isinstance(x, np.ndarray) and x.nbytes >= 4096
-    if replicated and big and x.ctypes.data % HOST_ALIGN:
+    if replicated and isinstance(x, np.ndarray) and x.nbytes >= 4096 and x.ctypes.data % HOST_ALIGN:
         out = host_empty(x.shape, x.dtype)
         np.copyto(out, x)
         return out
