@@ -383,15 +383,33 @@ def test_kd_build_on_samples_is_a_valid_tree():
 @pytest.mark.parametrize("kind", ["bsp", "kd"])
 def test_packed_nodes_match_the_tree(kind):
     """The per-ray loop reads nodes packed in one row: the same axis, split, child and count,
-    then the node's box and its ropes."""
-    tree = BUILDERS[kind](random_scene(3, 300, 100, STYLES[0]))
+    then a leaf's box and ropes, an interior node's children's and grandchildren's heads
+    (split bits, child << 2 | axis; below a leaf child: none, (0, LEAF))."""
+    tree = BUILDERS[kind](random_scene(3, 300, 100, "small"))  # (deep for both kinds)
     boxes, ropes = node_boxes(tree), node_ropes(tree)
     packed = pack_nodes(tree.axis, tree.split, tree.child, tree.count, boxes, ropes)
     assert np.array_equal(packed[:, 0], tree.axis)
     assert np.array_equal(packed[:, 1].view(np.float32), tree.split.astype(np.float32))
     assert np.array_equal(packed[:, 2], tree.child) and np.array_equal(packed[:, 3], tree.count)
-    assert np.array_equal(packed[:, 4:10].view(np.float32), boxes.astype(np.float32))
-    assert np.array_equal(packed[:, 10:], ropes)
+    leaf = tree.axis == LEAF
+    assert np.array_equal(packed[leaf, 4:10].view(np.float32), boxes[leaf].astype(np.float32))
+    assert np.array_equal(packed[leaf, 10:], ropes[leaf])
+
+    def head(node):
+        if node is None:
+            return [0, LEAF]
+        return [int(packed[node, 1]), int(tree.child[node]) << 2 | int(tree.axis[node])]
+
+    inner = np.flatnonzero(~leaf)
+    assert inner.size > 10
+    for n in inner:
+        kids = [tree.child[n], tree.child[n] + 1]
+        grand = [
+            g if tree.axis[k] != LEAF else None
+            for k in kids
+            for g in (tree.child[k], tree.child[k] + 1)
+        ]
+        assert packed[n, 4:].tolist() == sum((head(k) for k in kids + grand), [])
     frozen = freeze(tree)
     assert np.array_equal(np.asarray(frozen.nodes)[: tree.num_nodes], packed)
     assert np.all(np.asarray(frozen.nodes)[tree.num_nodes :, 10:] == -1)  # padding: no ropes

@@ -331,19 +331,21 @@ def test_a_ray_meeting_a_split_where_it_enters_a_node_goes_to_the_side_it_comes_
     goes by its origin's side."""
     import jax.numpy as jnp
 
-    from jaxrt.traverse import _descend, _inv
-    from jaxrt.tree import pack_nodes
+    from jaxrt.traverse import _side_points, _treelet
+    from jaxrt.tree import LEAF, pack_nodes
 
-    row = jnp.asarray(pack_nodes([0], [1.0], [5], [0]))  # split x = 1; children 5 and 6
+    # Split x = 1; children 5 and 6, leaves (rows 1-6 are leaves: one level down only).
+    rows = pack_nodes([0] + [LEAF] * 6, [1.0] + [0.0] * 6, [5] + [0] * 6, [0] * 7)
+    row = jnp.asarray(rows[:1])
     one = np.float32(1.0)
     near = [np.nextafter(one, np.float32(0)), one, np.nextafter(one, np.float32(2))]
 
     def child(o, d, t):
         o = [jnp.asarray([c], jnp.float32) for c in o]
         d = [jnp.asarray([c], jnp.float32) for c in d]
-        inner, down = _descend(row, o, d, [_inv(c) for c in d], jnp.float32([t]), lambda x: x)
-        assert bool(inner[0])
-        return int(down[0])
+        node, levels = _treelet(row, jnp.zeros(1, jnp.int32), _side_points(o, d, np.float32(t)))
+        assert int(levels[0]) == 1
+        return int(node[0])
 
     # Moving up x from x = 0, the ray meets the plane at t = 1 (left to right).
     for t in near:
@@ -358,6 +360,46 @@ def test_a_ray_meeting_a_split_where_it_enters_a_node_goes_to_the_side_it_comes_
     assert child([1, 0, 0], [0, 1, 0], 3.0) == 5
     assert child([1.001, 0, 0], [0, 1, 0], 3.0) == 6
     assert child([0.999, 0, 0], [0, 1, 0], 3.0) == 5
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_one_row_takes_a_point_down_three_levels_as_node_by_node(seed):
+    """An interior node's packed row holds the heads of its children and grandchildren: one
+    gather takes a ray down up to three levels (:func:`jaxrt.traverse._treelet`), to the
+    node a walk of one level at a time reaches (random trees of up to five levels, random
+    points; a leaf's row goes nowhere)."""
+    import jax.numpy as jnp
+
+    from jaxrt.traverse import _side_points, _treelet
+    from jaxrt.tree import LEAF, pack_nodes
+
+    rng = np.random.default_rng(seed)
+    # A random tree breadth first: each node interior with probability 0.7 down to depth 4.
+    axis, split, child, depth = [], [], [], [0]
+    i = 0
+    while i < len(depth):
+        inner = depth[i] < 4 and rng.random() < 0.7
+        axis.append(int(rng.integers(3)) if inner else LEAF)
+        split.append(float(rng.uniform(-1, 1)) if inner else 0.0)
+        child.append(len(depth) if inner else 0)
+        if inner:
+            depth += [depth[i] + 1] * 2
+        i += 1
+    n = len(axis)
+    rows = jnp.asarray(pack_nodes(axis, split, child, [0] * n))
+    points = rng.uniform(-1, 1, (64, 3)).astype(np.float32)
+    start = rng.integers(n, size=64).astype(np.int32)
+    o = [jnp.asarray(points[:, k]) for k in range(3)]
+    d = [jnp.zeros(64, jnp.float32)] * 3  # (parallel to every plane: by the point's side)
+    q = _side_points(o, d, jnp.zeros(64, jnp.float32))
+    got, levels = _treelet(rows[start], jnp.asarray(start), q)
+    for k in range(64):
+        node, walked = int(start[k]), 0
+        while walked < 3 and axis[node] != LEAF:
+            node = child[node] + int(points[k, axis[node]] > np.float32(split[node]))
+            walked += 1
+        assert (int(got[k]), int(levels[k])) == (node, walked)
 
 
 @settings(max_examples=25, deadline=None)

@@ -18,11 +18,13 @@ leaf along the leaves' *ropes* (the node beyond each face of a leaf's box, see
 from that face's rope to the leaf it is in there. Leaves come front to back along the ray, so
 a closest-hit ray ends as soon as the next cell starts beyond its best hit. A ray from a
 point whose leaf is known (:func:`locate`, one descent per point shared by all the rays from
-it) starts there instead of at the root. Each iteration leaves a finished leaf, visits up to
-:data:`DESCENTS` nodes on the way down (an interior node, then the child the ray is in) and
-tests one primitive, in that order. While a ray tests a leaf's primitives, the same gathers
-*walk ahead*: down its exit face's rope to the leaf it goes on to there, through the empty
-leaves it meets, so that when the leaf is done the ray goes on from where the walk got to.
+it) starts there instead of at the root. Each iteration leaves a finished leaf, reads two
+nodes' packed rows on the way down (an interior node's row holds the heads of the two levels
+below it, so each takes the ray down up to three levels: see :func:`_treelet`), enters the
+leaf it gets to and tests one primitive, in that order. While a ray tests a leaf's
+primitives, the same gathers *walk ahead*: down its exit face's rope to the leaf it goes on
+to there, through the empty leaves it meets, so that when the leaf is done the ray goes on
+from where the walk got to.
 
 Every ``refill`` iterations, slots whose packet is finished write their results and load the
 next packets from the queue (persistent slots), so the long tail of a few slow packets does not
@@ -55,7 +57,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from .primitives import hit_row, row_columns
-from .tree import LEAF, FrozenTree
+from .tree import LEAF, TREELET_LEVELS, FrozenTree
 
 __all__ = ["Rays", "Counters", "COUNTERS", "TraceResult", "trace", "trace_rays", "locate"]
 
@@ -657,46 +659,59 @@ def _in_leaf(exit_node):
 REFILL_FREE = 3
 REFILL_MIN = 2
 
-#: Nodes a ray one by one visits per iteration on its way down from a rope (or the root): an
-#: interior node's child is visited in the same iteration (its axis, split and child are
-#: gathered, three words of the packed row, then the whole row of the node it goes to). The
-#: KD trees' iterations per ray: tree camera rays 28.6 -> 20.4, sphereflake 31.0 -> 19.2, for
-#: 30-40 % more time per iteration (the step's compiled ops 393 -> 462 on the sphereflake).
-#: In-process A/B on 512x512 rays (medians of 10, 2026-12-18): sphereflake camera 0.86x,
-#: shadow 0.86x; tree 0.73x (noisy), shadow 0.85x. Three nodes per iteration: 15-20 % fewer
-#: iterations again but no faster (0.90-1.06x, noise). 1024x1024 frames: sphereflake 0.92x,
-#: ships 0.94x, tree 1.00x (its shadow rays start in their point's leaf); BSP tree 0.80x.
-DESCENTS = 2
 
-
-def _descend(row, o, d, inv, t, once):
-    """At interior nodes (packed rows, (S, NODE_WORDS), or their first three words as
-    :func:`_head` gathers them), the child a ray is in at ``t``:
-    (whether the node is interior, that child). Conservative: a ray that meets the split
-    plane within a few ulps of ``t`` goes to the child it comes from (it then leaves it by
-    the split face: a step more, never a skipped cell); a ray parallel to the plane, by its
-    origin's side."""
+def _side_points(o, d, t):
+    """Where each ray is at ``t``, moved back along its direction by a few ulps of its
+    coordinates: (x, y, z). At a node on its way down a ray goes right where this point lies
+    right of the split, else left (:func:`_treelet`): so a ray that meets the split plane
+    within a few ulps of ``t`` goes to the child it comes from (it then leaves that child by
+    the split face: a step more, never a skipped cell), and a ray parallel to the plane (its
+    point is its origin's) goes by its origin's side, on the plane to the left."""
     f32 = jnp.float32
-    ax, child = row[:, 0], row[:, 2]
-    split = lax.bitcast_convert_type(row[:, 1], f32)
-    oa = _select_axis(ax, *o)
-    da = _select_axis(ax, *d)
-    ia = _select_axis(ax, *inv)
-    ts = (split - oa) * ia
-    slack = _REL * (jnp.abs(ts) + (jnp.abs(split) + jnp.abs(oa)) * jnp.abs(ia))
-    moving = da != 0.0
-    crossed = moving & (once(ts + slack) < t)
-    near_left = (da > 0.0) | (~moving & (oa <= split))
-    return ax != LEAF, jnp.where(near_left != crossed, child, child + 1)
+    out = []
+    for k in range(3):
+        p = o[k] + t * d[k]
+        margin = _REL * (jnp.abs(o[k]) + jnp.abs(t * d[k]))
+        out.append(p - jnp.sign(d[k]).astype(f32) * margin)
+    return tuple(out)
 
 
-def _head(nodes, at):
-    """The first words of the packed rows ``at`` (axis, split, child), (S, 3): the gather
-    costs by the element, and a descent needs no more of the row."""
-    dims = lax.GatherDimensionNumbers(
-        offset_dims=(1,), collapsed_slice_dims=(0,), start_index_map=(0,)
-    )
-    return lax.gather(nodes, at[:, None], dims, (1, 3), mode=lax.GatherScatterMode.CLIP)
+def _treelet(row, node, q):
+    """Down an interior node's packed row (S, NODE_WORDS) and the heads it holds of the two
+    levels below (:func:`jaxrt.tree.pack_nodes`), as far as the rays' points ``q``
+    (:func:`_side_points`) lead in :data:`~jaxrt.tree.TREELET_LEVELS` levels, from ``node``
+    (the row's): (the node each ray gets to, how many interior nodes it went down; a leaf's
+    row: ``node`` and 0)."""
+    f32, i32 = jnp.float32, jnp.int32
+    axis, split, child = row[:, 0], lax.bitcast_convert_type(row[:, 1], f32), row[:, 2]
+    levels, right = None, None  # the sides taken so far, as an index among the level's heads
+    for level in range(TREELET_LEVELS):
+        inner = axis != LEAF
+        side = (_select_axis(axis, *q) > split).astype(i32)
+        down = child + side
+        node = jnp.where(inner, down, node)
+        if level == 0:
+            levels, right = inner.astype(i32), side
+        else:
+            levels, right = levels + inner.astype(i32), 2 * right + side
+        if level + 1 < TREELET_LEVELS:
+            # The head of the node gone down to, among this level's 2 ** (level + 1).
+            first = 4 + 2 * ((1 << (level + 1)) - 2)
+            split_bits, link = _pick(row, first, right, 1 << (level + 1))
+            split = lax.bitcast_convert_type(split_bits, f32)
+            axis = jnp.where(inner, link & 3, LEAF)
+            child = link >> 2
+    return node, levels
+
+
+def _pick(row, first, index, count):
+    """Words ``first + 2 * index`` and the one after of each row, ``index`` < ``count``."""
+    split, link = row[:, first], row[:, first + 1]
+    for k in range(1, count):
+        take = index == k
+        split = jnp.where(take, row[:, first + 2 * k], split)
+        link = jnp.where(take, row[:, first + 2 * k + 1], link)
+    return split, link
 
 
 def _leave(row, o, d, inv):
@@ -840,27 +855,25 @@ def _trace_single(
         at_node, ahead = _bit(word, 2), _bit(word, 3)
         node = once(jnp.where(following | ahead, exit_node, s.node), num_nodes)
         t_in = jnp.where(following, s.t_out, s.t_in)
-        # Visit the node: at an interior node go down to the child the ray is in, and visit
-        # that one in the same step (descend it too, or enter it and find where the ray
-        # leaves it). A lane testing a leaf walks its exit node down instead, towards the
-        # leaf where the ray goes on (at the leaf's exit t), with the same gathers.
+        # Visit the node: at an interior node go down its row's three levels towards the
+        # leaf the ray is in, then read the row of the node got to: go down three levels
+        # more, or enter the leaf and find where the ray leaves it. A lane testing a leaf
+        # walks its exit node down instead, towards the leaf where the ray goes on (at the
+        # leaf's exit t), with the same gathers. (Its point at that t, once for both rows.)
         walking = at_node | ahead
         t_at = jnp.where(ahead, s.t_out, t_in)
-        descents = []
-        for _ in range(DESCENTS - 1):
-            inner, down = _descend(_head(tree.nodes, jnp.clip(node, 0)), o, d, inv, t_at, once)
-            deeper = walking & inner
-            node = once(jnp.where(deeper, down, node), num_nodes)
-            descents.append(deeper)
+        q = tuple(once(c) for c in _side_points(o, d, t_at))
+        down, levels = _treelet(tree.nodes[jnp.clip(node, 0)], node, q)
+        node = once(jnp.where(walking, down, node), num_nodes)
         row = tree.nodes[jnp.clip(node, 0)]
-        inner, down = _descend(row, o, d, inv, t_at, once)
+        down, more = _treelet(row, node, q)
+        inner = row[:, 0] != LEAF
         t_exit, rope = _leave(row, o, d, inv)
         count = row[:, 3]
         # An empty leaf met walking ahead is passed through: its rope becomes the exit node
         # and its exit the point where the ray goes on.
-        word = bits(walking & inner, at_node & ~inner, ahead & ~inner & (count == 0), *descents)
+        word = bits(walking & inner, at_node & ~inner, ahead & ~inner & (count == 0))
         interior, entering, passed = _bit(word, 0), _bit(word, 1), _bit(word, 2)
-        descents = [_bit(word, 3 + k) for k in range(len(descents))]
         node = jnp.where(interior, down, jnp.where(entering | passed, rope, node))
         node = jnp.where(ahead | entering, _in_leaf(node), node)
         cur = once(jnp.where(entering, row[:, 2], s.cur), n_refs)
@@ -901,7 +914,7 @@ def _trace_single(
         c = s.stats
         if counters:
             c = Counters(
-                interior=c.interior + sum(map(i, descents)) + i(interior),
+                interior=c.interior + jnp.where(walking, levels + more, 0),
                 leaves=c.leaves + i(entering) + i(passed),
                 tests=c.tests + i(testing),
                 iterations=c.iterations + i(live),

@@ -40,6 +40,7 @@ __all__ = [
     "FrozenTree",
     "freeze",
     "NODE_WORDS",
+    "TREELET_LEVELS",
     "pack_nodes",
     "stack_depth",
     "node_boxes",
@@ -126,25 +127,59 @@ class FrozenTree(NamedTuple):
     leaf_rows: Float[Array, "R D"]
 
 
-#: Words of a packed node (:func:`pack_nodes`): flags, split, child, count, the box (lo x,
-#: y, z, hi x, y, z) and the ropes (:func:`node_ropes`).
+#: Words of a packed node (:func:`pack_nodes`): flags, split, child, count, then for a leaf
+#: its box (lo x, y, z, hi x, y, z) and its ropes (:func:`node_ropes`), for an interior node
+#: the heads of its children and grandchildren (:data:`TREELET_LEVELS`).
 NODE_WORDS = 16
+
+#: Levels of the subtree below an interior node that its packed row describes: the node
+#: itself, and the *heads* of its two children and four grandchildren (a head is two words:
+#: the split's float32 bits and ``child << 2 | axis``, int32), so that one
+#: gather of the row takes a ray down three levels (:mod:`jaxrt.traverse`).
+TREELET_LEVELS = 3
+
+#: Nodes a packed row can address: a head keeps the axis in a child index's two low bits.
+MAX_PACKED_NODES = 1 << 29
 
 
 def pack_nodes(axis, split, child, count, boxes=None, ropes=None) -> Int[np.ndarray, "N 16"]:
     """Each node as one row of :data:`NODE_WORDS` int32 words, read by one gather in the
-    per-ray loop: ``axis``, the split's float32 bits, ``child``, ``count``, the float32 bits
-    of the node's box (``boxes``, (N, 6) as :func:`node_boxes` gives them; zeros if None) and
-    its ropes (``ropes``, (N, 6) as :func:`node_ropes` gives them; -1 if None)."""
+    per-ray loop: ``axis``, the split's float32 bits, ``child``, ``count``; then for a leaf
+    the float32 bits of its box (``boxes``, (N, 6) as :func:`node_boxes` gives them; zeros
+    if None) and its ropes (``ropes``, (N, 6) as :func:`node_ropes` gives them; -1 if None);
+    for an interior node the *heads* of its children (words 4-7, left then right) and
+    grandchildren (words 8-15: left's left, left's right, right's left, right's right): a
+    node's split bits and ``child << 2 | axis`` (a leaf's low two bits are ``LEAF``, the rest
+    is not read; a leaf child's children are ``(0, LEAF)``)."""
     n = np.shape(axis)[0]
-    words = [np.asarray(a, np.int32) for a in (axis, child, count)]
+    if n > MAX_PACKED_NODES:
+        raise ValueError(f"a packed tree holds at most {MAX_PACKED_NODES} nodes, got {n}")
+    axis = np.asarray(axis, np.int32)
+    child = np.asarray(child, np.int32)
     bits = np.asarray(split, np.float32).view(np.int32)
     boxes = np.zeros((n, 6), np.float32) if boxes is None else np.asarray(boxes, np.float32)
     ropes = np.full((n, 6), -1, np.int32) if ropes is None else np.asarray(ropes, np.int32)
-    head = np.stack([words[0], bits, words[1], words[2]], axis=1)
+    head = np.stack([axis, bits, child, np.asarray(count, np.int32)], axis=1)
     # Into a buffer the CPU devices take without a copy (host_empty), in one pass.
     out = host_empty((n, NODE_WORDS), np.int32)
     np.concatenate([head, boxes.view(np.int32), ropes], axis=1, out=out)
+    # Interior rows: words 4-15 are the heads below, as three pairs of int64 heads: those of
+    # nodes c and c + 1 for c the node's child, then for c each child's left child.
+    inner = np.flatnonzero(axis != LEAF)
+    if inner.size:
+        heads = np.empty(n + 2, np.int64)  # a head's two words as one int64 (little-endian)
+        words = heads[:n].view(np.int32).reshape(n, 2)
+        words[:, 0] = bits
+        np.bitwise_or(child << 2, axis, out=words[:, 1])  # (a leaf's axis: its low bits)
+        heads[n:] = np.array([0, LEAF], np.int32).view(np.int64)[0]  # n: a leaf's no-child
+        pairs = np.stack([heads[:-1], heads[1:]], axis=1).view(np.dtype((np.void, 16)))[:, 0]
+        below = np.empty((inner.size, 3), np.int32)
+        below[:, 0] = np.take(child, inner)
+        for k in (0, 1):
+            kid = below[:, 0] + k
+            below[:, 1 + k] = np.where(np.take(axis, kid) != LEAF, np.take(child, kid), n)
+        rows = np.take(pairs, below).view(np.int64).reshape(-1, 6)
+        out.view(np.int64).reshape(n, 8)[inner, 2:] = rows
     return out
 
 
