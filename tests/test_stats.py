@@ -37,8 +37,8 @@ def test_counters_of_rays_through_a_two_leaf_tree(two_leaf_bsp, packet_width):
     assert hits.stats.interior.tolist() == [1, 1, 1, 0]
     assert hits.stats.leaves.tolist() == [1, 1, 2, 0]
     assert hits.stats.tests.tolist() == [1, 1, 2, 0]
-    # One iteration each for rays 0 and 1 (the root, then the leaf in the same iteration: see
-    # jaxrt.traverse.DESCENTS), two for ray 2 (the second leaf by the first one's rope).
+    # One iteration each for rays 0 and 1 (the root's row, then the leaf's in the same
+    # iteration: see jaxrt.traverse), two for ray 2 (the second leaf by the first one's rope).
     assert hits.stats.iterations.tolist() == [1, 1, 2, 0]
 
 
