@@ -68,6 +68,25 @@ def test_a_ray_testing_a_leaf_walks_ahead_to_the_leaf_it_goes_on_to():
     assert s.iterations.tolist() == [7]
 
 
+@pytest.mark.parametrize("count", [1, 2, 3, 4])
+def test_a_ray_one_by_one_tests_two_triangles_of_a_leaf_a_step(count):
+    """A tree of triangles keeps their rows in leaf order, and a ray one by one tests two of
+    its leaf's triangles per iteration (jaxrt.traverse.LEAF_ROW_TESTS), never one of the next
+    leaf's: ``count`` small triangles in one leaf (the KD tree of up to four is its root), a
+    ray through the leaf that misses them all tests each once, in ceil(count / 2) iterations."""
+    tris = [[[x, 0, 0], [x + 0.5, 0, 0], [x, 0.5, 0]] for x in range(count)]
+    scene = jaxrt.Scene.build(triangles=tris, lights=[[5, 5, 5]])
+    accel = jaxrt.build(scene, "kd")
+    assert accel.arrays.axis.tolist() == [3] and accel.tree.leaf_rows.size > 0
+    hits = jaxrt.intersect(accel, [[0.4, 0.4, -5]], [[0, 0, 1]], packet_width=1)
+    assert hits.prim.tolist() == [-1]
+    assert hits.stats.leaves.tolist() == [1] and hits.stats.interior.tolist() == [0]
+    assert hits.stats.tests.tolist() == [count]
+    assert hits.stats.iterations.tolist() == [-(-count // 2)]
+    hit = jaxrt.intersect(accel, [[0.1, 0.1, -5]], [[0, 0, 1]], packet_width=1)
+    assert hit.prim.tolist() == [0] and hit.stats.tests.tolist() == [count]
+
+
 def test_stats_command_writes_heatmaps_profiles_and_json(tmp_path, capsys):
     out = tmp_path / "st"
     args = ["stats", "balls", "--size-factor", "1", "--size", "16", "--depth", "1"]

@@ -659,6 +659,14 @@ def _in_leaf(exit_node):
 REFILL_FREE = 3
 REFILL_MIN = 2
 
+#: Primitives of a leaf a ray one by one tests per iteration where the tree keeps their rows
+#: in leaf order (a tree of triangles: the second row lies beside the first), else 1 (rows
+#: by id: two more gathers a test). Once the walk down took three levels a row, the tree's
+#: camera rays spent most iterations testing: iterations per ray 14.5 -> 10.9, its shadow
+#: rays from the point 8.1 -> 5.4; `jaxrt.intersect` 0.92x / 0.84x (in-process A/B,
+#: 2026-12-22). Two a step by id on the sphereflake: iterations 12.6 -> 10.5, no faster.
+LEAF_ROW_TESTS = 2
+
 
 def _side_points(o, d, t):
     """Where each ray is at ``t``, moved back along its direction by a few ulps of its
@@ -879,31 +887,36 @@ def _trace_single(
         cur = once(jnp.where(entering, row[:, 2], s.cur), n_refs)
         end = jnp.where(entering, row[:, 2] + count, s.end)
         t_out = jnp.where(entering | passed, jnp.maximum(t_exit, t_at), s.t_out)
-        # Test one primitive of the current leaf: its row, and its id, from the tree's rows in
-        # leaf order where it keeps them (a tree of triangles), else by id from the table.
+        # Test the current leaf's next primitives: their rows, and their ids, from the tree's
+        # rows in leaf order where it keeps them (a tree of triangles: two a step, see
+        # LEAF_ROW_TESTS), else one by id from the table.
         testing = active & ~finished & (cur < end)
-        ref = jnp.clip(cur, 0, n_refs - 1)
         by_leaf = tree.leaf_rows.size > 0
-        if by_leaf:
-            got = tree.leaf_rows[ref]
-            pid, prow = lax.bitcast_convert_type(got[:, -1], i32), got[:, :-1]
-        else:
-            pid = tree.leaf_prims[ref]
-            prow = rows[pid]
-        cols = row_columns(prow, triangles=triangles, spheres=spheres)
-        th, _, _ = hit_row(cols, *o, *d, ray.tmin, s.best, triangles=triangles, spheres=spheres)
-        if spheres or by_leaf:
-            # Read by the new best and by the flag word: XLA-CPU would test twice (the
-            # sphereflake's compiled step 377 -> 340 ops, its frame 0.96-0.97x). A gather that
-            # one fusion alone reads is fused into it, each column read then a gather of its
-            # own: with rows by id a triangle test computed once lost so (the tree's frame
-            # 1.02-1.03x); the leaf rows' id column is read apart, so their gather stays
-            # whole (the tree's shadow passes 0.93-0.955x).
-            th = once(th)
-        better = _bit(bits(testing & (th < s.best)), 0)
-        best = jnp.where(better, th, s.best)
-        prim = jnp.where(better, pid, s.prim)
-        cur = jnp.where(testing, cur + 1, cur)
+        best, prim, tested = s.best, s.prim, 0
+        for j in range(LEAF_ROW_TESTS if by_leaf else 1):
+            ref = jnp.clip(cur + j, 0, n_refs - 1)
+            if by_leaf:
+                got = tree.leaf_rows[ref]
+                pid, prow = lax.bitcast_convert_type(got[:, -1], i32), got[:, :-1]
+            else:
+                pid = tree.leaf_prims[ref]
+                prow = rows[pid]
+            cols = row_columns(prow, triangles=triangles, spheres=spheres)
+            th, _, _ = hit_row(cols, *o, *d, ray.tmin, best, triangles=triangles, spheres=spheres)
+            if spheres or by_leaf:
+                # Read by the new best and by the flag word: XLA-CPU would test twice (the
+                # sphereflake's compiled step 377 -> 340 ops, its frame 0.96-0.97x). A gather
+                # that one fusion alone reads is fused into it, each column read then a gather
+                # of its own: with rows by id a triangle test computed once lost so (the tree's
+                # frame 1.02-1.03x); the leaf rows' id column is read apart, so their gather
+                # stays whole (the tree's shadow passes 0.93-0.955x).
+                th = once(th)
+            now = testing & (cur + j < end)
+            better = _bit(bits(now & (th < best)), 0)
+            best = jnp.where(better, th, best)
+            prim = jnp.where(better, pid, prim)
+            tested = tested + now.astype(i32)
+        cur = jnp.where(testing, cur + tested, cur)
         ends = finished
         if any_hit is not False:
             ends = ends | (active & (prim >= 0) & any_hit)
@@ -916,7 +929,7 @@ def _trace_single(
             c = Counters(
                 interior=c.interior + jnp.where(walking, levels + more, 0),
                 leaves=c.leaves + i(entering) + i(passed),
-                tests=c.tests + i(testing),
+                tests=c.tests + tested,
                 iterations=c.iterations + i(live),
             )
         lanes = s._replace(
