@@ -47,12 +47,15 @@ def test_a_ray_testing_a_leaf_walks_ahead_to_the_leaf_it_goes_on_to():
     (min_prims=4) of four spheres near x = 0 and five near x = 20: the root splits at x = 10
     (leaf 1: the four), node 2 at x = 15.5 (leaf 3: empty), node 4 at y = 3 (leaves 5 and 6,
     three spheres each). A ray from (-5, 10, 0) to (20, 0, 0) misses leaf 1's spheres, crosses
-    y = 3 at x = 12.5 and hits sphere 4 in leaf 5. Iteration 1 enters leaf 1 and tests its
-    first sphere; while it tests the other three, the walk passes the empty leaf 3 (iteration
-    2) and goes down node 4 at leaf 3's exit (x = 15.5, y = 1.8: leaf 5, iteration 3); iteration
-    5 enters leaf 5 and iterations 5-7 test its spheres: 7 iterations (8 without the walk: the
-    empty leaf would take one of its own). Walking down node 4 where the ray leaves leaf 1
-    (y = 4) or enters it would go to leaf 6 and test its spheres too."""
+    y = 3 at x = 12.5 and hits sphere 4 in leaf 5. A tree of spheres keeps their rows in leaf
+    order, so a step tests two (jaxrt.traverse.LEAF_ROW_TESTS). Iteration 1 goes down the
+    root's row to leaf 1, enters it and tests two spheres; while it tests the other two
+    (iteration 2), the walk follows leaf 1's exit rope to the empty leaf 3 (the rope is pushed
+    down to it) and passes it to its rope, node 4, at its exit (x = 15.5, y = 1.8); iteration 3
+    goes down node 4 there to leaf 5, enters it and tests two of its spheres, iteration 4 the
+    third: 4 iterations (5 without the walk: the empty leaf would take one of its own).
+    Walking down node 4 where the ray leaves leaf 1 (y = 4) or enters it would go to leaf 6
+    and test its spheres too."""
     left = [[0, 0, 0, 1], [0, 6, 0, 1], [0, 0, 4, 1], [0, 6, 4, 1]]
     right = [[20, 0, 0, 1], [20, 6, 0, 1], [20, 0, 4, 1], [20, 6, 4, 1], [20, 3, 2, 0.5]]
     scene = jaxrt.Scene.build(spheres=left + right, lights=[[5, 5, 5]])
@@ -65,7 +68,7 @@ def test_a_ray_testing_a_leaf_walks_ahead_to_the_leaf_it_goes_on_to():
     assert hits.prim.tolist() == [4]
     s = hits.stats
     assert (s.interior.tolist(), s.leaves.tolist(), s.tests.tolist()) == ([2], [3], [7])
-    assert s.iterations.tolist() == [7]
+    assert s.iterations.tolist() == [4]
 
 
 @pytest.mark.parametrize("count", [1, 2, 3, 4])

@@ -222,9 +222,9 @@ def test_a_tree_of_one_kind_gathers_only_the_columns_its_test_reads():
         o = rng.uniform(-2, 2, (N_RAYS, 3))
         d = rng.normal(size=(N_RAYS, 3))
         check_closest(scene, o, d, jaxrt.intersect(tree, o, d))
-        # Triangles only: the same rows in leaf order too, each with its id's bits last.
+        # One kind: the same rows in leaf order too, each with its id's bits last.
         leaf_rows = np.asarray(tree.tree.leaf_rows)
-        if "spheres" in kw:
+        if len(kw) == 2:
             assert leaf_rows.size == 0
             continue
         refs = tree.arrays.leaf_prims

@@ -232,10 +232,13 @@ def _frozen_accel(accel: str, arrays: TreeArrays, tables, config: TraceConfig, o
 
 def _keeps_leaf_rows(kinds: tuple[bool, bool]) -> bool:
     """Whether a tree of these kinds (triangles, spheres) keeps its rows in leaf order too
-    (``FrozenTree.leaf_rows``): a tree of triangles only. Rays one by one through the tree
+    (``FrozenTree.leaf_rows``): a tree of one kind. Rays one by one through the tree
     (1024x1024, KD, 2026-12-18): shadow passes 0.93-0.955x, frames 0.96-0.97x; through the
-    sphereflake's spheres (2.7 references per sphere) 1.01-1.05x, so not there."""
-    return kinds == (True, False)
+    sphereflake's spheres (2.7 references per sphere) 1.01-1.05x then, but since rays one by
+    one test two primitives a step from leaf rows (:data:`jaxrt.traverse.LEAF_ROW_TESTS`),
+    its frames 0.916x / 0.946x (in-process A/B, 8 rounds each, 2026-12-22) for 40 MB more
+    on the device and a freeze 1.03x as long."""
+    return kinds[0] != kinds[1]
 
 
 def _frozen_in(stats: TreeStats, start: float) -> TreeStats:

@@ -660,11 +660,12 @@ REFILL_FREE = 3
 REFILL_MIN = 2
 
 #: Primitives of a leaf a ray one by one tests per iteration where the tree keeps their rows
-#: in leaf order (a tree of triangles: the second row lies beside the first), else 1 (rows
+#: in leaf order (a tree of one kind: the second row lies beside the first), else 1 (rows
 #: by id: two more gathers a test). Once the walk down took three levels a row, the tree's
 #: camera rays spent most iterations testing: iterations per ray 14.5 -> 10.9, its shadow
 #: rays from the point 8.1 -> 5.4; `jaxrt.intersect` 0.92x / 0.84x (in-process A/B,
-#: 2026-12-22). Two a step by id on the sphereflake: iterations 12.6 -> 10.5, no faster.
+#: 2026-12-22). Two a step by id on the sphereflake: iterations 12.6 -> 10.5, no faster;
+#: with its spheres' rows in leaf order too, its frames 0.92-0.95x.
 LEAF_ROW_TESTS = 2
 
 
@@ -888,7 +889,7 @@ def _trace_single(
         end = jnp.where(entering, row[:, 2] + count, s.end)
         t_out = jnp.where(entering | passed, jnp.maximum(t_exit, t_at), s.t_out)
         # Test the current leaf's next primitives: their rows, and their ids, from the tree's
-        # rows in leaf order where it keeps them (a tree of triangles: two a step, see
+        # rows in leaf order where it keeps them (a tree of one kind: two a step, see
         # LEAF_ROW_TESTS), else one by id from the table.
         testing = active & ~finished & (cur < end)
         by_leaf = tree.leaf_rows.size > 0
