@@ -143,7 +143,9 @@ TREELET_LEVELS = 3
 MAX_PACKED_NODES = 1 << 29
 
 
-def pack_nodes(axis, split, child, count, boxes=None, ropes=None) -> Int[np.ndarray, "N 16"]:
+def pack_nodes(
+    axis, split, child, count, boxes=None, ropes=None, treelets=None
+) -> Int[np.ndarray, "N 16"]:
     """Each node as one row of :data:`NODE_WORDS` int32 words, read by one gather in the
     per-ray loop: ``axis``, the split's float32 bits, ``child``, ``count``; then for a leaf
     the float32 bits of its box (``boxes``, (N, 6) as :func:`node_boxes` gives them; zeros
@@ -151,7 +153,8 @@ def pack_nodes(axis, split, child, count, boxes=None, ropes=None) -> Int[np.ndar
     for an interior node the *heads* of its children (words 4-7, left then right) and
     grandchildren (words 8-15: left's left, left's right, right's left, right's right): a
     node's split bits and ``child << 2 | axis`` (a leaf's low two bits are ``LEAF``, the rest
-    is not read; a leaf child's children are ``(0, LEAF)``)."""
+    is not read; a leaf child's children are ``(0, LEAF)``). ``treelets``: those heads, if
+    already made (:func:`_treelets` of the same tree)."""
     n = np.shape(axis)[0]
     if n > MAX_PACKED_NODES:
         raise ValueError(f"a packed tree holds at most {MAX_PACKED_NODES} nodes, got {n}")
@@ -164,24 +167,30 @@ def pack_nodes(axis, split, child, count, boxes=None, ropes=None) -> Int[np.ndar
     # Into a buffer the CPU devices take without a copy (host_empty), in one pass.
     out = host_empty((n, NODE_WORDS), np.int32)
     np.concatenate([head, boxes.view(np.int32), ropes], axis=1, out=out)
-    # Interior rows: words 4-15 are the heads below, as three pairs of int64 heads: those of
-    # nodes c and c + 1 for c the node's child, then for c each child's left child.
-    inner = np.flatnonzero(axis != LEAF)
-    if inner.size:
-        heads = np.empty(n + 2, np.int64)  # a head's two words as one int64 (little-endian)
-        words = heads[:n].view(np.int32).reshape(n, 2)
-        words[:, 0] = bits
-        np.bitwise_or(child << 2, axis, out=words[:, 1])  # (a leaf's axis: its low bits)
-        heads[n:] = np.array([0, LEAF], np.int32).view(np.int64)[0]  # n: a leaf's no-child
-        pairs = np.stack([heads[:-1], heads[1:]], axis=1).view(np.dtype((np.void, 16)))[:, 0]
-        below = np.empty((inner.size, 3), np.int32)
-        below[:, 0] = np.take(child, inner)
-        for k in (0, 1):
-            kid = below[:, 0] + k
-            below[:, 1 + k] = np.where(np.take(axis, kid) != LEAF, np.take(child, kid), n)
-        rows = np.take(pairs, below).view(np.int64).reshape(-1, 6)
-        out.view(np.int64).reshape(n, 8)[inner, 2:] = rows
+    inner, rows = _treelets(axis, split, child) if treelets is None else treelets
+    out.view(np.int64).reshape(n, 8)[inner, 2:] = rows
     return out
+
+
+def _treelets(axis, split, child) -> tuple[np.ndarray, np.ndarray]:
+    """The interior nodes, and words 4-15 of their packed rows (:func:`pack_nodes`) as six
+    int64s each: three pairs of heads, those of nodes c and c + 1 for c the node's child,
+    then for c each child's left child."""
+    axis, child = np.asarray(axis, np.int32), np.asarray(child, np.int32)
+    n = axis.shape[0]
+    inner = np.flatnonzero(axis != LEAF)
+    heads = np.empty(n + 2, np.int64)  # a head's two words as one int64 (little-endian)
+    words = heads[:n].view(np.int32).reshape(n, 2)
+    words[:, 0] = np.asarray(split, np.float32).view(np.int32)
+    np.bitwise_or(child << 2, axis, out=words[:, 1])  # (a leaf's axis: its low bits)
+    heads[n:] = np.array([0, LEAF], np.int32).view(np.int64)[0]  # n: a leaf's no-child
+    pairs = np.stack([heads[:-1], heads[1:]], axis=1).view(np.dtype((np.void, 16)))[:, 0]
+    below = np.empty((inner.size, 3), np.int32)
+    below[:, 0] = np.take(child, inner)
+    for k in (0, 1):
+        kid = below[:, 0] + k
+        below[:, 1 + k] = np.where(np.take(axis, kid) != LEAF, np.take(child, kid), n)
+    return inner, np.take(pairs, below).view(np.int64).reshape(-1, 6)
 
 
 def stack_depth(tree: TreeArrays) -> int:
@@ -211,10 +220,15 @@ def freeze(
         out[: a.shape[0]] = a
         return out
 
-    # The leaf rows are gathered on a thread of their own meanwhile (np.take leaves the GIL,
-    # and the builder's threads are done): the sphereflake's 1.5 M rows cost its freeze
-    # ~10 ms instead of ~100.
+    axis = pad(tree.axis, nb, LEAF, np.int32)
+    split = pad(tree.split, nb, 0.0, np.float32)
+    child = pad(tree.child, nb, 0, np.int32)
+    count = pad(tree.count, nb, 0, np.int32)
+    # The interior nodes' heads and the leaf rows are gathered on a thread of their own while
+    # this one makes the ropes (np.take leaves the GIL, and the builder's threads are done):
+    # on the sphereflake they cost its freeze ~10 ms instead of ~140.
     pool = ThreadPoolExecutor(1, thread_name_prefix="jaxrt-freeze")
+    treelets = pool.submit(_treelets, axis, split, child)
     rows = pool.submit(_leaf_rows, tree.leaf_prims, rb, prim_rows) if leaf_rows else None
     pool.shutdown(wait=False)
     exact = np.zeros((nb, 6), np.float32)  # the cells the per-ray loop leaves by their ropes
@@ -229,10 +243,6 @@ def freeze(
     boxes = host_full((nb, 6), 0.0, np.float32)
     grow = np.array([-slack] * 3 + [slack] * 3)
     np.add(exact[:n], grow, out=boxes[:n], dtype=np.float64, casting="same_kind")
-    axis = pad(tree.axis, nb, LEAF, np.int32)
-    split = pad(tree.split, nb, 0.0, np.float32)
-    child = pad(tree.child, nb, 0, np.int32)
-    count = pad(tree.count, nb, 0, np.int32)
     host = FrozenTree(
         axis=axis,
         split=split,
@@ -242,7 +252,7 @@ def freeze(
         lo=np.asarray(tree.lo, np.float32),
         hi=np.asarray(tree.hi, np.float32),
         box=boxes,
-        nodes=pack_nodes(axis, split, child, count, exact, ropes),
+        nodes=pack_nodes(axis, split, child, count, exact, ropes, treelets.result()),
         outside=np.asarray(outside, np.int32).reshape(-1),
         prim_rows=(
             np.zeros((0, 0), np.float32) if prim_rows is None else np.asarray(prim_rows, np.float32)
