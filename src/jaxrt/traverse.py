@@ -28,7 +28,7 @@ from where the walk got to.
 
 Every ``refill`` iterations, slots whose packet is finished write their results and load the
 next packets from the queue (persistent slots), so the long tail of a few slow packets does not
-keep the whole batch waiting. Rays one by one refill sooner: with closest hit every
+keep the whole batch waiting. Rays one by one refill sooner: with a static closest hit every
 :data:`CLOSEST_REFILL` iterations, with any hit (shadow rays) as soon as one lane in
 :data:`REFILL_FREE` is free (and at least :data:`REFILL_MIN` iterations apart).
 
@@ -346,9 +346,9 @@ def trace(
             finding the closest one.
         slots: packets in flight at once. stack: stack entries per slot (> tree depth; W > 1
             only: rays one by one need none).
-        refill: iterations between refills of finished slots (rays one by one with a static
-            closest hit: at most :data:`CLOSEST_REFILL`; with any-hit: as soon as enough lanes
-            are free, see :data:`REFILL_FREE`, at most ``refill``).
+        refill: iterations between refills of finished slots (rays one by one: with a
+            closest hit known when compiling, at most :data:`CLOSEST_REFILL`; with any-hit,
+            as soon as enough lanes are free, see :data:`REFILL_FREE`, at most ``refill``).
         triangles, spheres: whether the scene has primitives of that kind (static: the test
             for an absent kind is left out of the loop).
         counters: count the per-ray statistics (False leaves them out of the loop: the
@@ -661,14 +661,15 @@ def _in_leaf(exit_node):
 REFILL_FREE = 3
 REFILL_MIN = 2
 
-#: Rays one by one with closest hit refill every this many iterations at most (``refill``
-#: if smaller): since a ray takes ~11 iterations (part 14 of the benchmark notes), a lane
-#: waiting ~4 of 8 for its next ray was a large share. `jaxrt.intersect` (in-process A/B,
-#: 6 rounds, 2026-12-22): the tree's camera rays 0.972x / 0.947x, the sphereflake's 0.967x /
-#: 0.941x; refilling as soon as a third of the lanes are free (as shadow rays do) 0.986x /
-#: 0.964x. Frames, whose closest-hit passes share a loop with any-hit ones (any-hit chosen
-#: at run time), the same beside that loop refilling every 8: tree 1.00x, sphereflake
-#: 0.985x, ships 0.959x.
+#: Rays one by one with a static closest hit (``jaxrt.intersect``) refill every this many
+#: iterations at most (``refill`` if smaller): since a ray takes ~11 iterations (part 14 of
+#: the benchmark notes), a lane waiting ~4 of 8 for its next ray was a large share.
+#: `jaxrt.intersect` (in-process A/B, 6-8 rounds, 2026-12-22): the tree's camera rays
+#: 0.972x / 0.947x / 0.986x, the sphereflake's 0.967x / 0.941x / 0.968x; refilling as soon
+#: as a third of the lanes are free (as shadow rays do) 0.986x / 0.964x. A frame's
+#: closest-hit passes (any-hit chosen at run time, in a loop shared with shadow rays) keep
+#: ``refill``: every 4 there read the tree's frame 1.00x / 1.03x / 1.055x, ships' 0.96x /
+#: 1.08x / 0.99x, the sphereflake's 0.985x / 1.006x.
 CLOSEST_REFILL = 4
 
 #: Primitives of a leaf a ray one by one tests per iteration where the tree keeps their rows
@@ -992,17 +993,17 @@ def _trace_single(
 
     else:
         # Refill when enough lanes are free (see REFILL_FREE); a closest-hit call of an
-        # executable that takes any-hit at run time refills every CLOSEST_REFILL.
-        free_enough, period = S // REFILL_FREE, refill
+        # executable that takes any-hit at run time keeps the fixed period (see
+        # CLOSEST_REFILL).
+        free_enough = S // REFILL_FREE
         if any_hit is not True:
             free_enough = jnp.where(any_hit, free_enough, S + 1)
-            period = jnp.where(any_hit, refill, min(refill, CLOSEST_REFILL))
 
         def stepping(c):
             i, loop = c
             free = jnp.sum((loop.lanes.node == _DONE).astype(i32))
             wait = (free < free_enough) | (loop.next >= queued)
-            return (i < REFILL_MIN) | ((i < period) & wait & (free < S))
+            return (i < REFILL_MIN) | ((i < refill) & wait & (free < S))
 
         def body(loop: _SingleLoop) -> _SingleLoop:
             c = (jnp.asarray(0, i32), load(loop))
