@@ -706,16 +706,12 @@ def _treelet(row, node, q):
     row: ``node`` and 0)."""
     f32, i32 = jnp.float32, jnp.int32
     axis, split, child = row[:, 0], lax.bitcast_convert_type(row[:, 1], f32), row[:, 2]
-    levels, right = None, None  # the sides taken so far, as an index among the level's heads
+    levels, right = 0, 0  # levels gone down; the sides taken, as an index among the heads
     for level in range(TREELET_LEVELS):
         inner = axis != LEAF
         side = (_select_axis(axis, *q) > split).astype(i32)
-        down = child + side
-        node = jnp.where(inner, down, node)
-        if level == 0:
-            levels, right = inner.astype(i32), side
-        else:
-            levels, right = levels + inner.astype(i32), 2 * right + side
+        node = jnp.where(inner, child + side, node)
+        levels, right = levels + inner.astype(i32), 2 * right + side
         if level + 1 < TREELET_LEVELS:
             # The head of the node gone down to, among this level's 2 ** (level + 1).
             first = 4 + 2 * ((1 << (level + 1)) - 2)
