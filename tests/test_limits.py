@@ -12,7 +12,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import jaxrt
-from jaxrt import _memory, whitted
+from jaxrt import _memory
+from jaxrt.renderer import driver, memory
 from jaxrt.cli import main
 from jaxrt.errors import MAX_IMAGE_SIDE, SceneError, SceneFileError
 from jaxrt.io import _files, load, load_mesh, load_nff, parse_nff, read_image
@@ -113,11 +114,11 @@ def test_memory_estimate():
     # depth 3 with one light, primary + 3 reflection levels + the light's shadows + their sum
     per_pixel = 24 + 6 * 5 * 4
     px = 16384**2
-    est = whitted._render_memory(16384, 16384, 3, 1)
+    est = memory.render_memory(16384, 16384, 3, 1)
     assert per_pixel * px < est < per_pixel * px * 1.05  # chunk buffers and tiles on top
-    assert whitted._render_memory(16384, 16384, 0, 1) < est  # fewer ray kinds, less memory
-    assert whitted._render_memory(16384, 16384, 3, 7) > est  # each light's shadow statistics
-    assert whitted._render_memory(64, 64, 3) < 2**24
+    assert memory.render_memory(16384, 16384, 0, 1) < est  # fewer ray kinds, less memory
+    assert memory.render_memory(16384, 16384, 3, 7) > est  # each light's shadow statistics
+    assert memory.render_memory(64, 64, 3) < 2**24
     have = _memory.machine_memory()
     assert have is None or have > 2**26
 
@@ -129,7 +130,7 @@ def test_render_over_memory_is_refused_before_allocating(monkeypatch):
     def no_build(*args, **kwargs):
         raise AssertionError("the accel was built before the memory check")
 
-    monkeypatch.setattr(whitted, "_resolve_accel", no_build)
+    monkeypatch.setattr(driver, "_resolve_accel", no_build)
     with pytest.raises(SceneError) as err:  # 2 GiB of per-pixel statistics
         jaxrt.prepare_render(scene, width=4096, height=4096, stats=True, progress=False)
     msg = str(err.value)
@@ -153,8 +154,8 @@ def test_a_whole_frame_over_memory_is_refused_by_run_but_not_one_written_as_it_g
     scene = parse_nff(VIEW.format(w=64, h=64) + BALL)
     # The frame (two float32 copies, 24 bytes a pixel) of 1024x1024 needs 24 MiB on top of
     # what any render holds (the chunks' buffers, estimated with room for statistics).
-    frame = whitted._render_memory(1024, 1024, 0, 1, stats=False)
-    chunks = whitted._render_memory(1024, 1024, 0, 1, stats=False, frame=False)
+    frame = memory.render_memory(1024, 1024, 0, 1, stats=False)
+    chunks = memory.render_memory(1024, 1024, 0, 1, stats=False, frame=False)
     assert frame - chunks == 24 * 1024 * 1024
     acc = jaxrt.build(scene, "none")  # (a build's own estimate is checked apart)
     monkeypatch.setattr(_memory, "machine_memory", lambda: chunks + 1)

@@ -60,7 +60,7 @@ def _all_submodules():
 
 def test_every_submodule_imports_and_no_public_function_is_shadowed():
     names = _all_submodules()
-    assert "jaxrt.builders.kd" in names and "jaxrt.whitted" in names
+    assert "jaxrt.builders.kd" in names and "jaxrt.renderer.driver" in names
     for package, functions in PUBLIC_FUNCTIONS.items():
         for name in functions:
             obj = getattr(package, name)

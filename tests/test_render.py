@@ -314,10 +314,10 @@ def mirror_chain_levels(scene):
 def test_camera_packets_by_default_from_a_size_and_enough_pixels_per_primitive(
     shadow_scene, monkeypatch
 ):
-    from jaxrt import whitted
+    from jaxrt.renderer import schedule as whitted
 
     def camera_width(**kw):
-        return jaxrt.prepare_render(shadow_scene, progress=False, **kw).settings.camera_width
+        return jaxrt.prepare_render(shadow_scene, progress=False, **kw).schedule.camera_width
 
     pixels = SIZE * SIZE  # 3 primitives
     assert camera_width() == 1  # below CAMERA_PACKETS_FROM
@@ -337,13 +337,13 @@ def test_camera_hits_reflect_in_packets_and_the_reflections_one_by_one(mirror_ch
     """reflection_packets: the camera hits' reflected rays go in 8x8 packets (the camera
     rays' executable), the reflections' own one by one; the chain's picture is the same. By
     default, packets where shadow packets are and few primitives are spheres."""
-    from jaxrt import whitted
+    from jaxrt.renderer import schedule as whitted
 
     kw = dict(accel="kd", camera_packets=True, progress=False, stats=True)
     job = jaxrt.prepare_render(mirror_chain, reflection_packets=True, **kw)
     result = job.run()
     pr = job._programs
-    assert pr.trace_deep_reflected not in (None, pr.trace_reflected)
+    assert pr.full.reflected[1] != pr.full.reflected[64]
     tiles = ((SIZE + 7) // 8) ** 2
     first, second, third = result.stats.reflections
     assert 0 < first.packets.packets <= tiles < first.totals.rays  # in packets
@@ -353,7 +353,7 @@ def test_camera_hits_reflect_in_packets_and_the_reflections_one_by_one(mirror_ch
     np.testing.assert_allclose(result.image, per_ray.image, atol=1e-5)
 
     def reflection_width(scene):
-        return jaxrt.prepare_render(scene, progress=False).settings.reflection_width
+        return jaxrt.prepare_render(scene, progress=False).schedule.reflection_width
 
     monkeypatch.setattr(whitted, "CAMERA_PACKETS_FROM", 1)
     monkeypatch.setattr(whitted, "CAMERA_PACKETS_PIXELS", 1)
@@ -481,12 +481,12 @@ def test_shadow_and_reflection_packets_match_per_ray_and_hand_values(name, reque
 
 
 def test_shadow_packets_by_default_where_each_primitive_has_many_pixels(shadow_scene, monkeypatch):
-    from jaxrt import whitted
+    from jaxrt.renderer import schedule as whitted
 
     scene, pixels = shadow_scene, SIZE * SIZE  # 3 primitives
 
     def shadow_width(**kw):
-        return jaxrt.prepare_render(scene, progress=False, **kw).settings.shadow_width
+        return jaxrt.prepare_render(scene, progress=False, **kw).schedule.shadow_width
 
     # Camera rays in packets and at least SHADOW_PACKETS_PIXELS pixels per primitive
     monkeypatch.setattr(whitted, "SHADOW_PACKETS_PIXELS", pixels // 3)
@@ -500,7 +500,7 @@ def test_shadow_packets_by_default_where_each_primitive_has_many_pixels(shadow_s
     monkeypatch.setattr(whitted, "SHADOW_PACKETS_PIXELS", pixels // 3)
     job = jaxrt.prepare_render(scene, accel="kd", camera_packets=True, progress=False)
     image = job.run().image
-    assert job._programs.trace_shadow is job._programs.trace_primary
+    assert job._programs.full.shadow[64] == job._programs.camera
     per_ray = jaxrt.render(scene, accel="kd", camera_packets=True, shadow_packets=False).image
     np.testing.assert_allclose(image, per_ray, atol=1e-5)
     c = SIZE // 2  # the floor's centre: light 0 blocked by the sphere
@@ -643,7 +643,8 @@ def test_a_scene_of_another_size_recompiles_only_the_traversal_and_the_hits_gath
 ):
     """Shading reads the hit primitives' entries (HitPrims), never the primitive table, so a
     scene of another size bucket shares every shading program; and it shades its hits alike."""
-    from jaxrt import devices, whitted
+    from jaxrt import devices
+    from jaxrt.renderer import compile, integrator, programs
 
     first = jaxrt.render(lambert_scene, accel="none")
     # 300 more spheres behind the camera: the brute-force table grows from 128 to 512 rows.
@@ -656,17 +657,17 @@ def test_a_scene_of_another_size_recompiles_only_the_traversal_and_the_hits_gath
         background=(0.1, 0.2, 0.3),
         camera=lambert_scene.camera,
     )
-    before = set(whitted._COMPILED)
+    before = set(compile.COMPILED)
     second = jaxrt.render(bigger, accel="none")
-    new = {key[0] for key in set(whitted._COMPILED) - before}
+    new = {key[0] for key in set(compile.COMPILED) - before}
     n = devices.count()
-    assert whitted._hit_program(n) in new
+    assert programs.hit_program(n) in new
     shading = {
-        whitted._shade_program(n),
-        whitted._light_program(True, n),
-        whitted._composite_program(n),
-        *(whitted._shadow_program(per_ray, n) for per_ray in (True, False)),
-        *(whitted._primary_program(per_ray, n) for per_ray in (True, False)),
+        integrator.shade_program(n),
+        integrator.light_program(True, n),
+        integrator.composite_program(n),
+        *(integrator.shadow_program(per_ray, n) for per_ray in (True, False)),
+        *(programs.primary_program(per_ray, n) for per_ray in (True, False)),
     }
     assert not new & shading
     np.testing.assert_allclose(second.image, first.image, rtol=1e-5, atol=1e-6)
@@ -674,8 +675,9 @@ def test_a_scene_of_another_size_recompiles_only_the_traversal_and_the_hits_gath
 
 def test_rays_in_flight_follow_the_chunk():
     """Packets of camera rays: a chunk's rays / 64 within [512, slots * 64]; rays one by one:
-    rays / 16 within [512, PER_RAY_LANES] (whitted._lanes)."""
-    from jaxrt.whitted import PER_RAY_LANES, _lanes
+    rays / 16 within [512, PER_RAY_LANES] (schedule.lanes)."""
+    from jaxrt.renderer.schedule import PER_RAY_LANES
+    from jaxrt.renderer.schedule import lanes as _lanes
 
     per_device_1024 = 1024 * 1024 // 2
     assert _lanes(64, per_device_1024, 128) == 8192
@@ -737,7 +739,7 @@ def test_streaming_takes_exr_only_and_no_statistics(flake, tmp_path):
 
 def test_chunks_are_bands_of_tile_rows_in_order_and_the_progress_bar_counts_tiles():
     from jaxrt.camera import tile_order
-    from jaxrt.whitted import _plan_chunks
+    from jaxrt.renderer.chunks import plan_chunks as _plan_chunks
 
     # 100x50 pixels: 13 x 7 tiles; chunks of 26 tiles are bands of 2 rows of tiles.
     chunks = _plan_chunks(100, 50, 26, n_dev=2)
@@ -808,8 +810,8 @@ def test_shadows_seen_in_a_mirror_are_traced_one_by_one_where_camera_hits_use_pa
     result = job.run()
     image = result.image
     pr = job._programs
-    assert pr.trace_shadow is pr.trace_primary  # the camera hits' shadow rays: packets
-    assert pr.trace_deep_shadow is pr.trace_reflected  # the mirror's: one by one
+    assert pr.full.shadow[64] == pr.camera  # the camera hits' shadow rays: packets
+    assert pr.full.shadow[1] == pr.full.reflected[1]  # the mirror's: one by one
     # In packets, each level's shadow rays would be at most one packet per 8x8 tile; one by
     # one, each of the mirror's shadow rays counts as a packet.
     tiles = ((SIZE + 7) // 8) ** 2
@@ -880,10 +882,10 @@ def test_sparse_deep_levels_in_a_compact_chunk_give_the_same_picture_and_statist
 def test_compaction_by_default_from_a_size_with_reflections_below_the_camera_hits(
     mirror_floor, lambert_scene, monkeypatch
 ):
-    from jaxrt import whitted
+    from jaxrt.renderer import schedule as whitted
 
     def compacts(scene, **kw):
-        return jaxrt.prepare_render(scene, progress=False, **kw).settings.compact
+        return jaxrt.prepare_render(scene, progress=False, **kw).schedule.compact
 
     assert not compacts(mirror_floor)  # below CAMERA_PACKETS_FROM
     monkeypatch.setattr(whitted, "CAMERA_PACKETS_FROM", SIZE * SIZE)

@@ -4,7 +4,7 @@ This file only re-exports the public API; each module behind it owns one concept
 ``docs/design.md``): ``scene`` (data), ``io`` (NFF, meshes, images), ``builders`` (NumPy tree
 builders), ``tree`` (frozen arrays), ``primitives`` (ray-primitive tests, brute force),
 ``traverse`` (the jitted tree walk), ``accel`` (``build``, ``intersect``, the one ray cast),
-``camera``, ``shade``, ``whitted`` (the renderer), ``processes`` (multi-process jobs) and
+``camera``, ``shade``, ``renderer`` (the renderer), ``processes`` (multi-process jobs) and
 ``scenes`` (generators).
 
 The names are loaded when first used (``import jaxrt`` itself imports neither JAX nor
@@ -43,10 +43,11 @@ _EXPORTS = {
     "save": "io",
     "write_image": "io",
     "read_image": "io",
-    "RenderResult": "whitted",
-    "PreparedRender": "whitted",
-    "render": "whitted",
-    "prepare_render": "whitted",
+    "RenderOptions": "renderer",
+    "RenderResult": "renderer",
+    "PreparedRender": "renderer",
+    "render": "renderer",
+    "prepare_render": "renderer",
     "RenderStats": "stats",
     "KindStats": "stats",
     "heatmap": "heatmaps",
@@ -97,6 +98,11 @@ if TYPE_CHECKING:  # what static tools and IDEs see: the same names, imported ea
     from .io import save as save
     from .io import write_image as write_image
     from .processes import ProcessError as ProcessError
+    from .renderer import PreparedRender as PreparedRender
+    from .renderer import RenderOptions as RenderOptions
+    from .renderer import RenderResult as RenderResult
+    from .renderer import prepare_render as prepare_render
+    from .renderer import render as render
     from .scene import Camera as Camera
     from .scene import Materials as Materials
     from .scene import Scene as Scene
@@ -108,7 +114,3 @@ if TYPE_CHECKING:  # what static tools and IDEs see: the same names, imported ea
     from .tree_profile import depth_profile as depth_profile
     from .tree_profile import format_depth_profiles as format_depth_profiles
     from .tree_profile import plot_depth_profiles as plot_depth_profiles
-    from .whitted import PreparedRender as PreparedRender
-    from .whitted import RenderResult as RenderResult
-    from .whitted import prepare_render as prepare_render
-    from .whitted import render as render

@@ -254,7 +254,7 @@ def _render_here(args) -> int:
     """Render in this process (alone, or as one process of a job)."""
     from .errors import SceneError
     from .io import write_image
-    from .whitted import prepare_render
+    from .renderer import prepare_render
 
     out, stats_exr = _check_render_args(args)
     scene, paper = _load_scene(args.scene, args.size_factor)
@@ -316,9 +316,9 @@ def _stats(args) -> int:
     import json
 
     from .errors import SceneError
+    from .renderer import render
     from .stats import PER_RAY
     from .tree_profile import depth_profile, format_depth_profiles
-    from .whitted import render
 
     if args.depth < 0:
         raise SceneError(f"--depth must be non-negative, got {args.depth}")

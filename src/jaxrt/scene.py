@@ -84,7 +84,9 @@ _RANGES = {
 # of the renderer and does not import it; tests/test_scene_range.py checks that they agree).
 _OFFSET = 3e-5  # jaxrt.shade.OFFSET: rays start OFFSET * (FLOOR * size + max|p| + t) off surfaces
 _OFFSET_FLOOR = 1e-3  # jaxrt.shade.OFFSET_FLOOR
-_SHADOW_GAP = 1e-6  # shadow rays stop this fraction of their length short (jaxrt.whitted)
+_SHADOW_GAP = (
+    1e-6  # shadow rays stop this fraction of their length short (jaxrt.renderer.integrator)
+)
 _MAX_OFFSET = 1e-3  # check_precision: largest offset, as a fraction of the scene's size
 _MAX_SHADOW_GAP = 1e-2  # check_precision: largest shadow-ray gap, as a fraction of it
 _MIN_SIZE = 1e-8  # check_precision: smallest scene size (triangles vanish below ~1e-10)

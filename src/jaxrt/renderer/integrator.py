@@ -1,0 +1,143 @@
+"""Whitted's model as device programs: what a level's hits spawn (a reflected ray where the
+surface is specular, one shadow ray per light that faces the point) and how the level's
+colour is made from them (Lambert + Phong from each light that reaches the point, ambient,
+the background on a miss, weighted by the product of the reflections' Ks).
+
+The driver (:mod:`jaxrt.renderer.driver`) runs these per level of the recursion, between the
+traversal passes (:mod:`jaxrt.renderer.programs`).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from ..primitives import HitPrims, surface_of
+from ..shade import (
+    LightTable,
+    ShadingPoint,
+    direct_light,
+    reflect,
+    sample_light,
+    shading_point,
+)
+from ..traverse import Counters, Rays
+from ._state import (
+    BOUNCE_SPEC,
+    HIT_SPEC,
+    KIND_SPEC,
+    NEXT_SPEC,
+    PASS_SPEC,
+    POINT_SPEC,
+    RAYS_SPEC,
+    REP,
+    SPLIT,
+    SPLIT3,
+    Bounce,
+    KindOut,
+    Next,
+    Pass,
+    Sky,
+    Surfaces,
+)
+from .compile import program
+
+
+@functools.cache
+def shade_program(n_devices: int):
+    """A level's hits ready for shading, and the reflected rays of the next level:
+    (surfaces, bounce, pass, its :class:`HitPrims`) -> (point, :class:`Next`, the level's
+    :class:`KindOut`, how many reflected rays are cast (1,) per device)."""
+
+    def body(surfaces: Surfaces, b: Bounce, r: Pass, at: HitPrims):
+        shape = r.t.shape
+        hit = b.active & (r.prim >= 0)
+        flat = lambda a: a.reshape(-1)  # noqa: E731
+        surf = surface_of(at, *map(flat, b.o), *map(flat, b.d), flat(r.t))
+        surf = jax.tree.map(lambda a: a.reshape(shape), surf)
+        point = shading_point(surf, r.t, b.d, surfaces.materials, hit, surfaces.scene_size)
+        # Reflected rays where the surface is specular.
+        active = hit & (point.material.ks > 0.0)
+        weight = b.weight * jnp.where(active, point.material.ks, 0.0)
+        d = reflect(*b.d, surf.nx, surf.ny, surf.nz)
+        nxt = Next(d, active, weight, jnp.where(active, 0.0, jnp.inf))
+        kind = KindOut(r.stats, b.active.astype(jnp.int32), r.packets)
+        return point, nxt, kind, jnp.sum(active.astype(jnp.int32))[None]
+
+    outs = (POINT_SPEC, NEXT_SPEC, KIND_SPEC, SPLIT)
+    return program(body, (REP, BOUNCE_SPEC, PASS_SPEC, HIT_SPEC), outs)
+
+
+@functools.cache
+def shadow_program(per_ray: bool, n_devices: int):
+    """Shadow rays between light ``i`` and the points that it faces: (lights, point, i) ->
+    rays, any hit before the far end counting. Traced per ray, a ray starts at the point (its
+    origin pushed off the surface) and ends at the light: an occluder near the point is met
+    first (in a 512x512 frame the sphereflake's shadow rays take 6 % fewer loop iterations
+    than from the light, the tree's 1 %); the layout of reflected rays, so that one traversal
+    executable serves both. In packets, from the light (one origin per packet, as camera
+    rays) to the point, stopping just short of it."""
+
+    def body(lights: LightTable, point: ShadingPoint, i):
+        lp, lc = lights.position[:, i], lights.color[:, i]
+        light = sample_light(point, lp, lc)
+        shape = point.hit.shape
+        tmin = jnp.where(light.facing, 0.0, jnp.inf)
+        if per_ray:
+            d = tuple(jnp.broadcast_to(lp[k], shape) - point.origin[k] for k in range(3))
+            return Rays(*point.origin, *d, tmin, jnp.ones(shape, jnp.float32))
+        at_light = [jnp.broadcast_to(lp[k], (shape[0], 1)) for k in range(3)]
+        d = tuple(point.origin[k] - lp[k] for k in range(3))
+        return Rays(*at_light, *d, tmin, jnp.full(shape, 1.0 - 1e-6, jnp.float32))
+
+    return program(body, (REP, POINT_SPEC, REP), RAYS_SPEC)
+
+
+@functools.cache
+def light_program(shadows: bool, n_devices: int):
+    """Light ``i``'s direct light added at the points, and its shadow rays' statistics added
+    to the light's: (lights, point, i, direct, [shadow pass, statistics]) -> direct[, stats]."""
+
+    def body(lights: LightTable, point: ShadingPoint, i, direct, *shadow):
+        lp, lc = lights.position[:, i], lights.color[:, i]
+        light = sample_light(point, lp, lc)
+        visible = light.facing
+        if shadows:
+            r, acc = shadow
+            visible = light.facing & (r.prim < 0)
+        contrib = direct_light(point, light, lc, visible)
+        direct = jnp.stack([a + b for a, b in zip(direct, contrib, strict=True)])
+        if not shadows:
+            return direct
+        counted = None if r.stats is None else zip(acc.stats, r.stats, strict=True)
+        acc = KindOut(
+            None if counted is None else Counters(*(a + c for a, c in counted)),
+            acc.rays + light.facing.astype(jnp.int32),
+            acc.packets + r.packets,
+        )
+        return direct, acc
+
+    ins = (REP, POINT_SPEC, REP, SPLIT3) + ((PASS_SPEC, KIND_SPEC) if shadows else ())
+    outs = (SPLIT3, KIND_SPEC) if shadows else SPLIT3
+    return program(body, ins, outs)
+
+
+@functools.cache
+def composite_program(n_devices: int):
+    """A level's local colour (direct light plus ambient, or the background on a miss),
+    weighted by its reflection weight, added to the pixels: (sky, point, bounce, direct,
+    color) -> color."""
+
+    def body(sky: Sky, point: ShadingPoint, b: Bounce, direct, color):
+        mat = point.material
+        out = []
+        for k in range(3):
+            local = jnp.where(
+                point.hit, direct[k] + sky.ambient * mat.kd * mat.color[k], sky.background[k]
+            )
+            out.append(color[k] + jnp.where(b.active, b.weight * local, 0.0))
+        return jnp.stack(out)
+
+    return program(body, (REP, POINT_SPEC, BOUNCE_SPEC, SPLIT3, SPLIT3), SPLIT3)
