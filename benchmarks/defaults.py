@@ -1,0 +1,359 @@
+"""Do the render defaults hold on any scene? ``python -m benchmarks.defaults``.
+
+Renders each scene of a spread (the paper's three and generated scenes of other kinds: a few
+large spheres, thousands of small ones, a dense triangle mesh, a mixed scene, one where most
+pixels see the background, a closed room where every ray hits, a shell of mirror spheres) with
+the default options and with every fixed combination of ``camera_packets``,
+``reflection_packets``, ``shadow_packets`` and ``compaction`` (combinations that trace the same
+way, e.g. reflection packets in a scene with no mirror, are rendered once). KD, depth 3,
+shadows, compile excluded: each option set is compiled once, then timed in ``--rounds``
+interleaved rounds in a rotating order (the machine's speed drifts), and its median execute
+time is compared with the fastest fixed combination's. The table also gives what the scheduler
+measured and chose on each scene (``result.schedule``).
+
+    python -m benchmarks.defaults                        # 1024x1024, every scene
+    python -m benchmarks.defaults --size 256 --scenes shell,room --rounds 5
+    python -m benchmarks.defaults --quick                # 64x64, two small scenes (a smoke test)
+
+A benchmark measures; it never passes or fails on a time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import time
+
+import numpy as np
+
+from benchmarks.common import (
+    get_scene,
+    header_lines,
+    machine_info,
+    md_table,
+    median,
+    write_outputs,
+)
+
+OPTIONS = ("camera_packets", "reflection_packets", "shadow_packets", "compaction")
+
+
+def _materials(rows):
+    import jaxrt
+
+    return jaxrt.Materials.concat([jaxrt.Materials.single(*r) for r in rows])
+
+
+def _camera(eye, at, fov=40.0):
+    import jaxrt
+
+    return jaxrt.Camera(eye=eye, at=at, up=(0, 0, 1), fov=fov, width=1024, height=1024)
+
+
+def _floor(half, z=0.0):
+    a, b, c, d = [-half, -half, z], [half, -half, z], [half, half, z], [-half, half, z]
+    return [[a, b, c], [a, c, d]]
+
+
+def few_spheres():
+    """Five large spheres, two of them mirrors, on a floor; two lights."""
+    import jaxrt
+
+    spheres = [[-3, 0, 1.5, 1.5], [0, 2, 1.2, 1.2], [3, 0, 1.5, 1.5], [0, -2.5, 1, 1], [1, 4, 2, 2]]
+    mats = _materials([((0.8, 0.3, 0.2), 0.7, 0.3, 20.0), ((0.9, 0.9, 0.9), 0.1, 0.9, 80.0)])
+    return jaxrt.Scene.build(
+        triangles=_floor(20),
+        spheres=spheres,
+        sphere_material=[0, 1, 0, 1, 0],
+        materials=mats,
+        lights=[[10, -10, 20], [-10, -5, 15]],
+        background=(0.2, 0.3, 0.5),
+        camera=_camera([0, -14, 6], [0, 0, 1]),
+        name="few_spheres",
+    )
+
+
+def many_spheres(n=3000, seed=1):
+    """Thousands of small spheres in a box, a third of them reflective; three lights."""
+    import jaxrt
+
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform([-5, -5, 0.2], [5, 5, 6], (n, 3))
+    radii = rng.uniform(0.05, 0.2, (n, 1))
+    mats = _materials([((0.7, 0.7, 0.2), 0.8, 0.0, 1.0), ((0.6, 0.6, 0.9), 0.4, 0.5, 40.0)])
+    return jaxrt.Scene.build(
+        triangles=_floor(30),
+        spheres=np.hstack([centres, radii]),
+        sphere_material=(np.arange(n) % 3 == 0).astype(int),
+        materials=mats,
+        lights=[[10, -10, 20], [-10, -5, 15], [0, 10, 25]],
+        background=(0.1, 0.1, 0.2),
+        camera=_camera([0, -16, 8], [0, 0, 3]),
+        name="many_spheres",
+    )
+
+
+def _sombrero(n):
+    """An (n x n) grid height field z = 2 sin(r) / r over [-12, 12]^2, as triangles."""
+    x = np.linspace(-12, 12, n)
+    gx, gy = np.meshgrid(x, x, indexing="ij")
+    r = np.hypot(gx, gy)
+    gz = 2.0 * np.sinc(r / np.pi)
+    p = np.stack([gx, gy, gz], axis=-1)
+    a, b, c, d = p[:-1, :-1], p[1:, :-1], p[1:, 1:], p[:-1, 1:]
+    tris = np.concatenate([np.stack([a, b, c], -2), np.stack([a, c, d], -2)])
+    return tris.reshape(-1, 3, 3)
+
+
+def mesh(n=128):
+    """One dense triangle mesh, no mirror: a sombrero height field of 2 (n-1)^2 triangles."""
+    import jaxrt
+
+    return jaxrt.Scene.build(
+        triangles=_sombrero(n),
+        materials=_materials([((0.8, 0.5, 0.3), 0.9, 0.0, 1.0)]),
+        lights=[[20, -20, 30], [-20, -10, 25]],
+        background=(0.1, 0.2, 0.4),
+        camera=_camera([0, -26, 14], [0, 0, 0]),
+        name="mesh",
+    )
+
+
+def mixed():
+    """A trimesh icosphere (20,480 triangles) and a torus beside spheres on a mirror floor."""
+    import trimesh
+
+    import jaxrt
+
+    ico = trimesh.creation.icosphere(subdivisions=5, radius=2.0)
+    torus = trimesh.creation.torus(major_radius=1.5, minor_radius=0.5)
+    tris = [ico.triangles + [0, 0, 2], torus.triangles + [4, 1, 0.5], np.array(_floor(15))]
+    tris = np.concatenate(tris)
+    floor = len(tris) - 2
+    mats = _materials([((0.8, 0.6, 0.4), 0.8, 0.1, 10.0), ((0.9, 0.9, 0.9), 0.2, 0.7, 60.0)])
+    rng = np.random.default_rng(2)
+    spheres = np.hstack([rng.uniform([-6, -6, 0.5], [6, 6, 3], (40, 3)), np.full((40, 1), 0.4)])
+    return jaxrt.Scene.build(
+        triangles=tris,
+        triangle_material=(np.arange(len(tris)) >= floor).astype(int),
+        spheres=spheres,
+        materials=mats,
+        lights=[[10, -10, 20], [-10, -5, 15]],
+        background=(0.3, 0.3, 0.3),
+        camera=_camera([0, -15, 7], [0, 0, 1.5]),
+        name="mixed",
+    )
+
+
+def sparse():
+    """A small mirror ball and a cube far away: nine pixels in ten see the background."""
+    import trimesh
+
+    import jaxrt
+
+    cube = trimesh.creation.box(extents=(1, 1, 1)).triangles + [1.2, 0, 0]
+    mats = _materials([((0.9, 0.4, 0.4), 0.6, 0.4, 30.0)])
+    return jaxrt.Scene.build(
+        triangles=cube,
+        spheres=[[-0.8, 0, 0, 0.6]],
+        materials=mats,
+        lights=[[5, -5, 8]],
+        background=(0.05, 0.05, 0.1),
+        camera=_camera([0, -12, 2], [0, 0, 0], fov=30.0),
+        name="sparse",
+    )
+
+
+def room():
+    """A closed room (a box seen from inside, mirror walls facing each other) with a table of
+    boxes and balls: every ray hits something."""
+    import trimesh
+
+    import jaxrt
+
+    walls = trimesh.creation.box(extents=(10, 10, 6)).triangles[:, ::-1] + [0, 0, 3]
+    boxes = [
+        trimesh.creation.box(extents=(1, 1, h)).triangles + [x, y, h / 2]
+        for x, y, h in [(-2, -1, 1.0), (1.5, 1, 2.0), (0, 2.5, 0.6)]
+    ]
+    tris = np.concatenate([walls, *boxes])
+    mat = np.zeros(len(tris), int)
+    mat[[0, 1, 2, 3]] = 1  # two facing walls are mirrors
+    spheres = [[0, -1, 0.8, 0.8], [2.5, -2, 0.5, 0.5], [-3, 2, 1, 1]]
+    mats = _materials([((0.8, 0.8, 0.7), 0.9, 0.0, 1.0), ((0.9, 0.9, 0.9), 0.1, 0.8, 80.0)])
+    return jaxrt.Scene.build(
+        triangles=tris,
+        triangle_material=mat,
+        spheres=spheres,
+        sphere_material=[1, 0, 0],
+        materials=mats,
+        lights=[[0, 0, 5.5], [3, 3, 5]],
+        camera=_camera([-4.5, -4.5, 2.5], [0, 0, 1], fov=60.0),
+        name="room",
+    )
+
+
+def shell(n=2881):
+    """Mirror spheres on a spherical shell (golden-angle spiral), seen from outside."""
+    import jaxrt
+
+    k = np.arange(n) + 0.5
+    z = 1 - 2 * k / n
+    phi = k * np.pi * (3 - np.sqrt(5))
+    r = np.sqrt(1 - z * z)
+    centres = 5.0 * np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    spheres = np.hstack([centres, np.full((n, 1), 0.17)])
+    mats = _materials([((0.8, 0.7, 0.5), 0.5, 0.5, 30.0)])
+    return jaxrt.Scene.build(
+        spheres=spheres,
+        materials=mats,
+        lights=[[20, -20, 30], [-15, -10, 5]],
+        background=(0.2, 0.2, 0.3),
+        camera=_camera([0, -14, 3], [0, 0, 0]),
+        name="shell",
+    )
+
+
+GENERATED = {
+    "few_spheres": few_spheres,
+    "many_spheres": many_spheres,
+    "mesh": mesh,
+    "mixed": mixed,
+    "sparse": sparse,
+    "room": room,
+    "shell": shell,
+}
+SCENES = ("ships", "tree", "balls", *GENERATED)
+
+
+def make_scene(name: str):
+    """A scene of the spread by name (the paper's at their default size factors)."""
+    return GENERATED[name]() if name in GENERATED else get_scene(name)
+
+
+def option_sets(scene, max_depth: int) -> list[dict]:
+    """Every fixed combination of the four options that traces differently on ``scene``: no
+    mirror makes reflection packets and compaction moot, one level below the camera hits
+    makes compaction moot."""
+    mirrors = bool(np.any(scene.materials.ks > 0)) and max_depth > 0
+    seen, sets = set(), []
+    for combo in itertools.product((False, True), repeat=4):
+        kw = dict(zip(OPTIONS, combo, strict=True))
+        if not mirrors:
+            kw["reflection_packets"] = kw["compaction"] = False
+        if max_depth < 2:
+            kw["compaction"] = False
+        key = tuple(kw.values())
+        if key not in seen:
+            seen.add(key)
+            sets.append(kw)
+    return sets
+
+
+def _label(kw) -> str:
+    if kw is None:
+        return "defaults"
+    return "".join("CRSK"[i] if kw[o] else "-" for i, o in enumerate(OPTIONS))
+
+
+def measure(name: str, size: int, rounds: int, max_depth: int = 3) -> dict:
+    """One scene: every option set compiled once, then ``rounds`` interleaved timed rounds."""
+    import jaxrt
+
+    scene = make_scene(name)
+    acc = jaxrt.build(scene, "kd")
+    sets = [None, *option_sets(scene, max_depth)]
+    base = dict(accel=acc, width=size, height=size, max_depth=max_depth, progress=False)
+    jobs = [jaxrt.prepare_render(scene, **base, **(kw or {})) for kw in sets]
+    compile_s = [job.compile() for job in jobs]
+    first = jobs[0].run()  # the defaults' schedule, and a warm-up of every program
+    for job in jobs[1:]:
+        job.run()
+    times = [[] for _ in jobs]
+    for r in range(rounds):
+        order = list(range(len(jobs)))
+        shift = r % len(order)
+        for i in order[shift:] + order[:shift]:
+            times[i].append(jobs[i].run().timings["execute"])
+    medians = [median(t) for t in times]
+    best = min(range(1, len(jobs)), key=lambda i: medians[i])
+    return dict(
+        scene=name,
+        primitives=int(scene.num_primitives),
+        size=size,
+        rays=first.rays,
+        labels=[_label(kw) for kw in sets],
+        compile=compile_s,
+        times=times,
+        medians=medians,
+        best=_label(sets[best]),
+        ratio=medians[0] / medians[best],
+        schedule=[c._asdict() for c in first.schedule],
+    )
+
+
+def _table(results: list[dict]) -> str:
+    rows = []
+    for r in results:
+        chose = "; ".join(f"{c['name']}={c['value']}" for c in r["schedule"])
+        rows.append(
+            [
+                r["scene"],
+                r["primitives"],
+                f"{r['medians'][0]:.3f}",
+                r["best"],
+                f"{min(r['medians'][1:]):.3f}",
+                f"{r['ratio']:.3f}",
+                chose,
+            ]
+        )
+    head = [
+        "scene",
+        "primitives",
+        "defaults (s)",
+        "fastest fixed",
+        "its time (s)",
+        "ratio",
+        "chose",
+    ]
+    return md_table(head, rows)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--size", type=int, default=1024)
+    p.add_argument("--scenes", default=",".join(SCENES))
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--quick", action="store_true", help="64x64, two scenes, one round")
+    p.add_argument("--out", default=None, help="write defaults.md and defaults.json here")
+    args = p.parse_args(argv)
+    names = args.scenes.split(",")
+    if args.quick:
+        args.size, args.rounds, names = 64, 1, ["sparse", "few_spheres"]
+    unknown = sorted(set(names) - set(SCENES))
+    if unknown:
+        p.error(f"unknown scenes {unknown}; choose from {', '.join(SCENES)}")
+    info = machine_info()
+    results = []
+    for name in names:
+        start = time.perf_counter()
+        results.append(measure(name, args.size, args.rounds))
+        r = results[-1]
+        print(
+            f"{name}: defaults / fastest ({r['best']}) = {r['ratio']:.3f} "
+            f"[{time.perf_counter() - start:.0f} s]",
+            flush=True,
+        )
+    legend = (
+        "Option sets: C camera, R reflection, S shadow packets, K compaction ('-': off). "
+        "Medians of each set's execute times over interleaved rounds; compile excluded."
+    )
+    text = "\n".join([*header_lines(info), "", legend, "", _table(results)])
+    print(text)
+    if args.out:
+        write_outputs(args.out, "defaults", text, dict(machine=info, results=results))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
