@@ -90,7 +90,25 @@ def _load_scene(spec: str | None, size_factor: int | None):
 def _build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="jaxrt", description="A Whitted ray tracer in JAX, with BSP and KD trees.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    _add_render(sub)
+    _add_stats(sub)
 
+    e = sub.add_parser("export", help="write a built-in scene (or a loaded file) as NFF")
+    e.add_argument("scene")
+    e.add_argument("-o", "--output", required=True, help="output .nff file")
+    e.add_argument("--size-factor", type=int)
+
+    sub.add_parser("table1", help="print the paper's Table 1 from the generated scenes")
+
+    i = sub.add_parser("info", help="print a scene's counts and, with --accel, its tree's figures")
+    i.add_argument("scene")
+    i.add_argument("--accel", choices=ACCELS)
+    i.add_argument("--size-factor", type=int)
+    return p
+
+
+def _add_render(sub) -> None:
+    """The ``render`` subcommand: its scene and image options, then the multi-process ones."""
     r = sub.add_parser("render", help="render a scene file or a built-in scene to an image")
     r.add_argument(
         "scene",
@@ -130,6 +148,11 @@ def _build_parser() -> argparse.ArgumentParser:
         default=None,
         help="progress bar in tiles done (default: on a terminal)",
     )
+    _add_processes(r)
+
+
+def _add_processes(r: argparse.ArgumentParser) -> None:
+    """``render``'s group of options for a job of several processes (jax.distributed)."""
     j = r.add_argument_group(
         "several processes (jax.distributed): each renders its share of the tiles, process 0 "
         "writes the image"
@@ -158,6 +181,9 @@ def _build_parser() -> argparse.ArgumentParser:
         "as dead (default 60)",
     )
 
+
+def _add_stats(sub) -> None:
+    """The ``stats`` subcommand: BSP against KD on one scene."""
     st = sub.add_parser(
         "stats",
         help="render with BSP and/or KD and show why one tree beats the other: per-ray "
@@ -177,19 +203,6 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     st.add_argument("--json", action="store_true", help="print the figures as JSON instead")
     st.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None)
-
-    e = sub.add_parser("export", help="write a built-in scene (or a loaded file) as NFF")
-    e.add_argument("scene")
-    e.add_argument("-o", "--output", required=True, help="output .nff file")
-    e.add_argument("--size-factor", type=int)
-
-    sub.add_parser("table1", help="print the paper's Table 1 from the generated scenes")
-
-    i = sub.add_parser("info", help="print a scene's counts and, with --accel, its tree's figures")
-    i.add_argument("scene")
-    i.add_argument("--accel", choices=ACCELS)
-    i.add_argument("--size-factor", type=int)
-    return p
 
 
 def _render(args, argv: list[str]) -> int:
