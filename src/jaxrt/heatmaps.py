@@ -308,26 +308,12 @@ def compare_heatmaps(
     from_stats = all(s for _, s in arrays.values())
     arrays = {name: a for name, (a, _) in arrays.items()}
 
-    # The picture(s) beside the heatmaps.
-    if images is None or images is True:
-        found = [r.image for r in results.values() if getattr(r, "image", None) is not None]
-        shown = {"image": found[0]} if found else {}
-    elif images is False:
-        shown = {}
-    elif isinstance(images, Mapping):
-        shown = dict(images)
-    else:
-        shown = {"image": images}
-
+    shown = _images_beside(results, images)
     top = _scale_max(list(arrays.values()), vmax, percentile)
     shape = next(iter(arrays.values())).shape
     fig = mpl.figure.Figure(figsize=_figsize(shape, len(shown) + len(arrays)), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(shown) + len(arrays), squeeze=False)[0])
-    for ax, (label, img) in zip(axes, shown.items(), strict=False):
-        ax.imshow(_display_image(img), interpolation="nearest")
-        ax.set_xticks([])
-        ax.set_yticks([])
-        ax.set_title(label)
+    _draw_images(axes, shown)
     heat_axes = list(axes[len(shown) :])
     im = None
     for ax, (name, a) in zip(heat_axes, arrays.items(), strict=True):
@@ -341,17 +327,42 @@ def compare_heatmaps(
         extend=_extend(list(arrays.values()), top),
     )
     if title is None:
-        rule = (
-            f"given max {top:.4g}"
-            if vmax is not None
-            else f"p{percentile:g} = {top:.4g}"
-            if percentile is not None
-            else f"max {top:.4g}"
-        )
         what = f"{kind} {counter}" if from_stats else counter
-        title = f"{what}: one shared scale ({rule})"
+        title = f"{what}: one shared scale ({_scale_rule(top, vmax, percentile)})"
     fig.suptitle(title)
     return fig
+
+
+def _images_beside(results: Mapping[str, Any], images) -> dict[str, Any]:
+    """:func:`compare_heatmaps`' pictures left of the heatmaps, label -> image: see its
+    ``images`` argument."""
+    if images is None or images is True:
+        found = [r.image for r in results.values() if getattr(r, "image", None) is not None]
+        return {"image": found[0]} if found else {}
+    if images is False:
+        return {}
+    if isinstance(images, Mapping):
+        return dict(images)
+    return {"image": images}
+
+
+def _draw_images(axes, shown: Mapping[str, Any]) -> None:
+    """Each picture of ``shown`` (label -> image) on the next axes, without ticks, titled."""
+    for ax, (label, img) in zip(axes, shown.items(), strict=False):
+        ax.imshow(_display_image(img), interpolation="nearest")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title(label)
+
+
+def _scale_rule(top: float, vmax: float | None, percentile: float | None) -> str:
+    """Which rule set a shared scale's ``top``, for a title: a given max, a percentile or the
+    max (see :func:`compare_heatmaps`)."""
+    if vmax is not None:
+        return f"given max {top:.4g}"
+    if percentile is not None:
+        return f"p{percentile:g} = {top:.4g}"
+    return f"max {top:.4g}"
 
 
 def save_heatmaps(
