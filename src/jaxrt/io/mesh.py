@@ -71,9 +71,21 @@ def load_mesh(path, *, max_bytes: int | None = None) -> Scene:
             that says more about trimesh than about the file (a missing optional module, an
             internal error), its class is named too.
     """
+    path = Path(path)
+    mesh = _read_trimesh(path, max_bytes)
+    vertices = np.asarray(mesh.vertices, np.float64)
+    faces = np.asarray(mesh.faces, np.int64)
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= len(vertices):
+        raise SceneFileError(path, None, "the file's faces refer to missing vertices")
+    tri = np.ascontiguousarray(vertices[faces].transpose(1, 2, 0))  # corner, axis, T
+    return _mesh_scene(path, tri)
+
+
+def _read_trimesh(path: Path, max_bytes: int | None):
+    """The one ``trimesh.Trimesh`` of a mesh file (a scene graph's meshes joined), with at least
+    one face; whatever trimesh raises becomes a SceneFileError (see :func:`load_mesh`)."""
     import trimesh
 
-    path = Path(path)
     data = read_file(path, max_bytes)
     file_type = trimesh.util.split_extension(path.name, special=["tar.gz", "tar.bz2"]).lower()
     if not path.suffix or not file_type:
@@ -95,11 +107,13 @@ def load_mesh(path, *, max_bytes: int | None = None) -> Scene:
     del data
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise SceneFileError(path, None, "the file holds no triangles")
-    vertices = np.asarray(mesh.vertices, np.float64)
-    faces = np.asarray(mesh.faces, np.int64)
-    if faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= len(vertices):
-        raise SceneFileError(path, None, "the file's faces refer to missing vertices")
-    tri = np.ascontiguousarray(vertices[faces].transpose(1, 2, 0))  # corner, axis, T
+    return mesh
+
+
+def _mesh_scene(path: Path, tri: np.ndarray) -> Scene:
+    """The scene of a mesh file's (3, 3, T) triangles: flat shaded, one material, a framing
+    camera and one default light (see :func:`load_mesh`); a SceneError about them becomes a
+    SceneFileError of ``path``."""
     count = tri.shape[2]
     normals = np.broadcast_to(face_normals(tri)[None], tri.shape).copy()
     try:
