@@ -38,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import warnings
+from typing import NamedTuple
 
 import numpy as np
 from jaxtyping import Bool, Float, Int
@@ -513,27 +514,10 @@ class Scene:
             >>> s.num_spheres, s.num_lights
             (1, 1)
         """
-        tris = (
-            np.zeros((0, 3, 3))
-            if triangles is None
-            else np.asarray(triangles, np.float64).reshape(-1, 3, 3)
-        )
-        sph = (
-            np.zeros((0, 4)) if spheres is None else np.asarray(spheres, np.float64).reshape(-1, 4)
-        )
-        lights = (
-            np.zeros((0, 3)) if lights is None else np.asarray(lights, np.float64).reshape(-1, 3)
-        )
-        tri_v = np.ascontiguousarray(tris.transpose(1, 2, 0))
-        if triangle_normals is None:
-            n = face_normals(tri_v)
-            tri_n = np.broadcast_to(n[None], (3, 3, tris.shape[0])).copy()
-            smooth = np.zeros(tris.shape[0], bool)
-        else:
-            tri_n = normalize_rows(
-                np.asarray(triangle_normals, np.float64).reshape(-1, 3, 3).transpose(1, 2, 0)
-            )
-            smooth = np.ones(tris.shape[0], bool)
+        tris = _rows_of(triangles, (3, 3))
+        sph = _rows_of(spheres, (4,))
+        lights = _rows_of(lights, (3,))
+        tri_v, tri_n, smooth = _triangle_arrays(tris, triangle_normals)
         if light_colors is None:
             light_colors = np.full((lights.shape[0], 3), default_light_intensity(lights.shape[0]))
         scene = Scene(
@@ -559,6 +543,38 @@ class Scene:
             scene = scene.replace(camera=framing_camera(scene))
         scene.check_precision(stacklevel=3)
         return scene
+
+
+def _rows_of(values, shape: tuple[int, ...]) -> np.ndarray:
+    """:meth:`Scene.build`'s array-of-structures input as float64 rows of ``shape`` (none for
+    None)."""
+    if values is None:
+        return np.zeros((0, *shape))
+    return np.asarray(values, np.float64).reshape(-1, *shape)
+
+
+class _TriangleArrays(NamedTuple):
+    """A scene's triangle fields in (corner, axis, T) layout, as :meth:`Scene.build` makes them."""
+
+    vertices: Float[np.ndarray, "3 3 T"]
+    normals: Float[np.ndarray, "3 3 T"]
+    smooth: np.ndarray  # (T,) bool: the normals came with the triangles
+
+
+def _triangle_arrays(tris: Float[np.ndarray, "T 3 3"], triangle_normals) -> _TriangleArrays:
+    """The corners of ``tris`` [triangle, corner, axis] transposed, with their normals: the
+    given per-corner ones normalised (smooth), or else each face's normal at every corner."""
+    tri_v = np.ascontiguousarray(tris.transpose(1, 2, 0))
+    if triangle_normals is None:
+        n = face_normals(tri_v)
+        tri_n = np.broadcast_to(n[None], (3, 3, tris.shape[0])).copy()
+        smooth = np.zeros(tris.shape[0], bool)
+    else:
+        tri_n = normalize_rows(
+            np.asarray(triangle_normals, np.float64).reshape(-1, 3, 3).transpose(1, 2, 0)
+        )
+        smooth = np.ones(tris.shape[0], bool)
+    return _TriangleArrays(tri_v, tri_n, smooth)
 
 
 def face_normals(tri_v: Float[np.ndarray, "3 3 T"]) -> Float[np.ndarray, "3 T"]:
