@@ -28,7 +28,9 @@ deterministic (no randomness).
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -109,6 +111,42 @@ def _grid_quads(parts: _Parts, grid: np.ndarray, material: int) -> int:
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class _ShipFrame:
+    """One ship's placement and hull shape. Ship frame: bow +x, port +y, waterline z = 0; ``t``
+    runs along the hull from the transom (0) to the bow (1)."""
+
+    rot: np.ndarray  # (3, 3): ship frame -> world, a turn about z by the heading
+    pos: np.ndarray  # (3,): the ship's centre on the waterline
+    length: float
+    beam: float
+    depth: float
+    draught: float
+
+    def world(self, p):
+        """Ship-frame points -> world points."""
+        return np.asarray(p, np.float64) @ self.rot.T + self.pos
+
+    def half_beam(self, t):
+        return (
+            self.beam / 2 * np.maximum(np.sqrt(np.clip(1 - ((t - 0.4) / 0.6) ** 2, 0, None)), 0.08)
+        )
+
+    def deck_z(self, t):
+        return self.depth * (1 + 0.3 * (2 * t - 1) ** 2)
+
+    def keel_z(self, t):
+        return -self.draught * (0.35 + 0.65 * np.sin(np.pi * (0.1 + 0.8 * t)))
+
+
+class _Mast(NamedTuple):
+    """Where a mast stands: its ship-frame x, the deck height there and its height."""
+
+    x: float
+    deck: float
+    height: float
+
+
 def _ship(
     parts: _Parts, *, length, beam, depth, draught, stations, points, masts, position, heading, flag
 ) -> int:
@@ -119,29 +157,30 @@ def _ship(
         [[math.cos(h), -math.sin(h), 0.0], [math.sin(h), math.cos(h), 0.0], [0.0, 0.0, 1.0]]
     )
     pos = np.array([position[0], position[1], 0.0])
+    frame = _ShipFrame(rot, pos, length, beam, depth, draught)
+    _hull(parts, frame, stations, points)
+    _sterncastle(parts, frame)
+    # Masts, from aft to fore; the middle (or foremost of two) is the tallest.
+    positions = {3: (0.28, 0.52, 0.74), 2: (0.38, 0.66)}[masts]
+    heights = {3: (0.72, 0.92, 0.8), 2: (0.9, 0.8)}[masts]
+    fore = None
+    for tm, hm in zip(positions, heights, strict=True):
+        fore = _mast(parts, frame, tm, hm, flag)
+    _bowsprit_and_jib(parts, frame, fore)
+    return sum(t.shape[0] for t in parts.tris) - start
 
-    def world(p):
-        return np.asarray(p, np.float64) @ rot.T + pos
 
-    L = length
-
-    def half_beam(t):
-        return beam / 2 * np.maximum(np.sqrt(np.clip(1 - ((t - 0.4) / 0.6) ** 2, 0, None)), 0.08)
-
-    def deck_z(t):
-        return depth * (1 + 0.3 * (2 * t - 1) ** 2)
-
-    def keel_z(t):
-        return -draught * (0.35 + 0.65 * np.sin(np.pi * (0.1 + 0.8 * t)))
-
+def _hull(parts: _Parts, f: _ShipFrame, stations: int, points: int) -> None:
+    """The lofted hull, closed by a transom and a bow fan and covered by the deck."""
+    L = f.length
     # Hull: grid [station, section point] from the transom (t = 0) to the bow (t = 1); section
     # points run from the port deck edge down round the keel to the starboard deck edge.
     t = np.linspace(0.0, 1.0, stations)[:, None]
     a = np.linspace(math.pi / 2, -math.pi / 2, points)[None, :]
     x = np.broadcast_to(-L / 2 + L * t, (stations, points))
-    y = half_beam(t) * np.sign(a) * np.abs(np.sin(a)) ** 0.6
-    z = keel_z(t) + (deck_z(t) - keel_z(t)) * (1 - np.cos(a))
-    hull = world(np.stack([x, y, z], axis=-1))
+    y = f.half_beam(t) * np.sign(a) * np.abs(np.sin(a)) ** 0.6
+    z = f.keel_z(t) + (f.deck_z(t) - f.keel_z(t)) * (1 - np.cos(a))
+    hull = f.world(np.stack([x, y, z], axis=-1))
     _grid_quads(parts, hull, HULL)
     fan = np.arange(1, points - 1)
     transom = np.stack(
@@ -154,14 +193,16 @@ def _ship(
     parts.add(bow, HULL)
     parts.quads(hull[:-1, 0], hull[:-1, -1], hull[1:, -1], hull[1:, 0], DECK)
 
-    # Sterncastle: an open box on the afterdeck (top and four sides).
+
+def _sterncastle(parts: _Parts, f: _ShipFrame) -> None:
+    """Sterncastle: an open box on the afterdeck (top and four sides)."""
+    L = f.length
     t0, t1 = 0.02, 0.2
-    zb, zt = float(deck_z(t0)) - 0.05 * depth, float(deck_z(t0)) + 0.45 * depth
-    w = 0.8 * float(half_beam(np.array(0.1)))
+    zb, zt = float(f.deck_z(t0)) - 0.05 * f.depth, float(f.deck_z(t0)) + 0.45 * f.depth
+    w = 0.8 * float(f.half_beam(np.array(0.1)))
     x0, x1 = -L / 2 + t0 * L, -L / 2 + t1 * L
-    box = lambda xx, yy, zz: world([xx, yy, zz])  # noqa: E731
     c = {
-        (i, j, k): box((x0, x1)[i], (-w, w)[j], (zb, zt)[k])
+        (i, j, k): f.world([(x0, x1)[i], (-w, w)[j], (zb, zt)[k]])
         for i in (0, 1)
         for j in (0, 1)
         for k in (0, 1)
@@ -172,64 +213,67 @@ def _ship(
     parts.quads(c[0, 0, 0], c[1, 0, 0], c[1, 0, 1], c[0, 0, 1], HULL)  # starboard (-y)
     parts.quads(c[1, 1, 0], c[0, 1, 0], c[0, 1, 1], c[1, 1, 1], HULL)  # port (+y)
 
-    # Masts, from aft to fore; the middle (or foremost of two) is the tallest.
-    positions = {3: (0.28, 0.52, 0.74), 2: (0.38, 0.66)}[masts]
-    heights = {3: (0.72, 0.92, 0.8), 2: (0.9, 0.8)}[masts]
-    fore = None
-    for tm, hm in zip(positions, heights, strict=True):
-        hm *= L
-        xm = -L / 2 + tm * L
-        zd = float(deck_z(np.array(tm)))
-        top = zd + hm
-        parts.cone(
-            world([xm, 0, zd - 0.1 * depth]), 0.014 * L, world([xm, 0, top]), 0.008 * L, 8, SPAR
-        )
-        parts.sphere(world([xm, 0, top + 0.018 * L]), 0.02 * L, GOLD)
-        # Pennant streaming forward (the wind blows from astern).
-        parts.quads(
-            world([xm, 0, top - 0.01 * L]),
-            world([xm + 0.1 * L, 0, top - 0.03 * L]),
-            world([xm + 0.1 * L, 0, top - 0.045 * L]),
-            world([xm, 0, top - 0.07 * L]),
-            flag,
-        )
-        levels = (zd + 0.12 * hm, zd + 0.5 * hm, zd + 0.84 * hm)
-        for k, (z_lo, z_hi) in enumerate(
-            ((levels[0], levels[1]), (levels[1] + 0.02 * hm, levels[2]))
-        ):
-            half = (0.26, 0.19)[k] * L * (hm / (0.92 * L)) ** 0.5
-            parts.cone(
-                world([xm + 0.012 * L, -half, z_hi]),
-                0.006 * L,
-                world([xm + 0.012 * L, half, z_hi]),
-                0.006 * L,
-                4,
-                SPAR,
-            )
-            # The sail: 4 x 3 points (across, down), slightly wider at the foot, bulging forward.
-            u = np.linspace(-1.0, 1.0, 4)[None, :]
-            v = np.linspace(0.0, 1.0, 3)[:, None]  # 0 at the yard, 1 at the foot
-            width = half * 0.95 * (1 + 0.08 * v)
-            sy = u * width
-            sz = z_hi - 0.01 * L - v * (z_hi - 0.01 * L - z_lo)
-            sx = xm + 0.03 * L + 0.1 * half * np.cos(u * math.pi / 2) * (0.4 + np.sin(v * math.pi))
-            sail = world(
-                np.stack(
-                    [
-                        np.broadcast_to(sx, (3, 4)),
-                        np.broadcast_to(sy, (3, 4)),
-                        np.broadcast_to(sz, (3, 4)),
-                    ],
-                    axis=-1,
-                )
-            )
-            _grid_quads(parts, sail, SAIL)
-        fore = (xm, zd, hm)
 
-    # Bowsprit and a curved jib from its tip to the foremast.
-    xb, zb_ = L / 2 - 0.06 * L, float(deck_z(np.array(1.0)))
+def _mast(parts: _Parts, f: _ShipFrame, tm: float, hm: float, flag: int) -> _Mast:
+    """A mast at ``tm`` along the hull, ``hm`` ship lengths high: the tapered mast, its gilded
+    ball and pennant, and two yards with their sails."""
+    L = f.length
+    hm *= L
+    xm = -L / 2 + tm * L
+    zd = float(f.deck_z(np.array(tm)))
+    top = zd + hm
+    parts.cone(
+        f.world([xm, 0, zd - 0.1 * f.depth]), 0.014 * L, f.world([xm, 0, top]), 0.008 * L, 8, SPAR
+    )
+    parts.sphere(f.world([xm, 0, top + 0.018 * L]), 0.02 * L, GOLD)
+    # Pennant streaming forward (the wind blows from astern).
+    parts.quads(
+        f.world([xm, 0, top - 0.01 * L]),
+        f.world([xm + 0.1 * L, 0, top - 0.03 * L]),
+        f.world([xm + 0.1 * L, 0, top - 0.045 * L]),
+        f.world([xm, 0, top - 0.07 * L]),
+        flag,
+    )
+    levels = (zd + 0.12 * hm, zd + 0.5 * hm, zd + 0.84 * hm)
+    for k, (z_lo, z_hi) in enumerate(((levels[0], levels[1]), (levels[1] + 0.02 * hm, levels[2]))):
+        half = (0.26, 0.19)[k] * L * (hm / (0.92 * L)) ** 0.5
+        parts.cone(
+            f.world([xm + 0.012 * L, -half, z_hi]),
+            0.006 * L,
+            f.world([xm + 0.012 * L, half, z_hi]),
+            0.006 * L,
+            4,
+            SPAR,
+        )
+        _sail(parts, f, xm, half, z_lo, z_hi)
+    return _Mast(xm, zd, hm)
+
+
+def _sail(parts: _Parts, f: _ShipFrame, xm: float, half: float, z_lo: float, z_hi: float) -> None:
+    """The sail below a yard of half-width ``half`` at ``z_hi`` on the mast at ``xm``: 4 x 3
+    points (across, down), slightly wider at the foot, bulging forward."""
+    L = f.length
+    u = np.linspace(-1.0, 1.0, 4)[None, :]
+    v = np.linspace(0.0, 1.0, 3)[:, None]  # 0 at the yard, 1 at the foot
+    width = half * 0.95 * (1 + 0.08 * v)
+    sy = u * width
+    sz = z_hi - 0.01 * L - v * (z_hi - 0.01 * L - z_lo)
+    sx = xm + 0.03 * L + 0.1 * half * np.cos(u * math.pi / 2) * (0.4 + np.sin(v * math.pi))
+    sail = f.world(
+        np.stack(
+            [np.broadcast_to(sx, (3, 4)), np.broadcast_to(sy, (3, 4)), np.broadcast_to(sz, (3, 4))],
+            axis=-1,
+        )
+    )
+    _grid_quads(parts, sail, SAIL)
+
+
+def _bowsprit_and_jib(parts: _Parts, f: _ShipFrame, fore: _Mast) -> None:
+    """Bowsprit and a curved jib from its tip to the foremast ``fore``."""
+    L = f.length
+    xb, zb_ = L / 2 - 0.06 * L, float(f.deck_z(np.array(1.0)))
     tip = np.array([L / 2 + 0.25 * L, 0.0, zb_ + 0.12 * L])
-    parts.cone(world([xb, 0, zb_ - 0.02 * L]), 0.011 * L, world(tip), 0.005 * L, 6, SPAR)
+    parts.cone(f.world([xb, 0, zb_ - 0.02 * L]), 0.011 * L, f.world(tip), 0.005 * L, 6, SPAR)
     xm, zd, hm = fore
     A = tip + np.array([-0.01 * L, 0, -0.01 * L])
     B = np.array([xm + 0.02 * L, 0.0, zd + 0.62 * hm])
@@ -237,8 +281,7 @@ def _ship(
     bulge = np.array([0.0, 0.03 * L, 0.0])
     ab, bc, ca = (A + B) / 2 + bulge, (B + C) / 2 + bulge, (C + A) / 2 + bulge
     jib = np.array([[A, ab, ca], [ab, B, bc], [ca, bc, C], [ab, bc, ca]])
-    parts.add(world(jib), SAIL)
-    return sum(t.shape[0] for t in parts.tris) - start
+    parts.add(f.world(jib), SAIL)
 
 
 def ships() -> Scene:
