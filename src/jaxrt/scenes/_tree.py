@@ -124,6 +124,33 @@ def tree_branches(size_factor: int = DEFAULT_SIZE_FACTOR) -> dict[str, np.ndarra
     }
 
 
+def _materials() -> Materials:
+    """0 = green matte ground, 1 = brown matte tree, both as SPD writes them (ior 0, T 0)."""
+    return Materials.concat(
+        [
+            Materials.single(
+                color=(0.2, 0.7, 0.2), kd=1.0, ks=0.0, shine=100000.0, transmittance=0.0, ior=0.0
+            ),
+            Materials.single(
+                color=(0.55, 0.4, 0.2), kd=1.0, ks=0.0, shine=100000.0, transmittance=0.0, ior=0.0
+            ),
+        ]
+    )
+
+
+def _camera() -> Camera:
+    """SPD's view of the tree, at SPD's 512x512."""
+    return Camera(
+        eye=[4.5, 0.4, 2.0],
+        at=[0.0, 0.0, 1.5],
+        up=[0.0, 0.0, 1.0],
+        fov=45.0,
+        width=512,
+        height=512,
+        hither=1.0,
+    )
+
+
 def tree(size_factor: int = DEFAULT_SIZE_FACTOR, *, tessellate: bool = True) -> Scene:
     """SPD's tree on a 100x100 ground quad, with its 7 lights, view and materials.
 
@@ -170,37 +197,18 @@ def tree(size_factor: int = DEFAULT_SIZE_FACTOR, *, tessellate: bool = True) -> 
     triangles = np.concatenate([ground, branch_t])
     normals = np.concatenate([ground_n, branch_n])
     n_tri = triangles.shape[0]
-    materials = Materials.concat(
-        [
-            Materials.single(
-                color=(0.2, 0.7, 0.2), kd=1.0, ks=0.0, shine=100000.0, transmittance=0.0, ior=0.0
-            ),
-            Materials.single(
-                color=(0.55, 0.4, 0.2), kd=1.0, ks=0.0, shine=100000.0, transmittance=0.0, ior=0.0
-            ),
-        ]
-    )
     tri_material = np.ones(n_tri, np.int32)
     tri_material[:2] = 0
-    camera = Camera(
-        eye=[4.5, 0.4, 2.0],
-        at=[0.0, 0.0, 1.5],
-        up=[0.0, 0.0, 1.0],
-        fov=45.0,
-        width=512,
-        height=512,
-        hither=1.0,
-    )
     scene = Scene.build(
         triangles=triangles,
         triangle_normals=normals,
         triangle_material=tri_material,
         spheres=spheres,
         sphere_material=None if spheres is None else np.ones(k, np.int32),
-        materials=materials,
+        materials=_materials(),
         lights=LIGHTS,
         background=BACKGROUND,
-        camera=camera,
+        camera=_camera(),
         name="tree",
     )
     smooth = np.ones(n_tri, bool)
