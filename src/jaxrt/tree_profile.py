@@ -213,6 +213,40 @@ def depth_profile(
         (True, True)
     """
     tree = _tree_arrays(tree)
+    c_t, c_i = _sah_constants(tree, traversal_cost, intersection_cost)
+    rows = _level_sums(tree)
+
+    # Each level's term of the SAH cost, and its share.
+    cost = [c_t * r.interior_area + c_i * r.leaf_ref_area for r in rows]
+    total = float(sum(cost))
+
+    def ratio(a, b):
+        return float(a) / float(b) if b else math.nan
+
+    return [
+        DepthLevel(
+            depth=k,
+            nodes=r.nodes,
+            interior=r.nodes - r.leaves,
+            leaves=r.leaves,
+            empty_leaves=r.empty,
+            references=r.refs,
+            mean_prims_per_leaf=ratio(r.refs, r.leaves),
+            mean_prims_per_nonempty_leaf=ratio(r.refs, r.leaves - r.empty),
+            max_prims_per_leaf=r.max_refs,
+            interior_area=r.interior_area,
+            leaf_ref_area=r.leaf_ref_area,
+            sah_cost=cost[k],
+            sah_share=cost[k] / total if total > 0 else 0.0,
+        )
+        for k, r in enumerate(rows)
+    ]
+
+
+def _sah_constants(
+    tree: TreeArrays, traversal_cost: float | None, intersection_cost: float | None
+) -> tuple[float, float]:
+    """:func:`depth_profile`'s (C_T, C_I): the given ones, else the builder's parameters."""
     params = tree.stats.params or {}
     c_t = params.get("traversal_cost") if traversal_cost is None else traversal_cost
     c_i = params.get("intersection_cost") if intersection_cost is None else intersection_cost
@@ -221,11 +255,27 @@ def depth_profile(
             "the tree's parameters lack traversal_cost / intersection_cost: "
             "pass them to depth_profile()"
         )
+    return c_t, c_i
+
+
+class _LevelSums(NamedTuple):
+    """One level's counts and areas (relative to the root's), from which :func:`depth_profile`
+    makes its :class:`DepthLevel`."""
+
+    nodes: int
+    leaves: int
+    empty: int  # empty leaves
+    refs: int  # references in its leaves
+    max_refs: int  # the most references in one of its leaves
+    interior_area: float  # sum of its interior nodes' relative areas
+    leaf_ref_area: float  # sum over its leaves of references x relative area
+
+
+def _level_sums(tree: TreeArrays) -> list[_LevelSums]:
+    """Per level, from the root down: the counts, and the areas relative to the root's (0 for
+    a flat root box, as in TreeStats.sah_cost)."""
     axis = np.asarray(tree.axis)
     counts = np.asarray(tree.count, np.int64)
-
-    # Per level: the counts, and the areas relative to the root's (0 for a flat root box, as
-    # in TreeStats.sah_cost).
     rows = []
     root_sa = None
     for level in _walk(tree):
@@ -236,7 +286,7 @@ def depth_profile(
         leaf = axis[level.ids] == LEAF
         count = counts[level.ids[leaf]]
         rows.append(
-            (
+            _LevelSums(
                 level.ids.size,
                 int(leaf.sum()),
                 int((count == 0).sum()),
@@ -246,34 +296,7 @@ def depth_profile(
                 float((count * rel[leaf]).sum()),
             )
         )
-
-    # Each level's term of the SAH cost, and its share.
-    cost = [c_t * r[5] + c_i * r[6] for r in rows]
-    total = float(sum(cost))
-
-    def ratio(a, b):
-        return float(a) / float(b) if b else math.nan
-
-    return [
-        DepthLevel(
-            depth=k,
-            nodes=nodes,
-            interior=nodes - leaves,
-            leaves=leaves,
-            empty_leaves=empty,
-            references=refs,
-            mean_prims_per_leaf=ratio(refs, leaves),
-            mean_prims_per_nonempty_leaf=ratio(refs, leaves - empty),
-            max_prims_per_leaf=max_refs,
-            interior_area=interior_area,
-            leaf_ref_area=leaf_ref_area,
-            sah_cost=cost[k],
-            sah_share=cost[k] / total if total > 0 else 0.0,
-        )
-        for k, (nodes, leaves, empty, refs, max_refs, interior_area, leaf_ref_area) in enumerate(
-            rows
-        )
-    ]
+    return rows
 
 
 # ----------------------------------------------------------------------------------------------
