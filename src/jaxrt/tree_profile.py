@@ -401,6 +401,86 @@ def _spans_decades(values, decades: float = 2.0) -> bool:
     return v.size > 1 and v.max() >= 10.0**decades * v.min()
 
 
+class _PanelLine(NamedTuple):
+    """One line per tree in a panel of :func:`plot_depth_profiles`: a :class:`DepthLevel`
+    field, its line style and marker, and its legend label after the tree's name (None: the
+    name alone)."""
+
+    field: str
+    style: str
+    marker: str | None
+    label: str | None
+
+
+class _Panel(NamedTuple):
+    """A panel of :func:`plot_depth_profiles`: its title, y label, whether it shows counts (a
+    log axis when they span decades), and its lines per tree."""
+
+    title: str
+    ylabel: str
+    counts: bool
+    lines: tuple[_PanelLine, ...]
+
+
+_PANELS = (
+    _Panel(
+        "nodes per depth",
+        "count",
+        True,
+        (
+            _PanelLine("nodes", "-", "o", "nodes"),
+            _PanelLine("leaves", "--", None, "leaves"),
+            _PanelLine("empty_leaves", ":", None, "empty leaves"),
+        ),
+    ),
+    _Panel(
+        "primitives per leaf",
+        "references per leaf",
+        True,
+        (
+            _PanelLine("mean_prims_per_nonempty_leaf", "-", "o", "mean (non-empty leaves)"),
+            _PanelLine("max_prims_per_leaf", "--", None, "max"),
+        ),
+    ),
+    _Panel(
+        "share of the SAH cost",
+        "% of the tree's SAH cost",
+        False,
+        (_PanelLine("sah_share", "-", "o", None),),
+    ),
+)
+
+
+def _draw_panel(
+    ax, panel: _Panel, profiles: Mapping[str, Sequence[DepthLevel]], colors: list[str]
+) -> None:
+    """One panel of :func:`plot_depth_profiles`: its lines for every tree, the log axis if
+    its counts span decades (zero counts then left as gaps), titles, grid and legend."""
+    lines = []
+    for (name, levels), color in zip(profiles.items(), colors, strict=True):
+        x = np.array([lv.depth for lv in levels])
+        for field, style, marker, label in panel.lines:
+            y = np.array([getattr(lv, field) for lv in levels], float)
+            if field == "sah_share":
+                y = 100.0 * y
+            elif field == "max_prims_per_leaf":  # no max at a level without leaves
+                y[np.array([lv.leaves for lv in levels]) == 0] = np.nan
+            lines.append((x, y, style, marker, color, f"{name} {label}" if label else name))
+    log = panel.counts and bool(lines) and _spans_decades(np.concatenate([y for _, y, *_ in lines]))
+    for x, y, style, marker, color, label in lines:
+        if log:
+            y = np.where(y > 0, y, np.nan)  # zero counts: gaps, not -inf on a log axis
+        ax.plot(x, y, linestyle=style, marker=marker, markersize=3, color=color, label=label)
+    if log:
+        ax.set_yscale("log")
+    ax.set_title(panel.title)
+    ax.set_xlabel("depth (root = 0)")
+    ax.set_ylabel(panel.ylabel)
+    ax.grid(True, alpha=0.3)
+    if lines:
+        ax.legend(fontsize="small")
+
+
 def plot_depth_profiles(
     profiles: Mapping[str, Sequence[DepthLevel]], *, title: str | None = None
 ) -> Figure:
@@ -434,62 +514,8 @@ def plot_depth_profiles(
     ax_nodes, ax_prims, ax_sah = fig.subplots(1, 3)
     colors = [f"C{i}" for i in range(len(profiles))]
 
-    # Per panel: its axes, title, y label, whether counts (log axis when they span decades),
-    # and its lines per tree: (field, line style, marker, label).
-    panels = (
-        (
-            ax_nodes,
-            "nodes per depth",
-            "count",
-            True,
-            (
-                ("nodes", "-", "o", "nodes"),
-                ("leaves", "--", None, "leaves"),
-                ("empty_leaves", ":", None, "empty leaves"),
-            ),
-        ),
-        (
-            ax_prims,
-            "primitives per leaf",
-            "references per leaf",
-            True,
-            (
-                ("mean_prims_per_nonempty_leaf", "-", "o", "mean (non-empty leaves)"),
-                ("max_prims_per_leaf", "--", None, "max"),
-            ),
-        ),
-        (
-            ax_sah,
-            "share of the SAH cost",
-            "% of the tree's SAH cost",
-            False,
-            (("sah_share", "-", "o", None),),
-        ),
-    )
-    for ax, panel_title, ylabel, counts, fields in panels:
-        lines = []
-        for (name, levels), color in zip(profiles.items(), colors, strict=True):
-            x = np.array([lv.depth for lv in levels])
-            for field, style, marker, label in fields:
-                y = np.array([getattr(lv, field) for lv in levels], float)
-                if field == "sah_share":
-                    y = 100.0 * y
-                elif field == "max_prims_per_leaf":  # no max at a level without leaves
-                    y[np.array([lv.leaves for lv in levels]) == 0] = np.nan
-                lines.append((x, y, style, marker, color, f"{name} {label}" if label else name))
-        log = counts and bool(lines) and _spans_decades(np.concatenate([y for _, y, *_ in lines]))
-        for x, y, style, marker, color, label in lines:
-            if log:
-                y = np.where(y > 0, y, np.nan)  # zero counts: gaps, not -inf on a log axis
-            ax.plot(x, y, linestyle=style, marker=marker, markersize=3, color=color, label=label)
-        if log:
-            ax.set_yscale("log")
-        ax.set_title(panel_title)
-        ax.set_xlabel("depth (root = 0)")
-        ax.set_ylabel(ylabel)
-        ax.grid(True, alpha=0.3)
-        if lines:
-            ax.legend(fontsize="small")
+    for ax, panel in zip((ax_nodes, ax_prims, ax_sah), _PANELS, strict=True):
+        _draw_panel(ax, panel, profiles, colors)
     if title:
         fig.suptitle(title)
     return fig
