@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from typing import NamedTuple
 
 import numpy as np
 
@@ -59,11 +60,8 @@ BINNED_BLOCK = 131072
 #: * ``min_prims=4``: nodes with at most four references become leaves (the paper's "minimum
 #:   number of objects"). Left to the SAH (1), splits of such nodes made 4 % of the
 #:   sphereflake's nodes, and the exact sweep that chose them cost more than they save with
-#:   rays one by one: 1024x1024, KD, against 1 (2026-12-22): ``jaxrt.build`` 0.87x on the
-#:   sphereflake (medians of 12), 1.00x on the tree; iterations per ray +0.3 % / 0.0 %
-#:   (sphereflake / tree camera rays), -0.1 % / +0.1 % (shadow rays); frames 0.98-1.01x /
-#:   0.99x, ships 0.96x, images the same. At 6 or 8 the sphereflake builds 0.82x / 0.66x but
-#:   traces 2-3 % / 7-8 % more iterations.
+#:   rays one by one (the measurements, and those of 6 and 8, which build faster but trace
+#:   more iterations: ``docs/performance-notes-misc.md``, ``KD_DEFAULTS min_prims``).
 #: * ``bins=32``: min-max bins per axis for large nodes; a node with N references gets
 #:   ``clip(N // 2, 4, bins)`` bins (the binned work scales with nodes x bins; full 32 bins
 #:   everywhere cost about 3x the time on the sphereflake for the same SAH cost).
@@ -116,6 +114,42 @@ def _seg_argmin(cost, seg_start):
     return (low >> 32).astype(np.int32).view(np.float32), low & 0xFFFFFFFF
 
 
+class _Sample(NamedTuple):
+    """What binning a sample of each node's references keeps of all of them (see
+    :func:`_sample_refs`)."""
+
+    weight: np.ndarray  # (K,) float32: the node's references per sampled reference
+    min_lo: np.ndarray  # (3, K): the lowest lower bound of all the node's references
+    max_hi: np.ndarray  # (3, K): the highest upper bound of all the node's references
+
+
+class _Sampled(NamedTuple):
+    """The references a block bins: the sampled counts per node of the block, the sampled
+    (3, R') bounds and what the sample keeps of all of them."""
+
+    n: np.ndarray
+    r_lo: np.ndarray
+    r_hi: np.ndarray
+    full: _Sample
+
+
+class _Segments(NamedTuple):
+    """The ragged flat layout of :func:`_choose_binned`: one *segment* per binned (node, axis)
+    pair, node-major and axis-minor, of ``nb + 1`` count slots each."""
+
+    node: np.ndarray  # (S,) the segment's node (index into the binned nodes)
+    axis: np.ndarray  # (S,) the axis it bins
+    first: np.ndarray  # (K,) each node's first segment
+    one: np.ndarray  # (K,) bool: the node bins only its longest axis
+    longest: np.ndarray  # (K,) each node's longest axis
+    nb: np.ndarray  # (S,) bins
+    slots: np.ndarray  # (S,) count slots, nb + 1 (the last catches bounds at the upper face)
+    start: np.ndarray  # (S,) the segment's first slot
+    total: int  # slots in all
+    ext: np.ndarray  # (S,) the node's extent along the axis
+    scale: np.ndarray  # (S,) float32: bins per unit length (0 for a flat extent)
+
+
 def _choose_binned(
     sah: SahCost, nodes, nbk, nax, n, node_lo, node_hi, sa, r_lo, r_hi, stride: int = 1
 ):
@@ -131,29 +165,49 @@ def _choose_binned(
     ``bincount`` per bound and axis counts every bin of the level. ``r_lo``/``r_hi``: the
     (3, R) float32 reference bounds. The costs are float32, computed in place.
     """
-    f32 = np.float32
-    k = nodes.size
     lo = node_lo[:, nodes]
     hi = node_hi[:, nodes]
+    # Sample the references (large nodes only: every ``stride``-th one)
     full = None
     if stride > 1:
-        # Node i's references are [start, end) of the block; its sample the multiples of
-        # ``stride`` in that range. Each node's extreme bounds come from all of them.
-        end = np.cumsum(n)
-        start = end - n
-        sampled = (end + stride - 1) // stride - (start + stride - 1) // stride
-        # Segments [start, end) of the binned nodes only (others of the block lie between).
-        at = np.stack([start[nodes], end[nodes]], axis=1).reshape(-1)
-        if at[-1] == r_lo.shape[1]:
-            at = at[:-1]  # the last segment runs to the end
-        full = (
-            (n[nodes] / sampled[nodes]).astype(f32),
-            np.minimum.reduceat(r_lo, at, axis=1)[:, 0::2],
-            np.maximum.reduceat(r_hi, at, axis=1)[:, 0::2],
-        )
-        n = sampled
-        r_lo, r_hi = r_lo[:, ::stride], r_hi[:, ::stride]
+        n, r_lo, r_hi, full = _sample_refs(nodes, n, r_lo, r_hi, stride)
+    # Lay out one segment of count slots per binned (node, axis)
     ext = hi - lo
+    seg = _segments(nodes.size, nbk, nax, ext)
+    cnt = n[nodes]
+    # Bin the bounds, then sweep the bins: references on each side of every boundary
+    hist = _bin_counts(seg, lo, cnt, nodes, n, r_lo, r_hi)
+    nl, nr, within = _side_counts(hist, seg, cnt[seg.node])
+    del hist
+    if full is not None:
+        _scale_sampled(nl, nr, within, seg, lo, full)
+    # Cost every boundary and choose each node's cheapest
+    cost, frac = _boundary_costs(sah, seg, ext, within, nl, nr, sa[nodes])
+    return _cheapest(cost, frac, seg, lo, hi)
+
+
+def _sample_refs(nodes, n, r_lo, r_hi, stride: int) -> _Sampled:
+    """Sample every ``stride``-th reference of the block for :func:`_choose_binned`.
+
+    Node i's references are [start, end) of the block; its sample the multiples of ``stride``
+    in that range. Each node's extreme bounds come from all of them."""
+    end = np.cumsum(n)
+    start = end - n
+    sampled = (end + stride - 1) // stride - (start + stride - 1) // stride
+    # Segments [start, end) of the binned nodes only (others of the block lie between).
+    at = np.stack([start[nodes], end[nodes]], axis=1).reshape(-1)
+    if at[-1] == r_lo.shape[1]:
+        at = at[:-1]  # the last segment runs to the end
+    full = _Sample(
+        (n[nodes] / sampled[nodes]).astype(np.float32),
+        np.minimum.reduceat(r_lo, at, axis=1)[:, 0::2],
+        np.maximum.reduceat(r_hi, at, axis=1)[:, 0::2],
+    )
+    return _Sampled(sampled, r_lo[:, ::stride], r_hi[:, ::stride], full)
+
+
+def _segments(k: int, nbk, nax, ext) -> _Segments:
+    """The segments of ``k`` nodes with ``nbk`` bins on ``nax`` axes and (3, K) extents."""
     longest = np.argmax(ext, axis=0)
     # Segments: node-major, axis-minor.
     seg_node = np.repeat(np.arange(k), nax)
@@ -166,17 +220,25 @@ def _choose_binned(
     s_start = np.cumsum(s_len) - s_len
     total = int(s_start[-1] + s_len[-1])
     s_ext = ext[seg_axis, seg_node]
-    s_scale = np.where(s_ext > 0, s_nb / np.where(s_ext > 0, s_ext, 1.0), 0.0).astype(f32)
-    # Per axis: the references of the nodes that bin it (a mask over the level's references,
-    # which are sorted by node), binned into their segment's slots.
-    cnt = n[nodes]
-    s_cnt = cnt[seg_node]
-    seg_of = np.repeat(first_seg[None, :], 3, axis=0) + np.where(one, 0, np.arange(3)[:, None])
-    uses = ~one[None, :] | (np.arange(3)[:, None] == longest[None, :])
+    s_scale = np.where(s_ext > 0, s_nb / np.where(s_ext > 0, s_ext, 1.0), 0.0).astype(np.float32)
+    return _Segments(
+        seg_node, seg_axis, first_seg, one, longest, s_nb, s_len, s_start, total, s_ext, s_scale
+    )
+
+
+def _bin_counts(seg: _Segments, lo, cnt, nodes, n, r_lo, r_hi):
+    """How many lower bounds, then upper bounds, fall in each slot of ``seg``: (2 total,).
+
+    Per axis, the references of the nodes that bin it (a mask over the block's references,
+    which are sorted by node) are binned into their segment's slots: one key per (reference,
+    binned axis, bound), the lower bounds' keys first, then the upper bounds' (offset by
+    ``total``), counted by a single ``bincount``."""
+    f32 = np.float32
+    total = seg.total
+    seg_of = np.repeat(seg.first[None, :], 3, axis=0) + np.where(seg.one, 0, np.arange(3)[:, None])
+    uses = ~seg.one[None, :] | (np.arange(3)[:, None] == seg.longest[None, :])
     m = n.size
     refs = r_lo.shape[1]
-    # One key per (reference, binned axis, bound): lower bounds' keys first, then the upper
-    # bounds' (offset by ``total``), counted by a single ``bincount``.
     sels = [np.flatnonzero(uses[a]) for a in range(3)]
     sizes = [int(cnt[sel].sum()) for sel in sels]
     half = sum(sizes)
@@ -189,8 +251,8 @@ def _choose_binned(
         c = cnt[sel]
         sg = seg_of[a, sel]
         off = np.repeat(lo[a, sel].astype(f32), c)
-        sc = np.repeat(s_scale[sg], c)
-        base = np.repeat(s_start[sg], c)
+        sc = np.repeat(seg.scale[sg], c)
+        base = np.repeat(seg.start[sg], c)
         if size == refs:  # every reference of the level: no selection
             rmask = None
         else:
@@ -207,31 +269,50 @@ def _choose_binned(
                 key += shift
         at += size
         del t, off, sc, base, rmask
-    h = np.bincount(keys, minlength=2 * total)
-    del keys
+    return np.bincount(keys, minlength=2 * total)
+
+
+def _side_counts(h, seg: _Segments, s_cnt):
+    """Prefix sweeps over the slots' counts ``h`` (:func:`_bin_counts`): per slot, the float32
+    references left and right of the boundary after it, and the slot's index in its segment.
+    ``s_cnt``: each segment's node's references."""
+    total, s_len, first = seg.total, seg.slots, seg.start
     hl, hh = h[:total], h[total:]
     # Counts at the boundary after each slot.
     cl = np.cumsum(hl)
     ch = np.cumsum(hh)
-    first = s_start
-    nl = (cl - np.repeat(cl[first] - hl[first], s_len)).astype(f32)
-    nr = (np.repeat(s_cnt, s_len) - (ch - np.repeat(ch[first] - hh[first], s_len))).astype(f32)
-    within = np.arange(total) - np.repeat(s_start, s_len)
-    if full is not None:
-        # Scale the sample's counts; a side the sample saw empty keeps one reference unless
-        # no reference of the node lies there (the slot of its lowest lower bound, and of its
-        # highest upper bound, binned as the keys are).
-        weight, min_lo, max_hi = full
-        w = np.repeat(weight[seg_node], s_len)
-        nl *= w
-        nr *= w
-        off = lo[seg_axis, seg_node].astype(f32)
-        b_lo = ((min_lo[seg_axis, seg_node] - off) * s_scale).astype(np.int64)
-        b_hi = ((max_hi[seg_axis, seg_node] - off) * s_scale).astype(np.int64)
-        nl[(nl == 0) & (within >= np.repeat(b_lo, s_len))] = 1.0
-        nr[(nr == 0) & (within < np.repeat(b_hi, s_len))] = 1.0
-    frac = ((within + 1) / np.repeat(s_nb, s_len)).astype(f32)
-    e_a = s_ext
+    nl = (cl - np.repeat(cl[first] - hl[first], s_len)).astype(np.float32)
+    nr = (np.repeat(s_cnt, s_len) - (ch - np.repeat(ch[first] - hh[first], s_len))).astype(
+        np.float32
+    )
+    within = np.arange(total) - np.repeat(seg.start, s_len)
+    return nl, nr, within
+
+
+def _scale_sampled(nl, nr, within, seg: _Segments, lo, full: _Sample) -> None:
+    """Scale a sample's side counts ``nl``, ``nr`` to all references, in place; a side the
+    sample saw empty keeps one reference unless no reference of the node lies there (the slot
+    of its lowest lower bound, and of its highest upper bound, binned as the keys are)."""
+    s_len = seg.slots
+    weight, min_lo, max_hi = full
+    w = np.repeat(weight[seg.node], s_len)
+    nl *= w
+    nr *= w
+    off = lo[seg.axis, seg.node].astype(np.float32)
+    b_lo = ((min_lo[seg.axis, seg.node] - off) * seg.scale).astype(np.int64)
+    b_hi = ((max_hi[seg.axis, seg.node] - off) * seg.scale).astype(np.int64)
+    nl[(nl == 0) & (within >= np.repeat(b_lo, s_len))] = 1.0
+    nr[(nr == 0) & (within < np.repeat(b_hi, s_len))] = 1.0
+
+
+def _boundary_costs(sah: SahCost, seg: _Segments, ext, within, nl, nr, node_sa):
+    """The float32 SAH cost of splitting at every slot's upper boundary (+inf at the last
+    boundary of a segment and across a flat extent), and the boundary's fraction of the
+    extent. ``node_sa``: the nodes' surface areas."""
+    f32 = np.float32
+    s_len, seg_axis, seg_node = seg.slots, seg.axis, seg.node
+    frac = ((within + 1) / np.repeat(seg.nb, s_len)).astype(f32)
+    e_a = seg.ext
     e_b = ext[(seg_axis + 1) % 3, seg_node]
     e_c = ext[(seg_axis + 2) % 3, seg_node]
     cross = np.repeat((e_b * e_c).astype(f32), s_len)
@@ -246,15 +327,21 @@ def _choose_binned(
     area_r -= wpos
     area_r *= side
     area_r += cross
-    factor = np.repeat(sah.half_area_factor(sa[nodes]).astype(f32)[seg_node], s_len)
+    factor = np.repeat(sah.half_area_factor(node_sa).astype(f32)[seg_node], s_len)
     cost = sah.split(area_l, nl, area_r, nr, factor=factor, out=area_l)
-    bad = within >= np.repeat(s_nb - 1, s_len)
+    bad = within >= np.repeat(seg.nb - 1, s_len)
     bad |= np.repeat(e_a <= 0, s_len)
     cost[bad] = np.inf
-    best, at = _seg_argmin(cost, s_start[first_seg])
-    seg = np.searchsorted(s_start, at, "right") - 1
-    axis = seg_axis[seg]
-    rows = np.arange(k)
+    return cost, frac
+
+
+def _cheapest(cost, frac, seg: _Segments, lo, hi):
+    """Each node's cheapest boundary over its segments: (best cost, +inf where the float32
+    plane falls on the node's boundary; axis; split position)."""
+    best, at = _seg_argmin(cost, seg.start[seg.first])
+    s = np.searchsorted(seg.start, at, "right") - 1
+    axis = seg.axis[s]
+    rows = np.arange(seg.first.size)
     blo = lo[axis, rows]
     bhi = hi[axis, rows]
     split = to_f32(blo + (bhi - blo) * frac[at].astype(np.float64))
