@@ -213,6 +213,40 @@ def depth_profile(
         (True, True)
     """
     tree = _tree_arrays(tree)
+    c_t, c_i = _sah_constants(tree, traversal_cost, intersection_cost)
+    rows = _level_sums(tree)
+
+    # Each level's term of the SAH cost, and its share.
+    cost = [c_t * r.interior_area + c_i * r.leaf_ref_area for r in rows]
+    total = float(sum(cost))
+
+    def ratio(a, b):
+        return float(a) / float(b) if b else math.nan
+
+    return [
+        DepthLevel(
+            depth=k,
+            nodes=r.nodes,
+            interior=r.nodes - r.leaves,
+            leaves=r.leaves,
+            empty_leaves=r.empty,
+            references=r.refs,
+            mean_prims_per_leaf=ratio(r.refs, r.leaves),
+            mean_prims_per_nonempty_leaf=ratio(r.refs, r.leaves - r.empty),
+            max_prims_per_leaf=r.max_refs,
+            interior_area=r.interior_area,
+            leaf_ref_area=r.leaf_ref_area,
+            sah_cost=cost[k],
+            sah_share=cost[k] / total if total > 0 else 0.0,
+        )
+        for k, r in enumerate(rows)
+    ]
+
+
+def _sah_constants(
+    tree: TreeArrays, traversal_cost: float | None, intersection_cost: float | None
+) -> tuple[float, float]:
+    """:func:`depth_profile`'s (C_T, C_I): the given ones, else the builder's parameters."""
     params = tree.stats.params or {}
     c_t = params.get("traversal_cost") if traversal_cost is None else traversal_cost
     c_i = params.get("intersection_cost") if intersection_cost is None else intersection_cost
@@ -221,11 +255,27 @@ def depth_profile(
             "the tree's parameters lack traversal_cost / intersection_cost: "
             "pass them to depth_profile()"
         )
+    return c_t, c_i
+
+
+class _LevelSums(NamedTuple):
+    """One level's counts and areas (relative to the root's), from which :func:`depth_profile`
+    makes its :class:`DepthLevel`."""
+
+    nodes: int
+    leaves: int
+    empty: int  # empty leaves
+    refs: int  # references in its leaves
+    max_refs: int  # the most references in one of its leaves
+    interior_area: float  # sum of its interior nodes' relative areas
+    leaf_ref_area: float  # sum over its leaves of references x relative area
+
+
+def _level_sums(tree: TreeArrays) -> list[_LevelSums]:
+    """Per level, from the root down: the counts, and the areas relative to the root's (0 for
+    a flat root box, as in TreeStats.sah_cost)."""
     axis = np.asarray(tree.axis)
     counts = np.asarray(tree.count, np.int64)
-
-    # Per level: the counts, and the areas relative to the root's (0 for a flat root box, as
-    # in TreeStats.sah_cost).
     rows = []
     root_sa = None
     for level in _walk(tree):
@@ -236,7 +286,7 @@ def depth_profile(
         leaf = axis[level.ids] == LEAF
         count = counts[level.ids[leaf]]
         rows.append(
-            (
+            _LevelSums(
                 level.ids.size,
                 int(leaf.sum()),
                 int((count == 0).sum()),
@@ -246,34 +296,7 @@ def depth_profile(
                 float((count * rel[leaf]).sum()),
             )
         )
-
-    # Each level's term of the SAH cost, and its share.
-    cost = [c_t * r[5] + c_i * r[6] for r in rows]
-    total = float(sum(cost))
-
-    def ratio(a, b):
-        return float(a) / float(b) if b else math.nan
-
-    return [
-        DepthLevel(
-            depth=k,
-            nodes=nodes,
-            interior=nodes - leaves,
-            leaves=leaves,
-            empty_leaves=empty,
-            references=refs,
-            mean_prims_per_leaf=ratio(refs, leaves),
-            mean_prims_per_nonempty_leaf=ratio(refs, leaves - empty),
-            max_prims_per_leaf=max_refs,
-            interior_area=interior_area,
-            leaf_ref_area=leaf_ref_area,
-            sah_cost=cost[k],
-            sah_share=cost[k] / total if total > 0 else 0.0,
-        )
-        for k, (nodes, leaves, empty, refs, max_refs, interior_area, leaf_ref_area) in enumerate(
-            rows
-        )
-    ]
+    return rows
 
 
 # ----------------------------------------------------------------------------------------------
@@ -378,6 +401,86 @@ def _spans_decades(values, decades: float = 2.0) -> bool:
     return v.size > 1 and v.max() >= 10.0**decades * v.min()
 
 
+class _PanelLine(NamedTuple):
+    """One line per tree in a panel of :func:`plot_depth_profiles`: a :class:`DepthLevel`
+    field, its line style and marker, and its legend label after the tree's name (None: the
+    name alone)."""
+
+    field: str
+    style: str
+    marker: str | None
+    label: str | None
+
+
+class _Panel(NamedTuple):
+    """A panel of :func:`plot_depth_profiles`: its title, y label, whether it shows counts (a
+    log axis when they span decades), and its lines per tree."""
+
+    title: str
+    ylabel: str
+    counts: bool
+    lines: tuple[_PanelLine, ...]
+
+
+_PANELS = (
+    _Panel(
+        "nodes per depth",
+        "count",
+        True,
+        (
+            _PanelLine("nodes", "-", "o", "nodes"),
+            _PanelLine("leaves", "--", None, "leaves"),
+            _PanelLine("empty_leaves", ":", None, "empty leaves"),
+        ),
+    ),
+    _Panel(
+        "primitives per leaf",
+        "references per leaf",
+        True,
+        (
+            _PanelLine("mean_prims_per_nonempty_leaf", "-", "o", "mean (non-empty leaves)"),
+            _PanelLine("max_prims_per_leaf", "--", None, "max"),
+        ),
+    ),
+    _Panel(
+        "share of the SAH cost",
+        "% of the tree's SAH cost",
+        False,
+        (_PanelLine("sah_share", "-", "o", None),),
+    ),
+)
+
+
+def _draw_panel(
+    ax, panel: _Panel, profiles: Mapping[str, Sequence[DepthLevel]], colors: list[str]
+) -> None:
+    """One panel of :func:`plot_depth_profiles`: its lines for every tree, the log axis if
+    its counts span decades (zero counts then left as gaps), titles, grid and legend."""
+    lines = []
+    for (name, levels), color in zip(profiles.items(), colors, strict=True):
+        x = np.array([lv.depth for lv in levels])
+        for field, style, marker, label in panel.lines:
+            y = np.array([getattr(lv, field) for lv in levels], float)
+            if field == "sah_share":
+                y = 100.0 * y
+            elif field == "max_prims_per_leaf":  # no max at a level without leaves
+                y[np.array([lv.leaves for lv in levels]) == 0] = np.nan
+            lines.append((x, y, style, marker, color, f"{name} {label}" if label else name))
+    log = panel.counts and bool(lines) and _spans_decades(np.concatenate([y for _, y, *_ in lines]))
+    for x, y, style, marker, color, label in lines:
+        if log:
+            y = np.where(y > 0, y, np.nan)  # zero counts: gaps, not -inf on a log axis
+        ax.plot(x, y, linestyle=style, marker=marker, markersize=3, color=color, label=label)
+    if log:
+        ax.set_yscale("log")
+    ax.set_title(panel.title)
+    ax.set_xlabel("depth (root = 0)")
+    ax.set_ylabel(panel.ylabel)
+    ax.grid(True, alpha=0.3)
+    if lines:
+        ax.legend(fontsize="small")
+
+
 def plot_depth_profiles(
     profiles: Mapping[str, Sequence[DepthLevel]], *, title: str | None = None
 ) -> Figure:
@@ -411,62 +514,8 @@ def plot_depth_profiles(
     ax_nodes, ax_prims, ax_sah = fig.subplots(1, 3)
     colors = [f"C{i}" for i in range(len(profiles))]
 
-    # Per panel: its axes, title, y label, whether counts (log axis when they span decades),
-    # and its lines per tree: (field, line style, marker, label).
-    panels = (
-        (
-            ax_nodes,
-            "nodes per depth",
-            "count",
-            True,
-            (
-                ("nodes", "-", "o", "nodes"),
-                ("leaves", "--", None, "leaves"),
-                ("empty_leaves", ":", None, "empty leaves"),
-            ),
-        ),
-        (
-            ax_prims,
-            "primitives per leaf",
-            "references per leaf",
-            True,
-            (
-                ("mean_prims_per_nonempty_leaf", "-", "o", "mean (non-empty leaves)"),
-                ("max_prims_per_leaf", "--", None, "max"),
-            ),
-        ),
-        (
-            ax_sah,
-            "share of the SAH cost",
-            "% of the tree's SAH cost",
-            False,
-            (("sah_share", "-", "o", None),),
-        ),
-    )
-    for ax, panel_title, ylabel, counts, fields in panels:
-        lines = []
-        for (name, levels), color in zip(profiles.items(), colors, strict=True):
-            x = np.array([lv.depth for lv in levels])
-            for field, style, marker, label in fields:
-                y = np.array([getattr(lv, field) for lv in levels], float)
-                if field == "sah_share":
-                    y = 100.0 * y
-                elif field == "max_prims_per_leaf":  # no max at a level without leaves
-                    y[np.array([lv.leaves for lv in levels]) == 0] = np.nan
-                lines.append((x, y, style, marker, color, f"{name} {label}" if label else name))
-        log = counts and bool(lines) and _spans_decades(np.concatenate([y for _, y, *_ in lines]))
-        for x, y, style, marker, color, label in lines:
-            if log:
-                y = np.where(y > 0, y, np.nan)  # zero counts: gaps, not -inf on a log axis
-            ax.plot(x, y, linestyle=style, marker=marker, markersize=3, color=color, label=label)
-        if log:
-            ax.set_yscale("log")
-        ax.set_title(panel_title)
-        ax.set_xlabel("depth (root = 0)")
-        ax.set_ylabel(ylabel)
-        ax.grid(True, alpha=0.3)
-        if lines:
-            ax.legend(fontsize="small")
+    for ax, panel in zip((ax_nodes, ax_prims, ax_sah), _PANELS, strict=True):
+        _draw_panel(ax, panel, profiles, colors)
     if title:
         fig.suptitle(title)
     return fig
