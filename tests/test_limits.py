@@ -13,10 +13,10 @@ from hypothesis import strategies as st
 
 import jaxrt
 from jaxrt import _memory
-from jaxrt.renderer import driver, memory
 from jaxrt.cli import main
 from jaxrt.errors import MAX_IMAGE_SIDE, SceneError, SceneFileError
 from jaxrt.io import _files, load, load_mesh, load_nff, parse_nff, read_image
+from jaxrt.renderer import driver, memory
 
 VIEW = "v\nfrom 0 0 5\nat 0 0 0\nup 0 1 0\nangle 30\nhither 0.1\nresolution {w} {h}\n"
 BALL = "l 0 0 10\nf 1 0 0 1 0 1 0 1\ns 0 0 0 1\n"
