@@ -1,4 +1,7 @@
-"""Two jaxrt versions in one process, alternating round by round (``python -m benchmarks.ab``).
+"""Two jaxrt versions side by side: paired ratios that tell a few per cent apart.
+
+Run it as ``python -m benchmarks.ab --before <worktree of the parent commit>/src`` (the
+current checkout's ``src`` is ``--after``); ``--quick`` is a small smoke run.
 
 This machine's speed drifts by up to 1.5x from one minute to the next, and the same program
 timed in two processes has differed by 1.4x; two versions timed in turn inside one process,
@@ -16,13 +19,18 @@ What is timed, per scene (``--what``, any of):
 * ``frame``: a ``prepare_render`` job's ``run()`` at ``--size`` (its ``execute``; compiled
   before the rounds, so compile time stays out).
 
+``--fresh`` times whole frames in fresh processes instead (build, compile and ``--runs``
+renders per process, the versions in the order before, after, after, before per scene), for
+what one process hides: the compile, the build's wall time, memory layout from a cold start.
+
 Each round times every version once, the order swapped every round. Reported: the medians,
 their ratio, and the *paired* ratio (the median of the rounds' after / before ratios, with
 its quartiles), and whether the two versions gave the same result (the tree's arrays, the
 hits, the image). A benchmark measures; it never passes or fails on a time.
 
-    git worktree add /tmp/prev HEAD~1
-    python -m benchmarks.ab --before /tmp/prev/src --scenes balls --what build --rounds 20
+    git worktree add ../prev HEAD~1
+    python -m benchmarks.ab --before ../prev/src --scenes balls --what build --rounds 20
+    python -m benchmarks.ab --before ../prev/src --fresh --scenes ships,tree,balls
 """
 
 from __future__ import annotations
@@ -30,8 +38,10 @@ from __future__ import annotations
 import argparse
 import hashlib
 import importlib
+import json
 import os
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -82,10 +92,15 @@ def _same_hits(a, b) -> bool:
     return np.array_equal(a.t, b.t) and np.array_equal(a.prim, b.prim)
 
 
-def _cases(mods, scene_name: str, what: list[str], size: int, accel: str) -> list[Case]:
-    from .thunk_profile import make_rays
+def _size_factor(scene_name: str, size_factor: int | None) -> int | None:
+    return None if scene_name == "ships" else size_factor
 
-    scenes = {k: m.scenes.get(scene_name) for k, m in mods.items()}
+
+def _cases(mods, scene_name: str, what: list[str], size: int, accel: str, sf=None) -> list[Case]:
+    from .common import make_rays
+
+    sf = _size_factor(scene_name, sf)
+    scenes = {k: m.scenes.get(scene_name, size_factor=sf) for k, m in mods.items()}
     trees = {k: m.build(scenes[k], accel) for k, m in mods.items()}
     cases = []
     if "build" in what:
@@ -190,31 +205,107 @@ def markdown(results: dict, shown: dict, args) -> str:
     )
 
 
+_FRAME = """
+import json, sys, time, jaxrt
+sf = int(sys.argv[5])
+scene = jaxrt.scenes.get(sys.argv[1], size_factor=None if sf < 0 else sf)
+t0 = time.perf_counter()
+acc = jaxrt.build(scene, sys.argv[3])
+build = time.perf_counter() - t0  # the whole of jaxrt.build, whatever each version counts
+size = int(sys.argv[4])
+job = jaxrt.prepare_render(scene, accel=acc, width=size, height=size, progress=False)
+c = job.compile()
+runs = [job.run().timings["execute"] for _ in range(int(sys.argv[2]))]
+print(json.dumps(dict(build=build, compile=c, execute=runs)))
+"""
+
+
+def fresh_frame(src: str, scene: str, args) -> dict:
+    """One fresh process of ``src``'s jaxrt: build, compile, ``args.runs`` renders."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_", "JAXRT_"))}
+    env.update(PYTHONPATH=src, JAXRT_CACHE_DIR="")
+    sf = _size_factor(scene, args.size_factor)
+    argv = [sys.executable, "-c", _FRAME, scene, str(args.runs), args.accel, str(args.size)]
+    argv.append(str(-1 if sf is None else sf))
+    p = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=3600)
+    if p.returncode != 0:
+        raise RuntimeError(f"{scene} with {src} failed:\n{p.stderr[-3000:]}")
+    return json.loads([ln for ln in p.stdout.splitlines() if ln.startswith("{")][-1])
+
+
+def fresh(srcs: dict, shown: dict, args) -> dict:
+    """``--fresh``: frames in fresh processes, before/after then after/before per scene."""
+    out: dict = {}
+    for scene in args.scenes.split(","):
+        for order in (LABELS, LABELS[::-1]):
+            for label in order:
+                r = fresh_frame(srcs[label], scene, args)
+                out.setdefault(scene, {}).setdefault(label, []).append(r)
+                print(scene, label, r, file=sys.stderr, flush=True)
+    med, f = common.median, common.fmt_s
+    rows = []
+    for scene, d in out.items():
+        ex = {k: med([x for r in v for x in r["execute"]]) for k, v in d.items()}
+        cc = {k: med([r["compile"] for r in v]) for k, v in d.items()}
+        bb = {k: med([r["build"] for r in v]) for k, v in d.items()}
+        rows.append(
+            [scene, f(ex["before"]), f(ex["after"]), common.fmt_ratio(ex["after"], ex["before"])]
+            + [f(cc["before"]), f(cc["after"]), f(bb["before"]), f(bb["after"])]
+        )
+    head = [f"{args.size}x{args.size} {args.accel.upper()}", "execute before", "after"]
+    head += ["after/before", "compile before", "after", "build before", "after"]
+    md = "\n".join(
+        [
+            *common.header_lines(common.machine_info()),
+            "",
+            f"before: {shown['before']}, after: {shown['after']}; fresh processes, "
+            f"medians of {args.runs} renders x 2 processes per version.",
+            "",
+            common.md_table(head, rows),
+        ]
+    )
+    data = dict(srcs=shown, accel=args.accel, size=args.size, results=out)
+    common.write_outputs(args.out, "frames" if args.accel == "kd" else "frames-bsp", md, data)
+    print(md)
+    return out
+
+
 def main(argv=None) -> dict:
-    from .startup import src_commit
+    from .common import src_commit
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--before", required=True, help="src of the version to compare against")
     p.add_argument("--after", default=os.path.join(ROOT, "src"))
-    p.add_argument("--scenes", default="balls,tree")
+    p.add_argument("--scenes", default=None, help="default balls,tree (--fresh: ships,tree,balls)")
     p.add_argument("--what", default="build,intersect", help=f"any of {','.join(WHAT)}")
     p.add_argument("--rounds", type=int, default=10)
-    p.add_argument("--size", type=int, default=1024)
+    p.add_argument("--size", type=int, default=None, help="image side (1024; --quick 32)")
+    p.add_argument("--fresh", action="store_true", help="frames in fresh processes")
+    p.add_argument("--runs", type=int, default=2, help="--fresh: renders per process")
+    p.add_argument("--size-factor", type=int, default=None, help="SPD size factor (balls, tree)")
+    p.add_argument("--quick", action="store_true", help="smoke run: ships, 32x32, 2 rounds")
     p.add_argument("--accel", default="kd", choices=("kd", "bsp"))
     p.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results"))
     args = p.parse_args(argv)
+    if args.quick:
+        args.scenes = args.scenes or "ships"
+        args.rounds, args.runs = min(args.rounds, 2), 1
+    args.scenes = args.scenes or ("ships,tree,balls" if args.fresh else "balls,tree")
+    args.size = args.size or (32 if args.quick else 1024)
     what = args.what.split(",")
     unknown = sorted(set(what) - set(WHAT))
     if unknown:
         p.error(f"unknown --what {', '.join(unknown)} (choose from {', '.join(WHAT)})")
     srcs = {"before": os.path.abspath(args.before), "after": os.path.abspath(args.after)}
     shown = {k: f"src at commit {src_commit(v) or 'unknown'}" for k, v in srcs.items()}
+    if args.fresh:
+        return fresh(srcs, shown, args)
     results = {}
     with tempfile.TemporaryDirectory(prefix="jaxrt-ab-") as tmp:
         mods = load_versions(srcs, tmp)
         for scene in args.scenes.split(","):
             results[scene] = []
-            for case in _cases(mods, scene, what, args.size, args.accel):
+            for case in _cases(mods, scene, what, args.size, args.accel, args.size_factor):
                 r = run_case(case, max(1, args.rounds))
                 results[scene].append(r)
                 print(scene, {k: v for k, v in r.items() if k != "times"}, file=sys.stderr)

@@ -442,3 +442,41 @@ if __name__ == "__main__":
         print(json.dumps(res))
     else:
         sys.exit("usage: python -m benchmarks.common probe NAME SF W H ACCELS DEPTH SHADOWS CACHE")
+
+
+def src_commit(src: str) -> str | None:
+    """The commit of the checkout that holds ``src`` (the one measured), '+' if modified."""
+
+    def git(*args):
+        p = subprocess.run(["git", *args], cwd=src, capture_output=True, text=True, timeout=30)
+        return p.stdout.strip() if p.returncode == 0 else None
+
+    commit = git("rev-parse", "--short", "HEAD")
+    dirty = git("status", "--porcelain", "--untracked-files=no", ".")
+    return None if commit is None else commit + ("+" if dirty else "")
+
+
+def make_rays(scene, tree, size: int, kind: str, light: int):
+    """(origins, directions, intersect keywords) of ``kind`` ("camera": every pixel in row
+    order, or "shadow": from ``tree``'s camera hits, pushed 1e-2 towards the camera, to light
+    ``light``, any hit, just short of it)."""
+    import numpy as np
+
+    import jaxrt
+
+    from .embree import primary_rays
+
+    o, d, pix = primary_rays(scene, size, size)
+    order = np.argsort(pix, kind="stable")
+    o, d = o[order], d[order]
+    if kind == "camera":
+        return o, d, {}
+    h = jaxrt.intersect(tree, o, d)
+    hit = h.prim >= 0
+    p = o[hit].astype(np.float64) + h.t[hit, None] * d[hit].astype(np.float64)
+    back = o[hit] - p
+    back /= np.linalg.norm(back, axis=1, keepdims=True)
+    q = p + 1e-2 * back
+    target = np.asarray(scene.light_position, np.float64).T[light]
+    kw = dict(any_hit=True, t_max=1.0 - 1e-4)
+    return q.astype(np.float32), (target[None] - q).astype(np.float32), kw

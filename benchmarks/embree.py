@@ -1,6 +1,10 @@
 """Embree (via embreex) as a yardstick: the same primary and shadow rays through Embree and
 through ``jaxrt.intersect`` with the KD tree, throughput and agreement.
 
+Run it as ``python -m benchmarks.embree [--scenes ships tree] [--size 1024] [--repeats 3]
+[--out DIR]`` (``pip install ".[bench]"`` for embreex); ``--quick`` is a small smoke run (the
+tree at size factor 1, 32x32, one repeat).
+
 * Triangles only: embreex is given the scene's triangles (ships: its 1004 triangles, its 13
   spheres are dropped, on both sides); jaxrt's KD tree is built on the same triangle-only scene,
   so primitive ids agree (jaxrt numbers triangles first, in scene order, as the Embree mesh does).
@@ -408,12 +412,21 @@ def main(argv=None) -> int:
     ap.add_argument("--size", type=int, default=1024)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default=None, help="write embree.json here")
+    ap.add_argument("--quick", action="store_true", help="tree at size factor 1, 32x32")
     args = ap.parse_args(argv)
+    sf = 1 if args.quick else None
+    if args.quick:
+        args.scenes, args.size, args.repeats = ["tree"], 32, 1
     if not available():
         print("embreex is not installed (pip install '.[bench]')")
         return 1
     results = {
-        name: compare(jaxrt.scenes.get(name), args.size, args.size, repeats=args.repeats)
+        name: compare(
+            jaxrt.scenes.get(name, size_factor=None if name == "ships" else sf),
+            args.size,
+            args.size,
+            repeats=args.repeats,
+        )
         for name in args.scenes
     }
     print(markdown(list(results.items())))

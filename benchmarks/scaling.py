@@ -25,6 +25,23 @@ Usage::
 
 Outputs: DIR/scaling.md, DIR/scaling.json, DIR/scaling.png (log-log: build time, render time,
 peak memory). Default DIR: bench_out.
+
+Three more measurements, each instead of the sweep (``--quick``: balls at size factor 1, 32x32):
+
+* ``--big scene [--scene balls] [--size-factor 7] [--accel kd] [--steps render] [--size 1024]``:
+  one big scene in this process, step by step (generate, build, render at ``--size``, no
+  statistics), with after each step its seconds, this process's peak and current resident set
+  size and what ``jaxrt._memory`` estimated for it (the figures behind those estimates). Run it
+  in a fresh process: a peak means something only there. DIR/big-scene.{md,json}.
+* ``--big frame [--scene balls] [--size 4096]``: a big frame's memory, each way in a fresh
+  process: written to an EXR as it renders (``PreparedRender.run(output=...)``) or kept whole
+  and then written; resident memory sampled every 50 ms from /proc, the two files compared
+  pixel for pixel. DIR/big-frame.{md,json}.
+* ``--scale-out [--scenes tree,balls] [--runs 2] [--rounds 1] [--size 1024]``: the speed-up
+  from one device to two and from one process to two (a ``jax.distributed`` job on 127.0.0.1),
+  each configuration in fresh processes (1 device pinned to 1 core; 1 device on 2 cores; 2
+  devices; 2 processes of 1 device and 1 core), alternating within each round.
+  DIR/scale-out.{md,json}.
 """
 
 from __future__ import annotations
@@ -69,8 +86,27 @@ def parse(argv):
         help="internal: measure one point in this process, write JSON to --point-out",
     )
     ap.add_argument("--point-out", default=None)
+    ap.add_argument(
+        "--big", choices=("scene", "frame"), default=None, help="one big scene or frame"
+    )
+    ap.add_argument("--scale-out", action="store_true", help="1 -> 2 devices, 1 -> 2 processes")
+    ap.add_argument("--scene", default="balls", help="--big: the scene")
+    ap.add_argument("--scenes", default="tree,balls", help="--scale-out: the scenes")
+    ap.add_argument("--size-factor", type=int, default=None, help="--big: SPD size factor")
+    ap.add_argument("--accel", default="kd", choices=("kd", "bsp", "none"), help="--big scene")
+    ap.add_argument("--steps", default="render", choices=("scene", "build", "render"))
+    ap.add_argument("--runs", type=int, default=2, help="--scale-out: renders per process")
+    ap.add_argument("--rounds", type=int, default=1, help="--scale-out: rounds")
     args = ap.parse_args(argv)
     q = args.quick
+    if args.big or args.scale_out:
+        default = 4096 if args.big == "frame" else 1024
+        args.size = args.size or (32 if q else default)
+        if args.size_factor is None and args.scene != "ships":
+            args.size_factor = 1 if q else (7 if args.big == "scene" else None)
+        if q:
+            args.scenes, args.runs, args.rounds = "balls", 1, 1
+        return args
     args.size = args.size or (32 if q else 256)
     args.repeats = args.repeats if args.repeats is not None else (0 if q else 1)
     if args.balls is None:
@@ -414,10 +450,275 @@ def plot(data, path):
     plt.close(fig)
 
 
+def _current_rss() -> int | None:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def big_scene(args) -> dict:
+    """``--big scene``: generate, build and render one big scene in this process."""
+    import dataclasses
+
+    import numpy as np
+
+    import jaxrt
+    from jaxrt import _memory
+
+    gib = common.GIB
+    rec = dict(machine=common.machine_info(), args=_record(args), steps={})
+    rows = []
+
+    def step(name, seconds, estimate=None, **extra):
+        cur, peak = _current_rss(), _peak_rss()
+        rec["steps"][name] = dict(
+            seconds=seconds, peak_rss=peak, current_rss=cur, estimate=estimate, **extra
+        )
+        rows.append(
+            [name, f"{seconds:.2f}", f"{peak / gib:.2f}", f"{cur / gib:.2f}" if cur else ""]
+            + [f"{estimate / gib:.2f}" if estimate else ""]
+        )
+        print(f"{name}: {seconds:.2f} s, peak RSS {peak / gib:.2f} GiB", file=sys.stderr)
+
+    t = time.perf_counter()
+    scene = jaxrt.scenes.get(args.scene, size_factor=args.size_factor)
+    n = scene.num_primitives
+    est = _memory.sphereflake_bytes(scene.num_spheres) if args.scene == "balls" else None
+    step("scene", time.perf_counter() - t, est, primitives=n)
+    if args.steps != "scene":
+        scene_bytes = sum(
+            a.nbytes
+            for a in (getattr(scene, f.name) for f in dataclasses.fields(scene))
+            if isinstance(a, np.ndarray)
+        )
+        t = time.perf_counter()
+        tree = jaxrt.build(scene, args.accel)
+        step(
+            "build",
+            time.perf_counter() - t,
+            _memory.build_bytes(args.accel, n, scene_bytes),
+            build_seconds=float(tree.stats.build_seconds),
+            scene_bytes=scene_bytes,
+            tree=common.tree_summary(tree.stats),
+        )
+    if args.steps == "render":
+        t = time.perf_counter()
+        r = jaxrt.render(scene, accel=tree, width=args.size, height=args.size, progress=False)
+        step("render", time.perf_counter() - t, timings=r.timings, rays=r.rays)
+    md = "\n".join(
+        [
+            f"# One big scene: {args.scene} at size factor {args.size_factor}, "
+            f"{args.accel.upper()}, {args.size}x{args.size}",
+            "",
+            *common.header_lines(rec["machine"]),
+            "",
+            f"{n:,} primitives.",
+            "",
+            md_table(["step", "seconds", "peak RSS GiB", "current GiB", "estimate GiB"], rows),
+            "",
+        ]
+    )
+    common.write_outputs(args.out, "big-scene", md, rec)
+    print(md)
+    return rec
+
+
+_BIG_FRAME = """
+import json, os, sys, threading, time, jaxrt
+mode, name, sf, size, path = sys.argv[1:6]
+sf, size = int(sf), int(size)
+def rss():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+peak, done = [0], []
+def watch():
+    while not done:
+        peak[0] = max(peak[0], rss()); time.sleep(0.05)
+scene = jaxrt.scenes.get(name, size_factor=None if sf < 0 else sf)
+job = jaxrt.prepare_render(scene, accel="kd", width=size, height=size, progress=False)
+job.compile()
+before = rss()
+threading.Thread(target=watch, daemon=True).start()
+if mode == "stream":
+    r = job.run(output=path)
+else:
+    r = job.run()
+    jaxrt.write_image(path, r.image)
+done.append(1)
+print(json.dumps(dict(timings=r.timings, rays=r.rays, rss_before=before, rss_peak=peak[0])))
+"""
+
+
+def _sf_arg(args) -> str:
+    return str(-1 if args.size_factor is None else args.size_factor)
+
+
+def big_frame(args) -> dict:
+    """``--big frame``: one frame streamed to an EXR and one kept whole, a process each."""
+    import tempfile
+
+    import numpy as np
+
+    import jaxrt
+
+    info = common.machine_info()
+    got, files = {}, {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for mode in ("stream", "frame"):
+            files[mode] = os.path.join(tmp, f"{mode}.exr")
+            argv = [sys.executable, "-c", _BIG_FRAME, mode, args.scene, _sf_arg(args)]
+            p = subprocess.run(
+                [*argv, str(args.size), files[mode]], capture_output=True, text=True, timeout=7200
+            )
+            if p.returncode != 0:
+                raise RuntimeError(f"{mode} failed:\n{p.stderr[-3000:]}")
+            got[mode] = json.loads(p.stdout.strip().splitlines()[-1])
+            print(mode, got[mode], file=sys.stderr, flush=True)
+        same = bool(
+            np.array_equal(jaxrt.read_image(files["stream"]), jaxrt.read_image(files["frame"]))
+        )
+    gib = common.GIB
+    rows = [
+        [mode, f"{g['rss_before'] / gib:.2f}", f"{g['rss_peak'] / gib:.2f}"]
+        + [f"{(g['rss_peak'] - g['rss_before']) / gib:.2f}", f"{g['timings']['compile']:.2f}"]
+        + [f"{g['timings']['execute']:.1f}"]
+        for mode, g in got.items()
+    ]
+    head = ["way", "RSS before render GiB", "peak GiB", "render adds GiB", "compile s"]
+    md = "\n".join(
+        [
+            f"# A big frame's memory: {args.scene} {args.size}x{args.size}, KD",
+            "",
+            *common.header_lines(info),
+            "",
+            f"{got['stream']['rays']:,} rays. The two files are the same picture, bit for bit: "
+            f"{same}.",
+            "",
+            md_table([*head, "execute s"], rows),
+            "",
+        ]
+    )
+    data = dict(machine=info, args=_record(args), results=got, same=same)
+    common.write_outputs(args.out, "big-frame", md, data)
+    print(md)
+    return data
+
+
+_SCALE_OUT_FRAME = """
+import json, sys, jaxrt
+from jaxrt import processes
+name, sf, runs, size, address, n, i = sys.argv[1:8]
+if int(n) > 1:
+    processes.initialize(address, int(n), int(i))
+scene = jaxrt.scenes.get(name, size_factor=None if int(sf) < 0 else int(sf))
+acc = jaxrt.build(scene, "kd")
+job = jaxrt.prepare_render(scene, accel=acc, width=int(size), height=int(size), progress=False)
+c = job.compile()
+runs = [job.run().timings["execute"] for _ in range(int(runs))]
+if processes.index() == 0:
+    print(json.dumps(dict(build=acc.stats.build_seconds, compile=c, execute=runs)))
+"""
+
+SCALE_OUT_CONFIGS = {
+    "1 device, 1 core": dict(devices=1, processes=1, pinned=True),
+    "1 device, 2 cores": dict(devices=1, processes=1, pinned=False),
+    "2 devices": dict(devices=2, processes=1, pinned=False),
+    "2 processes": dict(devices=1, processes=2, pinned=True),
+}
+
+
+def _scale_out_run(config: dict, scene: str, args) -> dict:
+    from jaxrt.processes import free_port
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_", "JAXRT_"))}
+    env.update(
+        JAXRT_CACHE_DIR="", TF_CPP_MIN_LOG_LEVEL="2", JAXRT_CPU_DEVICES=str(config["devices"])
+    )
+    n = config["processes"]
+    cores = sorted(os.sched_getaffinity(0))
+    address = f"127.0.0.1:{free_port()}"
+    sf = _sf_arg(args) if scene != "ships" else "-1"
+    procs = []
+    for i in range(n):
+        mine = (cores[i % len(cores)],) if config["pinned"] else tuple(cores)
+        argv = [sys.executable, "-c", _SCALE_OUT_FRAME, scene, sf, str(args.runs), str(args.size)]
+        procs.append(
+            subprocess.Popen(
+                [*argv, address, str(n), str(i)],
+                cwd=ROOT,
+                env=env,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+                preexec_fn=lambda m=mine: os.sched_setaffinity(0, m),
+            )
+        )
+    outs = [p.communicate(timeout=3600) for p in procs]
+    for p, (_, err) in zip(procs, outs, strict=True):
+        if p.returncode != 0:
+            raise RuntimeError(f"{scene} {config} failed:\n{err[-3000:]}")
+    return json.loads([ln for ln in outs[0][0].splitlines() if ln.startswith("{")][-1])
+
+
+def scale_out(args) -> dict:
+    """``--scale-out``: each configuration of :data:`SCALE_OUT_CONFIGS` in fresh processes."""
+    scenes = args.scenes.split(",")
+    got = {s: {c: [] for c in SCALE_OUT_CONFIGS} for s in scenes}
+    info = common.machine_info()
+    for r in range(args.rounds):
+        for s in scenes:
+            order = list(SCALE_OUT_CONFIGS) if r % 2 == 0 else list(reversed(SCALE_OUT_CONFIGS))
+            for name in order:
+                res = _scale_out_run(SCALE_OUT_CONFIGS[name], s, args)
+                got[s][name].append(res)
+                print(f"{s} {name}: {res}", file=sys.stderr, flush=True)
+    rows = []
+    for s in scenes:
+        base = common.median([x for res in got[s]["1 device, 1 core"] for x in res["execute"]])
+        for name in SCALE_OUT_CONFIGS:
+            ex = common.median([x for res in got[s][name] for x in res["execute"]])
+            comp = common.median([res["compile"] for res in got[s][name]])
+            rows.append([s, name, f"{ex:.2f}", f"{base / ex:.2f}x", f"{comp:.2f}"])
+    md = "\n".join(
+        [
+            f"# Scale-out: 1 -> 2 devices, 1 -> 2 processes ({args.size}x{args.size}, KD)",
+            "",
+            *common.header_lines(info),
+            "",
+            f"Median of {args.runs} renders x {args.rounds} rounds per configuration "
+            "(execute; compile apart: for 2 processes it includes waiting for the slower "
+            "process's compile).",
+            "",
+            md_table(["scene", "configuration", "execute s", "speed-up", "compile s"], rows),
+            "",
+        ]
+    )
+    data = dict(machine=info, args=_record(args), results=got)
+    common.write_outputs(args.out, "scale-out", md, data)
+    print(md)
+    return data
+
+
+def _record(args) -> dict:
+    # The output folder is left out of the record (a path of the machine it ran on).
+    return {k: v for k, v in vars(args).items() if k != "out"}
+
+
 def main(argv=None) -> dict:
     args = parse(argv)
     if args.point:
         sys.exit(point_main(args))
+    if args.big == "scene":
+        return big_scene(args)
+    if args.big == "frame":
+        return big_frame(args)
+    if args.scale_out:
+        return scale_out(args)
     log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
     t0 = time.perf_counter()
     # The output folder is left out of the record (a path of the machine it ran on).

@@ -6,7 +6,7 @@ Usage::
 
     python -m benchmarks.table2 [--scenes ships tree balls] [--size 1024] [--repeats 3]
         [--quick] [--out DIR] [--no-embree] [--none-fraction F] [--max-render-seconds S]
-        [--no-cache-probe] [--cache-dir DIR]
+        [--no-cache-probe] [--cache-dir DIR] [--builds-only]
 
 What is measured (see ``benchmarks/common.py`` for the timing rules):
 
@@ -25,6 +25,10 @@ What is measured (see ``benchmarks/common.py`` for the timing rules):
 * Embree: see ``benchmarks/embree.py``.
 
 Outputs: DIR/table2.md, DIR/table2.json, DIR/render_times.png. Default DIR: bench_out.
+
+``--builds-only`` times the builders alone instead (``jaxrt.builders.build_bsp`` and
+``build_kd`` on the whole scene, no freeze, median of ``--repeats``) beside the paper's build
+times, with each tree's statistics: DIR/builds.md and DIR/builds.json.
 """
 
 from __future__ import annotations
@@ -88,6 +92,7 @@ def parse(argv):
         "are then warm when the cache already holds them)",
     )
     ap.add_argument("--max-depth", type=int, default=3)
+    ap.add_argument("--builds-only", action="store_true", help="time the BSP and KD builders alone")
     args = ap.parse_args(argv)
     q = args.quick
     args.scenes = args.scenes or (["balls"] if q else ["ships", "tree", "balls"])
@@ -458,8 +463,55 @@ def plot(data, path):
     plt.close(fig)
 
 
+def builds(args) -> dict:
+    """``--builds-only``: each builder on each scene, median of ``args.repeats`` builds."""
+    from jaxrt.builders import build_bsp, build_kd
+
+    builders = {"bsp": build_bsp, "kd": build_kd}
+    rows, recs = [], []
+    for name in args.scenes:
+        sf = args.size_factor if name != "ships" else None
+        scene = common.get_scene(name, sf)
+        for kind, build in builders.items():
+            times, tree = [], None
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                tree = build(scene)
+                times.append(time.perf_counter() - t0)
+            st = common.tree_summary(tree.stats)
+            paper = PAPER_TABLE2.get(name, {}).get(f"build_{kind}") if sf is None else None
+            recs.append(dict(scene=name, size_factor=sf, accel=kind, times=times, tree=st))
+            rows.append(
+                [name, tree.stats.primitives, kind.upper(), fmt_s(common.median(times))]
+                + [fmt_s(paper) if paper else "", st["nodes"], st["leaves"], st["empty_leaves"]]
+                + [st["depth"], f"{st['references_per_primitive']:.2f}", f"{st['sah_cost']:.1f}"]
+            )
+            print(f"  {name} {kind}: build {common.median(times):.3f} s", file=sys.stderr)
+    head = ["scene", "prims", "tree", "build s (median)", "paper s", "nodes", "leaves", "empty"]
+    head += ["depth", "refs/prim", "SAH cost"]
+    info = common.machine_info()
+    md = "\n".join(
+        [
+            "# Builds alone (`jaxrt.builders`, no freeze)",
+            "",
+            *common.header_lines(info),
+            "",
+            f"Median of {args.repeats} builds.",
+            "",
+            md_table(head, rows),
+            "",
+        ]
+    )
+    data = dict(machine=info, repeats=args.repeats, builds=recs)
+    common.write_outputs(args.out, "builds", md, data)
+    print(md)
+    return data
+
+
 def main(argv=None) -> dict:
     args = parse(argv)
+    if args.builds_only:
+        return builds(args)
     if args.cache_dir:
         common.enable_persistent_cache(args.cache_dir)
     from . import embree

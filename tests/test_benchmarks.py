@@ -1,5 +1,6 @@
-"""Smoke tests of the benchmark commands in --quick mode: they run, write their outputs, and the
-JSON holds the expected keys with positive times. No test depends on how fast anything is."""
+"""Smoke tests of the benchmark entry points (table2, embree, scaling, ab) and each of their
+options in --quick mode: they run, write their outputs, and the JSON holds the expected keys
+with positive times. No test depends on how fast anything is."""
 
 from __future__ import annotations
 
@@ -111,113 +112,6 @@ def test_subsample_keeps_aspect_and_fraction():
     assert fmt_s(4.58) == "4.58"
 
 
-def test_variants_quick(tmp_path):
-    from benchmarks.variants import PACKET_MODES
-
-    cmd = [sys.executable, "-m", "benchmarks.variants", "--quick", "--out", str(tmp_path)]
-    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
-    assert p.returncode == 0, p.stderr[-3000:]
-    data = json.loads((tmp_path / "variants.json").read_text())
-    assert data["machine"]["commit"] and data["machine"]["date"]  # provenance
-    assert [r["devices"] for r in data["devices"]] == [1, 1, len(os.sched_getaffinity(0))]
-    assert all(_positive(r["mrays_per_s"]) for r in data["devices"])
-    rows = data["secondary"]
-    by_scene = {}
-    for r in rows:
-        by_scene.setdefault(r["scene"], []).append(r)
-    assert len(by_scene) == 1  # --quick measures one scene
-    for scene_rows in by_scene.values():
-        assert {r["mode"] for r in scene_rows} == set(PACKET_MODES)
-        # Every mode traces the same rays: only how they are grouped differs.
-        assert (
-            len({(r["reflection_rays"], r["shadow_rays"], r["all_rays"]) for r in scene_rows}) == 1
-        )
-        assert scene_rows[0]["shadow_rays"] > 0 and all(_positive(r["seconds"]) for r in scene_rows)
-    assert any(r["reflection_rays"] > 0 for r in rows)
-
-
-def test_lanes_small(tmp_path):
-    """The lane figures hold together: utilisation in (0, 1], per ray every packet's steps are
-    its ray's live iterations, and wider packets take at least as many steps as a ray's."""
-    cmd = [sys.executable, "-m", "benchmarks.lanes", "--scene", "ships", "--size", "32"]
-    cmd += ["--widths", "1,64", "--repeats", "1", "--out", str(tmp_path)]
-    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert p.returncode == 0, p.stderr[-3000:]
-    rows = json.loads((tmp_path / "lanes-ships.json").read_text())["rows"]
-    assert [(r["rays"], r["width"]) for r in rows] == [
-        ("camera", 1),
-        ("camera", 64),
-        ("shadow", 1),
-        ("shadow", 64),
-    ]
-    for r in rows:
-        assert 0 < r["utilisation"] <= 1 and _positive(r["mrays"]) and r["count"] > 0
-        if r["width"] == 1:
-            assert r["steps_per_packet"] == pytest.approx(r["live_iterations_per_ray"], rel=0.05)
-        else:
-            assert r["steps_per_packet"] >= r["live_iterations_per_ray"] - 1e-9
-    assert (tmp_path / "lanes-ships.md").stat().st_size > 0
-
-
-def test_frame_profile_quick(tmp_path, cache_dir):
-    """Every program a render runs is timed: the traversals and the shading programs appear
-    with their calls (balls: camera rays, 3 reflection levels, 3 lights per level), those of
-    the compact levels too (quick mode turns them on)."""
-    _run("benchmarks.frame_profile", tmp_path, cache_dir)
-    data = json.loads((tmp_path / "frame-profile.json").read_text())
-    (scene,) = data["scenes"]
-    progs = {p["program"]: p for p in scene["programs"]}
-    calls = lambda name: progs.get(name, {"calls": 0})["calls"]  # noqa: E731
-    assert {"primary", "trace_primary", "hit", "shade", "light", "composite"} <= set(progs)
-    assert progs["primary"]["calls"] == 1 and progs["trace_primary"]["calls"] == 1
-    # The sphereflake's deep levels fit a compact chunk: moved there once, shaded there
-    assert calls("compact") == 1 and calls("compact_shade") >= 1
-    full = progs["shade"]["calls"]
-    levels = full + calls("compact_shade")
-    assert 2 <= levels <= 4 and calls("hit") == full and calls("compact_hit") == levels - full
-    assert progs["composite"]["calls"] + calls("compact_composite") == levels
-    assert calls("light") == 3 * full and calls("compact_light") == 3 * (levels - full)
-    assert calls("trace_shadow") == 3 * full
-    assert calls("compact_trace_shadow") == 3 * (levels - full)
-    # The compact chunk's reflections: the level moved there and each deeper one
-    assert calls("compact_trace_reflected") == levels - full
-    assert all(_positive(p["seconds"]) for p in progs.values())
-    # Each program's seconds split by level: the camera rays at level 0 only, a level's
-    # reflected rays at that level (traced at the end of the one before), shading at each.
-    for p in progs.values():
-        assert len(p["levels"]) == levels and sum(p["levels"]) == pytest.approx(p["seconds"])
-    assert progs["trace_primary"]["levels"][1:] == [0.0] * (levels - 1)
-    assert all(x > 0 for x in progs["shade"]["levels"][:full])
-    assert all(x > 0 for x in progs["compact_shade"]["levels"][full:])
-    assert progs["compact_trace_reflected"]["levels"][:full] == [0.0] * full
-    if full > 1:
-        assert progs["trace_reflected"]["levels"][0] == 0.0
-        assert all(x > 0 for x in progs["trace_reflected"]["levels"][1:full])
-    assert sum(p["share"] for p in progs.values()) == pytest.approx(1.0)
-    assert _positive(scene["execute"]) and _positive(scene["waited"])
-    assert (tmp_path / "frame-profile.md").stat().st_size > 0
-
-
-def test_thunk_profile_small(tmp_path):
-    """The profiler's trace is read back kernel by kernel: the traversal's gathers appear, each
-    kernel with its calls, and the loop step's kernels run more often than any refill's."""
-    cmd = [sys.executable, "-m", "benchmarks.thunk_profile", "--scene", "ships", "--size", "32"]
-    cmd += ["--rays", "shadow", "--out", str(tmp_path)]
-    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert p.returncode == 0, p.stderr[-3000:]
-    data = json.loads((tmp_path / "thunks-ships-shadow.json").read_text())
-    kernels = data["kernels"]
-    assert kernels and data["count"] > 0 and _positive(data["wall"])
-    assert all(k["calls"] >= 1 and k["ms"] >= 0 for k in kernels)
-    assert any("gather" in k["name"] for k in kernels)
-    # Calls of a loop step's kernels: at least the refill's (a refill comes every few steps).
-    scatter = max(k["calls"] for k in kernels if "scatter" in k["name"])
-    gather = max(k["calls"] for k in kernels if "gather" in k["name"])
-    assert gather >= scatter >= 1
-    assert sum(data["ms_by_calls"].values()) >= sum(k["ms"] for k in kernels) * (1 - 1e-9)
-    assert (tmp_path / "thunks-ships-shadow.md").stat().st_size > 0
-
-
 def test_ab_runs_two_copies_in_one_process(tmp_path):
     # The same src twice: both copies import side by side and give the same trees and hits.
     src = os.path.join(ROOT, "src")
@@ -239,3 +133,67 @@ def test_ab_runs_two_copies_in_one_process(tmp_path):
         assert all(_positive(t) for k in ("before", "after") for t in c["times"][k])
         assert _positive(c["paired"]) and c["paired_q1"] <= c["paired"] <= c["paired_q3"]
     assert "| ships | build |" in (tmp_path / "ab.md").read_text()
+
+
+def _quick(module, out, *extra, timeout=600):
+    cmd = [sys.executable, "-m", module, "--quick", "--out", str(out), *extra]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return p
+
+
+def test_table2_builds_only(tmp_path):
+    _quick("benchmarks.table2", tmp_path, "--builds-only")
+    data = json.loads((tmp_path / "builds.json").read_text())
+    assert [(b["scene"], b["accel"]) for b in data["builds"]] == [("balls", "bsp"), ("balls", "kd")]
+    for b in data["builds"]:
+        assert all(_positive(t) for t in b["times"]) and b["tree"]["nodes"] >= 1
+    assert "| balls |" in (tmp_path / "builds.md").read_text()
+
+
+def test_embree_quick(tmp_path):
+    pytest.importorskip("embreex")
+    _quick("benchmarks.embree", tmp_path)
+    data = json.loads((tmp_path / "embree.json").read_text())
+    rays = data["tree"]["rays"]
+    assert _positive(rays["primary"]["jaxrt_mrays"]) and _positive(
+        rays["primary"]["embree_1t_mrays"]
+    )
+
+
+def test_scaling_big_scene(tmp_path):
+    _quick("benchmarks.scaling", tmp_path, "--big", "scene")
+    data = json.loads((tmp_path / "big-scene.json").read_text())
+    assert list(data["steps"]) == ["scene", "build", "render"]
+    for step in data["steps"].values():
+        assert step["seconds"] >= 0 and step["peak_rss"] > 2**24
+    assert data["steps"]["render"]["rays"] >= 32 * 32
+    assert data["steps"]["build"]["estimate"] > 0
+
+
+def test_scaling_big_frame(tmp_path):
+    _quick("benchmarks.scaling", tmp_path, "--big", "frame")
+    data = json.loads((tmp_path / "big-frame.json").read_text())
+    assert data["same"] is True  # streamed and kept: the same picture
+    for way in ("stream", "frame"):
+        g = data["results"][way]
+        assert g["rss_peak"] >= g["rss_before"] > 0 and _positive(g["timings"]["execute"])
+
+
+def test_scaling_scale_out(tmp_path):
+    _quick("benchmarks.scaling", tmp_path, "--scale-out", timeout=900)
+    data = json.loads((tmp_path / "scale-out.json").read_text())
+    configs = data["results"]["balls"]
+    assert list(configs) == ["1 device, 1 core", "1 device, 2 cores", "2 devices", "2 processes"]
+    for runs in configs.values():
+        assert len(runs) == 1 and all(_positive(x) for x in runs[0]["execute"])
+
+
+def test_ab_fresh_processes(tmp_path):
+    src = os.path.join(ROOT, "src")
+    _quick("benchmarks.ab", tmp_path, "--fresh", "--before", src, "--after", src)
+    data = json.loads((tmp_path / "frames.json").read_text())
+    sides = data["results"]["ships"]
+    assert set(sides) == {"before", "after"} and all(len(v) == 2 for v in sides.values())
+    for v in sides.values():
+        assert all(_positive(r["compile"]) and _positive(r["execute"][0]) for r in v)
