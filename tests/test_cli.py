@@ -118,3 +118,13 @@ def test_python_dash_m_prints_no_traceback(tmp_path):
     assert "Traceback" not in proc.stderr and proc.stderr.count("\n") == 1
     assert "bad.nff:" in proc.stderr
     assert not (tmp_path / "o.png").exists()
+
+
+def test_render_verbose_says_how_each_pass_was_traced_and_why(tmp_path, capsys):
+    out = tmp_path / "b.png"
+    args = ["render", "balls", "--size-factor", "1", "--size", "24", "-o", str(out), "-v"]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    for name in ("camera_packets", "reflection_packets", "shadow_packets", "compaction"):
+        assert f"  {name} = False: " in text
+    assert "packets from 262144 pixels" in text

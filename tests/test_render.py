@@ -311,34 +311,10 @@ def mirror_chain_levels(scene):
     return np.array(locals_), np.array(weights)
 
 
-def test_camera_packets_by_default_from_a_size_and_enough_pixels_per_primitive(
-    shadow_scene, monkeypatch
-):
-    from jaxrt.renderer import schedule as whitted
-
-    def camera_width(**kw):
-        return jaxrt.prepare_render(shadow_scene, progress=False, **kw).schedule.camera_width
-
-    pixels = SIZE * SIZE  # 3 primitives
-    assert camera_width() == 1  # below CAMERA_PACKETS_FROM
-    monkeypatch.setattr(whitted, "CAMERA_PACKETS_FROM", pixels)
-    monkeypatch.setattr(whitted, "CAMERA_PACKETS_PIXELS", pixels // 3)
-    assert camera_width() == 64
-    assert camera_width(camera_packets=False) == 1
-    monkeypatch.setattr(whitted, "CAMERA_PACKETS_PIXELS", pixels // 3 + 1)  # too many primitives
-    assert camera_width() == 1
-    assert camera_width(camera_packets=True) == 64
-    monkeypatch.setattr(whitted, "CAMERA_PACKETS_PIXELS", 1)
-    monkeypatch.setattr(whitted, "CAMERA_PACKETS_FROM", pixels + 1)
-    assert camera_width() == 1
-
-
-def test_camera_hits_reflect_in_packets_and_the_reflections_one_by_one(mirror_chain, monkeypatch):
-    """reflection_packets: the camera hits' reflected rays go in 8x8 packets (the camera
-    rays' executable), the reflections' own one by one; the chain's picture is the same. By
-    default, packets where shadow packets are and few primitives are spheres."""
-    from jaxrt.renderer import schedule as whitted
-
+def test_camera_hits_reflect_in_packets_and_the_reflections_one_by_one(mirror_chain):
+    """reflection_packets: the camera hits' reflected rays go in 8x8 packets (a traversal of
+    their own: packets whose rays have their own origins), the reflections' own one by one;
+    the chain's picture is the same."""
     kw = dict(accel="kd", camera_packets=True, progress=False, stats=True)
     job = jaxrt.prepare_render(mirror_chain, reflection_packets=True, **kw)
     result = job.run()
@@ -351,20 +327,6 @@ def test_camera_hits_reflect_in_packets_and_the_reflections_one_by_one(mirror_ch
     assert third.packets.packets == third.totals.rays > 0
     per_ray = jaxrt.render(mirror_chain, **{**kw, "stats": False}, reflection_packets=False)
     np.testing.assert_allclose(result.image, per_ray.image, atol=1e-5)
-
-    def reflection_width(scene):
-        return jaxrt.prepare_render(scene, progress=False).schedule.reflection_width
-
-    monkeypatch.setattr(whitted, "CAMERA_PACKETS_FROM", 1)
-    monkeypatch.setattr(whitted, "CAMERA_PACKETS_PIXELS", 1)
-    monkeypatch.setattr(whitted, "SHADOW_PACKETS_PIXELS", 1)
-    flat = mirror_chain.replace(sph_center=np.zeros((3, 0)), sph_radius=[], sph_material=[])
-    assert reflection_width(flat) == 64
-    assert reflection_width(mirror_chain) == 1  # 1 sphere in 5 primitives
-    monkeypatch.setattr(whitted, "REFLECTION_PACKETS_SPHERES", 5)
-    assert reflection_width(mirror_chain) == 64
-    monkeypatch.setattr(whitted, "SHADOW_PACKETS_PIXELS", SIZE * SIZE)
-    assert reflection_width(flat) == 1  # too few pixels per primitive
 
 
 def test_mirror_chain_weights_multiply_at_depths_2_and_3(mirror_chain):
@@ -480,28 +442,14 @@ def test_shadow_and_reflection_packets_match_per_ray_and_hand_values(name, reque
     assert checked > 200 and shadowed > 5
 
 
-def test_shadow_packets_by_default_where_each_primitive_has_many_pixels(shadow_scene, monkeypatch):
-    from jaxrt.renderer import schedule as whitted
-
-    scene, pixels = shadow_scene, SIZE * SIZE  # 3 primitives
-
-    def shadow_width(**kw):
-        return jaxrt.prepare_render(scene, progress=False, **kw).schedule.shadow_width
-
-    # Camera rays in packets and at least SHADOW_PACKETS_PIXELS pixels per primitive
-    monkeypatch.setattr(whitted, "SHADOW_PACKETS_PIXELS", pixels // 3)
-    assert shadow_width(camera_packets=True) == 64
-    assert shadow_width(camera_packets=False) == 1
-    assert shadow_width(camera_packets=True, shadow_packets=False) == 1
-    monkeypatch.setattr(whitted, "SHADOW_PACKETS_PIXELS", pixels // 3 + 1)
-    assert shadow_width(camera_packets=True) == 1
-    assert shadow_width(camera_packets=True, shadow_packets=True) == 64
+def test_shadow_packets_take_the_camera_rays_traversal_and_give_the_same_picture(shadow_scene):
+    scene = shadow_scene
     # Traced by the camera rays' executable, and the same picture as per ray
-    monkeypatch.setattr(whitted, "SHADOW_PACKETS_PIXELS", pixels // 3)
-    job = jaxrt.prepare_render(scene, accel="kd", camera_packets=True, progress=False)
+    kw = dict(accel="kd", camera_packets=True, progress=False)
+    job = jaxrt.prepare_render(scene, shadow_packets=True, **kw)
     image = job.run().image
-    assert job._programs.full.shadow[64] == job._programs.camera
-    per_ray = jaxrt.render(scene, accel="kd", camera_packets=True, shadow_packets=False).image
+    assert job._programs.full.shadow[64] == job._programs.camera[64]
+    per_ray = jaxrt.render(scene, shadow_packets=False, **kw).image
     np.testing.assert_allclose(image, per_ray, atol=1e-5)
     c = SIZE // 2  # the floor's centre: light 0 blocked by the sphere
     l2 = scene.light_position[:, 1] / np.linalg.norm(scene.light_position[:, 1])
@@ -810,7 +758,7 @@ def test_shadows_seen_in_a_mirror_are_traced_one_by_one_where_camera_hits_use_pa
     result = job.run()
     image = result.image
     pr = job._programs
-    assert pr.full.shadow[64] == pr.camera  # the camera hits' shadow rays: packets
+    assert pr.full.shadow[64] == pr.camera[64]  # the camera hits' shadow rays: packets
     assert pr.full.shadow[1] == pr.full.reflected[1]  # the mirror's: one by one
     # In packets, each level's shadow rays would be at most one packet per 8x8 tile; one by
     # one, each of the mirror's shadow rays counts as a packet.
@@ -882,17 +830,17 @@ def test_sparse_deep_levels_in_a_compact_chunk_give_the_same_picture_and_statist
 def test_compaction_by_default_from_a_size_with_reflections_below_the_camera_hits(
     mirror_floor, lambert_scene, monkeypatch
 ):
-    from jaxrt.renderer import schedule as whitted
+    from jaxrt.renderer import schedule
 
     def compacts(scene, **kw):
         return jaxrt.prepare_render(scene, progress=False, **kw).schedule.compact
 
     assert not compacts(mirror_floor)  # below CAMERA_PACKETS_FROM
-    monkeypatch.setattr(whitted, "CAMERA_PACKETS_FROM", SIZE * SIZE)
+    monkeypatch.setattr(schedule, "CAMERA_PACKETS_FROM", SIZE * SIZE)
     assert compacts(mirror_floor)
     assert not compacts(mirror_floor, compaction=False)
     assert not compacts(mirror_floor, max_depth=1)  # one level below the camera hits
     assert not compacts(lambert_scene)  # nothing reflects
     assert compacts(lambert_scene, compaction=True)
-    monkeypatch.setattr(whitted, "CAMERA_PACKETS_FROM", SIZE * SIZE + 1)
+    monkeypatch.setattr(schedule, "CAMERA_PACKETS_FROM", SIZE * SIZE + 1)
     assert not compacts(mirror_floor)

@@ -148,6 +148,12 @@ def _add_render(sub) -> None:
         default=None,
         help="progress bar in tiles done (default: on a terminal)",
     )
+    r.add_argument(
+        "-v",
+        "--verbose",
+        action="store_true",
+        help="say how each kind of pass was traced (packets or one by one, compaction) and why",
+    )
     _add_processes(r)
 
 
@@ -314,6 +320,10 @@ def _render_here(args) -> int:
         f"{out}: {job.width}x{job.height}, {args.accel}{job_note}: build {t['build']:.3f} s, "
         f"compile {t['compile']:.2f} s, render {t['execute']:.2f} s, {result.rays:,} rays"
     )
+    if args.verbose:
+        from .renderer.schedule import describe
+
+        print("  " + describe(result.schedule).replace("\n", "\n  "))
     if args.stats:
         for kind, st in result.stats.kinds().items():
             totals = st.totals

@@ -25,7 +25,7 @@ from .levels import Chunks, render_chunk
 from .memory import check_memory
 from .options import RenderOptions
 from .output import HostKind, Pixels, RenderResult, no_rays
-from .schedule import COMPACT_FRACTION, Schedule, lanes, plan
+from .schedule import COMPACT_FRACTION, Schedule, lanes, plan, summarize
 from .stages import Setup, compile_programs
 
 
@@ -197,22 +197,25 @@ class PreparedRender:
         shadow = [HostKind.zeros((rows, PACKET), counted) for _ in range(lights)]
         layout = []  # the tiles of each chunk, in the rows' order (every process's share)
         context = self._chunks_context()
+        choices = []  # the scheduler's choices, per chunk
         start = time.perf_counter()
         with self._progress_bar() as bar:
             # Chunk c + 1 is queued before chunk c's results are waited for and copied out.
             pending, row = None, 0
             for c, chunk in enumerate(self._chunks):
-                out = render_chunk(context, chunk)
+                out, passes, chosen = render_chunk(context, chunk)
+                choices.append(chosen)
                 if pending is not None:
                     row = self._collect(pending, pixels, traced, shadow, row, layout, bar)
-                pending = (c, *out)
+                pending = (c, out, passes)
             self._collect(pending, pixels, traced, shadow, row, layout, bar)
         image = pixels.finish()
         rays = int(sum(int(k.rays.sum()) for k in (*traced, *shadow)))
         timings = dict(self.timings, execute=time.perf_counter() - start)
         timings["total"] = timings["build"] + timings["compile"] + timings["execute"]
         stats = self._stats(traced, shadow, layout) if counted else None
-        return RenderResult(image, timings, stats, self.accel.stats, rays, self.schedule)
+        schedule = summarize(self.schedule, choices)
+        return RenderResult(image, timings, stats, self.accel.stats, rays, schedule)
 
     def _stats(self, traced, shadow, layout):
         """The :class:`~jaxrt.stats.RenderStats` of the host arrays, in image layout."""

@@ -10,13 +10,16 @@ deeper level run over fewer lanes; their colour and statistics are added back at
 
 from __future__ import annotations
 
+import time
 from typing import NamedTuple
 
+import jax
 import numpy as np
 
 from ..traverse import Rays
-from ._state import ChunkOut, Frame, Zeros, next_level
-from .schedule import Schedule
+from ._state import PACKET, ChunkOut, Frame, Zeros, next_level
+from .probes import Coherence
+from .schedule import Choice, Probe, Schedule
 from .stages import Programs, Stage
 
 
@@ -47,13 +50,15 @@ class _Level(NamedTuple):
     lanes: object | None
 
 
-def render_chunk(c: Chunks, chunk) -> tuple[ChunkOut, list]:
-    """Queue one chunk's passes; its :class:`ChunkOut` and the packet counters of its
-    tracing passes in order (for the progress bar; None for a pass not needed)."""
+def render_chunk(c: Chunks, chunk) -> tuple[ChunkOut, list, list]:
+    """Queue one chunk's passes; its :class:`ChunkOut`, the packet counters of its tracing
+    passes in order (for the progress bar; None for a pass not needed), and the scheduler's
+    choices for it (:class:`~jaxrt.renderer.schedule.Choice`)."""
     pr, f, z = c.programs, c.frame, c.zeros
     closest = c.flags[0]
-    rays, bounce = pr.primary(f.view, chunk)
-    hits = pr.camera(f.tree, f.prims.rows, rays, closest, z.root)
+    choices = []
+    width, rays, bounce = _camera_rays(c, chunk, choices)
+    hits = pr.camera[width](f.tree, f.prims.rows, rays, closest, z.root)
     passes, traced = [hits.packets], []
     lights = [z.kind] * (len(c.light_ids) if c.shadows else 0)
     full = None  # the full chunk's colour and light statistics, once compact
@@ -66,15 +71,18 @@ def render_chunk(c: Chunks, chunk) -> tuple[ChunkOut, list]:
         point, nxt, kind, cast_ = stage.shade(f.surfaces, at.bounce, at.hits, prims)
         reflected, reflected_rays = next_level(point, nxt, at.zeros.far)
         traced.append(kind if at.lanes is None else _merge_kind(c, z.kind, kind, at.lanes))
+        probed = None
+        if level == 0:
+            chosen, probed = _camera_hits_widths(c, at, point, nxt, reflected_rays, choices)
         in_full = at.lanes is None
-        shadow_w = c.schedule.shadow_width_at(level, compacts) if in_full else 1
-        reflect_w = c.schedule.reflection_width_from(level, compacts) if in_full else 1
+        shadow_w = c.schedule.shadow_width_at(level, compacts, chosen[1]) if in_full else 1
+        reflect_w = c.schedule.reflection_width_from(level, compacts, chosen[0]) if in_full else 1
         # The leaves the points' rays start in, where rays one by one leave them (the last
         # level's reflections are not traced).
         from_points = (bool(lights) and shadow_w == 1) or (level < c.depth and reflect_w == 1)
         start = at.zeros.root
         if stage.locate is not None and from_points:
-            start = stage.locate(f.tree, point.origin)
+            start = probed if probed is not None else stage.locate(f.tree, point.origin)
         direct = _lights(c, at, point, start, shadow_w, lights, passes)
         color = stage.composite(f.sky, point, at.bounce, direct, color)
         if level == c.depth:
@@ -89,6 +97,8 @@ def render_chunk(c: Chunks, chunk) -> tuple[ChunkOut, list]:
         # first level whose reflected rays all fit in it.
         trace = stage.reflected.get(reflect_w)
         if in_full and pr.compact is not None and cast_.max() <= c.capacity:
+            why = f"level {level + 1}: at most {cast_.max()} rays per device, room for {c.capacity}"
+            choices.append(Choice("compaction", True, why))
             cz = c.compact_zeros
             reflected, tmin, start, lanes = pr.compact.compact(reflected, start)
             reflected_rays = Rays(*reflected.o, *reflected.d, tmin, cz.far)
@@ -103,7 +113,73 @@ def render_chunk(c: Chunks, chunk) -> tuple[ChunkOut, list]:
         merge = pr.compact
         color = merge.merge_color(full[0], color, at.lanes)
         lights = [_merge_kind(c, a, b, at.lanes) for a, b in zip(full[1], lights, strict=True)]
-    return ChunkOut(color, tuple(traced), tuple(lights)), passes
+    return ChunkOut(color, tuple(traced), tuple(lights)), passes, choices
+
+
+def _timed(fn, *args):
+    """``fn(*args)`` and the seconds it took, waited for (its inputs already were)."""
+    start = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return time.perf_counter() - start, out
+
+
+def _probe(c: Chunks, passes: dict, rays: dict, flag, start):
+    """Trace a sample of a pass's rays (``rays``: per width, in that width's layout) with
+    each width's pass; (seconds with packets, one by one, the hits one by one)."""
+    f, p = c.frame, c.programs.probes
+    # Rays with an origin per packet (camera and shadow rays in packets) or per ray.
+    sampled = {
+        w: (p.sample_own if r.ox.shape[1] > 1 else p.sample_shared)(r) for w, r in rays.items()
+    }
+    jax.block_until_ready((sampled, start))  # time the probes alone
+    per_ray, hits = _timed(passes[1], f.tree, f.prims.rows, sampled[1], flag, start)
+    packets, _ = _timed(passes[PACKET], f.tree, f.prims.rows, sampled[PACKET], flag, start)
+    return packets, per_ray, hits
+
+
+def _camera_rays(c: Chunks, chunk, choices: list):
+    """The chunk's camera rays in the layout of the width chosen for them: fixed, or the
+    faster on a sample of their tiles (:func:`_probe`)."""
+    pr, f = c.programs, c.frame
+    mode = c.schedule.camera
+    if mode.width is not None:
+        choices.append(c.schedule.decide("camera_packets"))
+        return (mode.width, *pr.primary[mode.width](f.view, chunk))
+    made = {w: pr.primary[w](f.view, chunk) for w in (1, PACKET)}
+    rays = {w: made[w][0] for w in made}
+    packets, per_ray, hits = _probe(c, pr.camera, rays, c.flags[0], c.zeros.root)
+    bounce = made[1][1]
+    measured = Coherence.of(pr.probes.camera(hits.prim, bounce.active, bounce.d))
+    choices.append(c.schedule.decide("camera_packets", Probe(packets, per_ray, measured)))
+    width = PACKET if choices[-1].value else 1
+    return (width, *made[width])
+
+
+def _camera_hits_widths(c: Chunks, at: _Level, point, nxt, reflected_rays, choices: list):
+    """The widths of the camera hits' reflected and shadow rays, fixed or the faster on a
+    sample of each (the shadow rays of the first light), and the leaves the points' rays
+    start in where a probe needed them (else None)."""
+    s, f, stage = c.schedule, c.frame, at.stage
+    probe = c.programs.probes.hits
+    start = None
+    if None in (s.reflection.width, s.shadow.width) and stage.locate is not None:
+        start = stage.locate(f.tree, point.origin)
+    begin = at.zeros.root if start is None else start
+    reflection = shadow = None
+    if s.reflection.width is None:
+        rays = {1: reflected_rays, PACKET: reflected_rays}
+        packets, per_ray, _ = _probe(c, stage.reflected, rays, c.flags[0], begin)
+        measured = Coherence.of(probe(at.hits.prim, nxt.active, nxt.d))
+        reflection = Probe(packets, per_ray, measured)
+    if s.shadow.width is None:
+        light = c.light_ids[0]
+        rays = {w: stage.shadow_rays[w](f.lights, point, light) for w in (1, PACKET)}
+        packets, per_ray, _ = _probe(c, stage.shadow, rays, c.flags[1], begin)
+        measured = Coherence.of(probe(at.hits.prim, point.hit, nxt.d))
+        shadow = Probe(packets, per_ray, measured)
+    choices.append(s.decide("reflection_packets", reflection))
+    choices.append(s.decide("shadow_packets", shadow))
+    return tuple(PACKET if ch.value else 1 for ch in choices[-2:]), start
 
 
 def _merge_kind(c: Chunks, full, compact, lanes):

@@ -16,7 +16,7 @@ from ..stats import KindStats, PacketCounts, RenderStats
 from ..traverse import COUNTERS, Counters
 from ..tree import TreeStats
 from ._state import KindOut
-from .schedule import Schedule
+from .schedule import Choice
 
 
 @dataclasses.dataclass
@@ -33,8 +33,10 @@ class RenderResult:
             and packet counters); None otherwise.
         tree_stats: the acceleration structure's :class:`~jaxrt.tree.TreeStats`.
         rays: the rays cast (camera, reflected and shadow rays), with or without statistics.
-        schedule: how the passes were traced, each choice with its reason
-            (:class:`~jaxrt.renderer.schedule.Schedule`).
+        schedule: how the passes were traced: per kind of pass (camera_packets,
+            reflection_packets, shadow_packets, compaction) a
+            :class:`~jaxrt.renderer.schedule.Choice` with the value taken and why
+            (:func:`~jaxrt.renderer.schedule.describe` prints them).
 
     In Jupyter a result shows as its image (sRGB).
     """
@@ -44,7 +46,7 @@ class RenderResult:
     stats: RenderStats | None
     tree_stats: TreeStats
     rays: int
-    schedule: Schedule | None = None
+    schedule: tuple[Choice, ...] = ()
 
     def _repr_png_(self) -> bytes:
         """The image as PNG bytes (sRGB, 8 bits), for notebooks."""

@@ -4,8 +4,14 @@ A frame is a recipe of passes (camera rays; per level, each light's shadow rays 
 reflected rays). For each pass the scheduler picks how its rays are traced: in 8x8 packets
 (one tree walk per tile, its rays tested together) or one by one (each ray its own walk, lanes
 refilled as rays finish), and whether sparse deep levels move to a compact chunk. A choice the
-caller fixed (``camera_packets=True`` ...) is kept; the others follow the rules below. What
-was chosen, and why, is ``result.schedule`` (:class:`Choice` per pass kind).
+caller fixed (``camera_packets=True`` ...) is kept. Otherwise, from
+:data:`CAMERA_PACKETS_FROM` pixels on, each chunk traces one tile in 16 of its camera rays
+both ways and keeps the faster, and so for the camera hits' reflected rays and (for the first
+light) shadow rays; deeper levels follow the camera hits' choice where they are dense (see
+:meth:`Schedule.shadow_width_at`). Which way wins depends on how the rays at hand run
+through the scene (how many primitives a tile's rays meet, how far their paths part), which
+no count of the scene foretells. What was chosen, and why, is ``result.schedule``
+(:class:`Choice` per kind of pass).
 
 The measurements behind each constant are in ``docs/performance.md``.
 """
@@ -21,24 +27,11 @@ from ..scene import Scene
 from ._state import PACKET
 from .options import RenderOptions
 
-#: Images of at least this many pixels may trace rays in 8x8 packets by default: below it one
-#: traversal program, compiled once, traces every ray of the frame (a packet traversal is a
-#: compile of its own, about 2 s cold), and packets' gain is small on few pixels.
+#: Images of at least this many pixels may trace rays in 8x8 packets by default: the one
+#: static choice. Below it one traversal program, compiled once, traces every ray of the frame
+#: (a packet traversal is a compile of its own, about 2 s cold), and packets' gain is small on
+#: few pixels. From it on, each pass whose option is None is traced as its rays say.
 CAMERA_PACKETS_FROM = 512 * 512
-
-#: ... camera rays go in packets only where the image has at least this many pixels per
-#: primitive: where a tile's rays meet many primitives, a packet walks the union of their paths.
-CAMERA_PACKETS_PIXELS = 2
-
-#: Shadow rays of the camera hits go in packets when camera rays do and the image has at least
-#: this many pixels per primitive: few primitives, large on screen, keep a tile's shadow rays
-#: together; many small ones spread them.
-SHADOW_PACKETS_PIXELS = 1024
-
-#: The camera hits' reflected rays go in packets where shadow packets do and at most one
-#: primitive in this many is a sphere: rays reflected off a flat triangle stay as coherent as
-#: the camera rays, off a sphere they spread.
-REFLECTION_PACKETS_SPHERES = 16
 
 #: A level whose reflected rays number at most this fraction of a chunk's lanes on every
 #: device goes, with every level below it, into a chunk this many times smaller: the shading
@@ -75,87 +68,163 @@ class Choice(NamedTuple):
     why: str
 
 
+class Probe(NamedTuple):
+    """A pass's probe: its rays on one tile in :data:`~jaxrt.renderer.probes.PROBE_EVERY`
+    traced both ways, the seconds each took, and what the rays measure
+    (:class:`~jaxrt.renderer.probes.Coherence`)."""
+
+    packets: float
+    per_ray: float
+    measured: object
+
+    def describe(self) -> str:
+        from .probes import PROBE_EVERY
+
+        return (
+            f"on 1/{PROBE_EVERY} of the tiles, packets {1e3 * self.packets:.1f} ms, one by one "
+            f"{1e3 * self.per_ray:.1f} ms; {self.measured.describe()}"
+        )
+
+
+class Mode(NamedTuple):
+    """How a kind of pass is traced: ``width`` 64 (8x8 packets) or 1 (one by one), or None:
+    chosen per chunk, by tracing a sample of its rays both ways (both programs compiled);
+    ``why``, the static reason."""
+
+    width: int | None
+    why: str
+
+
+def _width(packets: bool) -> int:
+    return PACKET if packets else 1
+
+
 @dataclasses.dataclass(frozen=True)
 class Schedule:
     """How a frame's passes are traced.
 
     Attributes:
-        camera_width: rays per packet of the camera rays (64: 8x8 packets, or 1).
-        reflection_width: of the camera hits' reflected rays.
-        shadow_width: of the camera hits' shadow rays.
+        camera, reflection, shadow: the :class:`Mode` of the camera rays, of the camera
+            hits' reflected rays and of their shadow rays.
         compact: sparse deep levels may move to a compact chunk (:data:`COMPACT_FRACTION`).
-        choices: each choice with its reason, in the order above.
+        compact_why: the reason.
     """
 
-    camera_width: int
-    reflection_width: int
-    shadow_width: int
+    camera: Mode
+    reflection: Mode
+    shadow: Mode
     compact: bool
-    choices: tuple[Choice, ...]
+    compact_why: str
 
-    def shadow_width_at(self, level: int, compacts: bool) -> int:
-        """The width of level ``level``'s shadow rays in the full chunk. The camera hits' go
-        as chosen; the reflections' hits are sparse, so theirs go one by one, except where
-        the render compacts (``compacts``): then a level still in the full chunk was too
-        dense for the compact one, and is dense enough for packets."""
-        return self.shadow_width if level == 0 or compacts else 1
+    def widths(self, mode: Mode) -> tuple[int, ...]:
+        """The packet widths a kind of pass may take (the programs to compile)."""
+        return (PACKET, 1) if mode.width is None else (mode.width,)
 
-    def reflection_width_from(self, level: int, compacts: bool) -> int:
+    def mode(self, name: str) -> Mode:
+        """The :class:`Mode` of a kind of pass by its option's name."""
+        return {
+            "camera_packets": self.camera,
+            "reflection_packets": self.reflection,
+            "shadow_packets": self.shadow,
+        }[name]
+
+    def decide(self, name: str, probe: Probe | None = None) -> Choice:
+        """The choice for one chunk's pass of kind ``name`` ("camera_packets",
+        "reflection_packets" or "shadow_packets"): fixed, or the faster way on a sample of its
+        rays (``probe``; None where the chunk had no such rays)."""
+        mode = self.mode(name)
+        if mode.width is not None:
+            return Choice(name, mode.width == PACKET, mode.why)
+        if probe is None:
+            return Choice(name, False, "chosen per chunk; no chunk had such rays")
+        return Choice(name, probe.packets < probe.per_ray, probe.describe())
+
+    def shadow_width_at(self, level: int, compacts: bool, chosen: int) -> int:
+        """The width of level ``level``'s shadow rays in the full chunk, where the camera
+        hits' take ``chosen``. The reflections' hits are sparse, so theirs go one by one,
+        except where the render compacts (``compacts``): then a level still in the full chunk
+        was too dense for the compact one, and is dense enough for what the camera hits' took."""
+        return chosen if level == 0 or compacts else 1
+
+    def reflection_width_from(self, level: int, compacts: bool, chosen: int) -> int:
         """The width of the reflected rays of level ``level``'s hits in the full chunk (as
         :meth:`shadow_width_at`)."""
-        return self.reflection_width if level == 0 or compacts else 1
+        return chosen if level == 0 or compacts else 1
 
-    def describe(self) -> str:
-        """The choices, one line each (``jaxrt render --verbose``)."""
-        return "\n".join(f"{c.name} = {c.value}: {c.why}" for c in self.choices)
+    def static_choices(self) -> tuple[Choice, ...]:
+        """The choices made before any ray (None for the ones made per chunk)."""
+        out = []
+        for name, mode in (
+            ("camera_packets", self.camera),
+            ("reflection_packets", self.reflection),
+            ("shadow_packets", self.shadow),
+        ):
+            out.append(Choice(name, mode.width == PACKET, mode.why) if mode.width else None)
+        return (*out, Choice("compaction", self.compact, self.compact_why))
 
 
 def plan(options: RenderOptions, scene: Scene) -> Schedule:
-    """The schedule of a render of ``scene`` with (checked) ``options``."""
+    """The schedule of a render of ``scene`` with (checked) ``options``: each option given is
+    kept; an option left None is fixed where its passes cannot happen or the image is too
+    small for packets (:data:`CAMERA_PACKETS_FROM`), and otherwise chosen per chunk."""
     pixels = options.width * options.height
-    prims = max(scene.num_primitives, 1)
-    per_prim = pixels / prims
     big = pixels >= CAMERA_PACKETS_FROM
     size = f"{options.width}x{options.height}"
-    choices = []
-
-    def choose(name, given, rule, why):
-        if given is not None:
-            choices.append(Choice(name, bool(given), "given"))
-            return bool(given)
-        choices.append(Choice(name, bool(rule), why))
-        return bool(rule)
-
-    camera = choose(
-        "camera_packets",
-        options.camera_packets,
-        big and pixels >= CAMERA_PACKETS_PIXELS * scene.num_primitives,
-        f"{size}, {per_prim:.3g} pixels per primitive (packets from "
-        f"{CAMERA_PACKETS_FROM} pixels and {CAMERA_PACKETS_PIXELS} per primitive)",
-    )
-    few = pixels >= SHADOW_PACKETS_PIXELS * prims
-    spheres = scene.num_spheres
-    flat = spheres * REFLECTION_PACKETS_SPHERES <= scene.num_primitives
-    reflection = choose(
-        "reflection_packets",
-        options.reflection_packets,
-        camera and few and flat,
-        f"camera packets {camera}, {per_prim:.3g} pixels per primitive (packets from "
-        f"{SHADOW_PACKETS_PIXELS}), {spheres} spheres of {scene.num_primitives} primitives",
-    )
-    shadow = choose(
-        "shadow_packets",
-        options.shadow_packets,
-        camera and few,
-        f"camera packets {camera}, {per_prim:.3g} pixels per primitive (packets from "
-        f"{SHADOW_PACKETS_PIXELS})",
-    )
+    small = f"{size}: packets from {CAMERA_PACKETS_FROM} pixels"
     mirrors = bool(np.any(scene.materials.ks > 0))
-    compact = choose(
-        "compaction",
-        options.compaction,
-        big and options.max_depth >= 2 and mirrors,
-        f"{size}, max_depth {options.max_depth}, reflecting materials {mirrors}",
+    lit = options.shadows and scene.num_lights > 0
+
+    def mode(given, possible: bool, none: str) -> Mode:
+        if given is not None:
+            return Mode(_width(bool(given)), "given")
+        if not possible:
+            return Mode(1, none)
+        return Mode(None if big else 1, "chosen per chunk" if big else small)
+
+    camera = mode(options.camera_packets, True, "")
+    reflection = mode(
+        options.reflection_packets,
+        mirrors and options.max_depth > 0,
+        "no reflected rays (no material reflects, or max_depth 0)",
     )
-    width = {True: PACKET, False: 1}
-    return Schedule(width[camera], width[reflection], width[shadow], compact, tuple(choices))
+    shadow = mode(options.shadow_packets, lit, "no shadow rays")
+    if options.compaction is not None:
+        compact, why = bool(options.compaction), "given"
+    else:
+        compact = big and options.max_depth >= 2 and mirrors
+        why = (
+            f"{size}, max_depth {options.max_depth}, reflecting materials {mirrors} (compiled "
+            f"from {CAMERA_PACKETS_FROM} pixels with two levels below the camera hits; a "
+            f"level moves when its reflected rays fit in 1/{COMPACT_FRACTION} of the chunk)"
+        )
+    return Schedule(camera, reflection, shadow, compact, why)
+
+
+def summarize(schedule: Schedule, chunks: list[list[Choice]]) -> tuple[Choice, ...]:
+    """A frame's choices from each chunk's: per kind of pass, the chunks' common choice with
+    the first chunk's reason, or (where chunks chose differently) the majority and the count;
+    then compaction (the static choice, and the levels that moved)."""
+    out = []
+    for name in ("camera_packets", "reflection_packets", "shadow_packets"):
+        per = [ch for chunk in chunks for ch in chunk if ch.name == name]
+        if not per:  # no chunk got that far (nothing reflects before the first level ends)
+            out.append(schedule.decide(name, None) if name != "camera_packets" else None)
+            continue
+        packets = sum(ch.value for ch in per)
+        if packets in (0, len(per)):
+            out.append(per[0])
+        else:
+            why = f"packets in {packets} of {len(per)} chunks; the first chunk: {per[0].why}"
+            out.append(Choice(name, 2 * packets >= len(per), why))
+    moved = [ch for chunk in chunks for ch in chunk if ch.name == "compaction"]
+    why = schedule.compact_why
+    if schedule.compact:
+        why += f"; moved in {len(moved)} of {len(chunks)} chunks"
+        why += f" (the first: {moved[0].why})" if moved else ""
+    out.append(Choice("compaction", schedule.compact, why))
+    return tuple(ch for ch in out if ch is not None)
+
+
+def describe(choices: tuple[Choice, ...]) -> str:
+    """The choices, one line each (``jaxrt render --verbose``)."""
+    return "\n".join(f"{c.name} = {c.value}: {c.why}" for c in choices)

@@ -13,12 +13,14 @@ from __future__ import annotations
 from concurrent.futures import Future
 from typing import NamedTuple
 
+import jax
 from jax.stages import Compiled
 
 from ..traverse import Rays
-from ._state import KIND_SPEC, SPLIT3, Frame, Zeros, next_level
+from ._state import KIND_SPEC, PACKET, SPLIT3, Frame, Zeros, next_level
 from .compile import finish, prior_like, program_for
 from .integrator import composite_program, light_program, shade_program, shadow_program
+from .probes import PROBE_EVERY, coherence_program, sample_program
 from .programs import (
     compact_program,
     hit_program,
@@ -79,11 +81,24 @@ class CompactStage(NamedTuple):
     merge_kind: Compiled
 
 
-class Programs(NamedTuple):
-    """Every compiled program of a render."""
+class Probes(NamedTuple):
+    """The scheduler's probes (:mod:`.probes`): a sample of a pass's rays, for rays with an
+    origin per packet (camera and shadow rays in packets) and per ray; the measure of a
+    sample of camera rays, and of a level's hits (None: not needed)."""
 
-    primary: Compiled
-    camera: TracePass
+    sample_shared: Compiled | None
+    sample_own: Compiled | None
+    camera: Compiled | None
+    hits: Compiled | None
+
+
+class Programs(NamedTuple):
+    """Every compiled program of a render: per packet width the camera rays and their pass,
+    the scheduler's probes, and the stages."""
+
+    primary: dict[int, Compiled]
+    camera: dict[int, TracePass]
+    probes: Probes
     full: Stage
     compact: CompactStage | None
 
@@ -177,11 +192,39 @@ def _shaded(q: _Queue, bounce, hits, zeros: Zeros):
 
 
 def _level_widths(schedule: Schedule, setup: Setup, compacts: bool) -> tuple[tuple, tuple]:
-    """The packet widths of the full chunk's reflected and shadow passes, in order of use."""
-    reflected = [schedule.reflection_width_from(k, compacts) for k in range(setup.depth)]
-    shadows = setup.shadows and setup.num_lights
-    shadow = [schedule.shadow_width_at(k, compacts) for k in range(setup.depth + 1)] * shadows
-    return tuple(dict.fromkeys(reflected)), tuple(dict.fromkeys(shadow))
+    """The packet widths of the full chunk's reflected and shadow passes, in order of use:
+    the camera hits' take those their mode allows, deeper levels the same where the render
+    compacts and one by one where it does not."""
+    out = []
+    for mode, levels in ((schedule.reflection, setup.depth), (schedule.shadow, setup.depth + 1)):
+        first = schedule.widths(mode)
+        deeper = first if compacts else (1,)
+        out.append(tuple(dict.fromkeys(first + deeper * (levels > 1))) if levels else ())
+    if not (setup.shadows and setup.num_lights):
+        out[1] = ()
+    return out[0], out[1]
+
+
+def _probes(q: _Queue, schedule: Schedule, made: dict, hits, bounce) -> Probes:
+    """Queue the probes the schedule's run-time choices need: ``made`` holds the camera
+    rays (shapes) per packet width."""
+    n = q.setup.n_dev
+    shared = own = camera = measure = None
+    args = (hits.prim, bounce.active, bounce.d)
+    like = (made[PACKET] if PACKET in made else made[1])[0]
+    own_rays = Rays(*(like.dx for _ in Rays._fields))
+    d = like.dx
+    one = jax.ShapeDtypeStruct((d.shape[0], 1), d.dtype, sharding=d.sharding)
+    shared_rays = made[PACKET][0] if PACKET in made else like._replace(ox=one, oy=one, oz=one)
+    if schedule.camera.width is None:
+        camera, _ = program_for(coherence_program(PROBE_EVERY, n), *args)
+    if None in (schedule.camera.width, schedule.reflection.width, schedule.shadow.width):
+        own, _ = program_for(sample_program(n), own_rays)
+    if None in (schedule.camera.width, schedule.shadow.width):
+        shared, _ = program_for(sample_program(n), shared_rays)
+    if None in (schedule.reflection.width, schedule.shadow.width):
+        measure, _ = program_for(coherence_program(1, n), *args)
+    return Probes(shared, own, camera, measure)
 
 
 def compile_programs(setup: Setup, schedule: Schedule) -> Programs:
@@ -190,18 +233,23 @@ def compile_programs(setup: Setup, schedule: Schedule) -> Programs:
     q, s = _Queue(setup, schedule), setup
     n = s.n_dev
     compacts = s.compact_zeros is not None and s.depth >= 1
-    primary, (rays, bounce) = program_for(
-        primary_program(schedule.camera_width == 1, n), s.frame.view, s.chunk
-    )
+    camera_widths = schedule.widths(schedule.camera)
+    primary, made = {}, {}
+    for w in camera_widths[::-1]:  # one by one first: the probe's rays
+        primary[w], made[w] = program_for(primary_program(w == 1, n), s.frame.view, s.chunk)
+    rays, bounce = made[camera_widths[0]]
     widths = _level_widths(schedule, setup, compacts)
-    if schedule.camera_width != 1 and 1 in (*widths[0], *widths[1]):
+    if camera_widths == (PACKET,) and 1 in (*widths[0], *widths[1]):
         # The traversal of rays one by one first: the two largest compiles start together.
         q.tracer(1, Rays(*(rays.dx for _ in Rays._fields)), s.zeros)
-    camera, hits = q.tracer(schedule.camera_width, rays, s.zeros)
+    camera = {}
+    for w in camera_widths[::-1]:
+        camera[w], hits = q.tracer(w, made[w][0], s.zeros)
+    probes = _probes(q, schedule, made, hits, bounce)
     shaded, next_bounce, _ = _shaded(q, bounce, hits, s.zeros)
     full = _level_stage(q, shaded, widths, s.zeros)
     compact = _compact_stage(q, next_bounce) if compacts else None
-    pending = Programs(primary, camera, full, compact)
+    pending = Programs(primary, camera, probes, full, compact)
     return _resolve(pending)
 
 

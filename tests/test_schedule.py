@@ -1,0 +1,209 @@
+"""The scheduler: options checked by name, each pass's packet width chosen from what its rays
+measure (with the thresholds moved to force each side), the measures themselves on tiles whose
+answers are known, and the choices reported with their reasons."""
+
+import numpy as np
+import pytest
+
+import jaxrt
+from jaxrt import Materials, Scene, SceneError
+from jaxrt.renderer import schedule
+from jaxrt.renderer.probes import Coherence, coherence_program
+from jaxrt.renderer.schedule import Choice, describe, summarize
+
+SIZE = 48  # 6 x 6 tiles
+
+
+def _quad(z, half):
+    a, b, c, d = [-half, -half, z], [half, -half, z], [half, half, z], [-half, half, z]
+    return [[a, b, c], [a, c, d]]
+
+
+@pytest.fixture(scope="module")
+def mirror_floor():
+    """A mirror floor under a ball, two lights: camera, reflected and shadow rays all."""
+    mats = Materials.concat(
+        [Materials.single((1, 1, 1), kd=0.3, ks=0.6), Materials.single((1, 0.5, 0.2), kd=0.9)]
+    )
+    return Scene.build(
+        triangles=_quad(0.0, 10),
+        spheres=[[0, 0, 1, 1]],
+        sphere_material=[1],
+        materials=mats,
+        lights=[[0, -4, 10], [6, 0, 5]],
+        camera=jaxrt.Camera(
+            eye=[0, -6, 4], at=[0, 0, 0.5], up=(0, 0, 1), fov=50.0, width=SIZE, height=SIZE
+        ),
+    )
+
+
+def test_a_misspelt_option_is_refused_with_the_closest_name(mirror_floor):
+    with pytest.raises(SceneError, match="did you mean 'camera_packets'"):
+        jaxrt.prepare_render(mirror_floor, camera_packet=True)
+    with pytest.raises(SceneError, match="unknown render option 'colour'"):
+        jaxrt.render(mirror_floor, colour=1)
+    with pytest.raises(SceneError, match="shadow_packets must be True, False or None"):
+        jaxrt.prepare_render(mirror_floor, shadow_packets="yes")
+    with pytest.raises(SceneError, match="slots must be a positive integer"):
+        jaxrt.prepare_render(mirror_floor, slots=0)
+
+
+def test_an_options_object_and_changes_by_name_combine(mirror_floor):
+    opts = jaxrt.RenderOptions(width=16, height=8, max_depth=1, progress=False)
+    job = jaxrt.prepare_render(mirror_floor, opts, max_depth=2)
+    assert (job.width, job.height, job.options.max_depth) == (16, 8, 2)
+    assert opts.max_depth == 1  # the caller's options are left alone
+    with pytest.raises(SceneError, match="options must be a RenderOptions"):
+        jaxrt.prepare_render(mirror_floor, {"width": 16})
+
+
+def test_below_the_packet_size_every_pass_goes_one_by_one_without_a_probe(mirror_floor):
+    job = jaxrt.prepare_render(mirror_floor, progress=False)
+    s = job.schedule
+    assert s.camera.width == s.reflection.width == s.shadow.width == 1
+    result = job.run()
+    assert set(job._programs.probes) == {None}
+    assert set(job._programs.camera) == {1}
+    chosen = {c.name: c for c in result.schedule}
+    assert not any(c.value for c in result.schedule)
+    assert "packets from 262144 pixels" in chosen["camera_packets"].why
+    assert len(describe(result.schedule).splitlines()) == 4
+
+
+def _render(scene, monkeypatch, faster=None):
+    """A default render, big enough for packets; ``faster``: the width whose probes are made
+    to read faster (None: the probes' own timings)."""
+    from jaxrt.renderer import levels
+
+    monkeypatch.setattr(schedule, "CAMERA_PACKETS_FROM", SIZE * SIZE)
+    if faster is not None:
+        timed = levels._timed
+
+        def fake(fn, *args):
+            _, out = timed(fn, *args)
+            return (1.0 if fn.width == faster else 2.0), out
+
+        monkeypatch.setattr(levels, "_timed", fake)
+    return jaxrt.render(scene, accel="kd", stats=True, progress=False)
+
+
+def _fixed(scene, **options):
+    return jaxrt.render(scene, accel="kd", stats=True, progress=False, **options)
+
+
+def _same(a, b):
+    """Two renders' pictures and statistics, bit for bit."""
+    np.testing.assert_array_equal(a.image, b.image)
+    kinds = (a.stats.primary, *a.stats.reflections, *a.stats.shadow_per_light)
+    others = (b.stats.primary, *b.stats.reflections, *b.stats.shadow_per_light)
+    for got, want in zip(kinds, others, strict=True):
+        assert got.packets == want.packets
+        for x, y in zip(got.counters, want.counters, strict=True):
+            np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize("faster", [64, 1])
+def test_each_pass_takes_the_way_its_probe_found_faster(mirror_floor, monkeypatch, faster):
+    """Camera rays, the camera hits' reflected rays and their shadow rays are each traced both
+    ways on a sample of tiles; the faster way traces the pass, and the picture and statistics
+    are those of the same options fixed by hand."""
+    result = _render(mirror_floor, monkeypatch, faster)
+    chosen = {c.name: c for c in result.schedule}
+    for name in ("camera_packets", "reflection_packets", "shadow_packets"):
+        assert chosen[name].value == (faster == 64)
+        assert "packets 1000.0 ms" in chosen[name].why or "packets 2000.0 ms" in chosen[name].why
+    assert "neighbouring rays hit different primitives" in chosen["camera_packets"].why
+    packets = faster == 64
+    fixed = dict(camera_packets=packets, reflection_packets=packets, shadow_packets=packets)
+    _same(result, _fixed(mirror_floor, **fixed))
+
+
+def test_probes_time_real_work(mirror_floor, monkeypatch):
+    result = _render(mirror_floor, monkeypatch)
+    for choice in result.schedule[:3]:
+        assert "ms, one by one" in choice.why
+    probes = [c for c in result.schedule if c.name == "camera_packets"]
+    assert probes and probes[0].why.startswith("on 1/16 of the tiles, packets ")
+
+
+def test_fixed_options_run_no_probe(mirror_floor, monkeypatch):
+    monkeypatch.setattr(schedule, "CAMERA_PACKETS_FROM", SIZE * SIZE)
+    kw = dict(camera_packets=True, reflection_packets=False, shadow_packets=True)
+    job = jaxrt.prepare_render(mirror_floor, progress=False, **kw)
+    result = job.run()
+    assert set(job._programs.probes) == {None}
+    assert {c.name: (c.value, c.why) for c in result.schedule if c.name != "compaction"} == {
+        "camera_packets": (True, "given"),
+        "reflection_packets": (False, "given"),
+        "shadow_packets": (True, "given"),
+    }
+
+
+def _measure(prim, mask, d, every=1):
+    """The coherence program on a (P, 64) chunk split over the devices."""
+    from jaxrt import devices
+
+    n = devices.count()
+    rows = prim.shape[0]
+    reps = -(-n // rows) if rows < n else 1
+    prim, mask = np.tile(prim, (reps, 1)), np.tile(mask, (reps, 1))
+    d = tuple(np.tile(a, (reps, 1)) for a in d)
+    pad = (-prim.shape[0]) % n
+    if pad:
+        prim = np.concatenate([prim, np.full((pad, 64), -1, np.int32)])
+        mask = np.concatenate([mask, np.zeros((pad, 64), bool)])
+        d = tuple(np.concatenate([a, np.zeros((pad, 64), np.float32)]) for a in d)
+    args = devices.split((prim.astype(np.int32), mask, tuple(a.astype(np.float32) for a in d)))
+    got = Coherence.of(coherence_program(every, n)(*args))
+    return got, reps
+
+
+def test_coherence_of_tiles_with_known_answers():
+    x, y = np.meshgrid(np.arange(8), np.arange(8))
+    x, y = x.reshape(-1), y.reshape(-1)
+    one = np.full(64, 5)
+    checker = (x + y) % 2
+    halves = (x >= 4).astype(int) + 1
+    prim = np.stack([one, checker, halves, one])
+    mask = np.ones((4, 64), bool)
+    mask[3] = False  # a tile with no ray: not measured
+    up = (np.zeros((4, 64)), np.zeros((4, 64)), np.ones((4, 64)))
+    got, reps = _measure(prim, mask, up)
+    assert got.tiles == 3 * reps and got.rays == 3 * 64 * reps
+    # one primitive: 0; a checkerboard: every pair differs; halves: 8 of 112 pairs
+    np.testing.assert_allclose(got.edge_share, (0 + 1 + 8 / 112) / 3, rtol=1e-6)
+    assert got.spread == pytest.approx(0.0, abs=1e-6)
+    # Half the rays along x, half along y: |mean direction| = 1 / sqrt(2).
+    fan = (
+        np.tile((x < 4).astype(float), (4, 1)),
+        np.tile((x >= 4).astype(float), (4, 1)),
+        np.zeros((4, 64)),
+    )
+    got, _ = _measure(prim, mask, fan)
+    assert got.spread == pytest.approx(1 - 2**-0.5, rel=1e-5)
+    # A miss beside a hit counts as a different primitive.
+    prim[0, x >= 4] = -1
+    got, _ = _measure(prim[:1], mask[:1], up)
+    assert got.edge_share == pytest.approx(8 / 112)
+
+
+def test_a_frame_of_several_chunks_reports_each_choice_once():
+    given = Choice("camera_packets", True, "given")
+    chunks = [
+        [given, Choice("reflection_packets", False, "a"), Choice("shadow_packets", True, "b")],
+        [
+            given,
+            Choice("reflection_packets", True, "c"),
+            Choice("shadow_packets", True, "d"),
+            Choice("compaction", True, "level 2"),
+        ],
+    ]
+    s = schedule.Schedule(
+        schedule.Mode(64, "given"), schedule.Mode(None, ""), schedule.Mode(None, ""), True, "k"
+    )
+    out = {c.name: c for c in summarize(s, chunks)}
+    assert out["camera_packets"] == given
+    assert out["shadow_packets"] == Choice("shadow_packets", True, "b")
+    assert out["reflection_packets"].value  # one of two: the tie goes to packets
+    assert "packets in 1 of 2 chunks" in out["reflection_packets"].why
+    assert "moved in 1 of 2 chunks" in out["compaction"].why
