@@ -27,6 +27,7 @@ import time
 import numpy as np
 
 from benchmarks.common import (
+    enable_persistent_cache,
     get_scene,
     header_lines,
     machine_info,
@@ -251,9 +252,11 @@ def option_sets(scene, max_depth: int) -> list[dict]:
 
 
 def _label(kw) -> str:
+    """An option set as four letters: C camera, R reflection, S shadow packets, K compaction
+    (``-``: off)."""
     if kw is None:
         return "defaults"
-    return "".join("CRSK"[i] if kw[o] else "-" for i, o in enumerate(OPTIONS))
+    return "".join("CRSK"[i] if kw.get(o) else "-" for i, o in enumerate(OPTIONS))
 
 
 def measure(name: str, size: int, rounds: int, max_depth: int = 3) -> dict:
@@ -295,7 +298,9 @@ def measure(name: str, size: int, rounds: int, max_depth: int = 3) -> dict:
 def _table(results: list[dict]) -> str:
     rows = []
     for r in results:
-        chose = "; ".join(f"{c['name']}={c['value']}" for c in r["schedule"])
+        chose = _label(
+            {c["name"].replace("compaction", "compaction"): c["value"] for c in r["schedule"]}
+        )
         rows.append(
             [
                 r["scene"],
@@ -326,7 +331,12 @@ def main(argv=None) -> int:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--quick", action="store_true", help="64x64, two scenes, one round")
     p.add_argument("--out", default=None, help="write defaults.md and defaults.json here")
+    p.add_argument(
+        "--cache-dir", default=None, help="a persistent compile cache (reruns compile less)"
+    )
     args = p.parse_args(argv)
+    if args.cache_dir:
+        enable_persistent_cache(args.cache_dir)
     names = args.scenes.split(",")
     if args.quick:
         args.size, args.rounds, names = 64, 1, ["sparse", "few_spheres"]

@@ -197,3 +197,18 @@ def test_ab_fresh_processes(tmp_path):
     assert set(sides) == {"before", "after"} and all(len(v) == 2 for v in sides.values())
     for v in sides.values():
         assert all(_positive(r["compile"]) and _positive(r["execute"][0]) for r in v)
+
+
+def test_defaults_quick(tmp_path, cache_dir):
+    """benchmarks.defaults: every fixed option set of each scene is timed beside the defaults,
+    and the table names the fastest and what the defaults chose."""
+    _run("benchmarks.defaults", tmp_path, cache_dir)
+    data = json.loads((tmp_path / "defaults.json").read_text())
+    assert [r["scene"] for r in data["results"]] == ["sparse", "few_spheres"]
+    for r in data["results"]:
+        assert r["labels"][0] == "defaults" and len(r["labels"]) == len(set(r["labels"]))
+        assert len(r["labels"]) == 1 + 16  # both scenes reflect: every combination differs
+        assert all(_positive(t) for times in r["times"] for t in times)
+        assert r["ratio"] == pytest.approx(r["medians"][0] / min(r["medians"][1:]))
+        assert {c["name"] for c in r["schedule"]} >= {"camera_packets", "compaction"}
+    assert "| sparse |" in (tmp_path / "defaults.md").read_text()
