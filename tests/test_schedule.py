@@ -9,7 +9,7 @@ import jaxrt
 from jaxrt import Materials, Scene, SceneError
 from jaxrt.renderer import schedule
 from jaxrt.renderer.probes import Coherence, coherence_program
-from jaxrt.renderer.schedule import Choice, describe, summarize
+from jaxrt.renderer.schedule import Choice, describe, fixed_options, summarize
 
 SIZE = 48  # 6 x 6 tiles
 
@@ -207,3 +207,17 @@ def test_a_frame_of_several_chunks_reports_each_choice_once():
     assert out["reflection_packets"].value  # one of two: the tie goes to packets
     assert "packets in 1 of 2 chunks" in out["reflection_packets"].why
     assert "moved in 1 of 2 chunks" in out["compaction"].why
+
+
+def test_the_chosen_options_render_the_same_frame_again(mirror_floor, monkeypatch):
+    first = _render(mirror_floor, monkeypatch, 64)
+    options = fixed_options(first.schedule)
+    assert options == {
+        "camera_packets": True,
+        "reflection_packets": True,
+        "shadow_packets": True,
+        "compaction": True,  # compiled from CAMERA_PACKETS_FROM on, the floor reflecting
+    }
+    again = jaxrt.render(mirror_floor, accel="kd", stats=True, progress=False, **options)
+    _same(first, again)
+    assert all(c.why == "given" for c in again.schedule[:3])

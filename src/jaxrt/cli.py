@@ -340,6 +340,7 @@ def _stats(args) -> int:
 
     from .errors import SceneError
     from .renderer import render
+    from .renderer.schedule import fixed_options
     from .stats import PER_RAY
     from .tree_profile import depth_profile, format_depth_profiles
 
@@ -355,6 +356,7 @@ def _stats(args) -> int:
     from .accel import build
 
     results, trees, report = {}, {}, {"scene": scene.name, "size": [width, height]}
+    chosen = {}  # the first tree's schedule, kept for the next: both trees traced alike
     for accel in accels:
         tree = build(scene, accel)
         r = render(
@@ -365,7 +367,9 @@ def _stats(args) -> int:
             max_depth=args.depth,
             stats=True,
             progress=args.progress,
+            **chosen,
         )
+        chosen = chosen or fixed_options(r.schedule)
         results[accel], trees[accel] = r, tree
         report[accel] = {
             "tree": tree.stats.as_dict(),

@@ -61,7 +61,7 @@ BINNED_BLOCK = 131072
 #:   number of objects"). Left to the SAH (1), splits of such nodes made 4 % of the
 #:   sphereflake's nodes, and the exact sweep that chose them cost more than they save with
 #:   rays one by one (the measurements, and those of 6 and 8, which build faster but trace
-#:   more iterations: ``docs/performance-notes-misc.md``, ``KD_DEFAULTS min_prims``).
+#:   more iterations: ``docs/performance.md``, "The KD builder").
 #: * ``bins=32``: min-max bins per axis for large nodes; a node with N references gets
 #:   ``clip(N // 2, 4, bins)`` bins (the binned work scales with nodes x bins; full 32 bins
 #:   everywhere cost about 3x the time on the sphereflake for the same SAH cost).

@@ -228,3 +228,17 @@ def summarize(schedule: Schedule, chunks: list[list[Choice]]) -> tuple[Choice, .
 def describe(choices: tuple[Choice, ...]) -> str:
     """The choices, one line each (``jaxrt render --verbose``)."""
     return "\n".join(f"{c.name} = {c.value}: {c.why}" for c in choices)
+
+
+def fixed_options(choices: tuple[Choice, ...]) -> dict[str, bool]:
+    """The options that trace a render again as ``choices`` (a ``RenderResult.schedule``)
+    say, with no probe: the same picture and statistics, where every chunk chose alike.
+
+    Example:
+        >>> import jaxrt
+        >>> scene = jaxrt.Scene.build(spheres=[[0, 0, 0, 1]], lights=[[5, 5, 5]])
+        >>> first = jaxrt.render(scene, width=16, height=16)
+        >>> fixed_options(first.schedule)["camera_packets"]
+        False
+    """
+    return {c.name: c.value for c in choices}
