@@ -35,10 +35,10 @@ def program(body, in_specs, out_specs, *, shading=True):
 
 
 #: XLA-CPU compiler options for the shading programs: XLA's older kernel emitter compiles a
-#: kernel in about a third of the time of its newer one (15 ms of CPU per kernel, whatever its
-#: size), and the shading programs have ~70 kernels that each run once or a few times per
-#: level; it made the tree's frame compile 0.6 s shorter and its execute no slower. The
-#: traversal keeps the newer emitter: its loop runs 1.7x slower with the older one.
+#: kernel in about a third of the time of its newer one, and the shading programs have many
+#: kernels that each run once or a few times per level, so their compile shrinks and their run
+#: does not grow. The traversal keeps the newer emitter: its loop runs much slower with the
+#: older one (docs/performance.md, "Compile time").
 SHADING_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 _SHADING: set = set()
 _OUT_SPECS: dict = {}  # each program's out_specs (the split of its outputs)

@@ -62,7 +62,7 @@ class PreparedRender:
             local_chunk(c, self._process, self._processes, self._n_dev) for c in self._plan
         ]
         # Host arrays go to the devices with device_put (jnp.asarray would compile a small
-        # program for every new shape, a third of a second per render).
+        # program for every new shape).
         self._chunks = [devices.split(c) for c in self._host_chunks]
         self._frame = devices.replicate(_frame(scene, accel, options))
         self._programs = None

@@ -44,9 +44,9 @@ def trace_program(
     False leaves the per-ray counters out of the loop (a render without statistics).
 
     ``any_hit`` None takes closest-hit or any-hit from the ``any_hit`` argument at run time (one
-    executable for reflected and shadow rays; measured at 1-2 % slower per ray than a loop
-    specialised for one or the other); True or False specialises the loop (packets: a run-time
-    choice cost 15 % on camera rays) and ignores the argument. Traced one by one, the rays
+    executable for reflected and shadow rays, barely slower per ray than a loop specialised for
+    one or the other); True or False specialises the loop (packets, where a run-time choice
+    costs more) and ignores the argument. Traced one by one, the rays
     also take the leaf each starts in (``start``: :func:`locate_program`, or -1 for the root)
     after ``any_hit``."""
 
@@ -87,8 +87,8 @@ def locate_program(n_devices: int):
     def body(tree, origin):
         return locate(tree, *origin)
 
-    # XLA's newer kernel emitter (as the traversal): a descent 15 % faster (balls 0.175 ->
-    # 0.145 s a frame), a small compile either way.
+    # XLA's newer kernel emitter (as the traversal): a faster descent, a small compile either
+    # way.
     return program(body, (REP, (SPLIT,) * 3), SPLIT, shading=False)
 
 
@@ -100,12 +100,11 @@ def outside_program(config: TraceConfig, n_devices: int):
 
     def body(tree, rows, rays):
         cut, prior = outside_pass(tree, rows, rays, config)
-        # Only the new far ends: the other fields are the rays' own (a copy of each cost the
-        # sphereflake's frame ~0.1 s).
+        # Only the new far ends: the other fields are the rays' own (no copy of each).
         return cut.tmax, prior
 
-    # XLA's newer kernel emitter (as the traversal): the test runs in half the time (the
-    # sphereflake's frame: 0.22 -> 0.12 s over its 12 shadow passes), a small compile.
+    # XLA's newer kernel emitter (as the traversal): the test runs in half the time, for a
+    # small compile.
     return program(body, (REP, REP, RAYS_SPEC), (SPLIT, (SPLIT, SPLIT)), shading=False)
 
 
