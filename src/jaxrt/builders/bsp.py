@@ -38,10 +38,8 @@ __all__ = ["build_bsp", "BSP_DEFAULTS"]
 #:   2 references per primitive is not split. Without it the depth limit alone explodes on the
 #:   sphereflake (33 levels: 46 M nodes, 103 references per sphere, 9 GB), because
 #:   midpoint planes keep cutting through spheres; the budget stops it where duplication takes
-#:   over. Measured (2026-12-12, 256x256 renders with the BSP, noisy machine): sphereflake budget 2:
-#:   depth 29, 277 k nodes, SAH 153, render 6.9 s; budget 3: depth 31, 668 k nodes, SAH 150,
-#:   8.0 s; the old depth-26 rule: 71 k nodes, SAH 175, 9.8 s. Tree: budget 2: depth 28, SAH
-#:   120, 9.2 s; budget 3: depth 30, 8.7 s; old depth 24: SAH 135, 18.9 s.
+#:   over; a budget of 3 goes two levels deeper for more than twice the nodes and no faster
+#:   renders (docs/performance.md, "The BSP builder").
 #: * ``max_no_progress=1``: a split that does not reduce the larger child's count below the
 #:   node's count in *both* children (every reference straddles: coincident primitives, or a
 #:   cell inside one big primitive) is "no progress"; a node whose path holds more than this

@@ -75,9 +75,9 @@ def shadow_program(per_ray: bool, n_devices: int):
     """Shadow rays between light ``i`` and the points that it faces: (lights, point, i) ->
     rays, any hit before the far end counting. Traced per ray, a ray starts at the point (its
     origin pushed off the surface) and ends at the light: an occluder near the point is met
-    first (fewer loop iterations than from the light); the layout of reflected rays, so that one traversal
-    executable serves both. In packets, from the light (one origin per packet, as camera
-    rays) to the point, stopping just short of it."""
+    first (fewer loop iterations than from the light); the layout of reflected rays, so that
+    one traversal executable serves both. In packets, from the light (one origin per packet,
+    as camera rays) to the point, stopping just short of it."""
 
     def body(lights: LightTable, point: ShadingPoint, i):
         lp, lc = lights.position[:, i], lights.color[:, i]
