@@ -8,11 +8,14 @@ the default options and with every fixed combination of ``camera_packets``,
 way, e.g. reflection packets in a scene with no mirror, are rendered once). KD, depth 3,
 shadows, compile excluded: each option set is compiled once, then timed in ``--rounds``
 interleaved rounds in a rotating order (the machine's speed drifts), and its median execute
-time is compared with the fastest fixed combination's. The table also gives what the scheduler
-measured and chose on each scene (``result.schedule``).
+time is compared with the fastest fixed combination's. With ``--total``, each round compiles
+every option set afresh (from the persistent cache that the first compile filled) and times
+compile plus execute, what a user's render of a small image costs. The table also gives
+what the scheduler chose on each scene (``result.schedule``).
 
     python -m benchmarks.defaults                        # 1024x1024, every scene
     python -m benchmarks.defaults --size 256 --scenes shell,room --rounds 5
+    python -m benchmarks.defaults --size 256 --total --cache-dir DIR   # compile + execute
     python -m benchmarks.defaults --quick                # 64x64, two small scenes (a smoke test)
 
 A benchmark measures; it never passes or fails on a time.
@@ -259,25 +262,55 @@ def _label(kw) -> str:
     return "".join("CRSK"[i] if kw.get(o) else "-" for i, o in enumerate(OPTIONS))
 
 
-def measure(name: str, size: int, rounds: int, max_depth: int = 3) -> dict:
-    """One scene: every option set compiled once, then ``rounds`` interleaved timed rounds."""
+def forget_compiled() -> None:
+    """Drop every program this process compiled (jaxrt's and JAX's caches), so that the next
+    render traces, lowers and compiles again, as a fresh process would: with the persistent
+    cache on, its compiles load from the cache."""
+    import jax
+
+    from jaxrt.renderer import compile as compiling
+    from jaxrt.renderer import integrator, probes, programs
+
+    compiling.COMPILED.clear()
+    for module in (programs, integrator, probes):
+        for name in dir(module):
+            if name.endswith("_program"):
+                getattr(module, name).cache_clear()
+    jax.clear_caches()
+
+
+def measure(name: str, size: int, rounds: int, max_depth: int = 3, total: bool = False) -> dict:
+    """One scene: every option set compiled once, then ``rounds`` interleaved timed rounds of
+    each one's execute time (``total``: its compile from the warm persistent cache plus its
+    execute, every program compiled afresh each round)."""
     import jaxrt
 
     scene = make_scene(name)
     acc = jaxrt.build(scene, "kd")
     sets = [None, *option_sets(scene, max_depth)]
     base = dict(accel=acc, width=size, height=size, max_depth=max_depth, progress=False)
-    jobs = [jaxrt.prepare_render(scene, **base, **(kw or {})) for kw in sets]
-    compile_s = [job.compile() for job in jobs]
+
+    def job(i):
+        return jaxrt.prepare_render(scene, **base, **(sets[i] or {}))
+
+    jobs = [job(i) for i in range(len(sets))]
+    compile_s = [j.compile() for j in jobs]
     first = jobs[0].run()  # the defaults' schedule, and a warm-up of every program
-    for job in jobs[1:]:
-        job.run()
+    for j in jobs[1:]:
+        j.run()
     times = [[] for _ in jobs]
     for r in range(rounds):
         order = list(range(len(jobs)))
         shift = r % len(order)
         for i in order[shift:] + order[:shift]:
-            times[i].append(jobs[i].run().timings["execute"])
+            if not total:
+                times[i].append(jobs[i].run().timings["execute"])
+                continue
+            forget_compiled()
+            fresh = job(i)
+            fresh.compile()
+            t = fresh.run().timings
+            times[i].append(t["compile"] + t["execute"])
     medians = [median(t) for t in times]
     best = min(range(1, len(jobs)), key=lambda i: medians[i])
     return dict(
@@ -291,6 +324,7 @@ def measure(name: str, size: int, rounds: int, max_depth: int = 3) -> dict:
         medians=medians,
         best=_label(sets[best]),
         ratio=medians[0] / medians[best],
+        total=total,
         schedule=[c._asdict() for c in first.schedule],
     )
 
@@ -327,8 +361,13 @@ def _table(results: list[dict]) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--size", type=int, default=1024)
-    p.add_argument("--scenes", default=",".join(SCENES))
+    p.add_argument("--scenes", default=None, help=f"comma-separated, of {', '.join(SCENES)}")
     p.add_argument("--rounds", type=int, default=3)
+    p.add_argument(
+        "--total",
+        action="store_true",
+        help="time compile (from a warm persistent cache: give --cache-dir) plus execute",
+    )
     p.add_argument("--quick", action="store_true", help="64x64, two scenes, one round")
     p.add_argument("--out", default=None, help="write defaults.md and defaults.json here")
     p.add_argument(
@@ -337,9 +376,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.cache_dir:
         enable_persistent_cache(args.cache_dir)
-    names = args.scenes.split(",")
+    names = args.scenes.split(",") if args.scenes else list(SCENES)
     if args.quick:
-        args.size, args.rounds, names = 64, 1, ["sparse", "few_spheres"]
+        args.size, args.rounds = 64, 1
+        names = names if args.scenes else ["sparse", "few_spheres"]
     unknown = sorted(set(names) - set(SCENES))
     if unknown:
         p.error(f"unknown scenes {unknown}; choose from {', '.join(SCENES)}")
@@ -347,16 +387,21 @@ def main(argv=None) -> int:
     results = []
     for name in names:
         start = time.perf_counter()
-        results.append(measure(name, args.size, args.rounds))
+        results.append(measure(name, args.size, args.rounds, total=args.total))
         r = results[-1]
         print(
             f"{name}: defaults / fastest ({r['best']}) = {r['ratio']:.3f} "
             f"[{time.perf_counter() - start:.0f} s]",
             flush=True,
         )
+    what = (
+        "compile from the warm persistent cache plus execute"
+        if args.total
+        else "execute times; compile excluded"
+    )
     legend = (
         "Option sets: C camera, R reflection, S shadow packets, K compaction ('-': off). "
-        "Medians of each set's execute times over interleaved rounds; compile excluded."
+        f"Medians over interleaved rounds of each set's {what}."
     )
     text = "\n".join([*header_lines(info), "", legend, "", _table(results)])
     print(text)

@@ -212,3 +212,16 @@ def test_defaults_quick(tmp_path, cache_dir):
         assert r["ratio"] == pytest.approx(r["medians"][0] / min(r["medians"][1:]))
         assert {c["name"] for c in r["schedule"]} >= {"camera_packets", "compaction"}
     assert "| sparse |" in (tmp_path / "defaults.md").read_text()
+
+
+def test_defaults_total_quick(tmp_path, cache_dir):
+    """--total: every round compiles each option set afresh from the persistent cache."""
+    cmd = [sys.executable, "-m", "benchmarks.defaults", "--quick", "--total", "--scenes", "sparse"]
+    cmd += ["--out", str(tmp_path), "--cache-dir", cache_dir]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    data = json.loads((tmp_path / "defaults.json").read_text())
+    (r,) = data["results"]
+    assert r["total"] and r["scene"] == "sparse"
+    assert all(_positive(t) for times in r["times"] for t in times)
+    assert "compile from the warm persistent cache" in (tmp_path / "defaults.md").read_text()
