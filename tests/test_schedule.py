@@ -70,20 +70,15 @@ def test_below_the_packet_size_every_pass_goes_one_by_one_without_a_probe(mirror
     assert len(describe(result.schedule).splitlines()) == 4
 
 
-def _render(scene, monkeypatch, faster=None):
-    """A default render, big enough for packets; ``faster``: the width whose probes are made
-    to read faster (None: the probes' own timings)."""
-    from jaxrt.renderer import levels
+PACKETS = dict(CAMERA_EDGES=1.0, REFLECTION_EDGES=1.0, REFLECTION_SPREAD=1.0, SHADOW_EDGES=1.0)
+ONE_BY_ONE = {name: -1.0 for name in PACKETS}
 
+
+def _render(scene, monkeypatch, thresholds=None):
+    """A default render, big enough for packets, with the rules' thresholds set."""
     monkeypatch.setattr(schedule, "CAMERA_PACKETS_FROM", SIZE * SIZE)
-    if faster is not None:
-        timed = levels._timed
-
-        def fake(fn, *args):
-            _, out = timed(fn, *args)
-            return (1.0 if fn.width == faster else 2.0), out
-
-        monkeypatch.setattr(levels, "_timed", fake)
+    for name, value in (thresholds or {}).items():
+        monkeypatch.setattr(schedule, name, value)
     return jaxrt.render(scene, accel="kd", stats=True, progress=False)
 
 
@@ -91,39 +86,69 @@ def _fixed(scene, **options):
     return jaxrt.render(scene, accel="kd", stats=True, progress=False, **options)
 
 
-def _same(a, b):
-    """Two renders' pictures and statistics, bit for bit."""
-    np.testing.assert_array_equal(a.image, b.image)
+def _same(a, b, rows=None):
+    """Two renders' pictures and per-ray statistics, bit for bit (only the pixels ``rows``
+    marks, if given), and their rays and loop iterations per kind."""
+    keep = slice(None) if rows is None else rows
+    np.testing.assert_array_equal(a.image[keep], b.image[keep])
     kinds = (a.stats.primary, *a.stats.reflections, *a.stats.shadow_per_light)
     others = (b.stats.primary, *b.stats.reflections, *b.stats.shadow_per_light)
     for got, want in zip(kinds, others, strict=True):
-        assert got.packets == want.packets
+        if rows is None:
+            assert got.packets[:2] == want.packets[:2]
         for x, y in zip(got.counters, want.counters, strict=True):
-            np.testing.assert_array_equal(x, y)
+            np.testing.assert_array_equal(x[keep], y[keep])
 
 
-@pytest.mark.parametrize("faster", [64, 1])
-def test_each_pass_takes_the_way_its_probe_found_faster(mirror_floor, monkeypatch, faster):
-    """Camera rays, the camera hits' reflected rays and their shadow rays are each traced both
-    ways on a sample of tiles; the faster way traces the pass, and the picture and statistics
-    are those of the same options fixed by hand."""
-    result = _render(mirror_floor, monkeypatch, faster)
+def test_with_every_measure_under_its_threshold_every_pass_goes_in_packets(
+    mirror_floor, monkeypatch
+):
+    """Camera rays (measured on a sample of tiles traced first in packets, their hits kept),
+    the camera hits' reflected and shadow rays: all in packets, and the picture and
+    statistics those of the same options fixed by hand."""
+    result = _render(mirror_floor, monkeypatch, PACKETS)
     chosen = {c.name: c for c in result.schedule}
     for name in ("camera_packets", "reflection_packets", "shadow_packets"):
-        assert chosen[name].value == (faster == 64)
-        assert "packets 1000.0 ms" in chosen[name].why or "packets 2000.0 ms" in chosen[name].why
-    assert "neighbouring rays hit different primitives" in chosen["camera_packets"].why
-    packets = faster == 64
-    fixed = dict(camera_packets=packets, reflection_packets=packets, shadow_packets=packets)
+        assert chosen[name].value, chosen[name]
+        assert "neighbouring rays hit different primitives" in chosen[name].why
+    fixed = dict(camera_packets=True, reflection_packets=True, shadow_packets=True)
     _same(result, _fixed(mirror_floor, **fixed))
 
 
-def test_probes_time_real_work(mirror_floor, monkeypatch):
-    result = _render(mirror_floor, monkeypatch)
-    for choice in result.schedule[:3]:
-        assert "ms, one by one" in choice.why
-    probes = [c for c in result.schedule if c.name == "camera_packets"]
-    assert probes and probes[0].why.startswith("on 1/16 of the tiles, packets ")
+def _sampled_pixels(width, height):
+    """(H, W): the pixels of the camera probe's tiles (each device's rows 0, 16, 32...)."""
+    from jaxrt import devices
+    from jaxrt.renderer.chunks import local_chunk, pixel_rows, plan_chunks
+    from jaxrt.renderer.probes import PROBE_EVERY
+
+    n = devices.count()
+    (chunk,) = plan_chunks(width, height, 16384, n)
+    local = local_chunk(chunk, 0, 1, n)
+    row = pixel_rows([local], width, height) // 64  # each pixel's row of the chunk
+    per_device = local.shape[0] // n  # device d holds rows [d, d + 1) * per_device
+    return (row % per_device) % PROBE_EVERY == 0
+
+
+def test_over_the_thresholds_the_passes_go_one_by_one_but_the_camera_sample(
+    mirror_floor, monkeypatch
+):
+    """Over every threshold: reflected and shadow rays one by one, and the camera rays one by
+    one but for the sample's tiles, traced in packets to measure them. The picture is the
+    one-by-one render's, and so is every pixel's count outside the sample."""
+    result = _render(mirror_floor, monkeypatch, ONE_BY_ONE)
+    chosen = {c.name: c.value for c in result.schedule}
+    assert not any(chosen[k] for k in ("camera_packets", "reflection_packets", "shadow_packets"))
+    fixed = _fixed(
+        mirror_floor, camera_packets=False, reflection_packets=False, shadow_packets=False
+    )
+    np.testing.assert_allclose(result.image, fixed.image, atol=1e-6)
+    sample = _sampled_pixels(SIZE, SIZE)
+    assert 0 < sample.sum() < SIZE * SIZE / 8
+    _same(result, fixed, rows=~sample)
+    # The sample's tiles went in packets: one packet each instead of one per ray.
+    tiles = sample.sum() // 64
+    got, want = result.stats.primary.packets.packets, fixed.stats.primary.packets.packets
+    assert want - sample.sum() <= got - tiles < want
 
 
 def test_fixed_options_run_no_probe(mirror_floor, monkeypatch):
@@ -210,7 +235,7 @@ def test_a_frame_of_several_chunks_reports_each_choice_once():
 
 
 def test_the_chosen_options_render_the_same_frame_again(mirror_floor, monkeypatch):
-    first = _render(mirror_floor, monkeypatch, 64)
+    first = _render(mirror_floor, monkeypatch, PACKETS)
     options = fixed_options(first.schedule)
     assert options == {
         "camera_packets": True,

@@ -10,16 +10,14 @@ deeper level run over fewer lanes; their colour and statistics are added back at
 
 from __future__ import annotations
 
-import time
 from typing import NamedTuple
 
-import jax
 import numpy as np
 
 from ..traverse import Rays
 from ._state import PACKET, ChunkOut, Frame, Zeros, next_level
 from .probes import Coherence
-from .schedule import Choice, Probe, Schedule
+from .schedule import Choice, Schedule
 from .stages import Programs, Stage
 
 
@@ -57,8 +55,7 @@ def render_chunk(c: Chunks, chunk) -> tuple[ChunkOut, list, list]:
     pr, f, z = c.programs, c.frame, c.zeros
     closest = c.flags[0]
     choices = []
-    width, rays, bounce = _camera_rays(c, chunk, choices)
-    hits = pr.camera[width](f.tree, f.prims.rows, rays, closest, z.root)
+    width, bounce, hits = _camera_rays(c, chunk, choices)
     passes, traced = [hits.packets], []
     lights = [z.kind] * (len(c.light_ids) if c.shadows else 0)
     full = None  # the full chunk's colour and light statistics, once compact
@@ -71,9 +68,8 @@ def render_chunk(c: Chunks, chunk) -> tuple[ChunkOut, list, list]:
         point, nxt, kind, cast_ = stage.shade(f.surfaces, at.bounce, at.hits, prims)
         reflected, reflected_rays = next_level(point, nxt, at.zeros.far)
         traced.append(kind if at.lanes is None else _merge_kind(c, z.kind, kind, at.lanes))
-        probed = None
         if level == 0:
-            chosen, probed = _camera_hits_widths(c, at, point, nxt, reflected_rays, choices)
+            chosen = _camera_hits_widths(c, at, point, nxt, choices)
         in_full = at.lanes is None
         shadow_w = c.schedule.shadow_width_at(level, compacts, chosen[1]) if in_full else 1
         reflect_w = c.schedule.reflection_width_from(level, compacts, chosen[0]) if in_full else 1
@@ -82,7 +78,7 @@ def render_chunk(c: Chunks, chunk) -> tuple[ChunkOut, list, list]:
         from_points = (bool(lights) and shadow_w == 1) or (level < c.depth and reflect_w == 1)
         start = at.zeros.root
         if stage.locate is not None and from_points:
-            start = probed if probed is not None else stage.locate(f.tree, point.origin)
+            start = stage.locate(f.tree, point.origin)
         direct = _lights(c, at, point, start, shadow_w, lights, passes)
         color = stage.composite(f.sky, point, at.bounce, direct, color)
         if level == c.depth:
@@ -116,70 +112,46 @@ def render_chunk(c: Chunks, chunk) -> tuple[ChunkOut, list, list]:
     return ChunkOut(color, tuple(traced), tuple(lights)), passes, choices
 
 
-def _timed(fn, *args):
-    """``fn(*args)`` and the seconds it took, waited for (its inputs already were)."""
-    start = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    return time.perf_counter() - start, out
-
-
-def _probe(c: Chunks, passes: dict, rays: dict, flag, start):
-    """Trace a sample of a pass's rays (``rays``: per width, in that width's layout) with
-    each width's pass; (seconds with packets, one by one, the hits one by one)."""
-    f, p = c.frame, c.programs.probes
-    # Rays with an origin per packet (camera and shadow rays in packets) or per ray.
-    sampled = {
-        w: (p.sample_own if r.ox.shape[1] > 1 else p.sample_shared)(r) for w, r in rays.items()
-    }
-    jax.block_until_ready((sampled, start))  # time the probes alone
-    per_ray, hits = _timed(passes[1], f.tree, f.prims.rows, sampled[1], flag, start)
-    packets, _ = _timed(passes[PACKET], f.tree, f.prims.rows, sampled[PACKET], flag, start)
-    return packets, per_ray, hits
-
-
 def _camera_rays(c: Chunks, chunk, choices: list):
-    """The chunk's camera rays in the layout of the width chosen for them: fixed, or the
-    faster on a sample of their tiles (:func:`_probe`)."""
+    """The chunk's camera pass: (its width, the rays' bounce, their hits). Fixed, or the
+    sample's tiles traced first in packets, measured, and the rest traced the way the
+    measure chose (:mod:`.probes`; the sample's hits kept beside the rest's)."""
     pr, f = c.programs, c.frame
+    closest, root = c.flags[0], c.zeros.root
     mode = c.schedule.camera
     if mode.width is not None:
         choices.append(c.schedule.decide("camera_packets"))
-        return (mode.width, *pr.primary[mode.width](f.view, chunk))
-    made = {w: pr.primary[w](f.view, chunk) for w in (1, PACKET)}
-    rays = {w: made[w][0] for w in made}
-    packets, per_ray, hits = _probe(c, pr.camera, rays, c.flags[0], c.zeros.root)
-    bounce = made[1][1]
-    measured = Coherence.of(pr.probes.camera(hits.prim, bounce.active, bounce.d))
-    choices.append(c.schedule.decide("camera_packets", Probe(packets, per_ray, measured)))
+        rays, bounce = pr.primary[mode.width](f.view, chunk)
+        return mode.width, bounce, pr.camera[mode.width](f.tree, f.prims.rows, rays, closest, root)
+    p = pr.probes
+    rays, bounce = pr.primary[PACKET](f.view, chunk)
+    sample = pr.camera[PACKET](f.tree, f.prims.rows, p.sample_shared(rays), closest, root)
+    measured = Coherence.of(p.camera(sample.prim, bounce.active, bounce.d))
+    choices.append(c.schedule.decide("camera_packets", measured))
     width = PACKET if choices[-1].value else 1
-    return (width, *made[width])
+    if width != PACKET:
+        rays, bounce = pr.primary[width](f.view, chunk)
+    rest = (p.rest_shared if width == PACKET else p.rest_own)(rays)
+    hits = pr.camera[width](f.tree, f.prims.rows, rest, closest, root)
+    return width, bounce, p.select(sample, hits)
 
 
-def _camera_hits_widths(c: Chunks, at: _Level, point, nxt, reflected_rays, choices: list):
-    """The widths of the camera hits' reflected and shadow rays, fixed or the faster on a
-    sample of each (the shadow rays of the first light), and the leaves the points' rays
-    start in where a probe needed them (else None)."""
+def _camera_hits_widths(c: Chunks, at: _Level, point, nxt, choices: list) -> tuple[int, int]:
+    """The widths of the camera hits' reflected and shadow rays, fixed or from what the
+    hits measure (:mod:`.probes`): the reflected rays' directions, the directions from the
+    first light to the points."""
     s, f, stage = c.schedule, c.frame, at.stage
     probe = c.programs.probes.hits
-    start = None
-    if None in (s.reflection.width, s.shadow.width) and stage.locate is not None:
-        start = stage.locate(f.tree, point.origin)
-    begin = at.zeros.root if start is None else start
     reflection = shadow = None
     if s.reflection.width is None:
-        rays = {1: reflected_rays, PACKET: reflected_rays}
-        packets, per_ray, _ = _probe(c, stage.reflected, rays, c.flags[0], begin)
-        measured = Coherence.of(probe(at.hits.prim, nxt.active, nxt.d))
-        reflection = Probe(packets, per_ray, measured)
+        reflection = Coherence.of(probe(at.hits.prim, nxt.active, nxt.d))
     if s.shadow.width is None:
-        light = c.light_ids[0]
-        rays = {w: stage.shadow_rays[w](f.lights, point, light) for w in (1, PACKET)}
-        packets, per_ray, _ = _probe(c, stage.shadow, rays, c.flags[1], begin)
-        measured = Coherence.of(probe(at.hits.prim, point.hit, nxt.d))
-        shadow = Probe(packets, per_ray, measured)
+        towards = stage.shadow_rays[1](f.lights, point, c.light_ids[0])
+        d = (towards.dx, towards.dy, towards.dz)
+        shadow = Coherence.of(probe(at.hits.prim, point.hit, d))
     choices.append(s.decide("reflection_packets", reflection))
     choices.append(s.decide("shadow_packets", shadow))
-    return tuple(PACKET if ch.value else 1 for ch in choices[-2:]), start
+    return tuple(PACKET if ch.value else 1 for ch in choices[-2:])
 
 
 def _merge_kind(c: Chunks, full, compact, lanes):

@@ -3,9 +3,12 @@ hit different primitives, and how far the rays' directions spread.
 
 Both are properties of rays, not of a scene: a tile whose 64 rays hit one primitive walks the
 tree as one packet would, whatever the scene holds; a tile whose neighbouring rays hit
-different primitives (or some hit and some miss) makes a packet walk the union of their paths.
-The measures cost a few passes over a chunk's lanes (no sort, no gather), and come back to the
-host at the wait a level has anyway (or, for camera rays, after a probe of a sample of tiles).
+different primitives (or some hit and some miss) makes a packet walk the union of their paths,
+and rays that fan out (reflected off a curved surface, or shadow rays from one light towards
+points far apart in depth) part early. The measures cost a few passes over a chunk's lanes (no
+sort, no gather). A level's hits are measured at the wait the level has anyway; camera rays
+are measured on a sample of tiles traced first in packets, whose hits are kept
+(:func:`select_program` puts them beside the rest of the pass).
 """
 
 from __future__ import annotations
@@ -18,12 +21,12 @@ import numpy as np
 
 from ..camera import TILE
 from ..traverse import Rays
-from ._state import RAYS_SPEC, SPLIT
+from ._state import PASS_SPEC, RAYS_SPEC, SPLIT, Pass
 from .compile import program
 
 #: Camera rays are probed on one tile in this many (every device's rows ``0, N, 2N...``):
-#: enough tiles to measure (512 per device at 1024x1024), few enough that the probe costs a
-#: small share of the pass it decides.
+#: enough tiles to measure (512 per device at 1024x1024), few enough that the rest of the pass
+#: is traced the way the sample chose.
 PROBE_EVERY = 16
 
 
@@ -86,7 +89,9 @@ def coherence_program(every: int, n_devices: int):
         share = jnp.where(measured, differ / jnp.maximum(pairs, 1), 0.0)
         # How parallel each tile's rays run: the length of their mean direction.
         cast = mask.sum(1)
-        mean = [jnp.where(mask, a, 0.0).sum(1) / jnp.maximum(cast, 1) for a in d]
+        norm = jnp.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+        unit = [a / jnp.where(norm > 0, norm, 1.0) for a in d]
+        mean = [jnp.where(mask, a, 0.0).sum(1) / jnp.maximum(cast, 1) for a in unit]
         spread = 1.0 - jnp.sqrt(mean[0] ** 2 + mean[1] ** 2 + mean[2] ** 2)
         with_ray = cast > 0
         row = [
@@ -101,14 +106,39 @@ def coherence_program(every: int, n_devices: int):
     return program(body, (SPLIT, SPLIT, (SPLIT,) * 3), SPLIT)
 
 
+def _sampled(rows: int):
+    """(rows, 1): the rows of the sample, every :data:`PROBE_EVERY`-th of a device's share."""
+    return jnp.arange(rows)[:, None] % PROBE_EVERY == 0
+
+
 @functools.cache
-def sample_program(n_devices: int):
-    """Rays of every :data:`PROBE_EVERY`-th row of each device's share, the others not cast
-    (near end +inf): rays -> rays."""
+def sample_program(keep: bool, n_devices: int):
+    """Rays of the sample's rows only (``keep``), or of every row but those; the others not
+    cast (near end +inf): rays -> rays."""
 
     def body(rays: Rays):
-        rows = rays.tmin.shape[0]
-        keep = jnp.arange(rows)[:, None] % PROBE_EVERY == 0
-        return rays._replace(tmin=jnp.where(keep, rays.tmin, jnp.inf))
+        cast = _sampled(rays.tmin.shape[0])
+        return rays._replace(tmin=jnp.where(cast if keep else ~cast, rays.tmin, jnp.inf))
 
     return program(body, (RAYS_SPEC,), RAYS_SPEC)
+
+
+@functools.cache
+def select_program(n_devices: int):
+    """A pass's hits and counters from its sample's (the sample's rows) and the rest's (the
+    others); their packet counters added: (sample, rest) -> :class:`Pass`."""
+
+    def body(sample: Pass, rest: Pass):
+        rows = sample.t.shape[0]
+        pick = functools.partial(jnp.where, _sampled(rows))
+        stats = None
+        if sample.stats is not None:
+            stats = type(sample.stats)(*map(pick, sample.stats, rest.stats))
+        return Pass(
+            pick(sample.t, rest.t),
+            pick(sample.prim, rest.prim),
+            stats,
+            sample.packets + rest.packets,
+        )
+
+    return program(body, (PASS_SPEC, PASS_SPEC), PASS_SPEC)

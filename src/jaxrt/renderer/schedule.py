@@ -5,12 +5,12 @@ reflected rays). For each pass the scheduler picks how its rays are traced: in 8
 (one tree walk per tile, its rays tested together) or one by one (each ray its own walk, lanes
 refilled as rays finish), and whether sparse deep levels move to a compact chunk. A choice the
 caller fixed (``camera_packets=True`` ...) is kept. Otherwise, from
-:data:`CAMERA_PACKETS_FROM` pixels on, each chunk traces one tile in 16 of its camera rays
-both ways and keeps the faster, and so for the camera hits' reflected rays and (for the first
-light) shadow rays; deeper levels follow the camera hits' choice where they are dense (see
-:meth:`Schedule.shadow_width_at`). Which way wins depends on how the rays at hand run
-through the scene (how many primitives a tile's rays meet, how far their paths part), which
-no count of the scene foretells. What was chosen, and why, is ``result.schedule``
+:data:`CAMERA_PACKETS_FROM` pixels on, each chunk measures its rays (:mod:`.probes`): camera
+rays on one tile in 16, traced first in packets (their hits kept), then the camera hits'
+reflected rays and the first light's shadow rays (the choice serves every light). Packets
+where neighbouring rays hit the same primitive and run side by side (:func:`rule`);
+deeper levels follow the camera hits' choice while they are dense (see
+:meth:`Schedule.shadow_width_at`). What was chosen, and why, is ``result.schedule``
 (:class:`Choice` per kind of pass).
 
 The measurements behind each constant are in ``docs/performance.md``.
@@ -32,6 +32,36 @@ from .options import RenderOptions
 #: (a packet traversal is a compile of its own, about 2 s cold), and packets' gain is small on
 #: few pixels. From it on, each pass whose option is None is traced as its rays say.
 CAMERA_PACKETS_FROM = 512 * 512
+
+#: Camera rays go in packets where at most this share of neighbouring rays in the sampled
+#: tiles hit different primitives (a miss counting as one): a packet walks the union of its
+#: rays' paths and tests every ray on every leaf of it, which pays while the rays share
+#: their way and loses once a tile's rays part for many primitives.
+CAMERA_EDGES = 0.09
+
+#: The camera hits' reflected rays go in packets where at most this share of neighbouring
+#: reflecting hits lie on different primitives and their directions spread at most this much
+#: (``1 - |mean direction|`` per tile): off a flat or gently curved surface they run as the
+#: camera rays do; off small spheres they fan out.
+REFLECTION_EDGES = 0.05
+REFLECTION_SPREAD = 0.08
+
+#: The camera hits' shadow rays go in packets (from the light, sharing its origin) where at
+#: most this share of neighbouring hits lie on different primitives: points side by side on
+#: one surface send rays that run together to the light. (The spread of the directions from
+#: the light is measured and reported but decides nothing: it was tiny on every scene
+#: measured, those where packets won and those where they lost.)
+SHADOW_EDGES = 0.03
+
+
+def rule(name: str) -> tuple[float, float]:
+    """A kind of pass's thresholds: (share of neighbours on different primitives, spread)."""
+    return {
+        "camera_packets": (CAMERA_EDGES, 1.0),
+        "reflection_packets": (REFLECTION_EDGES, REFLECTION_SPREAD),
+        "shadow_packets": (SHADOW_EDGES, 1.0),
+    }[name]
+
 
 #: A level whose reflected rays number at most this fraction of a chunk's lanes on every
 #: device goes, with every level below it, into a chunk this many times smaller: the shading
@@ -66,24 +96,6 @@ class Choice(NamedTuple):
     name: str
     value: bool
     why: str
-
-
-class Probe(NamedTuple):
-    """A pass's probe: its rays on one tile in :data:`~jaxrt.renderer.probes.PROBE_EVERY`
-    traced both ways, the seconds each took, and what the rays measure
-    (:class:`~jaxrt.renderer.probes.Coherence`)."""
-
-    packets: float
-    per_ray: float
-    measured: object
-
-    def describe(self) -> str:
-        from .probes import PROBE_EVERY
-
-        return (
-            f"on 1/{PROBE_EVERY} of the tiles, packets {1e3 * self.packets:.1f} ms, one by one "
-            f"{1e3 * self.per_ray:.1f} ms; {self.measured.describe()}"
-        )
 
 
 class Mode(NamedTuple):
@@ -128,16 +140,21 @@ class Schedule:
             "shadow_packets": self.shadow,
         }[name]
 
-    def decide(self, name: str, probe: Probe | None = None) -> Choice:
+    def decide(self, name: str, measured=None) -> Choice:
         """The choice for one chunk's pass of kind ``name`` ("camera_packets",
-        "reflection_packets" or "shadow_packets"): fixed, or the faster way on a sample of its
-        rays (``probe``; None where the chunk had no such rays)."""
+        "reflection_packets" or "shadow_packets"): fixed, or from what its rays measure
+        (``measured``, a :class:`~jaxrt.renderer.probes.Coherence`; None where the chunk had
+        no such rays): packets where neighbouring rays hit the same primitives and run
+        side by side, up to the thresholds above."""
         mode = self.mode(name)
         if mode.width is not None:
             return Choice(name, mode.width == PACKET, mode.why)
-        if probe is None:
+        if measured is None:
             return Choice(name, False, "chosen per chunk; no chunk had such rays")
-        return Choice(name, probe.packets < probe.per_ray, probe.describe())
+        edges, spread = rule(name)
+        packets = measured.edge_share <= edges and measured.spread <= spread
+        limit = f"packets up to {edges}" + (f" and a spread up to {spread}" if spread < 1 else "")
+        return Choice(name, bool(packets), f"{measured.describe()} ({limit})")
 
     def shadow_width_at(self, level: int, compacts: bool, chosen: int) -> int:
         """The width of level ``level``'s shadow rays in the full chunk, where the camera

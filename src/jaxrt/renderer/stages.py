@@ -13,14 +13,13 @@ from __future__ import annotations
 from concurrent.futures import Future
 from typing import NamedTuple
 
-import jax
 from jax.stages import Compiled
 
 from ..traverse import Rays
 from ._state import KIND_SPEC, PACKET, SPLIT3, Frame, Zeros, next_level
 from .compile import finish, prior_like, program_for
 from .integrator import composite_program, light_program, shade_program, shadow_program
-from .probes import PROBE_EVERY, coherence_program, sample_program
+from .probes import PROBE_EVERY, coherence_program, sample_program, select_program
 from .programs import (
     compact_program,
     hit_program,
@@ -82,13 +81,15 @@ class CompactStage(NamedTuple):
 
 
 class Probes(NamedTuple):
-    """The scheduler's probes (:mod:`.probes`): a sample of a pass's rays, for rays with an
-    origin per packet (camera and shadow rays in packets) and per ray; the measure of a
-    sample of camera rays, and of a level's hits (None: not needed)."""
+    """The scheduler's probes (:mod:`.probes`), None where not needed: the camera rays of
+    the sample's tiles and of the rest (rays with one origin per packet, and per ray), the
+    sample's measure, its hits put beside the rest's, and the measure of a level's hits."""
 
     sample_shared: Compiled | None
-    sample_own: Compiled | None
+    rest_shared: Compiled | None
+    rest_own: Compiled | None
     camera: Compiled | None
+    select: Compiled | None
     hits: Compiled | None
 
 
@@ -207,24 +208,20 @@ def _level_widths(schedule: Schedule, setup: Setup, compacts: bool) -> tuple[tup
 
 def _probes(q: _Queue, schedule: Schedule, made: dict, hits, bounce) -> Probes:
     """Queue the probes the schedule's run-time choices need: ``made`` holds the camera
-    rays (shapes) per packet width."""
+    rays (shapes) per packet width, ``hits`` and ``bounce`` the camera pass's."""
     n = q.setup.n_dev
-    shared = own = camera = measure = None
+    out = dict.fromkeys(Probes._fields)
     args = (hits.prim, bounce.active, bounce.d)
-    like = (made[PACKET] if PACKET in made else made[1])[0]
-    own_rays = Rays(*(like.dx for _ in Rays._fields))
-    d = like.dx
-    one = jax.ShapeDtypeStruct((d.shape[0], 1), d.dtype, sharding=d.sharding)
-    shared_rays = made[PACKET][0] if PACKET in made else like._replace(ox=one, oy=one, oz=one)
     if schedule.camera.width is None:
-        camera, _ = program_for(coherence_program(PROBE_EVERY, n), *args)
-    if None in (schedule.camera.width, schedule.reflection.width, schedule.shadow.width):
-        own, _ = program_for(sample_program(n), own_rays)
-    if None in (schedule.camera.width, schedule.shadow.width):
-        shared, _ = program_for(sample_program(n), shared_rays)
+        shared, own = made[PACKET][0], made[1][0]
+        out["sample_shared"], _ = program_for(sample_program(True, n), shared)
+        out["rest_shared"], _ = program_for(sample_program(False, n), shared)
+        out["rest_own"], _ = program_for(sample_program(False, n), own)
+        out["camera"], _ = program_for(coherence_program(PROBE_EVERY, n), *args)
+        out["select"], _ = program_for(select_program(n), hits, hits)
     if None in (schedule.reflection.width, schedule.shadow.width):
-        measure, _ = program_for(coherence_program(1, n), *args)
-    return Probes(shared, own, camera, measure)
+        out["hits"], _ = program_for(coherence_program(1, n), *args)
+    return Probes(**out)
 
 
 def compile_programs(setup: Setup, schedule: Schedule) -> Programs:
@@ -235,7 +232,7 @@ def compile_programs(setup: Setup, schedule: Schedule) -> Programs:
     compacts = s.compact_zeros is not None and s.depth >= 1
     camera_widths = schedule.widths(schedule.camera)
     primary, made = {}, {}
-    for w in camera_widths[::-1]:  # one by one first: the probe's rays
+    for w in camera_widths[::-1]:  # one by one first: the two largest compiles start together
         primary[w], made[w] = program_for(primary_program(w == 1, n), s.frame.view, s.chunk)
     rays, bounce = made[camera_widths[0]]
     widths = _level_widths(schedule, setup, compacts)
