@@ -333,24 +333,7 @@ def cast(
     if config.brute_force or width != shape[1]:
         rays = Rays(*(jnp.broadcast_to(c, shape) for c in rays))
     if config.brute_force:
-        flat = Rays(*(jnp.ravel(c) for c in rays))
-        t, prim = brute_force(rows, *flat)
-        live = (flat.tmin < flat.tmax).astype(jnp.int32)
-        n_rows = rows.shape[0]
-        zero = jnp.zeros_like(live)
-        stats = Counters(
-            interior=zero,
-            leaves=zero,
-            tests=live * n_rows,
-            iterations=live * max(n_rows // BRUTE_FORCE_BLOCK, 1),
-        )
-        return TraceResult(
-            t.reshape(shape),
-            prim.reshape(shape),
-            Counters(*(c.reshape(shape) for c in stats)) if counters else None,
-            jnp.zeros((0,), jnp.int32),
-            jnp.zeros((), jnp.int32),
-        )
+        return _cast_brute_force(rows, rays, counters)
     if config.outside and prior is None:
         rays, prior = outside_pass(tree, rows, rays, config)
     if width != shape[1]:
@@ -374,15 +357,45 @@ def cast(
     t, prim = r.t.reshape(shape), r.prim.reshape(shape)
     stats = Counters(*(c.reshape(shape) for c in r.stats)) if counters else None
     if config.outside:
-        # A hit in the tree is nearer than the outside one (its range ended there)
-        t_out, p_out = prior
-        in_tree = prim >= 0
-        t = jnp.where(in_tree, t, t_out)
-        prim = jnp.where(in_tree, prim, p_out)
-        if counters:  # every ray that was live tested the outside primitives
-            live = (rays.tmin < rays.tmax).reshape(shape) | (p_out >= 0)
-            stats = stats._replace(tests=stats.tests + live * tree.outside.shape[0])
+        t, prim, stats = _merge_outside(tree, rays, shape, t, prim, stats, prior)
     return r._replace(t=t, prim=prim, stats=stats)
+
+
+def _cast_brute_force(rows, rays: Rays, counters: bool) -> TraceResult:
+    """:func:`cast` by brute force: every ray (P, W) against every row."""
+    shape = rays.dx.shape
+    flat = Rays(*(jnp.ravel(c) for c in rays))
+    t, prim = brute_force(rows, *flat)
+    live = (flat.tmin < flat.tmax).astype(jnp.int32)
+    n_rows = rows.shape[0]
+    zero = jnp.zeros_like(live)
+    stats = Counters(
+        interior=zero,
+        leaves=zero,
+        tests=live * n_rows,
+        iterations=live * max(n_rows // BRUTE_FORCE_BLOCK, 1),
+    )
+    return TraceResult(
+        t.reshape(shape),
+        prim.reshape(shape),
+        Counters(*(c.reshape(shape) for c in stats)) if counters else None,
+        jnp.zeros((0,), jnp.int32),
+        jnp.zeros((), jnp.int32),
+    )
+
+
+def _merge_outside(tree: FrozenTree, rays: Rays, shape, t, prim, stats, prior):
+    """The tree's hits (t, prim, and the counters or None, in the rays' ``shape``) merged
+    with those of the primitives outside it (``prior``, see :func:`outside_pass`)."""
+    # A hit in the tree is nearer than the outside one (its range ended there)
+    t_out, p_out = prior
+    in_tree = prim >= 0
+    t = jnp.where(in_tree, t, t_out)
+    prim = jnp.where(in_tree, prim, p_out)
+    if stats is not None:  # every ray that was live tested the outside primitives
+        live = (rays.tmin < rays.tmax).reshape(shape) | (p_out >= 0)
+        stats = stats._replace(tests=stats.tests + live * tree.outside.shape[0])
+    return t, prim, stats
 
 
 def outside_pass(tree: FrozenTree, rows, rays: Rays, config: TraceConfig):
