@@ -63,13 +63,15 @@ def _in_leaf(exit_node):
 #: Primitives of a leaf a ray one by one tests per iteration where the tree keeps their rows
 #: in leaf order (a tree of one kind: the second row lies beside the first), else 1 (rows
 #: by id: two more gathers a test). Once the walk down took three levels a row, the tree's
-#: camera rays spent most iterations testing, and two a step took a third of them off. Two
+#: camera rays spent most iterations testing, and two a step took a quarter of them off. Two
 #: a step by id on the sphereflake took fewer iterations but was no faster; with its spheres'
 #: rows in leaf order too, its frames were faster.
 LEAF_ROW_TESTS = 2
 
 
 class _SingleLoop(NamedTuple):
+    """The per-ray while loop's carry."""
+
     lanes: _Lanes
     next: jax.Array
     idle: jax.Array
@@ -179,7 +181,7 @@ def _test_leaf(k: _Single, s: _Lanes, m: _Moves):
     many primitives each tested."""
     tree, ray, cur, end, i32 = k.tree, s.ray, s.cur, s.end, jnp.int32
     o, d = (ray.ox, ray.oy, ray.oz), (ray.dx, ray.dy, ray.dz)
-    kinds = (k.triangles, k.spheres)
+    tri, sph = k.triangles, k.spheres
     n_refs = tree.leaf_prims.shape[0]
     testing = m.active & ~m.finished & (cur < end)
     by_leaf = tree.leaf_rows.size > 0
@@ -192,8 +194,8 @@ def _test_leaf(k: _Single, s: _Lanes, m: _Moves):
         else:
             pid = tree.leaf_prims[ref]
             prow = k.rows[pid]
-        cols = row_columns(prow, triangles=kinds[0], spheres=kinds[1])
-        th, _, _ = hit_row(cols, *o, *d, ray.tmin, best, triangles=kinds[0], spheres=kinds[1])
+        cols = row_columns(prow, triangles=tri, spheres=sph)
+        th, _, _ = hit_row(cols, *o, *d, ray.tmin, best, triangles=tri, spheres=sph)
         if k.spheres or by_leaf:
             # Read by the new best and by the flag word: XLA-CPU would test twice (the
             # sphereflake's compiled step 377 -> 340 ops, its frame 0.96-0.97x). A gather
@@ -222,7 +224,7 @@ def _step(k: _Single, loop: _SingleLoop) -> _SingleLoop:
         ends = ends | (m.active & (moved.prim >= 0) & k.any_hit)
     node = jnp.where(ends, _DONE, moved.node)
     # Statistics.
-    i = lambda m: m.astype(jnp.int32)  # noqa: E731
+    i = lambda x: x.astype(jnp.int32)  # noqa: E731
     live = m.active & ~m.finished
     c = s.stats
     if k.counters:

@@ -302,7 +302,7 @@ def _step(k: _Packets, loop: _Loop) -> _Loop:
     moved, testing = _test_leaf(k, moved, active, v)
     moved, finished = _pop(k, moved, active, v)
     # Statistics.
-    i = lambda m: m.astype(jnp.int32)  # noqa: E731
+    i = lambda x: x.astype(jnp.int32)  # noqa: E731
     c = s.stats
     if k.counters:
         c = Counters(
