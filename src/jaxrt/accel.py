@@ -232,12 +232,10 @@ def _frozen_accel(accel: str, arrays: TreeArrays, tables, config: TraceConfig, o
 
 def _keeps_leaf_rows(kinds: tuple[bool, bool]) -> bool:
     """Whether a tree of these kinds (triangles, spheres) keeps its rows in leaf order too
-    (``FrozenTree.leaf_rows``): a tree of one kind. Rays one by one through the tree
-    (1024x1024, KD, 2026-12-18): shadow passes 0.93-0.955x, frames 0.96-0.97x; through the
-    sphereflake's spheres (2.7 references per sphere) 1.01-1.05x then, but since rays one by
-    one test two primitives a step from leaf rows (:data:`jaxrt.traverse.LEAF_ROW_TESTS`),
-    its frames 0.916x / 0.946x (in-process A/B, 8 rounds each, 2026-12-22) for 40 MB more
-    on the device and a freeze 1.03x as long."""
+    (``FrozenTree.leaf_rows``): a tree of one kind. Rays one by one then read a leaf's
+    primitives as consecutive rows, two a step (:data:`jaxrt.traverse.LEAF_ROW_TESTS`), which
+    pays on triangle trees and on sphere trees alike, for more memory on the device and a
+    slightly longer freeze (docs/performance.md, "Leaf rows")."""
     return kinds[0] != kinds[1]
 
 
