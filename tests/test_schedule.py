@@ -178,8 +178,10 @@ def _measure(prim, mask, d, every=1):
         prim = np.concatenate([prim, np.full((pad, 64), -1, np.int32)])
         mask = np.concatenate([mask, np.zeros((pad, 64), bool)])
         d = tuple(np.concatenate([a, np.zeros((pad, 64), np.float32)]) for a in d)
-    args = devices.split((prim.astype(np.int32), mask, tuple(a.astype(np.float32) for a in d)))
-    got = Coherence.of(coherence_program(every, n)(*args))
+    d = tuple(a.astype(np.float32) for a in d)
+    args = devices.split((prim.astype(np.int32), (mask, ~mask), d))
+    got, other = Coherence.of(coherence_program(every, n)(*args))
+    assert other.rays == mask.size - got.rays  # each mask measured apart
     return got, reps
 
 

@@ -126,7 +126,7 @@ def _camera_rays(c: Chunks, chunk, choices: list):
     p = pr.probes
     rays, bounce = pr.primary[PACKET](f.view, chunk)
     sample = pr.camera[PACKET](f.tree, f.prims.rows, p.sample_shared(rays), closest, root)
-    measured = Coherence.of(p.camera(sample.prim, bounce.active, bounce.d))
+    (measured,) = Coherence.of(p.camera(sample.prim, (bounce.active,), bounce.d))
     choices.append(c.schedule.decide("camera_packets", measured))
     width = PACKET if choices[-1].value else 1
     if width != PACKET:
@@ -138,19 +138,15 @@ def _camera_rays(c: Chunks, chunk, choices: list):
 
 def _camera_hits_widths(c: Chunks, at: _Level, point, nxt, choices: list) -> tuple[int, int]:
     """The widths of the camera hits' reflected and shadow rays, fixed or from what the
-    hits measure (:mod:`.probes`): the reflected rays' directions, the directions from the
-    first light to the points."""
-    s, f, stage = c.schedule, c.frame, at.stage
-    probe = c.programs.probes.hits
-    reflection = shadow = None
-    if s.reflection.width is None:
-        reflection = Coherence.of(probe(at.hits.prim, nxt.active, nxt.d))
-    if s.shadow.width is None:
-        towards = stage.shadow_rays[1](f.lights, point, c.light_ids[0])
-        d = (towards.dx, towards.dy, towards.dz)
-        shadow = Coherence.of(probe(at.hits.prim, point.hit, d))
-    choices.append(s.decide("reflection_packets", reflection))
-    choices.append(s.decide("shadow_packets", shadow))
+    hits measure (:mod:`.probes`): the reflecting hits and their reflected directions; every
+    hit, whose shadow rays run towards the lights."""
+    s = c.schedule
+    measured = (None, None)
+    if None in (s.reflection.width, s.shadow.width):
+        probe = c.programs.probes.hits
+        measured = Coherence.of(probe(at.hits.prim, (nxt.active, point.hit), nxt.d))
+    choices.append(s.decide("reflection_packets", measured[0]))
+    choices.append(s.decide("shadow_packets", measured[1]))
     return tuple(PACKET if ch.value else 1 for ch in choices[-2:])
 
 

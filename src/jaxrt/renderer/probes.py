@@ -48,11 +48,11 @@ class Coherence(NamedTuple):
     rays: float
 
     @classmethod
-    def of(cls, device_rows) -> Coherence:
-        """The chunk's measures from the devices' rows, (n_dev, 5)."""
-        total = np.asarray(device_rows, np.float64).sum(axis=0)
-        return cls(
-            float(total[0]), float(total[1]), float(total[3] / max(total[4], 1)), float(total[2])
+    def of(cls, device_rows) -> tuple[Coherence, ...]:
+        """The chunk's measures, one per mask, from the devices' rows (n_dev, masks, 5)."""
+        totals = np.asarray(device_rows, np.float64).sum(axis=0)
+        return tuple(
+            cls(float(t[0]), float(t[1]), float(t[3] / max(t[4], 1)), float(t[2])) for t in totals
         )
 
     @property
@@ -60,50 +60,54 @@ class Coherence(NamedTuple):
         """The mean share of neighbouring rays that hit different primitives, per tile."""
         return self.edges / self.tiles if self.tiles else 0.0
 
-    def describe(self) -> str:
-        return (
-            f"{self.edge_share:.3f} of neighbouring rays hit different primitives, "
-            f"directions spread {self.spread:.2g} ({int(self.rays)} rays)"
-        )
+    def describe(self, spread: bool = True) -> str:
+        """The measures in words (``spread``: with the directions' spread)."""
+        text = f"{self.edge_share:.3f} of neighbouring rays hit different primitives"
+        if spread:
+            text += f", directions spread {self.spread:.2g}"
+        return f"{text} ({int(self.rays)} rays)"
 
 
 @functools.cache
 def coherence_program(every: int, n_devices: int):
-    """The measures of the rays ``mask`` marks (those of every ``every``-th row only):
-    (prim, mask, directions) of (P, 64) -> (1, 5) per device: tiles measured, their edge
-    shares, rays, spreads summed, tiles with a ray."""
+    """The measures of the rays each mask marks (in every ``every``-th row only): (prim,
+    masks, directions), each of (P, 64) -> (1, len(masks), 5) per device: per mask, tiles
+    measured, their edge shares, rays, spreads summed, tiles with a ray."""
 
-    def body(prim, mask, d):
+    def body(prim, masks, d):
         rows = prim.shape[0]
-        if every > 1:
-            mask = mask & (jnp.arange(rows)[:, None] % every == 0)
-        m = mask.reshape(rows, TILE, TILE)
-        p = jnp.where(mask, prim, -1).reshape(rows, TILE, TILE)
-        # Neighbouring pairs across (x) and down (y) the tile, both rays cast.
-        across = m[:, :, 1:] & m[:, :, :-1]
-        down = m[:, 1:, :] & m[:, :-1, :]
-        pairs = across.sum((1, 2)) + down.sum((1, 2))
-        differ = (across & (p[:, :, 1:] != p[:, :, :-1])).sum((1, 2))
-        differ += (down & (p[:, 1:, :] != p[:, :-1, :])).sum((1, 2))
-        measured = pairs > 0
-        share = jnp.where(measured, differ / jnp.maximum(pairs, 1), 0.0)
-        # How parallel each tile's rays run: the length of their mean direction.
-        cast = mask.sum(1)
-        norm = jnp.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
-        unit = [a / jnp.where(norm > 0, norm, 1.0) for a in d]
-        mean = [jnp.where(mask, a, 0.0).sum(1) / jnp.maximum(cast, 1) for a in unit]
-        spread = 1.0 - jnp.sqrt(mean[0] ** 2 + mean[1] ** 2 + mean[2] ** 2)
-        with_ray = cast > 0
-        row = [
-            measured.sum(),
-            share.sum(),
-            cast.sum(),
-            jnp.where(with_ray, spread, 0.0).sum(),
-            with_ray.sum(),
-        ]
-        return jnp.stack([jnp.asarray(x, jnp.float32) for x in row])[None]
+        sample = jnp.arange(rows)[:, None] % every == 0
+        return jnp.stack([_measures(prim, m & sample if every > 1 else m, d) for m in masks])[None]
 
     return program(body, (SPLIT, SPLIT, (SPLIT,) * 3), SPLIT)
+
+
+def _measures(prim, mask, d):
+    """One mask's measures of a chunk (see :func:`coherence_program`), (5,)."""
+    rows = prim.shape[0]
+    m = mask.reshape(rows, TILE, TILE)
+    p = jnp.where(mask, prim, -1).reshape(rows, TILE, TILE)
+    # Neighbouring pairs across (x) and down (y) the tile, both rays cast.
+    across = m[:, :, 1:] & m[:, :, :-1]
+    down = m[:, 1:, :] & m[:, :-1, :]
+    pairs = across.sum((1, 2)) + down.sum((1, 2))
+    differ = (across & (p[:, :, 1:] != p[:, :, :-1])).sum((1, 2))
+    differ += (down & (p[:, 1:, :] != p[:, :-1, :])).sum((1, 2))
+    measured = pairs > 0
+    share = jnp.where(measured, differ / jnp.maximum(pairs, 1), 0.0)
+    # How parallel each tile's rays run: the length of their mean direction.
+    cast = mask.sum(1)
+    mean = [jnp.where(mask, a, 0.0).sum(1) / jnp.maximum(cast, 1) for a in d]
+    spread = 1.0 - jnp.sqrt(mean[0] ** 2 + mean[1] ** 2 + mean[2] ** 2)
+    with_ray = cast > 0
+    row = [
+        measured.sum(),
+        share.sum(),
+        cast.sum(),
+        jnp.where(with_ray, spread, 0.0).sum(),
+        with_ray.sum(),
+    ]
+    return jnp.stack([jnp.asarray(x, jnp.float32) for x in row])
 
 
 def _sampled(rows: int):

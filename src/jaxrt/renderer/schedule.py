@@ -49,8 +49,8 @@ REFLECTION_SPREAD = 0.08
 #: The camera hits' shadow rays go in packets (from the light, sharing its origin) where at
 #: most this share of neighbouring hits lie on different primitives: points side by side on
 #: one surface send rays that run together to the light. (The spread of the directions from
-#: the light is measured and reported but decides nothing: it was tiny on every scene
-#: measured, those where packets won and those where they lost.)
+#: the light decides nothing: it was tiny on every scene measured, those where packets won
+#: and those where they lost.)
 SHADOW_EDGES = 0.03
 
 
@@ -153,8 +153,9 @@ class Schedule:
             return Choice(name, False, "chosen per chunk; no chunk had such rays")
         edges, spread = rule(name)
         packets = measured.edge_share <= edges and measured.spread <= spread
-        limit = f"packets up to {edges}" + (f" and a spread up to {spread}" if spread < 1 else "")
-        return Choice(name, bool(packets), f"{measured.describe()} ({limit})")
+        ruled = spread < 1  # the spread decides only where it has a threshold
+        limit = f"packets up to {edges}" + (f" and a spread up to {spread}" if ruled else "")
+        return Choice(name, bool(packets), f"{measured.describe(ruled)} ({limit})")
 
     def shadow_width_at(self, level: int, compacts: bool, chosen: int) -> int:
         """The width of level ``level``'s shadow rays in the full chunk, where the camera

@@ -211,15 +211,16 @@ def _probes(q: _Queue, schedule: Schedule, made: dict, hits, bounce) -> Probes:
     rays (shapes) per packet width, ``hits`` and ``bounce`` the camera pass's."""
     n = q.setup.n_dev
     out = dict.fromkeys(Probes._fields)
-    args = (hits.prim, bounce.active, bounce.d)
     if schedule.camera.width is None:
         shared, own = made[PACKET][0], made[1][0]
         out["sample_shared"], _ = program_for(sample_program(True, n), shared)
         out["rest_shared"], _ = program_for(sample_program(False, n), shared)
         out["rest_own"], _ = program_for(sample_program(False, n), own)
+        args = (hits.prim, (bounce.active,), bounce.d)
         out["camera"], _ = program_for(coherence_program(PROBE_EVERY, n), *args)
         out["select"], _ = program_for(select_program(n), hits, hits)
     if None in (schedule.reflection.width, schedule.shadow.width):
+        args = (hits.prim, (bounce.active, bounce.active), bounce.d)
         out["hits"], _ = program_for(coherence_program(1, n), *args)
     return Probes(**out)
 
