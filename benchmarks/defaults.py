@@ -313,6 +313,9 @@ def measure(name: str, size: int, rounds: int, max_depth: int = 3, total: bool =
             times[i].append(t["compile"] + t["execute"])
     medians = [median(t) for t in times]
     best = min(range(1, len(jobs)), key=lambda i: medians[i])
+    # Paired: each round's defaults against that round's fastest fixed set (the machine's
+    # speed drifts between rounds, less within one).
+    paired = median([d / b for d, b in zip(times[0], times[best], strict=True)])
     return dict(
         scene=name,
         primitives=int(scene.num_primitives),
@@ -324,6 +327,7 @@ def measure(name: str, size: int, rounds: int, max_depth: int = 3, total: bool =
         medians=medians,
         best=_label(sets[best]),
         ratio=medians[0] / medians[best],
+        paired=paired,
         total=total,
         schedule=[c._asdict() for c in first.schedule],
     )
@@ -343,6 +347,7 @@ def _table(results: list[dict]) -> str:
                 r["best"],
                 f"{min(r['medians'][1:]):.3f}",
                 f"{r['ratio']:.3f}",
+                f"{r['paired']:.3f}",
                 chose,
             ]
         )
@@ -353,6 +358,7 @@ def _table(results: list[dict]) -> str:
         "fastest fixed",
         "its time (s)",
         "ratio",
+        "paired",
         "chose",
     ]
     return md_table(head, rows)

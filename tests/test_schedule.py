@@ -70,7 +70,7 @@ def test_below_the_packet_size_every_pass_goes_one_by_one_without_a_probe(mirror
     assert len(describe(result.schedule).splitlines()) == 4
 
 
-PACKETS = dict(CAMERA_EDGES=1.0, REFLECTION_EDGES=1.0, REFLECTION_SPREAD=1.0, SHADOW_EDGES=1.0)
+PACKETS = dict(CAMERA_EDGES=1.0, REFLECTION_EDGES=1.0, SHADOW_EDGES=1.0)
 ONE_BY_ONE = {name: -1.0 for name in PACKETS}
 
 

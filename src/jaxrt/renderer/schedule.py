@@ -33,33 +33,23 @@ from .options import RenderOptions
 #: few pixels. From it on, each pass whose option is None is traced as its rays say.
 CAMERA_PACKETS_FROM = 512 * 512
 
-#: Camera rays go in packets where at most this share of neighbouring rays in the sampled
-#: tiles hit different primitives (a miss counting as one): a packet walks the union of its
-#: rays' paths and tests every ray on every leaf of it, which pays while the rays share
-#: their way and loses once a tile's rays part for many primitives.
-CAMERA_EDGES = 0.09
-
-#: The camera hits' reflected rays go in packets where at most this share of neighbouring
-#: reflecting hits lie on different primitives and their directions spread at most this much
-#: (``1 - |mean direction|`` per tile): off a flat or gently curved surface they run as the
-#: camera rays do; off small spheres they fan out.
-REFLECTION_EDGES = 0.05
-REFLECTION_SPREAD = 0.08
-
-#: The camera hits' shadow rays go in packets (from the light, sharing its origin) where at
-#: most this share of neighbouring hits lie on different primitives: points side by side on
-#: one surface send rays that run together to the light. (The spread of the directions from
-#: the light decides nothing: it was tiny on every scene measured, those where packets won
-#: and those where they lost.)
+#: A kind of pass goes in packets where at most this share of neighbouring rays in a tile
+#: hit different primitives (a miss counting as one): a packet walks the union of its rays'
+#: paths and tests every ray on every leaf of it, which pays while the rays share their way
+#: and loses once a tile's rays part for different primitives. Camera rays are measured on
+#: the sampled tiles; the camera hits' reflected rays on the reflecting hits, their shadow
+#: rays on every hit (points side by side on one surface send rays that run together).
+CAMERA_EDGES = 0.04
+REFLECTION_EDGES = 0.03
 SHADOW_EDGES = 0.03
 
 
-def rule(name: str) -> tuple[float, float]:
-    """A kind of pass's thresholds: (share of neighbours on different primitives, spread)."""
+def rule(name: str) -> float:
+    """A kind of pass's threshold on the share of neighbours on different primitives."""
     return {
-        "camera_packets": (CAMERA_EDGES, 1.0),
-        "reflection_packets": (REFLECTION_EDGES, REFLECTION_SPREAD),
-        "shadow_packets": (SHADOW_EDGES, 1.0),
+        "camera_packets": CAMERA_EDGES,
+        "reflection_packets": REFLECTION_EDGES,
+        "shadow_packets": SHADOW_EDGES,
     }[name]
 
 
@@ -144,18 +134,18 @@ class Schedule:
         """The choice for one chunk's pass of kind ``name`` ("camera_packets",
         "reflection_packets" or "shadow_packets"): fixed, or from what its rays measure
         (``measured``, a :class:`~jaxrt.renderer.probes.Coherence`; None where the chunk had
-        no such rays): packets where neighbouring rays hit the same primitives and run
-        side by side, up to the thresholds above."""
+        no such rays): packets where neighbouring rays hit the same primitives, up to
+        the thresholds above."""
         mode = self.mode(name)
         if mode.width is not None:
             return Choice(name, mode.width == PACKET, mode.why)
         if measured is None:
             return Choice(name, False, "chosen per chunk; no chunk had such rays")
-        edges, spread = rule(name)
-        packets = measured.edge_share <= edges and measured.spread <= spread
-        ruled = spread < 1  # the spread decides only where it has a threshold
-        limit = f"packets up to {edges}" + (f" and a spread up to {spread}" if ruled else "")
-        return Choice(name, bool(packets), f"{measured.describe(ruled)} ({limit})")
+        edges = rule(name)
+        packets = measured.edge_share <= edges
+        spread = name == "reflection_packets"  # reported, to see how far the rays fan out
+        why = f"{measured.describe(spread)} (packets up to {edges})"
+        return Choice(name, bool(packets), why)
 
     def shadow_width_at(self, level: int, compacts: bool, chosen: int) -> int:
         """The width of level ``level``'s shadow rays in the full chunk, where the camera
