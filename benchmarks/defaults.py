@@ -7,10 +7,12 @@ the default options and with every fixed combination of ``camera_packets``,
 ``reflection_packets``, ``shadow_packets`` and ``compaction`` (combinations that trace the same
 way, e.g. reflection packets in a scene with no mirror, are rendered once). KD, depth 3,
 shadows, compile excluded: each option set is compiled once, then timed in ``--rounds``
-interleaved rounds in a rotating order (the machine's speed drifts), and its median execute
-time is compared with the fastest fixed combination's. With ``--total``, each round compiles
-every option set afresh (from the persistent cache that the first compile filled) and times
-compile plus execute, what a user's render of a small image costs. The table also gives
+interleaved rounds in a rotating order (the machine's speed drifts); then the defaults and the
+three fastest fixed sets are timed again in ``--finals`` short rounds, and the defaults' median
+is compared with the fastest of those (also as the median of per-round ratios, "paired").
+With ``--total``, each round compiles every option set afresh (from the persistent cache that
+the first compile filled) and times compile plus execute, what a user's render of a small
+image costs. The table also gives
 what the scheduler chose on each scene (``result.schedule``).
 
     python -m benchmarks.defaults                        # 1024x1024, every scene
@@ -279,10 +281,24 @@ def forget_compiled() -> None:
     jax.clear_caches()
 
 
-def measure(name: str, size: int, rounds: int, max_depth: int = 3, total: bool = False) -> dict:
+def _timed_rounds(jobs, indices, rounds, run) -> dict[int, list[float]]:
+    """``rounds`` rounds timing each job of ``indices`` once, in a rotating order."""
+    times = {i: [] for i in indices}
+    for r in range(rounds):
+        shift = r % len(indices)
+        for i in indices[shift:] + indices[:shift]:
+            times[i].append(run(jobs, i))
+    return times
+
+
+def measure(
+    name: str, size: int, rounds: int, max_depth: int = 3, total: bool = False, finals: int = 8
+) -> dict:
     """One scene: every option set compiled once, then ``rounds`` interleaved timed rounds of
     each one's execute time (``total``: its compile from the warm persistent cache plus its
-    execute, every program compiled afresh each round)."""
+    execute, every program compiled afresh each round); then ``finals`` rounds of the defaults
+    and the three fastest fixed sets alone, which give the reported ratio (shorter rounds:
+    the machine's speed drifts less within one)."""
     import jaxrt
 
     scene = make_scene(name)
@@ -293,29 +309,27 @@ def measure(name: str, size: int, rounds: int, max_depth: int = 3, total: bool =
     def job(i):
         return jaxrt.prepare_render(scene, **base, **(sets[i] or {}))
 
+    def run(jobs, i):
+        if not total:
+            return jobs[i].run().timings["execute"]
+        forget_compiled()
+        fresh = job(i)
+        fresh.compile()
+        t = fresh.run().timings
+        return t["compile"] + t["execute"]
+
     jobs = [job(i) for i in range(len(sets))]
     compile_s = [j.compile() for j in jobs]
     first = jobs[0].run()  # the defaults' schedule, and a warm-up of every program
     for j in jobs[1:]:
         j.run()
-    times = [[] for _ in jobs]
-    for r in range(rounds):
-        order = list(range(len(jobs)))
-        shift = r % len(order)
-        for i in order[shift:] + order[:shift]:
-            if not total:
-                times[i].append(jobs[i].run().timings["execute"])
-                continue
-            forget_compiled()
-            fresh = job(i)
-            fresh.compile()
-            t = fresh.run().timings
-            times[i].append(t["compile"] + t["execute"])
-    medians = [median(t) for t in times]
-    best = min(range(1, len(jobs)), key=lambda i: medians[i])
-    # Paired: each round's defaults against that round's fastest fixed set (the machine's
-    # speed drifts between rounds, less within one).
-    paired = median([d / b for d, b in zip(times[0], times[best], strict=True)])
+    times = _timed_rounds(jobs, list(range(len(jobs))), rounds, run)
+    medians = [median(times[i]) for i in range(len(jobs))]
+    fastest = sorted(range(1, len(jobs)), key=lambda i: medians[i])[:3]
+    final = _timed_rounds(jobs, [0, *fastest], finals, run) if finals else times
+    best = min(fastest, key=lambda i: median(final[i]))
+    # Paired: each round's defaults against that round's fastest fixed set.
+    paired = median([d / b for d, b in zip(final[0], final[best], strict=True)])
     return dict(
         scene=name,
         primitives=int(scene.num_primitives),
@@ -323,10 +337,11 @@ def measure(name: str, size: int, rounds: int, max_depth: int = 3, total: bool =
         rays=first.rays,
         labels=[_label(kw) for kw in sets],
         compile=compile_s,
-        times=times,
+        times=[times[i] for i in range(len(jobs))],
         medians=medians,
+        finals={_label(sets[i]): final[i] for i in final},
         best=_label(sets[best]),
-        ratio=medians[0] / medians[best],
+        ratio=median(final[0]) / median(final[best]),
         paired=paired,
         total=total,
         schedule=[c._asdict() for c in first.schedule],
@@ -343,9 +358,9 @@ def _table(results: list[dict]) -> str:
             [
                 r["scene"],
                 r["primitives"],
-                f"{r['medians'][0]:.3f}",
+                f"{median(r['finals']['defaults']):.3f}",
                 r["best"],
-                f"{min(r['medians'][1:]):.3f}",
+                f"{median(r['finals'][r['best']]):.3f}",
                 f"{r['ratio']:.3f}",
                 f"{r['paired']:.3f}",
                 chose,
@@ -368,7 +383,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--size", type=int, default=1024)
     p.add_argument("--scenes", default=None, help=f"comma-separated, of {', '.join(SCENES)}")
-    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--rounds", type=int, default=3, help="rounds of every option set")
+    p.add_argument("--finals", type=int, default=8, help="rounds of the defaults and the 3 fastest")
     p.add_argument(
         "--total",
         action="store_true",
@@ -384,7 +400,7 @@ def main(argv=None) -> int:
         enable_persistent_cache(args.cache_dir)
     names = args.scenes.split(",") if args.scenes else list(SCENES)
     if args.quick:
-        args.size, args.rounds = 64, 1
+        args.size, args.rounds, args.finals = 64, 1, 1
         names = names if args.scenes else ["sparse", "few_spheres"]
     unknown = sorted(set(names) - set(SCENES))
     if unknown:
@@ -393,7 +409,7 @@ def main(argv=None) -> int:
     results = []
     for name in names:
         start = time.perf_counter()
-        results.append(measure(name, args.size, args.rounds, total=args.total))
+        results.append(measure(name, args.size, args.rounds, total=args.total, finals=args.finals))
         r = results[-1]
         print(
             f"{name}: defaults / fastest ({r['best']}) = {r['ratio']:.3f} "
@@ -407,7 +423,7 @@ def main(argv=None) -> int:
     )
     legend = (
         "Option sets: C camera, R reflection, S shadow packets, K compaction ('-': off). "
-        f"Medians over interleaved rounds of each set's {what}."
+        f"Medians of {what} over the final rounds of the defaults and the three fastest sets."
     )
     text = "\n".join([*header_lines(info), "", legend, "", _table(results)])
     print(text)

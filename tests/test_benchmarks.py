@@ -209,7 +209,10 @@ def test_defaults_quick(tmp_path, cache_dir):
         assert r["labels"][0] == "defaults" and len(r["labels"]) == len(set(r["labels"]))
         assert len(r["labels"]) == 1 + 16  # both scenes reflect: every combination differs
         assert all(_positive(t) for times in r["times"] for t in times)
-        assert r["ratio"] == pytest.approx(r["medians"][0] / min(r["medians"][1:]))
+        finals = r["finals"]
+        assert r["best"] in finals and len(finals) == 4  # the defaults and the 3 fastest
+        best = min(v[0] for k, v in finals.items() if k != "defaults")
+        assert r["ratio"] == pytest.approx(finals["defaults"][0] / best)
         assert {c["name"] for c in r["schedule"]} >= {"camera_packets", "compaction"}
     assert "| sparse |" in (tmp_path / "defaults.md").read_text()
 

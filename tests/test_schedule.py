@@ -70,6 +70,7 @@ def test_below_the_packet_size_every_pass_goes_one_by_one_without_a_probe(mirror
     assert len(describe(result.schedule).splitlines()) == 4
 
 
+KINDS = ("camera", "reflection", "shadow")
 PACKETS = dict(CAMERA_EDGES=1.0, REFLECTION_EDGES=1.0, SHADOW_EDGES=1.0)
 ONE_BY_ONE = {name: -1.0 for name in PACKETS}
 
@@ -100,18 +101,21 @@ def _same(a, b, rows=None):
             np.testing.assert_array_equal(x[keep], y[keep])
 
 
-def test_with_every_measure_under_its_threshold_every_pass_goes_in_packets(
-    mirror_floor, monkeypatch
-):
+@pytest.mark.parametrize(
+    "on", [("camera", "reflection", "shadow"), ("camera", "reflection"), ("camera", "shadow")]
+)
+def test_a_measure_under_its_threshold_sends_its_pass_in_packets(mirror_floor, monkeypatch, on):
     """Camera rays (measured on a sample of tiles traced first in packets, their hits kept),
-    the camera hits' reflected and shadow rays: all in packets, and the picture and
-    statistics those of the same options fixed by hand."""
-    result = _render(mirror_floor, monkeypatch, PACKETS)
+    the camera hits' reflected and shadow rays: each in packets where its threshold lets it,
+    one by one where not; the picture and statistics are those of the same options fixed by
+    hand."""
+    thresholds = {f"{k.upper()}_EDGES": 1.0 if k in on else -1.0 for k in KINDS}
+    result = _render(mirror_floor, monkeypatch, thresholds)
     chosen = {c.name: c for c in result.schedule}
-    for name in ("camera_packets", "reflection_packets", "shadow_packets"):
-        assert chosen[name].value, chosen[name]
+    fixed = {f"{k}_packets": k in on for k in KINDS}
+    for name, value in fixed.items():
+        assert chosen[name].value == value, chosen[name]
         assert "neighbouring rays hit different primitives" in chosen[name].why
-    fixed = dict(camera_packets=True, reflection_packets=True, shadow_packets=True)
     _same(result, _fixed(mirror_floor, **fixed))
 
 
