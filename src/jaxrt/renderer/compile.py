@@ -10,6 +10,7 @@ program's output shapes (:func:`abstract`), without running anything.
 from __future__ import annotations
 
 from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -62,7 +63,7 @@ COMPILED: dict = {}
 _compile_pool = None
 
 
-def program_for(fn, *args) -> tuple[Future, object]:
+def program_for(fn, *args) -> tuple[Future, Any]:
     """Start compiling ``fn`` for ``args`` (arrays or their shapes), unless it was compiled in
     this process before; returns (the compile's future, the outputs' shapes and splits).
 

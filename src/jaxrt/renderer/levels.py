@@ -12,10 +12,11 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import numpy as np
 
 from ..traverse import Rays
-from ._state import PACKET, ChunkOut, Frame, Zeros, next_level
+from ._state import PACKET, Bounce, ChunkOut, Frame, Pass, Zeros, next_level
 from .probes import Coherence
 from .schedule import Choice, Schedule
 from .stages import Programs, Stage
@@ -42,10 +43,10 @@ class _Level(NamedTuple):
     chunk's zeros, and (in the compact chunk) each compact lane's place in the full one."""
 
     stage: Stage
-    bounce: object
-    hits: object
+    bounce: Bounce
+    hits: Pass
     zeros: Zeros
-    lanes: object | None
+    lanes: jax.Array | None
 
 
 def render_chunk(c: Chunks, chunk) -> tuple[ChunkOut, list, list]:

@@ -13,8 +13,10 @@ from __future__ import annotations
 from concurrent.futures import Future
 from typing import NamedTuple
 
+import jax
 from jax.stages import Compiled
 
+from ..accel import TraceConfig
 from ..traverse import Rays
 from ._state import KIND_SPEC, PACKET, SPLIT3, Frame, Zeros, next_level
 from .compile import finish, prior_like, program_for
@@ -108,16 +110,16 @@ class Setup(NamedTuple):
     """What the programs are compiled for: the render's static settings, its first chunk and
     replicated inputs, and the full and compact chunks' zeros (None: no compact chunk)."""
 
-    config: object  # the accel's TraceConfig
+    config: TraceConfig
     depth: int
     shadows: bool
     stats: bool
     num_lights: int
     n_dev: int
     frame: Frame
-    chunk: object  # the first chunk's tiles on the devices
-    flag: object  # a replicated bool (closest hit)
-    light_id: object  # a replicated int32 (light 0)
+    chunk: jax.Array  # the first chunk's tiles on the devices
+    flag: jax.Array  # a replicated bool (closest hit)
+    light_id: jax.Array | None  # a replicated int32 (light 0; None: no light)
     zeros: Zeros
     compact_zeros: Zeros | None
     capacity: int  # the compact chunk's lanes per device
