@@ -72,6 +72,11 @@ def test_every_result_is_cited():
     )
 
 
+# The workplace folder beside the checkout that a user who clones the repository does not
+# have (spelt in two parts so that this file does not name it itself).
+OUTSIDE = "../" + "shared"
+
+
 def test_no_document_points_outside_the_repository():
-    bad = [str(d.relative_to(ROOT)) for d in documents() if "../shared" in d.read_text("utf-8")]
-    assert not bad, f"documents referring to ../shared: {bad}"
+    bad = [str(d.relative_to(ROOT)) for d in documents() if OUTSIDE in d.read_text("utf-8")]
+    assert not bad, f"documents referring to {OUTSIDE}: {bad}"
