@@ -56,7 +56,7 @@ def render_chunk(c: Chunks, chunk) -> tuple[ChunkOut, list, list]:
     pr, f, z = c.programs, c.frame, c.zeros
     closest = c.flags[0]
     choices = []
-    width, bounce, hits = _camera_rays(c, chunk, choices)
+    bounce, hits = _camera_rays(c, chunk, choices)
     passes, traced = [hits.packets], []
     lights = [z.kind] * (len(c.light_ids) if c.shadows else 0)
     full = None  # the full chunk's colour and light statistics, once compact
@@ -114,7 +114,7 @@ def render_chunk(c: Chunks, chunk) -> tuple[ChunkOut, list, list]:
 
 
 def _camera_rays(c: Chunks, chunk, choices: list):
-    """The chunk's camera pass: (its width, the rays' bounce, their hits). Fixed, or the
+    """The chunk's camera pass: (the rays' bounce, their hits). Fixed, or the
     sample's tiles traced first in packets, measured, and the rest traced the way the
     measure chose (:mod:`.probes`; the sample's hits kept beside the rest's)."""
     pr, f = c.programs, c.frame
@@ -123,7 +123,7 @@ def _camera_rays(c: Chunks, chunk, choices: list):
     if mode.width is not None:
         choices.append(c.schedule.decide("camera_packets"))
         rays, bounce = pr.primary[mode.width](f.view, chunk)
-        return mode.width, bounce, pr.camera[mode.width](f.tree, f.prims.rows, rays, closest, root)
+        return bounce, pr.camera[mode.width](f.tree, f.prims.rows, rays, closest, root)
     p = pr.probes
     rays, bounce = pr.primary[PACKET](f.view, chunk)
     sample = pr.camera[PACKET](f.tree, f.prims.rows, p.sample_shared(rays), closest, root)
@@ -134,7 +134,7 @@ def _camera_rays(c: Chunks, chunk, choices: list):
         rays, bounce = pr.primary[width](f.view, chunk)
     rest = (p.rest_shared if width == PACKET else p.rest_own)(rays)
     hits = pr.camera[width](f.tree, f.prims.rows, rest, closest, root)
-    return width, bounce, p.select(sample, hits)
+    return bounce, p.select(sample, hits)
 
 
 def _camera_hits_widths(c: Chunks, at: _Level, point, nxt, choices: list) -> tuple[int, int]:
