@@ -72,8 +72,8 @@ def render_chunk(c: Chunks, chunk) -> tuple[ChunkOut, list, list]:
         if level == 0:
             chosen = _camera_hits_widths(c, at, point, nxt, choices)
         in_full = at.lanes is None
-        shadow_w = c.schedule.shadow_width_at(level, compacts, chosen[1]) if in_full else 1
-        reflect_w = c.schedule.reflection_width_from(level, compacts, chosen[0]) if in_full else 1
+        shadow_w = c.schedule.width_at(level, compacts, chosen[1]) if in_full else 1
+        reflect_w = c.schedule.width_at(level, compacts, chosen[0]) if in_full else 1
         # The leaves the points' rays start in, where rays one by one leave them (the last
         # level's reflections are not traced).
         from_points = (bool(lights) and shadow_w == 1) or (level < c.depth and reflect_w == 1)

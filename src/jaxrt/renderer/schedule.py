@@ -10,7 +10,7 @@ rays on one tile in 16, traced first in packets (their hits kept), then the came
 reflected rays and the first light's shadow rays (the choice serves every light). Packets
 where neighbouring rays hit the same primitive and run side by side (:func:`rule`);
 deeper levels follow the camera hits' choice while they are dense (see
-:meth:`Schedule.shadow_width_at`). What was chosen, and why, is ``result.schedule``
+:meth:`Schedule.width_at`). What was chosen, and why, is ``result.schedule``
 (:class:`Choice` per kind of pass).
 
 The measurements behind each constant are in ``docs/performance.md``.
@@ -147,28 +147,13 @@ class Schedule:
         why = f"{measured.describe(spread)} (packets up to {edges})"
         return Choice(name, bool(packets), why)
 
-    def shadow_width_at(self, level: int, compacts: bool, chosen: int) -> int:
-        """The width of level ``level``'s shadow rays in the full chunk, where the camera
-        hits' take ``chosen``. The reflections' hits are sparse, so theirs go one by one,
-        except where the render compacts (``compacts``): then a level still in the full chunk
-        was too dense for the compact one, and is dense enough for what the camera hits' took."""
+    def width_at(self, level: int, compacts: bool, chosen: int) -> int:
+        """The width of the shadow or reflected rays of level ``level``'s hits in the full
+        chunk, where the camera hits' take ``chosen``. The reflections' hits are sparse, so
+        their rays go one by one, except where the render compacts (``compacts``): then a
+        level still in the full chunk was too dense for the compact one, and is dense enough
+        for what the camera hits' took."""
         return chosen if level == 0 or compacts else 1
-
-    def reflection_width_from(self, level: int, compacts: bool, chosen: int) -> int:
-        """The width of the reflected rays of level ``level``'s hits in the full chunk (as
-        :meth:`shadow_width_at`)."""
-        return chosen if level == 0 or compacts else 1
-
-    def static_choices(self) -> tuple[Choice, ...]:
-        """The choices made before any ray (None for the ones made per chunk)."""
-        out = []
-        for name, mode in (
-            ("camera_packets", self.camera),
-            ("reflection_packets", self.reflection),
-            ("shadow_packets", self.shadow),
-        ):
-            out.append(Choice(name, mode.width == PACKET, mode.why) if mode.width else None)
-        return (*out, Choice("compaction", self.compact, self.compact_why))
 
 
 def plan(options: RenderOptions, scene: Scene) -> Schedule:
