@@ -2,6 +2,8 @@
 measure (with the thresholds moved to force each side), the measures themselves on tiles whose
 answers are known, and the choices reported with their reasons."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -87,36 +89,20 @@ def _fixed(scene, **options):
     return jaxrt.render(scene, accel="kd", stats=True, progress=False, **options)
 
 
-def _same(a, b, rows=None):
+def _same(a, b, rows=None, camera_loops=True):
     """Two renders' pictures and per-ray statistics, bit for bit (only the pixels ``rows``
-    marks, if given), and their rays and loop iterations per kind."""
+    marks, if given), and their rays and loop iterations per kind (for the camera pass, its
+    rays only where not ``camera_loops``)."""
     keep = slice(None) if rows is None else rows
     np.testing.assert_array_equal(a.image[keep], b.image[keep])
     kinds = (a.stats.primary, *a.stats.reflections, *a.stats.shadow_per_light)
     others = (b.stats.primary, *b.stats.reflections, *b.stats.shadow_per_light)
-    for got, want in zip(kinds, others, strict=True):
+    for i, (got, want) in enumerate(zip(kinds, others, strict=True)):
         if rows is None:
-            assert got.packets[:2] == want.packets[:2]
+            n = 2 if camera_loops or i else 1
+            assert got.packets[:n] == want.packets[:n]
         for x, y in zip(got.counters, want.counters, strict=True):
             np.testing.assert_array_equal(x[keep], y[keep])
-
-
-@pytest.mark.parametrize(
-    "on", [("camera", "reflection", "shadow"), ("camera", "reflection"), ("camera", "shadow")]
-)
-def test_a_measure_under_its_threshold_sends_its_pass_in_packets(mirror_floor, monkeypatch, on):
-    """Camera rays (measured on a sample of tiles traced first in packets, their hits kept),
-    the camera hits' reflected and shadow rays: each in packets where its threshold lets it,
-    one by one where not; the picture and statistics are those of the same options fixed by
-    hand."""
-    thresholds = {f"{k.upper()}_EDGES": 1.0 if k in on else -1.0 for k in KINDS}
-    result = _render(mirror_floor, monkeypatch, thresholds)
-    chosen = {c.name: c for c in result.schedule}
-    fixed = {f"{k}_packets": k in on for k in KINDS}
-    for name, value in fixed.items():
-        assert chosen[name].value == value, chosen[name]
-        assert "neighbouring rays hit different primitives" in chosen[name].why
-    _same(result, _fixed(mirror_floor, **fixed))
 
 
 def _sampled_pixels(width, height):
@@ -133,26 +119,72 @@ def _sampled_pixels(width, height):
     return (row % per_device) % PROBE_EVERY == 0
 
 
-def test_over_the_thresholds_the_passes_go_one_by_one_but_the_camera_sample(
-    mirror_floor, monkeypatch
-):
-    """Over every threshold: reflected and shadow rays one by one, and the camera rays one by
-    one but for the sample's tiles, traced in packets to measure them. The picture is the
-    one-by-one render's, and so is every pixel's count outside the sample."""
+@pytest.mark.parametrize(
+    "on", [("camera", "reflection", "shadow"), ("camera", "reflection"), ("camera", "shadow")]
+)
+def test_a_measure_under_its_threshold_sends_its_pass_in_packets(mirror_floor, monkeypatch, on):
+    """Camera rays (measured on a sample of tiles traced first one by one, their hits kept),
+    the camera hits' reflected and shadow rays: each in packets where its threshold lets it,
+    one by one where not; outside the sample's tiles the picture and statistics are those of
+    the same options fixed by hand, and the sample's tiles went one by one."""
+    thresholds = {f"{k.upper()}_EDGES": 1.0 if k in on else -1.0 for k in KINDS}
+    result = _render(mirror_floor, monkeypatch, thresholds)
+    chosen = {c.name: c for c in result.schedule}
+    fixed = {f"{k}_packets": k in on for k in KINDS}
+    for name, value in fixed.items():
+        assert chosen[name].value == value, chosen[name]
+        assert "neighbouring rays hit different primitives" in chosen[name].why
+    by_hand = _fixed(mirror_floor, **fixed)
+    sample = _sampled_pixels(SIZE, SIZE)
+    assert 0 < sample.sum() < SIZE * SIZE / 8
+    _same(result, by_hand, rows=~sample)
+    np.testing.assert_allclose(result.image, by_hand.image, atol=1e-6)
+    # The sample's tiles went one by one: a packet per ray of work, not one per tile.
+    tiles = sample.sum() // 64
+    got, want = result.stats.primary.packets.packets, by_hand.stats.primary.packets.packets
+    assert want < got <= want - tiles + sample.sum()
+
+
+def test_over_the_thresholds_every_pass_goes_one_by_one(mirror_floor, monkeypatch):
+    """Over every threshold: camera rays (the sample first, then the rest), reflected and
+    shadow rays one by one; the picture and every ray's statistics are the one-by-one
+    render's."""
     result = _render(mirror_floor, monkeypatch, ONE_BY_ONE)
     chosen = {c.name: c.value for c in result.schedule}
     assert not any(chosen[k] for k in ("camera_packets", "reflection_packets", "shadow_packets"))
     fixed = _fixed(
         mirror_floor, camera_packets=False, reflection_packets=False, shadow_packets=False
     )
-    np.testing.assert_allclose(result.image, fixed.image, atol=1e-6)
-    sample = _sampled_pixels(SIZE, SIZE)
-    assert 0 < sample.sum() < SIZE * SIZE / 8
-    _same(result, fixed, rows=~sample)
-    # The sample's tiles went in packets: one packet each instead of one per ray.
-    tiles = sample.sum() // 64
-    got, want = result.stats.primary.packets.packets, fixed.stats.primary.packets.packets
-    assert want - sample.sum() <= got - tiles < want
+    _same(result, fixed, camera_loops=False)
+
+
+def test_the_camera_goes_one_by_one_where_few_tiles_hit(mirror_floor, monkeypatch):
+    """Camera rays that all hit one primitive go in packets while enough tiles have a hit
+    and one by one once too few have."""
+
+    monkeypatch.setattr(schedule, "CAMERA_BUSY", 0.25)
+    s = dataclasses.replace(
+        jaxrt.prepare_render(mirror_floor, progress=False).schedule,
+        camera=schedule.Mode(None, "chosen per chunk"),
+    )
+    few = Coherence(tiles=100, edges=0.0, spread=0.0, rays=6400, busy=20, total=100)
+    assert not s.decide("camera_packets", few).value
+    assert "0.20 of the tiles with a hit" in s.decide("camera_packets", few).why
+    assert s.decide("camera_packets", few._replace(busy=30)).value
+    assert not s.decide("camera_packets", few._replace(busy=30, edges=50.0)).value
+
+
+def test_fanning_reflections_go_one_by_one(mirror_floor):
+
+    s = dataclasses.replace(
+        jaxrt.prepare_render(mirror_floor, progress=False).schedule,
+        reflection=schedule.Mode(None, "chosen per chunk"),
+    )
+    side_by_side = Coherence(tiles=100, edges=1.0, spread=0.01, rays=6400, busy=100, total=100)
+    assert s.decide("reflection_packets", side_by_side).value
+    fanning = side_by_side._replace(spread=schedule.REFLECTION_SPREAD * 1.5)
+    assert not s.decide("reflection_packets", fanning).value
+    assert "a spread up to" in s.decide("reflection_packets", fanning).why
 
 
 def test_fixed_options_run_no_probe(mirror_floor, monkeypatch):
@@ -201,6 +233,7 @@ def test_coherence_of_tiles_with_known_answers():
     up = (np.zeros((4, 64)), np.zeros((4, 64)), np.ones((4, 64)))
     got, reps = _measure(prim, mask, up)
     assert got.tiles == 3 * reps and got.rays == 3 * 64 * reps
+    assert (got.busy, got.total) == (3 * reps, 4 * reps)  # the tile with no ray has no hit
     # one primitive: 0; a checkerboard: every pair differs; halves: 8 of 112 pairs
     np.testing.assert_allclose(got.edge_share, (0 + 1 + 8 / 112) / 3, rtol=1e-6)
     assert got.spread == pytest.approx(0.0, abs=1e-6)
@@ -216,6 +249,11 @@ def test_coherence_of_tiles_with_known_answers():
     prim[0, x >= 4] = -1
     got, _ = _measure(prim[:1], mask[:1], up)
     assert got.edge_share == pytest.approx(8 / 112)
+    assert got.busy_share == 1.0
+    # A tile of misses has no work for a packet.
+    prim[1] = -1
+    got, _ = _measure(prim[:2], mask[:2], up)
+    assert got.busy_share == 0.5
 
 
 def test_a_frame_of_several_chunks_reports_each_choice_once():
@@ -250,5 +288,6 @@ def test_the_chosen_options_render_the_same_frame_again(mirror_floor, monkeypatc
         "compaction": True,  # compiled from CAMERA_PACKETS_FROM on, the floor reflecting
     }
     again = jaxrt.render(mirror_floor, accel="kd", stats=True, progress=False, **options)
-    _same(first, again)
+    _same(first, again, rows=~_sampled_pixels(SIZE, SIZE))  # the probe's tiles went one by one
+    np.testing.assert_allclose(first.image, again.image, atol=1e-6)
     assert all(c.why == "given" for c in again.schedule[:3])

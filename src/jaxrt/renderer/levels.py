@@ -115,7 +115,7 @@ def render_chunk(c: Chunks, chunk) -> tuple[ChunkOut, list, list]:
 
 def _camera_rays(c: Chunks, chunk, choices: list):
     """The chunk's camera pass: (the rays' bounce, their hits). Fixed, or the
-    sample's tiles traced first in packets, measured, and the rest traced the way the
+    sample's tiles traced first one by one, measured, and the rest traced the way the
     measure chose (:mod:`.probes`; the sample's hits kept beside the rest's)."""
     pr, f = c.programs, c.frame
     closest, root = c.flags[0], c.zeros.root
@@ -125,13 +125,13 @@ def _camera_rays(c: Chunks, chunk, choices: list):
         rays, bounce = pr.primary[mode.width](f.view, chunk)
         return bounce, pr.camera[mode.width](f.tree, f.prims.rows, rays, closest, root)
     p = pr.probes
-    rays, bounce = pr.primary[PACKET](f.view, chunk)
-    sample = pr.camera[PACKET](f.tree, f.prims.rows, p.sample_shared(rays), closest, root)
+    rays, bounce = pr.primary[1](f.view, chunk)
+    sample = pr.camera[1](f.tree, f.prims.rows, p.sample_own(rays), closest, root)
     (measured,) = Coherence.of(p.camera(sample.prim, (bounce.active,), bounce.d))
     choices.append(c.schedule.decide("camera_packets", measured))
     width = PACKET if choices[-1].value else 1
-    if width != PACKET:
-        rays, bounce = pr.primary[width](f.view, chunk)
+    if width == PACKET:
+        rays, bounce = pr.primary[PACKET](f.view, chunk)
     rest = (p.rest_shared if width == PACKET else p.rest_own)(rays)
     hits = pr.camera[width](f.tree, f.prims.rows, rest, closest, root)
     return bounce, p.select(sample, hits)

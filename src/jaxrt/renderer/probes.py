@@ -7,7 +7,7 @@ different primitives (or some hit and some miss) makes a packet walk the union o
 and rays that fan out (reflected off a curved surface, or shadow rays from one light towards
 points far apart in depth) part early. The measures cost a few passes over a chunk's lanes (no
 sort, no gather). A level's hits are measured at the wait the level has anyway; camera rays
-are measured on a sample of tiles traced first in packets, whose hits are kept
+are measured on a sample of tiles traced first one by one, whose hits are kept
 (:func:`select_program` puts them beside the rest of the pass).
 """
 
@@ -26,8 +26,13 @@ from .compile import program
 
 #: Camera rays are probed on one tile in this many (every device's rows ``0, N, 2N...``):
 #: enough tiles to measure (512 per device at 1024x1024), few enough that the rest of the pass
-#: is traced the way the sample chose.
+#: is traced the way the sample chose. The sample is traced one by one: in packets it would
+#: be a few packets per slot, and the pass would last as long as its slowest packets.
 PROBE_EVERY = 16
+
+#: A level's hits (whose reflected and shadow rays are measured) on one tile in this many:
+#: 2048 tiles per device at 1024x1024, a quarter of the measure's passes over the lanes.
+HITS_EVERY = 4
 
 
 class Coherence(NamedTuple):
@@ -40,19 +45,25 @@ class Coherence(NamedTuple):
         spread: ``1 - |sum of directions| / rays`` (0: parallel rays), summed over the tiles
             with a ray.
         rays: the rays measured.
+        busy: tiles with a ray that hit a primitive (the tiles a pass of packets has work
+            in).
+        total: the tiles sampled, cast or not.
     """
 
     tiles: float
     edges: float
     spread: float
     rays: float
+    busy: float
+    total: float
 
     @classmethod
     def of(cls, device_rows) -> tuple[Coherence, ...]:
-        """The chunk's measures, one per mask, from the devices' rows (n_dev, masks, 5)."""
+        """The chunk's measures, one per mask, from the devices' rows (n_dev, masks, 7)."""
         totals = np.asarray(device_rows, np.float64).sum(axis=0)
         return tuple(
-            cls(float(t[0]), float(t[1]), float(t[3] / max(t[4], 1)), float(t[2])) for t in totals
+            cls(float(t[0]), float(t[1]), float(t[3] / max(t[4], 1)), *map(float, t[[2, 5, 6]]))
+            for t in totals
         )
 
     @property
@@ -60,9 +71,16 @@ class Coherence(NamedTuple):
         """The mean share of neighbouring rays that hit different primitives, per tile."""
         return self.edges / self.tiles if self.tiles else 0.0
 
-    def describe(self, spread: bool = True) -> str:
-        """The measures in words (``spread``: with the directions' spread)."""
+    @property
+    def busy_share(self) -> float:
+        """The share of the sampled tiles that have a ray hitting a primitive."""
+        return self.busy / self.total if self.total else 0.0
+
+    def describe(self, spread: bool = True, busy: bool = True) -> str:
+        """The measures in words (with the directions' ``spread``, the ``busy`` tiles)."""
         text = f"{self.edge_share:.3f} of neighbouring rays hit different primitives"
+        if busy:
+            text += f", {self.busy_share:.2f} of the tiles with a hit"
         if spread:
             text += f", directions spread {self.spread:.2g}"
         return f"{text} ({int(self.rays)} rays)"
@@ -70,20 +88,20 @@ class Coherence(NamedTuple):
 
 @functools.cache
 def coherence_program(every: int, n_devices: int):
-    """The measures of the rays each mask marks (in every ``every``-th row only): (prim,
-    masks, directions), each of (P, 64) -> (1, len(masks), 5) per device: per mask, tiles
-    measured, their edge shares, rays, spreads summed, tiles with a ray."""
+    """The measures of the rays each mask marks, on every ``every``-th row of a device's share
+    only: (prim, masks, directions), each of (P, 64) -> (1, len(masks), 7) per device: per
+    mask, tiles measured, their edge shares, rays, spreads summed, tiles with a ray, tiles with
+    a ray that hit a primitive, tiles."""
 
     def body(prim, masks, d):
-        rows = prim.shape[0]
-        sample = jnp.arange(rows)[:, None] % every == 0
-        return jnp.stack([_measures(prim, m & sample if every > 1 else m, d) for m in masks])[None]
+        prim, d = prim[::every], tuple(a[::every] for a in d)
+        return jnp.stack([_measures(prim, m[::every], d) for m in masks])[None]
 
     return program(body, (SPLIT, SPLIT, (SPLIT,) * 3), SPLIT)
 
 
 def _measures(prim, mask, d):
-    """One mask's measures of a chunk (see :func:`coherence_program`), (5,)."""
+    """One mask's measures of a chunk (see :func:`coherence_program`), (7,)."""
     rows = prim.shape[0]
     m = mask.reshape(rows, TILE, TILE)
     p = jnp.where(mask, prim, -1).reshape(rows, TILE, TILE)
@@ -106,6 +124,8 @@ def _measures(prim, mask, d):
         cast.sum(),
         jnp.where(with_ray, spread, 0.0).sum(),
         with_ray.sum(),
+        (p >= 0).any((1, 2)).sum(),
+        jnp.asarray(rows),
     ]
     return jnp.stack([jnp.asarray(x, jnp.float32) for x in row])
 

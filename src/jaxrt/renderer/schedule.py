@@ -6,9 +6,10 @@ reflected rays). For each pass the scheduler picks how its rays are traced: in 8
 refilled as rays finish), and whether sparse deep levels move to a compact chunk. A choice the
 caller fixed (``camera_packets=True`` ...) is kept. Otherwise, from
 :data:`CAMERA_PACKETS_FROM` pixels on, each chunk measures its rays (:mod:`.probes`): camera
-rays on one tile in 16, traced first in packets (their hits kept), then the camera hits'
-reflected rays and the first light's shadow rays (the choice serves every light). Packets
-where neighbouring rays hit the same primitive and run side by side (:func:`rule`);
+rays on one tile in 16, traced first one by one (their hits kept), then the camera hits'
+reflected rays and shadow rays on one tile in 4 (the choice serves every light). Packets
+where neighbouring rays hit the same primitive and run side by side, and (camera rays) where
+enough tiles have work (:func:`rule`);
 deeper levels follow the camera hits' choice while they are dense (see
 :meth:`Schedule.width_at`). What was chosen, and why, is ``result.schedule``
 (:class:`Choice` per kind of pass).
@@ -39,17 +40,56 @@ CAMERA_PACKETS_FROM = 512 * 512
 #: and loses once a tile's rays part for different primitives. Camera rays are measured on
 #: the sampled tiles; the camera hits' reflected rays on the reflecting hits, their shadow
 #: rays on every hit (points side by side on one surface send rays that run together).
-CAMERA_EDGES = 0.04
+CAMERA_EDGES = 0.045
 REFLECTION_EDGES = 0.03
 SHADOW_EDGES = 0.03
 
+#: Camera rays go in packets only where at least this share of the tiles has a ray that hits
+#: something: a chunk's packet slots hold 64 tiles each over the pass, and with few tiles of
+#: work per slot the pass lasts as long as its slowest packets (rays one by one refill their
+#: lanes ray by ray and do not wait so).
+CAMERA_BUSY = 0.25
 
-def rule(name: str) -> float:
-    """A kind of pass's threshold on the share of neighbours on different primitives."""
+#: Reflected rays go in packets only where their directions spread at most this much in a
+#: tile (``1 - |mean direction|``): rays that fan out (off small curved mirrors) part in the
+#: tree within a few nodes, whatever primitive they left.
+REFLECTION_SPREAD = 0.08
+
+
+class Rule(NamedTuple):
+    """When a kind of pass goes in packets: at most ``edges`` of neighbouring rays on
+    different primitives, at least ``busy`` of the tiles with a hit, and a spread of the
+    directions of at most ``spread``."""
+
+    edges: float
+    busy: float = 0.0
+    spread: float = float("inf")
+
+    def allows(self, measured) -> bool:
+        """Whether rays that measure ``measured`` (a
+        :class:`~jaxrt.renderer.probes.Coherence`) go in packets."""
+        return (
+            measured.edge_share <= self.edges
+            and measured.busy_share >= self.busy
+            and measured.spread <= self.spread
+        )
+
+    def describe(self) -> str:
+        """The rule in words."""
+        text = f"packets up to {self.edges}"
+        if self.busy:
+            text += f", from {self.busy} of the tiles with a hit"
+        if self.spread != float("inf"):
+            text += f", a spread up to {self.spread}"
+        return text
+
+
+def rule(name: str) -> Rule:
+    """A kind of pass's rule (the module's thresholds, as they are now)."""
     return {
-        "camera_packets": CAMERA_EDGES,
-        "reflection_packets": REFLECTION_EDGES,
-        "shadow_packets": SHADOW_EDGES,
+        "camera_packets": Rule(CAMERA_EDGES, busy=CAMERA_BUSY),
+        "reflection_packets": Rule(REFLECTION_EDGES, spread=REFLECTION_SPREAD),
+        "shadow_packets": Rule(SHADOW_EDGES),
     }[name]
 
 
@@ -141,11 +181,10 @@ class Schedule:
             return Choice(name, mode.width == PACKET, mode.why)
         if measured is None:
             return Choice(name, False, "chosen per chunk; no chunk had such rays")
-        edges = rule(name)
-        packets = measured.edge_share <= edges
-        spread = name == "reflection_packets"  # reported, to see how far the rays fan out
-        why = f"{measured.describe(spread)} (packets up to {edges})"
-        return Choice(name, bool(packets), why)
+        chosen = rule(name)
+        busy = name == "camera_packets"  # the level's hits are all busy
+        why = f"{measured.describe(spread=name == 'reflection_packets', busy=busy)}"
+        return Choice(name, chosen.allows(measured), f"{why} ({chosen.describe()})")
 
     def width_at(self, level: int, compacts: bool, chosen: int) -> int:
         """The width of the shadow or reflected rays of level ``level``'s hits in the full
@@ -225,7 +264,8 @@ def describe(choices: tuple[Choice, ...]) -> str:
 
 def fixed_options(choices: tuple[Choice, ...]) -> dict[str, bool]:
     """The options that trace a render again as ``choices`` (a ``RenderResult.schedule``)
-    say, with no probe: the same picture and statistics, where every chunk chose alike.
+    say, with no probe, where every chunk chose alike: the same picture and statistics but
+    on the camera probe's tiles, which the probe traced one by one.
 
     Example:
         >>> import jaxrt

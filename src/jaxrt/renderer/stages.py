@@ -21,7 +21,7 @@ from ..traverse import Rays
 from ._state import KIND_SPEC, PACKET, SPLIT3, Frame, Zeros, next_level
 from .compile import finish, prior_like, program_for
 from .integrator import composite_program, light_program, shade_program, shadow_program
-from .probes import PROBE_EVERY, coherence_program, sample_program, select_program
+from .probes import HITS_EVERY, PROBE_EVERY, coherence_program, sample_program, select_program
 from .programs import (
     compact_program,
     hit_program,
@@ -84,10 +84,11 @@ class CompactStage(NamedTuple):
 
 class Probes(NamedTuple):
     """The scheduler's probes (:mod:`.probes`), None where not needed: the camera rays of
-    the sample's tiles and of the rest (rays with one origin per packet, and per ray), the
-    sample's measure, its hits put beside the rest's, and the measure of a level's hits."""
+    the sample's tiles (one by one) and of the rest (rays with one origin per packet, and per
+    ray), the sample's measure, its hits put beside the rest's, and the measure of a level's
+    hits."""
 
-    sample_shared: Compiled | None
+    sample_own: Compiled | None
     rest_shared: Compiled | None
     rest_own: Compiled | None
     camera: Compiled | None
@@ -215,7 +216,7 @@ def _probes(q: _Queue, schedule: Schedule, made: dict, hits, bounce) -> Probes:
     out = dict.fromkeys(Probes._fields)
     if schedule.camera.width is None:
         shared, own = made[PACKET][0], made[1][0]
-        out["sample_shared"], _ = program_for(sample_program(True, n), shared)
+        out["sample_own"], _ = program_for(sample_program(True, n), own)
         out["rest_shared"], _ = program_for(sample_program(False, n), shared)
         out["rest_own"], _ = program_for(sample_program(False, n), own)
         args = (hits.prim, (bounce.active,), bounce.d)
@@ -223,7 +224,7 @@ def _probes(q: _Queue, schedule: Schedule, made: dict, hits, bounce) -> Probes:
         out["select"], _ = program_for(select_program(n), hits, hits)
     if None in (schedule.reflection.width, schedule.shadow.width):
         args = (hits.prim, (bounce.active, bounce.active), bounce.d)
-        out["hits"], _ = program_for(coherence_program(1, n), *args)
+        out["hits"], _ = program_for(coherence_program(HITS_EVERY, n), *args)
     return Probes(**out)
 
 
