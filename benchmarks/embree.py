@@ -1,7 +1,7 @@
 """Embree (via embreex) as a yardstick: the same primary and shadow rays through Embree and
 through ``jaxrt.intersect`` with the KD tree, throughput and agreement.
 
-Run it as ``python -m benchmarks.embree [--scenes ships tree] [--size 1024] [--repeats 3]
+Run it as ``python -m benchmarks.embree [--scenes ships tree] [--size 1024] [--repeats 5]
 [--out DIR]`` (``pip install ".[bench]"`` for embreex); ``--quick`` is a small smoke run (the
 tree at size factor 1, 32x32, one repeat).
 
@@ -23,15 +23,18 @@ tree at size factor 1, 32x32, one repeat).
   through both (Embree timed again on those rays).
 * Timing: median wall time of ``repeats`` calls of ``EmbreeScene.run`` (closest hit, default
   output = primitive ids; occlusion flags for shadows), with 1 thread and with 2 Python threads
-  each running half of the rays (``run`` is a serial loop that releases the GIL). jaxrt: median
+  each running half of the rays (``run`` is a serial loop that releases the GIL). The
+  baseline, "Embree on this machine", is in each round the faster of the two: two threads
+  are not always faster here (they share two cores with everything else), and a baseline
+  that is slower than one thread would flatter jaxrt. jaxrt: median
   wall time of ``jaxrt.intersect(..., stats=False)`` after one warm-up call (which compiles),
   host arrays in and out included. Without its per-ray counters, which Embree does not keep
   (with them the tree's rays one by one took 1.10x (camera) to 1.22x (shadow) as long,
   2026-12-18; before that date this benchmark timed jaxrt with its counters). The three are
-  timed in turn, round after round (the order rotated), and the *paired* ratios are the
-  medians of each round's ratio: this machine's speed drifts by 1.3x from one minute to the
-  next, jaxrt's loop more than Embree's, so ratios of medians taken apart mislead
-  (2026-12-22).
+  timed in turn, round after round (the order rotated), and the *paired* ratio is the
+  median of each round's ratio (Embree's faster time over jaxrt's), printed with the lowest
+  and highest round: this machine's speed drifts by 1.3x from one minute to the next,
+  jaxrt's loop more than Embree's, so ratios of medians taken apart mislead.
 * Agreement: rays where the two disagree on hit/miss (occluded or not) and, for primary rays
   hit by both, on the primitive id. Ties at shared edges and grazing hits explain a few.
 """
@@ -152,24 +155,34 @@ def _in_turn(repeats, **calls) -> dict[str, _Timed]:
 
 def _speeds(count, t: dict[str, _Timed]) -> dict:
     """jaxrt's timing (``t["jaxrt"]``) against Embree's 1- and 2-thread ones (timed in turn
-    with it): seconds, Mrays/s, ratios of the medians and paired (the median of the rounds'
-    ratios)."""
+    with it): seconds, Mrays/s, and the ratios. "Embree on this machine" is, round by round,
+    the faster of its two runs; the reported ratio is the median of the rounds' ratios of
+    that time to jaxrt's (paired), with the lowest and highest round beside it. The ratios
+    against 1 and 2 threads alone are kept too."""
     e1, e2, jx = (t[k].seconds for k in ("embree_1t", "embree_2t", "jaxrt"))
+    ones, twos, ours = (t[k].times for k in ("embree_1t", "embree_2t", "jaxrt"))
+    best = [min(a, b) for a, b in zip(ones, twos, strict=True)]
+    rounds = [b / j for b, j in zip(best, ours, strict=True)]
 
     def paired(k):
-        return median([a / b for a, b in zip(t[k].times, t["jaxrt"].times, strict=True)])
+        return median([a / b for a, b in zip(t[k].times, ours, strict=True)])
 
     return dict(
         embree_1t_s=e1,
         embree_2t_s=e2,
+        embree_best_s=median(best),
         jaxrt_s=jx,
         embree_1t_mrays=count / e1 / 1e6,
         embree_2t_mrays=count / e2 / 1e6,
+        embree_best_mrays=count / median(best) / 1e6,
+        embree_2t_faster_rounds=sum(b < a for a, b in zip(ones, twos, strict=True)),
         jaxrt_mrays=count / jx / 1e6,
         jaxrt_over_embree_1t=e1 / jx,
         jaxrt_over_embree_2t=e2 / jx,
         paired_over_embree_1t=paired("embree_1t"),
         paired_over_embree_2t=paired("embree_2t"),
+        paired_over_embree=median(rounds),
+        paired_spread=[min(rounds), max(rounds)],
         times={k: v.times for k, v in t.items()},
     )
 
@@ -354,7 +367,7 @@ def markdown(results) -> str:
     rows = []
     for name, e in results:
         if "error" in e:
-            rows.append([name, "error: " + e["error"], *[""] * 10])
+            rows.append([name, "error: " + e["error"], *[""] * 9])
             continue
         label = name + (f" ({e['triangles']} triangles only)" if e["spheres_dropped"] else "")
         for kind, d in e["rays"].items():
@@ -365,11 +378,10 @@ def markdown(results) -> str:
                     d["count"],
                     f"{d['embree_1t_mrays']:.2f}",
                     f"{d['embree_2t_mrays']:.2f}",
+                    _best(d, "embree_best_mrays", "{:.2f}"),
                     f"{d['jaxrt_mrays']:.3f}",
-                    f"{d['jaxrt_over_embree_1t']:.3f}",
-                    f"{d['jaxrt_over_embree_2t']:.3f}",
-                    _paired(d, "1t"),
-                    _paired(d, "2t"),
+                    _best(d, "paired_over_embree", "**{:.3f}x**"),
+                    _spread(d),
                     d["hit_miss_disagree"],
                     "—" if d["prim_disagree"] is None else d["prim_disagree"],
                 ]
@@ -381,23 +393,27 @@ def markdown(results) -> str:
             "count",
             "Embree 1 thread Mrays/s",
             "Embree 2 threads Mrays/s",
+            "Embree, the faster Mrays/s",
             "jaxrt KD Mrays/s",
-            "jaxrt/Embree 1t",
-            "jaxrt/Embree 2t",
-            "paired 1t",
-            "paired 2t",
+            "jaxrt / Embree (paired, median)",
+            "rounds' range",
             "hit/miss disagree",
             "prim id disagree",
         ],
         rows,
-        ["---", "---"] + ["---:"] * 10,
+        ["---", "---"] + ["---:"] * 9,
     )
 
 
-def _paired(d: dict, threads: str) -> str:
-    """A row's paired ratio (results from before 2026-12-22 have none)."""
-    v = d.get(f"paired_over_embree_{threads}")
-    return "—" if v is None else f"{v:.3f}"
+def _best(d: dict, key: str, fmt: str) -> str:
+    """A figure against the faster Embree (results from before 2026-12-25 have none)."""
+    return "—" if d.get(key) is None else fmt.format(d[key])
+
+
+def _spread(d: dict) -> str:
+    """The lowest and highest round's ratio against the faster Embree."""
+    v = d.get("paired_spread")
+    return "—" if v is None else f"{v[0]:.3f}-{v[1]:.3f}"
 
 
 def main(argv=None) -> int:
@@ -410,7 +426,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Embree vs jaxrt.intersect on the paper's scenes")
     ap.add_argument("--scenes", nargs="+", default=["ships", "tree"])
     ap.add_argument("--size", type=int, default=1024)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5, help="interleaved rounds (at least 5)")
     ap.add_argument("--out", default=None, help="write embree.json here")
     ap.add_argument("--quick", action="store_true", help="tree at size factor 1, 32x32")
     args = ap.parse_args(argv)

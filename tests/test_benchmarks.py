@@ -159,6 +159,10 @@ def test_embree_quick(tmp_path):
     assert _positive(rays["primary"]["jaxrt_mrays"]) and _positive(
         rays["primary"]["embree_1t_mrays"]
     )
+    for kind in rays.values():  # the baseline is the faster Embree, round by round
+        assert kind["embree_best_mrays"] >= max(kind["embree_1t_mrays"], kind["embree_2t_mrays"])
+        low, high = kind["paired_spread"]
+        assert low <= kind["paired_over_embree"] <= high
 
 
 def test_scaling_big_scene(tmp_path):
