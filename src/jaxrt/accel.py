@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
@@ -90,7 +91,7 @@ class Accel:
     """A scene ready for ray queries: its packed primitives and, unless brute force, a tree.
 
     Attributes:
-        kind: "kd", "bsp" or "none".
+        kind: "kd", "bsp" or "none", or the name a builder of one's own gave its tree.
         prims: the primitive table on the device.
         tree: the frozen tree (None for "none").
         arrays: the unpadded NumPy tree (None for "none").
@@ -114,12 +115,15 @@ class Accel:
         )
 
 
-def build(scene: Scene, accel: str = "kd", **params) -> Accel:
+def build(scene: Scene, accel: str | Callable = "kd", **params) -> Accel:
     """Build an acceleration structure for a scene and freeze it for the device.
 
     Arguments:
         scene: the scene.
-        accel: "kd", "bsp" or "none".
+        accel: "kd", "bsp" or "none"; or a builder of one's own, any callable
+            ``builder(scene, **params)`` that returns a split tree as a
+            :class:`~jaxrt.tree.TreeArrays` (the protocol: :mod:`jaxrt.builders.protocol`
+            and docs/builders.md), traced like the built-in trees.
         **params: builder parameters (see :func:`jaxrt.builders.build_kd` and
             :func:`jaxrt.builders.build_bsp`); unknown names raise TypeError.
 
@@ -131,12 +135,13 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
         which every ray tests first).
 
     Raises:
-        SceneError: an unknown ``accel``; or, before anything is allocated, a scene whose build
-            and render would not fit the machine's memory (:func:`jaxrt._memory.build_bytes`:
-            the scene's arrays plus, per primitive, about 1.0 KB for KD or 0.4 KB for BSP,
-            0.3 KB per padded row of the primitive table and 0.75 GiB for the runtime, margin
-            included); or, before the tree is moved to an accelerator, a tree and primitive
-            table larger than its memory.
+        SceneError: an unknown ``accel``, or a builder's result that is no split tree
+            (:func:`jaxrt.builders.check_split_tree`); or, before anything is allocated, a
+            scene whose build and render would not fit the machine's memory
+            (:func:`jaxrt._memory.build_bytes`: the scene's arrays plus, per primitive, about
+            1.0 KB for KD or 0.4 KB for BSP, 0.3 KB per padded row of the primitive table and
+            0.75 GiB for the runtime, margin included); or, before the tree is moved to an
+            accelerator, a tree and primitive table larger than its memory.
 
     Example:
         >>> import jaxrt
@@ -145,10 +150,12 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
         >>> tree.kind
         'kd'
     """
-    if accel not in ACCELS:
+    if callable(accel):
+        builder, accel = _checked(accel), None
+    elif accel not in ACCELS:
         raise SceneError(f"unknown accel {accel!r}; choose one of {', '.join(ACCELS)}")
     n, tri = scene.num_primitives, scene.num_triangles
-    _check_memory(scene, accel)
+    _check_memory(scene, accel or "kd")
     if accel == "none":
         prims = pack_primitives(scene)
         if params:
@@ -164,9 +171,10 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
             sah_cost=20.0 * n,
         )
         return Accel("none", prims, None, None, stats, TraceConfig(True, 0, tri > 0, n > tri))
-    from .builders import build_bsp, build_kd
+    if accel is not None:
+        from .builders import build_bsp, build_kd
 
-    builder = build_kd if accel == "kd" else build_bsp
+        builder = build_kd if accel == "kd" else build_bsp
     sph = n - tri
     rare = min(tri, sph)
     outside = 0 < rare <= OUTSIDE_MAX and max(tri, sph) >= OUTSIDE_FROM
@@ -180,6 +188,19 @@ def build(scene: Scene, accel: str = "kd", **params) -> Accel:
         return _build_tree(scene, accel, builder, params, outside, kinds, tables)
 
 
+def _checked(builder: Callable) -> Callable:
+    """A builder of one's own whose result is checked (:func:`~jaxrt.builders.check_split_tree`)
+    before it is frozen."""
+    from .builders import check_split_tree
+
+    def build_checked(scene: Scene, **params) -> TreeArrays:
+        arrays = builder(scene, **params)
+        check_split_tree(arrays, scene.num_primitives)
+        return arrays
+
+    return build_checked
+
+
 def _tables(scene: Scene, kinds: tuple[bool, bool]):
     """The primitive table of a tree's scene, and for a tree of one kind the columns of the
     rows its test reads (else None)."""
@@ -189,9 +210,10 @@ def _tables(scene: Scene, kinds: tuple[bool, bool]):
     return prims, narrow_rows(np.asarray(prims.rows), "triangles" if kinds[0] else "spheres")
 
 
-def _build_tree(scene: Scene, accel: str, builder, params, outside, kinds, tables) -> Accel:
+def _build_tree(scene: Scene, accel, builder, params, outside, kinds, tables) -> Accel:
     """:func:`build` of a tree: ``kinds`` (triangles, spheres) are in it, ``outside``: the
-    rarer kind is left out; ``tables`` is the future of :func:`_tables`."""
+    rarer kind is left out; ``tables`` is the future of :func:`_tables`; ``accel`` the kind
+    (None: the builder's own name for its tree)."""
     n, tri = scene.num_primitives, scene.num_triangles
     sph = n - tri
     rare = min(tri, sph)
@@ -219,15 +241,17 @@ def _build_tree(scene: Scene, accel: str, builder, params, outside, kinds, table
     return _frozen_accel(accel, arrays, tables, TraceConfig(False, stack_depth(arrays), *kinds))
 
 
-def _frozen_accel(accel: str, arrays: TreeArrays, tables, config: TraceConfig, outside=()):
+def _frozen_accel(accel, arrays: TreeArrays, tables, config: TraceConfig, outside=()):
     """The :class:`Accel` of a built tree: frozen (once it fits the device) with the primitive
-    table of ``tables`` (the future of :func:`_tables`) and ``outside``'s ids."""
+    table of ``tables`` (the future of :func:`_tables`) and ``outside``'s ids; named ``accel``
+    (None: by the tree's own ``stats.kind``)."""
     prims, narrow = tables.result()
     leaf_rows = _keeps_leaf_rows((config.triangles, config.spheres))
     _check_device_memory(arrays, prims, narrow, leaf_rows)
     start = time.perf_counter()
     tree = freeze(arrays, SMALL_SCENE, outside, narrow, leaf_rows)
-    return Accel(accel, prims, tree, arrays, _frozen_in(arrays.stats, start), config)
+    kind = arrays.stats.kind if accel is None else accel
+    return Accel(kind, prims, tree, arrays, _frozen_in(arrays.stats, start), config)
 
 
 def _keeps_leaf_rows(kinds: tuple[bool, bool]) -> bool:

@@ -1,0 +1,196 @@
+"""What a tree builder returns, for jaxrt to trace it unchanged: the protocol of plug-in
+builders.
+
+A builder is any callable ``builder(scene, **params) -> TreeArrays`` (see docs/builders.md).
+:func:`jaxrt.build` accepts one in place of ``"kd"`` or ``"bsp"``, checks what it returns with
+:func:`check_split_tree` and freezes it as it freezes its own trees, so that the same traversal,
+counters, statistics and heatmaps serve it. A builder that has its arrays but not their
+figures makes its result with :func:`split_tree`.
+
+A split tree (a kd-tree, a BSP tree of axis-aligned planes) is four arrays over its nodes,
+node 0 the root, with the children of a node next to each other:
+
+* ``axis``: 0, 1 or 2 for an interior node cut across x, y or z; 3 (``jaxrt.tree.LEAF``) for
+  a leaf;
+* ``split``: an interior node's plane on ``axis`` (float32; a leaf's is ignored);
+* ``child``: an interior node's left child (the side ``<= split``), its right child being
+  ``child + 1``; a leaf's first entry in ``leaf_prims``;
+* ``count``: a leaf's number of entries in ``leaf_prims`` (0 for interior nodes);
+
+plus ``leaf_prims`` (the leaves' primitive ids, triangles first then spheres, as
+:class:`jaxrt.Scene` numbers them) and the root box ``lo``, ``hi`` (float32, holding every
+primitive). Every primitive must be listed in every leaf whose cell it touches: a ray only
+tests the primitives of the leaves it visits (:func:`jaxrt.testing.check_accel` checks this
+against brute force).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import SceneError
+from ..tree import LEAF, TreeArrays, TreeStats, _interior_levels, node_boxes
+
+__all__ = ["split_tree", "check_split_tree"]
+
+
+def split_tree(
+    axis,
+    split,
+    child,
+    count,
+    leaf_prims,
+    lo,
+    hi,
+    *,
+    kind: str,
+    primitives: int,
+    params: dict | None = None,
+    build_seconds: float = 0.0,
+    traversal_cost: float = 15.0,
+    intersection_cost: float = 20.0,
+) -> TreeArrays:
+    """A split tree from its arrays, with its figures counted (:class:`~jaxrt.tree.TreeStats`).
+
+    Arguments:
+        axis, split, child, count: (N,) per node, as the module says.
+        leaf_prims: (R,) primitive ids of the leaves.
+        lo, hi: (3,) the root box.
+        kind: the tree's name (``Accel.kind``, the label in statistics and heatmaps).
+        primitives: the scene's primitive count.
+        params: the builder's parameters, kept in the figures.
+        build_seconds: the build's wall time.
+        traversal_cost, intersection_cost: C_T and C_I of the reported SAH cost.
+
+    Returns:
+        The :class:`~jaxrt.tree.TreeArrays`, checked (:func:`check_split_tree`).
+
+    Raises:
+        SceneError: arrays that do not make a split tree.
+
+    Example:
+        >>> import numpy as np
+        >>> from jaxrt.tree import LEAF
+        >>> one_leaf = split_tree([LEAF], [0.0], [0], [2], [0, 1], [0, 0, 0], [1, 1, 1],
+        ...                       kind="one leaf", primitives=2)
+        >>> one_leaf.stats.leaves, one_leaf.stats.sah_cost
+        (1, 40.0)
+    """
+    arrays = TreeArrays(
+        axis=np.asarray(axis, np.int32),
+        split=np.asarray(split, np.float32),
+        child=np.asarray(child, np.int32),
+        count=np.asarray(count, np.int32),
+        leaf_prims=np.asarray(leaf_prims, np.int32),
+        lo=np.asarray(lo, np.float32),
+        hi=np.asarray(hi, np.float32),
+        stats=TreeStats(kind, 0, 0, 0, 0, 0, primitives, 0.0),
+    )
+    depth = _check_structure(arrays, primitives)
+    leaf = arrays.axis == LEAF
+    boxes = node_boxes(arrays).astype(np.float64)
+    ext = boxes[:, 3:] - boxes[:, :3]
+    area = 2.0 * (ext[:, 0] * ext[:, 1] + ext[:, 1] * ext[:, 2] + ext[:, 2] * ext[:, 0])
+    # SAH cost of the tree: C_T per interior node, C_I per reference, by area over the root's.
+    root = area[0]
+    sah = 0.0
+    if root > 0:
+        sah = (
+            traversal_cost * area[~leaf].sum()
+            + intersection_cost * (arrays.count * area)[leaf].sum()
+        ) / root
+    stats = TreeStats(
+        kind=str(kind),
+        nodes=int(arrays.axis.size),
+        leaves=int(leaf.sum()),
+        empty_leaves=int((leaf & (arrays.count == 0)).sum()),
+        depth=depth,
+        references=int(arrays.leaf_prims.size),
+        primitives=int(primitives),
+        sah_cost=float(sah),
+        build_seconds=float(build_seconds),
+        params=dict(
+            params or {}, traversal_cost=traversal_cost, intersection_cost=intersection_cost
+        ),
+    )
+    return TreeArrays(*(getattr(arrays, f) for f in _ARRAYS), stats=stats)
+
+
+_ARRAYS = ("axis", "split", "child", "count", "leaf_prims", "lo", "hi")
+
+
+def check_split_tree(arrays, primitives: int) -> None:
+    """Refuse (:class:`~jaxrt.SceneError`, saying what is wrong) what a builder returned where
+    it is not a split tree over ``primitives`` primitives: the wrong type, arrays of the wrong
+    shapes, an axis out of 0-3, a child outside the tree or reached twice, a leaf's entries
+    outside ``leaf_prims``, an id that is no primitive, a root box that is not a box, or
+    figures that do not count this tree."""
+    if not isinstance(arrays, TreeArrays):
+        raise SceneError(
+            f"a builder must return a jaxrt.tree.TreeArrays (see jaxrt.builders.split_tree), "
+            f"got {type(arrays).__name__}"
+        )
+    depth = _check_structure(arrays, primitives)
+    s = arrays.stats
+    if not isinstance(s, TreeStats):
+        raise SceneError("the builder's TreeArrays.stats is not a jaxrt.tree.TreeStats")
+    leaves = int((arrays.axis == LEAF).sum())
+    counted = (s.nodes, s.leaves, s.references, s.depth)
+    real = (arrays.axis.size, leaves, arrays.leaf_prims.size, depth)
+    if counted != real:
+        raise SceneError(
+            f"the builder's figures (nodes, leaves, references, depth) {counted} are not its "
+            f"tree's {real} (make the result with jaxrt.builders.split_tree)"
+        )
+
+
+def _check_structure(arrays: TreeArrays, primitives: int) -> int:
+    """The structural checks of :func:`check_split_tree`; the tree's depth."""
+    n = arrays.axis.shape[0] if np.ndim(arrays.axis) == 1 else -1
+    for name in ("axis", "split", "child", "count"):
+        a = getattr(arrays, name)
+        if np.ndim(a) != 1 or a.shape[0] != n or n < 1:
+            raise SceneError(f"tree arrays: {name} must be one value per node (N >= 1)")
+    if np.ndim(arrays.leaf_prims) != 1:
+        raise SceneError("tree arrays: leaf_prims must be one-dimensional")
+    lo, hi = np.asarray(arrays.lo, np.float64), np.asarray(arrays.hi, np.float64)
+    if (
+        lo.shape != (3,)
+        or hi.shape != (3,)
+        or not (np.isfinite(np.r_[lo, hi]).all() and (lo <= hi).all())
+    ):
+        raise SceneError("tree arrays: the root box lo, hi must be finite (3,) with lo <= hi")
+    axis, child, count = (
+        np.asarray(getattr(arrays, k), np.int64) for k in ("axis", "child", "count")
+    )
+    bad = (axis < 0) | (axis > LEAF)
+    if bad.any():
+        raise SceneError(f"tree arrays: an axis outside 0-{LEAF} (node {int(np.argmax(bad))})")
+    inner = axis != LEAF
+    bad = inner & ((child < 1) | (child + 1 >= n))
+    if bad.any():
+        raise SceneError(f"tree arrays: node {int(np.argmax(bad))}'s children are outside the tree")
+    # Each node but the root is the child of exactly one interior node.
+    parents = np.zeros(n, np.int64)
+    np.add.at(parents, child[inner], 1)
+    np.add.at(parents, child[inner] + 1, 1)
+    if parents[0] or np.any(parents[1:] != 1):
+        raise SceneError("tree arrays: every node but the root must be one node's child, once")
+    r = arrays.leaf_prims.size
+    bad = ~inner & ((count < 0) | (child < 0) | (child + count > r))
+    if bad.any() or np.any(count[inner] != 0):
+        raise SceneError(
+            "tree arrays: a leaf's entries lie outside leaf_prims (or an interior node has a count)"
+        )
+    if r and (arrays.leaf_prims.min() < 0 or arrays.leaf_prims.max() >= primitives):
+        raise SceneError(f"tree arrays: leaf_prims holds an id outside 0..{primitives - 1}")
+    # Walk down level by level: every node must be reached from the root.
+    reached, depth = 1, 0
+    for _, _, left in _interior_levels(arrays):
+        reached += 2 * left.size
+        depth += 1
+        if reached > n:
+            break
+    if reached != n:
+        raise SceneError("tree arrays: some nodes are not reached from the root")
+    return depth
