@@ -165,6 +165,16 @@ def test_embree_quick(tmp_path):
         assert low <= kind["paired_over_embree"] <= high
 
 
+def test_robustness_quick(tmp_path):
+    _quick("benchmarks.robustness", tmp_path)
+    data = json.loads((tmp_path / "robustness.json").read_text())
+    (ships,) = data["results"]
+    assert ships["scene"] == "ships" and len(ships["copies"]) == 4
+    for copy in ships["copies"].values():
+        assert 0.0 <= copy["off_005"] <= copy["off_0001"] <= 1.0
+    assert "moved 1000x its extent" in (tmp_path / "robustness.md").read_text()
+
+
 def test_scaling_big_scene(tmp_path):
     _quick("benchmarks.scaling", tmp_path, "--big", "scene")
     data = json.loads((tmp_path / "big-scene.json").read_text())

@@ -79,6 +79,40 @@ def reference():
     return picture(floating_scene())
 
 
+# Translation invariance ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("extents", [10, 100, 1000, 1e5])
+def test_moved_scene_renders_the_same_picture(reference, extents):
+    """Moved by 10 to 100,000 times its extent (about 9 units), the scene renders the picture it
+    renders at the origin: jaxrt traces it about its centre, subtracted in float64 before
+    anything becomes float32 (jaxrt.Accel.origin), so nothing depends on where it sits."""
+    offset = np.array([1.0, 0.7, -0.3]) * 9.0 * extents
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no precision warning either
+        scene = floating_scene(offset=offset)
+    image = picture(scene)
+    diff = np.abs(image - reference).max(axis=2)
+    assert diff.max() <= TOLERANCE, f"{(diff > TOLERANCE).sum()} pixels differ, by {diff.max()}"
+
+
+def test_intersect_of_a_moved_scene_gives_the_same_hits():
+    """Rays given in the scene's own coordinates, far from the origin, hit what they hit at
+    the origin, at the same distances."""
+    rng = np.random.default_rng(0)
+    at_origin = floating_scene()
+    o = rng.uniform(-4, 4, (512, 3)) + [0, 0, 6]
+    d = rng.normal(size=(512, 3)) * [0.3, 0.3, 1] - [0, 0, 1]
+    want = jaxrt.intersect(jaxrt.build(at_origin, "kd"), o, d, stats=False)
+    offset = np.array([3e5, -2e5, 1e5])
+    moved = jaxrt.build(floating_scene(offset=offset), "kd")
+    np.testing.assert_allclose(moved.origin, at_origin.centre() + offset)
+    got = jaxrt.intersect(moved, o + offset, d, stats=False)
+    assert (np.asarray(want.prim) >= 0).sum() > 150
+    np.testing.assert_array_equal(got.prim, want.prim)
+    np.testing.assert_allclose(got.t, want.t, rtol=1e-5)
+
+
 # Scale invariance -----------------------------------------------------------------------------
 
 # Tolerance: the pictures of a scaled scene differ only by float32 rounding of the scaled inputs
@@ -304,7 +338,12 @@ def test_cli_refuses_a_huge_sphere_in_one_line(tmp_path, capsys):
 @pytest.mark.parametrize(
     "changes, words",
     [
-        (dict(offset=1e4), "secondary rays start"),  # a unit scene 1e4 from the origin
+        # The camera 1e4 sizes away (the scene's own place does not matter: it is traced about
+        # its centre).
+        (
+            dict(camera=Camera(eye=[2e4, -7e4, 3.5e4], at=[0, 0, 0.8], up=[0, 0, 1], fov=0.01)),
+            "secondary rays start",
+        ),
         (dict(s=1e-9), "below 1e-08"),
         (dict(lights=[[4e6, -3e6, 6e6]], light_colors=None), "shadow rays stop"),
     ],

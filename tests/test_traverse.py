@@ -109,7 +109,7 @@ def make_rays(scene, tree, seed):
             pick = rng.choice(inner, 2 * k)
             axis = tree.arrays.axis[pick]
             rows = np.arange(2 * k, 4 * k)
-            o[rows, axis] = tree.arrays.split[pick]
+            o[rows, axis] = tree.arrays.split[pick] + tree.origin[axis]  # (about the centre)
             d[rows[k:], axis[k:]] = 0.0
     # Rays starting inside spheres (the far hit, or a nearer primitive, is the answer).
     if scene.num_spheres:

@@ -97,6 +97,11 @@ class Accel:
         arrays: the unpadded NumPy tree (None for "none").
         stats: the tree's figures (:class:`jaxrt.tree.TreeStats`).
         config: the static traversal settings (:class:`TraceConfig`).
+        origin: the point (3,) float64 subtracted from every coordinate before it becomes
+            float32: the scene box's centre (:meth:`jaxrt.Scene.centre`). The tree, its boxes
+            and the primitive table hold coordinates about it; :func:`intersect` and the
+            renderer move rays, camera and lights there, so that a scene far from the origin
+            keeps its detail and a moved scene renders the same picture.
     """
 
     kind: str
@@ -105,6 +110,7 @@ class Accel:
     arrays: TreeArrays | None
     stats: TreeStats
     config: TraceConfig
+    origin: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
 
     def __repr__(self):
         s = self.stats
@@ -150,12 +156,23 @@ def build(scene: Scene, accel: str | Callable = "kd", **params) -> Accel:
         >>> tree.kind
         'kd'
     """
+    builder = None
     if callable(accel):
         builder, accel = _checked(accel), None
     elif accel not in ACCELS:
         raise SceneError(f"unknown accel {accel!r}; choose one of {', '.join(ACCELS)}")
-    n, tri = scene.num_primitives, scene.num_triangles
     _check_memory(scene, accel or "kd")
+    # Everything about the scene's centre, moved there in float64.
+    origin = scene.centre()
+    return dataclasses.replace(
+        _build_local(scene.translated(-origin), accel, builder, params), origin=origin
+    )
+
+
+def _build_local(scene: Scene, accel, builder, params) -> Accel:
+    """:func:`build` of a scene about the origin (``builder``: a checked builder, when
+    ``accel`` is None)."""
+    n, tri = scene.num_primitives, scene.num_triangles
     if accel == "none":
         prims = pack_primitives(scene)
         if params:
@@ -475,12 +492,13 @@ class Hits(NamedTuple):
 _T, _PRIM, _U, _V, _STATS = 0, 1, 2, 3, 4
 
 
-def _as_rays(origins, directions, t_min, t_max, width: int, n_dev: int):
+def _as_rays(origins, directions, t_min, t_max, width: int, n_dev: int, origin):
     """:func:`intersect`'s rays as one float32 block (8, n_dev, k, width): field by field
     (:class:`~jaxrt.traverse.Rays` order), device d's packets, where packet j of device d holds
     rays ``(j * n_dev + d) * width ...`` (neighbouring packets go to different devices, which
     balances their work, as :func:`jaxrt.devices.interleave` deals them). Lanes past the last
-    ray carry none (tmin = +inf). Returns (number of rays, the block).
+    ray carry none (tmin = +inf). The origins are moved about the accel's ``origin`` in
+    float64 first. Returns (number of rays, the block).
 
     One pass per field from the caller's arrays into place (converting, padding and dealing
     in separate steps took the tree's 4.4 M shadow rays 0.19 s, a fifth of their trace).
@@ -500,7 +518,11 @@ def _as_rays(origins, directions, t_min, t_max, width: int, n_dev: int):
     by_ray = block.transpose(0, 2, 1, 3)  # (8, k, n_dev, width): the rays in their order
     group = n_dev * width  # rays per row of packets (one packet per device)
     full = n // group
-    columns = [origins[:, c] for c in range(3)] + [directions[:, c] for c in range(3)] + bounds
+    about = [np.float64(x) for x in origin]
+    columns = [
+        origins[:, c].astype(np.float64) - about[c] if about[c] else origins[:, c] for c in range(3)
+    ]
+    columns += [directions[:, c] for c in range(3)] + bounds
     fills = (0.0,) * 6 + (np.inf, 0.0)
     with np.errstate(over="ignore"):  # float64 beyond float32's range: refused below
         for field, (column, fill) in enumerate(zip(columns, fills, strict=True)):
@@ -581,7 +603,7 @@ def intersect(
     if packet_width < 1:
         raise SceneError("packet_width must be positive")
     n_dev = devices.count()
-    n, block = _as_rays(origins, directions, t_min, t_max, packet_width, n_dev)
+    n, block = _as_rays(origins, directions, t_min, t_max, packet_width, n_dev, accel.origin)
     if slots is None:
         slots = max(1, 4096 // packet_width)
     from .cache import ensure_default

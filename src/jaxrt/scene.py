@@ -204,6 +204,11 @@ class Camera:
         if np.linalg.norm(np.cross(forward, self.up)) == 0.0:
             raise SceneError("camera 'up' is parallel to the viewing direction")
 
+    def translated(self, offset) -> Camera:
+        """The camera moved by ``offset`` (3,), in float64."""
+        v = np.asarray(offset, np.float64).reshape(3)
+        return dataclasses.replace(self, eye=self.eye + v, at=self.at + v)
+
     def with_resolution(self, width: int, height: int) -> Camera:
         """Return a copy of this camera with another resolution (same field of view)."""
         return dataclasses.replace(self, width=int(width), height=int(height))
@@ -403,6 +408,23 @@ class Scene:
         lo, hi = self.primitive_bounds()
         return lo.min(axis=1), hi.max(axis=1)
 
+    def centre(self) -> Float[np.ndarray, 3]:
+        """The middle of :meth:`bounds`, in float64: the point :func:`jaxrt.build` puts at the
+        origin before anything becomes float32."""
+        lo, hi = self.bounds()
+        return (lo + hi) / 2.0
+
+    def translated(self, offset) -> Scene:
+        """The scene moved by ``offset`` (3,), in float64: primitives, lights and camera."""
+        v = np.asarray(offset, np.float64).reshape(3)
+        return dataclasses.replace(
+            self,
+            tri_vertices=self.tri_vertices + v[None, :, None],
+            sph_center=self.sph_center + v[:, None],
+            light_position=self.light_position + v[:, None],
+            camera=self.camera.translated(v),
+        )
+
     def size(self) -> float:
         """The scene's size: the diagonal of :meth:`bounds` (computed without underflow)."""
         lo, hi = self.bounds()
@@ -416,9 +438,11 @@ class Scene:
 
         Two figures of the renderer set that window: a secondary ray starts about
         ``3e-5 * (1e-3 size + max|p| + t)`` off the surface (``jaxrt.shade.offset_scale``; p the hit
-        point, t the ray's length), and a shadow ray stops ``1e-6`` of its length short of the
-        point. This warns (:class:`SceneRangeWarning`) where the first, taken at the scene box's
-        largest coordinate (or the camera's) and its farthest corner from the camera, exceeds
+        point about the scene's centre, where :func:`jaxrt.build` puts the origin, t the ray's
+        length), and a shadow ray stops ``1e-6`` of its length short of the point. This warns
+        (:class:`SceneRangeWarning`) where the first, taken at the scene box's largest
+        coordinate about its centre (or the camera's) and its farthest corner from the camera,
+        exceeds
         1/1000 of the scene's size (its box's diagonal), where the second, for the farthest
         light, exceeds 1/100 of it, or where the size is below 1e-8 (float32 squares of edge
         lengths underflow: triangles vanish below about 1e-10). Measured on spheres resting on a
@@ -434,7 +458,11 @@ class Scene:
         corners = np.array(np.meshgrid(*zip(lo, hi, strict=True), indexing="ij")).reshape(3, -1)
         eye = self.camera.eye
         far = float(np.linalg.norm(corners - eye[:, None], axis=0).max())
-        magnitude = max(float(np.abs(corners).max()), float(np.abs(eye).max()))
+        # Traced about the scene's centre (jaxrt.build puts it at the origin).
+        centre = (lo + hi) / 2.0
+        magnitude = max(
+            float(np.abs(corners - centre[:, None]).max()), float(np.abs(eye - centre).max())
+        )
         offset = _OFFSET * (_OFFSET_FLOOR * size + magnitude + far)
         problems = []
         if size < _MIN_SIZE:

@@ -91,12 +91,13 @@ class LightTable(NamedTuple):
     color: Float[Array, "3 L"]
 
     @classmethod
-    def from_scene(cls, scene) -> LightTable:
-        """From a :class:`~jaxrt.scene.Scene`'s lights."""
+    def from_scene(cls, scene, origin=(0.0, 0.0, 0.0)) -> LightTable:
+        """From a :class:`~jaxrt.scene.Scene`'s lights, placed about ``origin`` (3,) (the
+        accel's, :attr:`jaxrt.Accel.origin`), subtracted in float64."""
         size = bucket_size(scene.num_lights, LIGHT_BUCKET)
         pos = np.zeros((3, size), np.float32)
         col = np.zeros((3, size), np.float32)
-        pos[:, : scene.num_lights] = scene.light_position
+        pos[:, : scene.num_lights] = scene.light_position - np.reshape(origin, (3, 1))
         col[:, : scene.num_lights] = scene.light_color
         return cls(*jax.device_put((pos, col)))
 

@@ -121,7 +121,8 @@ def check_accel(accel, scene, rays=None, *, count: int = 4096, seed: int = 0) ->
 
 
 def _distance(accel, prim, o, d) -> np.ndarray:
-    """The distance at which each ray meets primitive ``prim`` (inf: it misses it)."""
+    """The distance at which each ray meets primitive ``prim`` (inf: it misses it); the rays
+    moved about the accel's origin first, as :func:`jaxrt.intersect` moves them."""
     import jax
     import jax.numpy as jnp
 
@@ -129,6 +130,7 @@ def _distance(accel, prim, o, d) -> np.ndarray:
 
     rows = np.asarray(accel.prims.rows)[prim]
     cols = [jnp.asarray(rows[:, k]) for k in range(ROW)]
+    o = (o.astype(np.float64) - accel.origin).astype(np.float32)
     ray = [jnp.asarray(a[:, k]) for a in (o, d) for k in range(3)]
     t = jax.jit(lambda c, r: hit_row(c, *r, 0.0, jnp.inf)[0])(cols, ray)
     return np.asarray(t, np.float64)

@@ -286,11 +286,12 @@ def _frame(scene: Scene, accel: Accel, options: RenderOptions) -> Frame:
         accel.tree,
         accel.prims,
         View(
-            np.asarray(camera_basis(scene.camera, width, height)),
+            # The camera and the lights about the accel's origin, as its tree and primitives.
+            np.asarray(camera_basis(scene.camera.translated(-accel.origin), width, height)),
             np.asarray([width, height], np.int32),
         ),
         Surfaces(MaterialTable.from_materials(scene.materials), np.float32(scene.size())),
-        LightTable.from_scene(scene),
+        LightTable.from_scene(scene, accel.origin),
         Sky(np.float32(options.ambient), scene.background.astype(np.float32)),
     )
 
