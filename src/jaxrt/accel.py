@@ -165,7 +165,7 @@ def build(scene: Scene, accel: str | Callable = "kd", **params) -> Accel:
     # Everything about the scene's centre, moved there in float64.
     origin = scene.centre()
     return dataclasses.replace(
-        _build_local(scene.translated(-origin), accel, builder, params), origin=origin
+        _build_local(scene._about(origin), accel, builder, params), origin=origin
     )
 
 

@@ -35,6 +35,7 @@ relative window.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import warnings
@@ -424,6 +425,21 @@ class Scene:
             light_position=self.light_position + v[:, None],
             camera=self.camera.translated(v),
         )
+
+    def _about(self, origin) -> Scene:
+        """The scene with ``origin`` (3,) subtracted from every coordinate, as
+        :func:`jaxrt.build` centres it: the arrays moved, not checked again (taking the
+        centre of a checked scene away only shrinks its coordinates)."""
+        v = np.asarray(origin, np.float64).reshape(3)
+        moved = copy.copy(self)
+        for name, value in (
+            ("tri_vertices", self.tri_vertices - v[None, :, None]),
+            ("sph_center", self.sph_center - v[:, None]),
+            ("light_position", self.light_position - v[:, None]),
+            ("camera", self.camera.translated(-v)),
+        ):
+            object.__setattr__(moved, name, value)
+        return moved
 
     def size(self) -> float:
         """The scene's size: the diagonal of :meth:`bounds` (computed without underflow)."""
