@@ -96,6 +96,26 @@ def test_moved_scene_renders_the_same_picture(reference, extents):
     assert diff.max() <= TOLERANCE, f"{(diff > TOLERANCE).sum()} pixels differ, by {diff.max()}"
 
 
+def test_translated_moves_everything_and_build_centres_it():
+    scene = floating_scene()
+    v = np.array([5.0, -2.0, 7.5])
+    moved = scene.translated(v)
+    np.testing.assert_allclose(moved.centre(), scene.centre() + v)
+    np.testing.assert_allclose(moved.light_position, scene.light_position + v[:, None])
+    np.testing.assert_allclose(
+        moved.camera.eye - moved.camera.at, scene.camera.eye - scene.camera.at
+    )
+    np.testing.assert_allclose(moved.camera.eye, scene.camera.eye + v)
+    np.testing.assert_allclose(moved.sph_radius, scene.sph_radius)
+    # What build traces: the scene about its centre, the same arrays as translated(-centre).
+    c = moved.centre()
+    about, again = moved._about(c), moved.translated(-c)
+    for name in ("tri_vertices", "sph_center", "light_position"):
+        np.testing.assert_array_equal(getattr(about, name), getattr(again, name))
+    np.testing.assert_array_equal(about.camera.eye, again.camera.eye)
+    assert np.abs(about.centre()).max() < 1e-12
+
+
 def test_intersect_of_a_moved_scene_gives_the_same_hits():
     """Rays given in the scene's own coordinates, far from the origin, hit what they hit at
     the origin, at the same distances."""
