@@ -17,7 +17,10 @@ What is timed, per scene (``--what``, any of):
   (``packet_width=1``, ``stats=False``), and of shadow rays from the camera hits to the
   first light (any hit), after a call that compiles;
 * ``frame``: a ``prepare_render`` job's ``run()`` at ``--size`` (its ``execute``; compiled
-  before the rounds, so compile time stays out).
+  before the rounds, so compile time stays out);
+* ``total``: the paper's total, ``jaxrt.build`` (wall) plus the frame's ``execute``, the tree
+  built afresh every round (its programs compiled before the rounds, so that compile stays
+  out): the speed-up of Table 2's totals.
 
 ``--fresh`` times whole frames in fresh processes instead (build, compile and ``--runs``
 renders per process, the versions in the order before, after, after, before per scene), for
@@ -54,7 +57,7 @@ from . import common
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 LABELS = ("before", "after")
-WHAT = ("build", "intersect", "frame")
+WHAT = ("build", "intersect", "frame", "total")
 
 
 def load_versions(srcs: dict[str, str], into: str) -> dict:
@@ -136,7 +139,30 @@ def _cases(mods, scene_name: str, what: list[str], size: int, accel: str, sf=Non
                 lambda result: float(result.timings["execute"]),
             )
         )
+    if "total" in what:
+        cases.append(_total_case(mods, scenes, accel, size))
     return cases
+
+
+def _total_case(mods, scenes, accel: str, size: int) -> Case:
+    """Build plus a frame's execute, the tree built afresh each call (see ``total``)."""
+
+    def call(k):
+        t0 = time.perf_counter()
+        tree = mods[k].build(scenes[k], accel)
+        built = time.perf_counter() - t0
+        job = mods[k].prepare_render(scenes[k], accel=tree, width=size, height=size, progress=False)
+        job.compile()  # the same shapes as the warm-up's: found compiled
+        return built, job.run()
+
+    for k in mods:
+        call(k)  # compile
+    return Case(
+        f"total {size}x{size} (build + execute)",
+        call,
+        lambda a, b: np.array_equal(a[1].image, b[1].image),
+        lambda out: out[0] + float(out[1].timings["execute"]),
+    )
 
 
 def run_case(case: Case, rounds: int) -> dict:

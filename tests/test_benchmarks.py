@@ -203,6 +203,21 @@ def test_scaling_scale_out(tmp_path):
         assert len(runs) == 1 and all(_positive(x) for x in runs[0]["execute"])
 
 
+def test_ab_total_is_build_plus_execute(tmp_path):
+    """``--what total``: each round builds the tree afresh and renders with it; the figure is
+    the build's wall time plus the frame's execute, the same picture from both copies."""
+    src = os.path.join(ROOT, "src")
+    cmd = [sys.executable, "-m", "benchmarks.ab", "--before", src, "--after", src, "--quick"]
+    p = subprocess.run(
+        [*cmd, "--what", "total", "--out", str(tmp_path)],
+        cwd=ROOT, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    (case,) = json.loads((tmp_path / "ab.json").read_text())["results"]["ships"]
+    assert case["case"] == "total 32x32 (build + execute)" and case["same"] is True
+    assert all(_positive(t) for k in ("before", "after") for t in case["times"][k])
+
+
 def test_ab_fresh_processes(tmp_path):
     src = os.path.join(ROOT, "src")
     _quick("benchmarks.ab", tmp_path, "--fresh", "--before", src, "--after", src)
