@@ -417,29 +417,26 @@ class Scene:
 
     def translated(self, offset) -> Scene:
         """The scene moved by ``offset`` (3,), in float64: primitives, lights and camera."""
-        v = np.asarray(offset, np.float64).reshape(3)
-        return dataclasses.replace(
-            self,
-            tri_vertices=self.tri_vertices + v[None, :, None],
-            sph_center=self.sph_center + v[:, None],
-            light_position=self.light_position + v[:, None],
-            camera=self.camera.translated(v),
-        )
+        return dataclasses.replace(self, **self._moved(offset))
 
     def _about(self, origin) -> Scene:
         """The scene with ``origin`` (3,) subtracted from every coordinate, as
         :func:`jaxrt.build` centres it: the arrays moved, not checked again (taking the
         centre of a checked scene away only shrinks its coordinates)."""
-        v = np.asarray(origin, np.float64).reshape(3)
         moved = copy.copy(self)
-        for name, value in (
-            ("tri_vertices", self.tri_vertices - v[None, :, None]),
-            ("sph_center", self.sph_center - v[:, None]),
-            ("light_position", self.light_position - v[:, None]),
-            ("camera", self.camera.translated(-v)),
-        ):
+        for name, value in self._moved(-np.asarray(origin, np.float64)).items():
             object.__setattr__(moved, name, value)
         return moved
+
+    def _moved(self, offset) -> dict:
+        """The fields that hold positions, moved by ``offset`` (3,) in float64."""
+        v = np.asarray(offset, np.float64).reshape(3)
+        return dict(
+            tri_vertices=self.tri_vertices + v[None, :, None],
+            sph_center=self.sph_center + v[:, None],
+            light_position=self.light_position + v[:, None],
+            camera=self.camera.translated(v),
+        )
 
     def size(self) -> float:
         """The scene's size: the diagonal of :meth:`bounds` (computed without underflow)."""

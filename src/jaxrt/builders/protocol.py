@@ -26,10 +26,13 @@ against brute force).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from ..errors import SceneError
 from ..tree import LEAF, TreeArrays, TreeStats, _interior_levels, node_boxes
+from ._level import SahCost, surface_area
 
 __all__ = ["split_tree", "check_split_tree"]
 
@@ -67,6 +70,8 @@ def split_tree(
 
     Raises:
         SceneError: arrays that do not make a split tree.
+        ValueError: a traversal or intersection cost out of the SAH's range
+            (:class:`~jaxrt.builders._level.SahCost`).
 
     Example:
         >>> import numpy as np
@@ -89,16 +94,9 @@ def split_tree(
     depth = _check_structure(arrays, primitives)
     leaf = arrays.axis == LEAF
     boxes = node_boxes(arrays).astype(np.float64)
-    ext = boxes[:, 3:] - boxes[:, :3]
-    area = 2.0 * (ext[:, 0] * ext[:, 1] + ext[:, 1] * ext[:, 2] + ext[:, 2] * ext[:, 0])
-    # SAH cost of the tree: C_T per interior node, C_I per reference, by area over the root's.
-    root = area[0]
-    sah = 0.0
-    if root > 0:
-        sah = (
-            traversal_cost * area[~leaf].sum()
-            + intersection_cost * (arrays.count * area)[leaf].sum()
-        ) / root
+    area = surface_area(boxes[:, :3].T, boxes[:, 3:].T)
+    cost = SahCost(traversal_cost, intersection_cost)
+    sah = cost.tree(area[~leaf].sum(), (arrays.count * area)[leaf].sum(), area[0])
     stats = TreeStats(
         kind=str(kind),
         nodes=int(arrays.axis.size),
@@ -113,10 +111,7 @@ def split_tree(
             params or {}, traversal_cost=traversal_cost, intersection_cost=intersection_cost
         ),
     )
-    return TreeArrays(*(getattr(arrays, f) for f in _ARRAYS), stats=stats)
-
-
-_ARRAYS = ("axis", "split", "child", "count", "leaf_prims", "lo", "hi")
+    return dataclasses.replace(arrays, stats=stats)
 
 
 def check_split_tree(arrays, primitives: int) -> None:
