@@ -7,6 +7,7 @@ every built-in builder.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -123,17 +124,26 @@ def check_accel(accel, scene, rays=None, *, count: int = 4096, seed: int = 0) ->
 def _distance(accel, prim, o, d) -> np.ndarray:
     """The distance at which each ray meets primitive ``prim`` (inf: it misses it); the rays
     moved about the accel's origin first, as :func:`jaxrt.intersect` moves them."""
-    import jax
     import jax.numpy as jnp
 
-    from .primitives import ROW, hit_row
+    from .primitives import ROW
 
     rows = np.asarray(accel.prims.rows)[prim]
     cols = [jnp.asarray(rows[:, k]) for k in range(ROW)]
     o = (o.astype(np.float64) - accel.origin).astype(np.float32)
     ray = [jnp.asarray(a[:, k]) for a in (o, d) for k in range(3)]
-    t = jax.jit(lambda c, r: hit_row(c, *r, 0.0, jnp.inf)[0])(cols, ray)
-    return np.asarray(t, np.float64)
+    return np.asarray(_hit_distance()(cols, ray), np.float64)
+
+
+@functools.cache
+def _hit_distance():
+    """The jitted test of each ray against its own primitive row: (columns, ray) -> t."""
+    import jax
+    import jax.numpy as jnp
+
+    from .primitives import hit_row
+
+    return jax.jit(lambda cols, ray: hit_row(cols, *ray, 0.0, jnp.inf)[0])
 
 
 def _agree(what: str, same: np.ndarray, o: np.ndarray, d: np.ndarray) -> None:
