@@ -119,3 +119,54 @@ def test_surface_normals_face_the_ray_and_sphere_points_lie_on_the_sphere():
         (np.asarray(s.px[2]) - 5) ** 2 + np.asarray(s.py[2]) ** 2 + np.asarray(s.pz[2]) ** 2
     )
     np.testing.assert_allclose(dist, 0.001, rtol=1e-4)
+
+
+# The watertight test's edge functions ------------------------------------------------------
+
+
+@jax.jit
+def _edge(px, py, qx, qy):
+    from jaxrt.primitives import _edge
+
+    return _edge(px, py, qx, qy)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), exponent=st.integers(-12, 12))
+def test_edge_functions_have_their_exact_sign_where_float32_rounds_them_to_zero(seed, exponent):
+    """``qx py - qy px`` in float32 is exactly 0 wherever the two products round to the same
+    float; the watertight test's edge function then has the exact sign (float64 holds both
+    products exactly), elsewhere float32's value (no FMA: a fused product would round once,
+    and the edge taken the other way would not be exactly the negated value), and the edge
+    taken the other way has exactly the negated value."""
+    rng = np.random.default_rng(seed)
+    n = 4096
+    px, py, qx = (rng.uniform(-1, 1, (3, n)) * 2.0**exponent).astype(np.float32)
+    # qy chosen so that qy px rounds to qx py: ties in float32, of either exact sign.
+    qy = ((qx.astype(np.float64) * py) / px).astype(np.float32)
+    step = rng.integers(-1, 2, n)  # or a float32 step up or down from it
+    qy = np.where(step == 0, qy, np.nextafter(qy, step.astype(np.float32))).astype(np.float32)
+    exact = np.sign(qx.astype(np.float64) * py - qy.astype(np.float64) * px)
+    plain = qx * py - qy * px  # NumPy's float32: each product rounded, then the difference
+    got = np.asarray(_edge(*map(jnp.asarray, (px, py, qx, qy))))
+    back = np.asarray(_edge(*map(jnp.asarray, (qx, qy, px, py))))
+    ties = (plain == 0) & (exact != 0)
+    assert ties.sum() > n // 10  # the case the exact products are for
+    np.testing.assert_array_equal(np.sign(got), exact)
+    np.testing.assert_array_equal(got[plain != 0], plain[plain != 0])
+    np.testing.assert_array_equal(back, -got)
+
+
+def test_triangles_without_a_surface_are_never_hit():
+    """Collinear corners (and corners that are one point) are a line: no ray hits it, not
+    even one through its corners, where the float32 rounding of the rows would leave a
+    sliver."""
+    line = [[0.1, 0.2, 0.3], [0.35, 0.45, 0.55], [1.1, 1.2, 1.3]]  # collinear
+    point = [[0.3, 0.3, 0.3]] * 3
+    wall = [[-5, -5, 2], [5, -5, 2], [0, 5, 2]]  # one real triangle, behind them
+    scene = jaxrt.Scene.build(triangles=[line, point, wall], lights=[[0, 0, 9]])
+    o = np.array([[0.1, 0.2, -3.0], [0.35, 0.45, -3.0], [0.3, 0.3, -3.0], [0.6, 0.7, -3.0]])
+    target = np.array([line[0], line[1], point[0], [0.6, 0.7, 0.8]])
+    for accel in ("none", "kd"):
+        got = jaxrt.intersect(jaxrt.build(scene, accel), o, target - o, stats=False)
+        np.testing.assert_array_equal(got.prim, 2)  # through to the wall

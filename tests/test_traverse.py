@@ -206,13 +206,13 @@ def test_primitives_outside_the_tree_match_float64_oracle(width, scene, seed, fr
 
 
 def test_a_tree_of_one_kind_gathers_only_the_columns_its_test_reads():
-    """Triangles only: 10 columns per primitive, spheres only: 4, both: the full rows (the
-    oracle tests above check the hits through them)."""
+    """Triangles only: 9 columns per primitive (the corners), spheres only: 4, both: the full
+    rows (the oracle tests above check the hits through them)."""
     rng = np.random.default_rng(3)
     tris = rng.normal(size=(30, 3, 3))
     sph = np.concatenate([rng.normal(size=(30, 3)), np.full((30, 1), 0.2)], 1)
     for kw, columns in (
-        (dict(triangles=tris), 10),
+        (dict(triangles=tris), 9),
         (dict(spheres=sph), 4),
         (dict(triangles=tris, spheres=sph), 0),
     ):

@@ -191,19 +191,20 @@ def test_rays_through_shared_vertices_and_edges_hit_the_mesh(accel):
     # Only the shared ones (not on the tent's open ends and eaves).
     target = target[(np.abs(target[:, 0]) < 1) & (np.abs(target[:, 1]) < 1)][:k]
     assert len(target) == k
-    # From anywhere above or beside the tent: the target is on the watertight mesh, so the
-    # ray must hit something no farther than the target (t = 1), not fall through to the
-    # floor. The barycentric slack grows as 1 / |cos| up to a cap (jaxrt.primitives), which
-    # covers every ray steeper than |cos| 1e-3 (0.06 degrees).
+    # From anywhere above or beside the tent: where the ray crosses the roof at the target,
+    # it must hit something no farther than
+    # the target (t = 1), not fall through to the floor: the watertight test's promise. Where
+    # the target is on a fold that the ray only touches (the ridge seen from one side, with the
+    # far slope turned away), the float32 ray may pass above it, as geometry allows.
     o = target + rng.normal(size=(k, 3)) * [2, 2, 1] + [0, 0, 2.5]
     d = target - o
-    steep = incidence_at(v, target, d) > 1e-3
-    assert steep.sum() > 500
+    crossing = crosses_roof(target, d, 1e-3)
+    assert crossing.sum() > 300
     for width in (1, 64):
         got = jaxrt.intersect(tree, o, d, packet_width=width)
         check_closest(scene, o, d, got)
-        assert np.all(got.prim >= 0)
-        assert np.all(got.t[steep] <= 1 + 1e-5), np.flatnonzero(steep & (got.t > 1 + 1e-5))
+        late = crossing & ~(got.t <= 1 + 1e-5)
+        assert not late.any(), np.flatnonzero(late)
     # Rays along the ridge and the eaves, and along the floor's diagonal edge, lie in their
     # triangles' planes: no triangle there is hit (det = 0) and the rays go on to whatever
     # is beyond (the balls, or nothing).
@@ -222,6 +223,23 @@ def incidence_at(tris, points, d):
     dn = d / np.linalg.norm(d, axis=1, keepdims=True)
     on = np.abs(np.einsum("tk,ntk->nt", n, points[:, None] - tris[None, :, 0])) < 1e-9
     return np.min(np.where(on, np.abs(dn @ n.T), np.inf), axis=1)
+
+
+def crosses_roof(points, d, margin):
+    """Whether each ray crosses the tent's roof (height 1 - |y|) at its point: just before
+    the point it is on one side of the roof and just after on the other, by ``margin`` times
+    the step (a ray through the ridge from one side, with the far slope turned away, only
+    touches the roof)."""
+    step = 1e-3 / np.linalg.norm(d, axis=1, keepdims=True)
+    before, after = points - step * d, points + step * d
+
+    def above(p):
+        return p[:, 2] - (1 - np.abs(p[:, 1]))
+
+    scale = margin * 1e-3
+    return ((above(before) > scale) & (above(after) < -scale)) | (
+        (above(before) < -scale) & (above(after) > scale)
+    )
 
 
 @pytest.mark.parametrize("accel", ["kd", "none"])
@@ -248,8 +266,11 @@ def test_grazing_rays_through_vertices_match_the_oracle(accel):
 
 
 # Found by test_rays_through_shared_vertices_and_edges_hit_the_mesh: float32 rays through the
-# tent's shared edges, at 11 and 5 degrees to the surface, pass between the two triangles
-# (both barycentric tests fail by more than BARY_EPS) and hit the floor, or nothing.
+# tent's shared edges, at 11 and 5 degrees to the surface, passed between the two triangles
+# (both barycentric tests failed by more than the slack of the test before the watertight one)
+# and hit the floor, or nothing. The first crosses the roof there; the second comes over the
+# ridge from one side, less steep than the far slope, and only touches the roof: a miss there
+# is geometry's, and it is checked against brute force only.
 LEAKS = [
     ([-2.4452503, -1.5660942, 4.0757217], [2.983043, 2.4905088, -4.0001364]),
     ([-3.3816113, 2.8974645, 3.2301545], [3.4333644, -2.8974645, -2.2301545]),
@@ -261,8 +282,10 @@ def test_grazing_rays_through_shared_edges_hit_the_mesh(accel):
     scene = tent_and_balls()
     o = np.array([r[0] for r in LEAKS], np.float32).astype(np.float64)
     d = np.array([r[1] for r in LEAKS], np.float32).astype(np.float64)
+    np.testing.assert_array_equal(crosses_roof(o + d, d, 1e-3), [True, False])
     got = jaxrt.intersect(jaxrt.build(scene, accel), o, d)
-    assert np.all(got.t <= 1 + 1e-5), (got.t, got.prim)  # t 1.14 (the floor), inf
+    check_closest(scene, o, d, got)
+    assert got.t[0] <= 1 + 1e-5, (got.t, got.prim)  # t 1.14 (the floor) before
 
 
 # t_min ----------------------------------------------------------------------------------

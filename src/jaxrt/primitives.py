@@ -3,7 +3,9 @@
 Every primitive is one row of a float32 table of :data:`ROW` columns, gathered as a whole (a
 tree of one kind gathers only the columns its test reads instead: :func:`narrow_rows`):
 
-* triangle: ``v0 (3), e1 = v1 - v0 (3), e2 = v2 - v0 (3), |e1 x e2|, 0, kind = 0``
+* triangle: ``v0 (3), v1 (3), v2 (3), 0, 0, kind = 0``: the corners themselves, so that
+  triangles that share a corner read the same float32 numbers for it (the watertight test's
+  premise, see :func:`hit_row`)
 * sphere:   ``centre (3), radius, radius^2, 0, 0, 0, 0, 0, 0, kind = 1``
 * padding:  ``kind = 2``, never hit.
 
@@ -42,14 +44,13 @@ __all__ = [
 ROW = 12
 KIND_TRIANGLE, KIND_SPHERE, KIND_PAD = 0.0, 1.0, 2.0
 
-# Barycentric slack: a ray through a shared edge or vertex must hit at least one of the
-# triangles that meet there, whatever the rounding (rays through edges are hit twice, which
-# is harmless for the closest hit). The rounding error of float32 barycentrics grows as
-# 1 / |cos| of the ray's angle to the surface, so the slack is BARY_EPS / |cos| (at most
-# BARY_EPS * BARY_MAX_SCALE): a fixed slack let rays within ~12 degrees of a mesh fall through
-# its shared edges.
-BARY_EPS = 1e-6
-BARY_MAX_SCALE = 1e4
+#: The bits of a float32 that :func:`_split` keeps in the high half: sign, exponent and the top
+#: 11 of the 23 stored significand bits (12 significant bits with the implicit one).
+_HIGH_BITS = -(1 << 12)
+
+#: A triangle whose smallest height is at most this fraction of its longest edge has no surface
+#: at float32's resolution (2**-24 relative): it is never hit (see :func:`pack_primitives`).
+FLAT = 1e-10
 
 #: Primitives tested per iteration of :func:`brute_force` (tables are padded to a multiple).
 BRUTE_FORCE_BLOCK = 128
@@ -107,9 +108,18 @@ def pack_primitives(scene, minimum: int = BRUTE_FORCE_BLOCK) -> PrimTable:
     rows[:, 11] = KIND_PAD
     v = scene.tri_vertices
     rows[:t, 0:3] = v[0].T
-    rows[:t, 3:6] = (v[1] - v[0]).T
-    rows[:t, 6:9] = (v[2] - v[0]).T
-    rows[:t, 9] = np.linalg.norm(np.cross((v[1] - v[0]).T, (v[2] - v[0]).T), axis=1)
+    rows[:t, 3:6] = v[1].T
+    rows[:t, 6:9] = v[2].T
+    # A triangle with no surface (collinear corners, or a sliver thinner than float32 can
+    # place: height below FLAT times its longest edge) is never hit: its corners become one
+    # point, where every edge function is exactly 0 (whatever the ray's rounding; its id
+    # stays the scene's). Rounded as they are, its float32 corners would make a sliver that
+    # rays through its corners could hit.
+    e1, e2 = (v[1] - v[0]).T, (v[2] - v[0]).T
+    area2 = np.linalg.norm(np.cross(e1, e2), axis=1)
+    longest = np.max([np.sum(e * e, axis=1) for e in (e1, e2, e2 - e1)], axis=0)
+    flat = area2 <= FLAT * longest
+    rows[:t, 3:9][flat] = np.tile(rows[:t, 0:3][flat], 2)
     rows[:t, 11] = KIND_TRIANGLE
     rows[t : t + s, 0:3] = scene.sph_center.T
     rows[t : t + s, 3] = scene.sph_radius
@@ -125,8 +135,8 @@ def pack_primitives(scene, minimum: int = BRUTE_FORCE_BLOCK) -> PrimTable:
 
 
 #: The columns of a row that a tree of one kind keeps for its traversal (:func:`narrow_rows`):
-#: a triangle's test reads ``v0, e1, e2, |e1 x e2|``, a sphere's ``centre, radius^2``.
-NARROW_COLUMNS = {"triangles": tuple(range(10)), "spheres": (0, 1, 2, 4)}
+#: a triangle's test reads its corners ``v0, v1, v2``, a sphere's ``centre, radius^2``.
+NARROW_COLUMNS = {"triangles": tuple(range(9)), "spheres": (0, 1, 2, 4)}
 
 
 def narrow_rows(rows: np.ndarray, kind: str) -> np.ndarray:
@@ -160,8 +170,68 @@ def _cross(ax, ay, az, bx, by, bz):
     return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
 
 
+def _split(x):
+    """``x = hi + lo`` exactly, each with at most 12 significant bits: ``hi`` is ``x`` with the
+    low 12 bits of its significand cleared (two operations where Veltkamp's split takes four)."""
+    bits = lax.bitcast_convert_type(x, jnp.int32)
+    hi = lax.bitcast_convert_type(bits & jnp.int32(_HIGH_BITS), jnp.float32)
+    return hi, x - hi
+
+
+def _product_error(a, b, p):
+    """``a * b - p`` exactly, for ``p`` the float32 product of ``a`` and ``b`` (Dekker's
+    error-free product: every operation below is exact; needs no FMA)."""
+    (ah, al), (bh, bl) = _split(a), _split(b)
+    return al * bl - (((p - ah * bh) - al * bh) - ah * bl)
+
+
+def _edge(px, py, qx, qy):
+    """The edge function ``qx py - qy px`` of the projected corners p, q, with its exact sign.
+
+    Rounding never flips the sign of the difference of two rounded products, it can only make
+    it zero; where it is zero the products rounded to the same float, and the exact value is
+    the difference of their rounding errors (computed exactly, so that its sign is exact and
+    the edge q -> p gives exactly the negated value: a neighbour decides the other way).
+
+    Each product must be rounded on its own: XLA-CPU lets LLVM fuse a product into the
+    subtraction that reads it (an FMA, rounded once), which would break both properties. LLVM
+    fuses only a product read once; ``a`` and ``b`` are read twice (here and by the error),
+    so they stay whole (``tests/test_intersect.py`` checks the values against NumPy's)."""
+    a, b = qx * py, qy * px
+    e = a - b
+    return jnp.where(e == 0.0, _product_error(qx, py, a) - _product_error(qy, px, b), e)
+
+
+def _ray_frame(dx, dy, dz):
+    """The watertight test's frame of a ray: its axes permuted so that the largest component
+    of the direction is the third (``perm``), and the shear ``(sx, sy, sz)`` that maps the
+    direction to +z (Woop, Benthin and Wald 2013)."""
+    ax, ay, az = jnp.abs(dx), jnp.abs(dy), jnp.abs(dz)
+    along_x = (ax >= ay) & (ax >= az)
+    along_y = ~along_x & (ay >= az)
+
+    def perm(x, y, z):
+        # Largest along x: (y, z, x); along y: (z, x, y); along z: as it is.
+        return (
+            jnp.where(along_x, y, jnp.where(along_y, z, x)),
+            jnp.where(along_x, z, jnp.where(along_y, x, y)),
+            jnp.where(along_x, x, jnp.where(along_y, y, z)),
+        )
+
+    px, py, pz = perm(dx, dy, dz)
+    sz = 1.0 / jnp.where(pz == 0.0, 1.0, pz)
+    return perm, (px * sz, py * sz, sz)
+
+
 def hit_row(row, ox, oy, oz, dx, dy, dz, tmin, tmax, *, triangles=True, spheres=True):
     """Intersect rays with primitives given as row columns; everything broadcasts.
+
+    Triangles take the watertight test of Woop, Benthin and Wald ("Watertight ray/triangle
+    intersection", 2013): the corners are moved into the ray's frame, where the ray runs
+    along +z from the origin, and the three 2D edge functions decide, with their exact signs
+    (:func:`_edge`). Triangles that share an edge compute the same edge function from the
+    same float32 corners, negated, so a ray through a shared edge or corner is never missed
+    by all the triangles there (a ray exactly along an edge hits both of its triangles).
 
     Arguments:
         row: a sequence of ROW arrays (the columns of gathered rows), each broadcastable.
@@ -174,45 +244,47 @@ def hit_row(row, ox, oy, oz, dx, dy, dz, tmin, tmax, *, triangles=True, spheres=
         barycentric coordinates of v1 and v2 at the hit (0 for spheres).
     """
     kind = row[11]
-    # Triangle (Moller-Trumbore with precomputed edges).
-    e1x, e1y, e1z, e2x, e2y, e2z = row[3], row[4], row[5], row[6], row[7], row[8]
-    px, py, pz = _cross(dx, dy, dz, e2x, e2y, e2z)
-    det = e1x * px + e1y * py + e1z * pz
-    inv = 1.0 / jnp.where(det == 0.0, 1.0, det)
-    sx, sy, sz = ox - row[0], oy - row[1], oz - row[2]
-    u = (sx * px + sy * py + sz * pz) * inv
-    qx, qy, qz = _cross(sx, sy, sz, e1x, e1y, e1z)
-    v = (dx * qx + dy * qy + dz * qz) * inv
-    t_tri = (e2x * qx + e2y * qy + e2z * qz) * inv
-    # Slack BARY_EPS / |cos|: |d| |e1 x e2| / |det| is 1 / |cos| of the ray's angle to the normal.
-    d_len = jnp.sqrt(dx * dx + dy * dy + dz * dz)
-    slack = BARY_EPS * jnp.minimum(d_len * row[9] * jnp.abs(inv), BARY_MAX_SCALE)
-    ok_tri = (
-        (det != 0.0)
-        & (u >= -slack)
-        & (v >= -slack)
-        & (u + v <= 1.0 + slack)
-        & (t_tri > tmin)
-        & (t_tri < tmax)
-    )
-    # Sphere, in the form that keeps precision for small spheres far from the origin:
-    # the discriminant from the perpendicular offset of the centre to the ray's line.
-    a = dx * dx + dy * dy + dz * dz
-    inv_a = 1.0 / a
-    b = -(sx * dx + sy * dy + sz * dz) * inv_a  # t of the closest approach
-    lx, ly, lz = sx + b * dx, sy + b * dy, sz + b * dz
-    h = row[4] - (lx * lx + ly * ly + lz * lz)
-    half = jnp.sqrt(jnp.maximum(h, 0.0) * inv_a)
-    t0, t1 = b - half, b + half
-    t_sph = jnp.where(t0 > tmin, t0, t1)
-    ok_sph = (h >= 0.0) & (t_sph > tmin) & (t_sph < tmax)
-    is_tri = kind == KIND_TRIANGLE
-    is_sph = kind == KIND_SPHERE
+    sx, sy, sz = ox - row[0], oy - row[1], oz - row[2]  # the origin seen from v0 (centre)
     t = jnp.inf
-    if spheres:
-        t = jnp.where(is_sph & ok_sph, t_sph, t)
     if triangles:
-        t = jnp.where(is_tri & ok_tri, t_tri, t)
+        # Corners relative to the origin, in the ray's frame: sheared so the ray is +z.
+        perm, (kx, ky, kz) = _ray_frame(dx, dy, dz)
+        corners = []
+        for c in range(3):
+            x, y, z = perm(row[3 * c] - ox, row[3 * c + 1] - oy, row[3 * c + 2] - oz)
+            corners.append((x - kx * z, y - ky * z, z))
+        (ax, ay, az), (bx, by, bz), (cx, cy, cz) = corners
+        # Edge functions: the origin's side of each edge, and the scaled barycentrics.
+        eu = _edge(bx, by, cx, cy)
+        ev = _edge(cx, cy, ax, ay)
+        ew = _edge(ax, ay, bx, by)
+        lo = jnp.minimum(jnp.minimum(eu, ev), ew)
+        hi = jnp.maximum(jnp.maximum(eu, ev), ew)
+        outside = (lo < 0) & (hi > 0)
+        det = eu + ev + ew
+        inv = 1.0 / jnp.where(det == 0.0, 1.0, det)
+        # t from the corners' depths along the ray, (eu az + ev bz + ew cz) kz / det.
+        t_tri = (eu * az + ev * bz + ew * cz) * (kz * inv)
+        ok_tri = ~outside & (det != 0.0) & (t_tri > tmin) & (t_tri < tmax)
+        u, v = ev * inv, ew * inv
+        t = jnp.where((kind == KIND_TRIANGLE) & ok_tri, t_tri, t)
+    if spheres:
+        # In the form that keeps precision for small spheres far from the origin: the
+        # discriminant from the perpendicular offset of the centre to the ray's line.
+        a = dx * dx + dy * dy + dz * dz
+        inv_a = 1.0 / a
+        b = -(sx * dx + sy * dy + sz * dz) * inv_a  # t of the closest approach
+        lx, ly, lz = sx + b * dx, sy + b * dy, sz + b * dz
+        h = row[4] - (lx * lx + ly * ly + lz * lz)
+        half = jnp.sqrt(jnp.maximum(h, 0.0) * inv_a)
+        t0, t1 = b - half, b + half
+        t_sph = jnp.where(t0 > tmin, t0, t1)
+        ok_sph = (h >= 0.0) & (t_sph > tmin) & (t_sph < tmax)
+        t = jnp.where((kind == KIND_SPHERE) & ok_sph, t_sph, t)
+    if not triangles:
+        zero = jnp.zeros_like(t)
+        return t, zero, zero
+    is_tri = kind == KIND_TRIANGLE
     return t, jnp.where(is_tri, u, 0.0), jnp.where(is_tri, v, 0.0)
 
 
@@ -258,8 +330,10 @@ def surface_of(hit: HitPrims, ox, oy, oz, dx, dy, dz, t) -> Surface:
     _, u, v = hit_row(cols, ox, oy, oz, dx, dy, dz, -jnp.inf, jnp.inf)
     tt = jnp.where(jnp.isfinite(t), t, 0.0)
     hx, hy, hz = ox + tt * dx, oy + tt * dy, oz + tt * dz
-    # Geometric normal.
-    tgx, tgy, tgz = _cross(cols[3], cols[4], cols[5], cols[6], cols[7], cols[8])
+    # Geometric normal: (v1 - v0) x (v2 - v0) for triangles.
+    e1 = [cols[3 + k] - cols[k] for k in range(3)]
+    e2 = [cols[6 + k] - cols[k] for k in range(3)]
+    tgx, tgy, tgz = _cross(*e1, *e2)
     cx, cy, cz = hx - cols[0], hy - cols[1], hz - cols[2]
     gx = jnp.where(is_sph, cx, tgx)
     gy = jnp.where(is_sph, cy, tgy)

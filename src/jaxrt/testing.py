@@ -1,8 +1,9 @@
-"""Checks for whoever writes an accelerator: its hits against brute force.
+"""Checks for whoever writes an accelerator: its hits against brute force, and its leaks.
 
 The project's rule is that every tree returns the hits brute force returns. A builder written
 elsewhere (docs/builders.md) is held to it by :func:`check_accel`, which the suite also runs on
-every built-in builder.
+every built-in builder. :func:`edge_rays` and :func:`leaks` hold a tracer to the watertight
+rule: no ray aimed at a vertex or an edge of a closed mesh slips through it.
 """
 
 from __future__ import annotations
@@ -12,7 +13,16 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["AccelCheck", "check_accel", "probe_rays"]
+__all__ = [
+    "AccelCheck",
+    "check_accel",
+    "probe_rays",
+    "EdgeRays",
+    "CASES",
+    "edge_rays",
+    "leaks",
+    "LEAK_TOLERANCE",
+]
 
 
 class AccelCheck(NamedTuple):
@@ -155,3 +165,169 @@ def _agree(what: str, same: np.ndarray, o: np.ndarray, d: np.ndarray) -> None:
         f"{what}: {int((~same).sum())} of {same.size} rays disagree with brute force "
         f"(the first: origin {o[i].tolist()}, direction {d[i].tolist()})"
     )
+
+
+#: The kinds of :class:`EdgeRays`, by their ``case`` number.
+CASES = ("inside", "outside", "grazing")
+_INSIDE, _OUTSIDE, _GRAZING = range(3)
+
+#: :func:`edge_rays` keeps a ray only where it crosses every face at its target at a cosine of
+#: at least this much (the ray's rounding to float32 cannot then carry it past the mesh) ...
+CROSS_COS = 1e-3
+#: ... and calls an outside ray grazing below this cosine (about 3 degrees off the surface).
+GRAZING_COS = 0.05
+#: A ray leaks if it hits nothing by ``1 + LEAK_TOLERANCE`` times its length (its target).
+LEAK_TOLERANCE = 1e-3
+
+
+class EdgeRays(NamedTuple):
+    """Rays aimed at the vertices and edges of a closed mesh (:func:`edge_rays`).
+
+    Every ray reaches its target at t = 1 and crosses the mesh there, into it or out of it,
+    at a cosine of at least :data:`CROSS_COS` to every face that meets there: a tracer that
+    finds no hit by t = 1 (:data:`LEAK_TOLERANCE`) let it slip through.
+
+    Attributes:
+        origins, directions: (N, 3) float32 values (as float64 arrays); the target is their sum.
+        case: (N,) int8 index into :data:`CASES`: from inside the mesh, from outside, or from
+            outside nearly along the surface (below :data:`GRAZING_COS`).
+        at_vertex: (N,) whether the target is a vertex (else a float32 point of an edge).
+    """
+
+    origins: np.ndarray
+    directions: np.ndarray
+    case: np.ndarray
+    at_vertex: np.ndarray
+
+
+def edge_rays(mesh, *, inside=None, per_edge: int = 3, seed: int = 0, tries: int = 8) -> EdgeRays:
+    """Rays at the vertices and at float32 points of the edges of a closed mesh, from inside,
+    from outside and grazing, each kept only where it crosses every face at its target.
+
+    Arguments:
+        mesh: a closed ``trimesh.Trimesh`` wound counter-clockwise seen from outside.
+        inside: ``f(targets (K, 3)) -> (K, 3)`` points inside the mesh to cast the inside rays
+            from (default its centroid: right for meshes star-shaped about it).
+        per_edge: points per edge (its midpoint and random ones).
+        seed: the random choices' seed. tries: directions tried per target and case.
+
+    Returns:
+        :class:`EdgeRays`, in the order inside, outside, grazing.
+
+    Example:
+        >>> import trimesh
+        >>> from jaxrt.testing import edge_rays
+        >>> rays = edge_rays(trimesh.creation.icosphere(1), per_edge=1)
+        >>> bool((rays.case == 0).any() and (rays.case == 2).any())
+        True
+    """
+    rng = np.random.default_rng(seed)
+    vertices = np.asarray(mesh.vertices, np.float64)
+    normals = np.asarray(mesh.face_normals, np.float64)
+    # Targets: every vertex, and float32 points of every edge; the faces that meet there.
+    edges = np.asarray(mesh.edges_unique)
+    at_edge = _edge_faces(mesh)  # (E, 2)
+    fraction = np.concatenate(
+        [np.full((1, len(edges)), 0.5), rng.uniform(0.0, 1.0, (per_edge - 1, len(edges)))]
+    ).reshape(-1, 1)
+    a, b = (
+        np.tile(vertices[edges[:, 0]], (per_edge, 1)),
+        np.tile(vertices[edges[:, 1]], (per_edge, 1)),
+    )
+    on_edges = (a + fraction * (b - a)).astype(np.float32).astype(np.float64)
+    targets = np.concatenate([vertices.astype(np.float32).astype(np.float64), on_edges])
+    faces = _pad(list(np.asarray(mesh.vertex_faces)), np.tile(at_edge, (per_edge, 1)))
+    at_vertex = np.arange(len(targets)) < len(vertices)
+    n = normals[np.maximum(faces, 0)] * (faces >= 0)[..., None]  # (K, F, 3), zeros for padding
+    mean = n.sum(axis=1)
+    mean /= np.linalg.norm(mean, axis=1, keepdims=True)
+    far = 2.0 * float(np.linalg.norm(np.ptp(vertices, axis=0)))  # outside the mesh from anywhere
+
+    def crossing(u, sign):
+        """The smallest cosine of ``sign * u`` to the faces at each target (inf if none)."""
+        cos = sign * np.einsum("kj,kfj->kf", u, n)
+        return np.min(np.where(faces >= 0, cos, np.inf), axis=1)
+
+    rays = []
+    # From inside: out through the target.
+    start = (
+        np.broadcast_to(np.asarray(mesh.centroid), targets.shape)
+        if inside is None
+        else np.asarray(inside(targets), np.float64)
+    )
+    d = targets - start
+    keep = crossing(d / np.linalg.norm(d, axis=1, keepdims=True), 1.0) >= CROSS_COS
+    rays.append((start[keep], d[keep], _INSIDE, at_vertex[keep]))
+    # From outside, steeply and grazing: in through the target.
+    for case in (_OUTSIDE, _GRAZING):
+        u = np.zeros_like(targets)
+        found = np.zeros(len(targets), bool)
+        for _ in range(tries):
+            if case == _OUTSIDE:
+                cand = -(mean + rng.normal(size=targets.shape) * 0.6)
+            else:
+                tangent = rng.normal(size=targets.shape)
+                tangent -= np.sum(tangent * mean, axis=1, keepdims=True) * mean
+                tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+                angle = 10.0 ** rng.uniform(
+                    np.log10(CROSS_COS), np.log10(GRAZING_COS), (len(targets), 1)
+                )
+                cand = np.cos(angle) * tangent - np.sin(angle) * mean
+            cand /= np.linalg.norm(cand, axis=1, keepdims=True)
+            c = crossing(cand, -1.0)
+            ok = ~found & (c >= CROSS_COS) & ((c >= GRAZING_COS) == (case == _OUTSIDE))
+            u[ok] = cand[ok]
+            found |= ok
+        o = targets[found] - far * u[found]
+        rays.append((o, targets[found] - o, case, at_vertex[found]))
+    o = np.concatenate([r[0] for r in rays]).astype(np.float32)
+    # Directions from the float32 origins to the targets, rounded once.
+    d = (np.concatenate([r[1] + r[0] for r in rays]) - o).astype(np.float32)
+    case = np.concatenate([np.full(len(r[0]), r[2], np.int8) for r in rays])
+    return EdgeRays(
+        o.astype(np.float64), d.astype(np.float64), case, np.concatenate([r[3] for r in rays])
+    )
+
+
+def _edge_faces(mesh) -> np.ndarray:
+    """The two faces of each of a closed mesh's unique edges, (E, 2)."""
+    inverse = np.asarray(mesh.edges_unique_inverse)
+    owner = np.asarray(mesh.edges_face)
+    order = np.argsort(inverse, kind="stable")
+    counts = np.bincount(inverse, minlength=len(mesh.edges_unique))
+    if not np.all(counts == 2):
+        raise ValueError("edge_rays needs a closed mesh: every edge in exactly two faces")
+    return owner[order].reshape(-1, 2)
+
+
+def _pad(vertex_faces, edge_faces: np.ndarray) -> np.ndarray:
+    """The faces at each target, padded with -1 to one width: (K, F)."""
+    vf = np.asarray(vertex_faces)
+    width = max(vf.shape[1], edge_faces.shape[1])
+    out = np.full((len(vf) + len(edge_faces), width), -1, np.int64)
+    out[: len(vf), : vf.shape[1]] = vf
+    out[len(vf) :, : edge_faces.shape[1]] = edge_faces
+    return out
+
+
+def leaks(accel, rays: EdgeRays, *, any_hit: bool = False, packet_width=None) -> np.ndarray:
+    """Which of :func:`edge_rays`' rays slip through ``accel``'s mesh: (N,) bool, True where
+    the closest hit (or, with ``any_hit``, any hit) is missing by t = 1 + :data:`LEAK_TOLERANCE`.
+
+    Arguments:
+        accel: a :class:`~jaxrt.Accel` of a scene holding the mesh (``jaxrt.build``).
+        rays: the rays; any_hit: ask for any hit in the range instead of the closest;
+        packet_width: as :func:`jaxrt.intersect` takes it (default: its own choice).
+    """
+    from .accel import intersect
+
+    reach = 1.0 + LEAK_TOLERANCE
+    kw = {} if packet_width is None else {"packet_width": packet_width}
+    if any_hit:
+        t_max = np.full(len(rays.origins), reach)
+        got = intersect(
+            accel, rays.origins, rays.directions, any_hit=True, t_max=t_max, stats=False, **kw
+        )
+        return np.asarray(got.prim) < 0
+    got = intersect(accel, rays.origins, rays.directions, stats=False, **kw)
+    return ~(np.asarray(got.t) <= reach)
