@@ -1,11 +1,11 @@
 """Does the picture depend on where the scene sits? ``python -m benchmarks.robustness``.
 
 Each of the paper's scenes is rendered (KD, depth 3, shadows) as generated, then moved by 10,
-100 and 1000 times its extent (its box's longest side, along (1, 1, 1)) and scaled by 1000
-about the origin. Shading has no distance falloff, so every copy should render the original's
-picture; the table gives the share of pixels that differ from it by more than 0.05 in any
-channel (and by more than 1e-3). ``--size`` sets the image side (256), ``--scenes`` the scenes,
-``--quick`` runs ships at 32x32, ``--out DIR`` writes ``robustness.{md,json}``.
+100 and 1000 times its extent (its box's longest side, along (1, 1, 1)) and scaled by 1/1000
+and by 1000 about the origin. Shading has no distance falloff, so every copy should render
+the original's picture; the table gives the share of pixels that differ from it by more than
+0.05 in any channel (and by more than 1e-3). ``--size`` sets the image side (256), ``--scenes``
+the scenes, ``--quick`` runs ships at 32x32, ``--out DIR`` writes ``robustness.{md,json}``.
 
 The copies are made here in float64 (the scene's own precision), so the benchmark measures any
 version of jaxrt: run it with another checkout's ``src`` first on ``PYTHONPATH`` for a before.
@@ -21,7 +21,7 @@ import numpy as np
 from . import common
 
 MOVES = (10, 100, 1000)
-SCALE = 1000.0
+SCALES = (1e-3, 1e3)
 
 
 def moved(scene, offset):
@@ -58,7 +58,8 @@ def copies(scene) -> dict:
     extent = float(np.max(hi - lo))
     way = np.ones(3) / np.sqrt(3.0)
     out = {f"moved {k}x its extent": moved(scene, way * k * extent) for k in MOVES}
-    out[f"scaled {SCALE:g}x"] = scaled(scene, SCALE)
+    for factor in SCALES:
+        out[f"scaled {factor:g}x"] = scaled(scene, factor)
     return out
 
 

@@ -5,9 +5,10 @@ Rays are aimed at every vertex and at float32 points of every edge of closed tri
 a capsule, a torus, and a noisy sphere written to a PLY file and read back with
 ``jaxrt.load``), from inside, from outside and grazing, each kept only where it crosses
 every face at its target (:func:`jaxrt.testing.edge_rays`). A ray that finds no hit by its
-target (t = 1, :data:`jaxrt.testing.LEAK_TOLERANCE`) leaked. Every ray goes through KD, BSP
-and brute force, for the closest hit and for any hit, rays one by one and in 64-ray packets,
-and through embreex in its default mode (``pip install ".[bench]"``) for comparison.
+target (t = 1, :data:`jaxrt.testing.LEAK_TOLERANCE`) leaked. Every ray goes through KD and
+BSP, for the closest hit and for any hit, rays one by one and in 64-ray packets, a sample of
+them (:data:`BRUTE_FORCE_RAYS` per mesh) through brute force, and every ray through embreex
+in its default mode (``pip install ".[bench]"``) for comparison.
 
 ``--per-edge`` sets the points per edge (4: about 1.1 M rays), ``--quick`` runs small meshes,
 ``--out DIR`` writes ``watertight.{md,json}``. ``--save-rays FILE`` writes the rays (npz) and
@@ -37,6 +38,8 @@ MODES = [
 ]
 CASES = ("inside", "outside", "grazing")
 LEAK_TOLERANCE = 1e-3  # as jaxrt.testing's (repeated: a jaxrt before it has none)
+#: Brute force traces every k-th ray of a mesh, at most this many (each against every triangle).
+BRUTE_FORCE_RAYS = 100_000
 
 
 def meshes(quick: bool) -> dict:
@@ -88,14 +91,17 @@ def _from_file(mesh):
     return trimesh.Trimesh(tri.reshape(-1, 3), np.arange(tri.shape[0] * 3).reshape(-1, 3))
 
 
-def make_rays(quick: bool, per_edge: int) -> dict:
-    """The rays per mesh: name -> dict(triangles (T, 3, 3), origins, directions, case)."""
+def make_rays(quick: bool, per_edge: int, names=None) -> dict:
+    """The rays per mesh: name -> dict(triangles (T, 3, 3), origins, directions, case);
+    ``names``: the meshes to make (default all)."""
     import trimesh
 
     from jaxrt.testing import edge_rays
 
     out = {}
     for name, (mesh, inside) in meshes(quick).items():
+        if names is not None and name not in names:
+            continue
         if not mesh.is_watertight:  # the file's mesh comes back as a triangle soup
             mesh = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)
         assert mesh.is_watertight and mesh.volume > 0, name
@@ -118,9 +124,16 @@ def trace_jaxrt(rays: dict) -> dict:
     reach = 1.0 + LEAK_TOLERANCE
     out = {}
     trees = {}
+    every = max(1, -(-len(o) // BRUTE_FORCE_RAYS))
     for accel, any_hit, width in MODES:
         tree = trees.setdefault(accel, jaxrt.build(scene, accel))
         kw = dict(packet_width=width) if accel != "none" else {}
+        if accel == "none":  # (every ray against every triangle: a sample of the rays)
+            o, d, case = (
+                rays["origins"][::every],
+                rays["directions"][::every],
+                rays["case"][::every],
+            )
         if any_hit:
             t_max = np.full(len(o), reach)
             got = jaxrt.intersect(tree, o, d, any_hit=True, t_max=t_max, **kw)
@@ -129,7 +142,9 @@ def trace_jaxrt(rays: dict) -> dict:
             got = jaxrt.intersect(tree, o, d, **kw)
             leak = ~(np.asarray(got.t) <= reach)
         label = f"{accel} {'any' if any_hit else 'closest'} {width}"
-        out[label] = [int(leak[case == c].sum()) for c in range(len(CASES))]
+        out[label] = dict(
+            rays=int(len(o)), leaks=[int(leak[case == c].sum()) for c in range(len(CASES))]
+        )
     return out
 
 
@@ -176,11 +191,11 @@ def markdown(results: list[dict]) -> str:
     rows = []
     for r in results:
         for c, case in enumerate(CASES):
-            worst = max(v[c] for v in r["jaxrt"].values())
+            worst = max(v["leaks"][c] for v in r["jaxrt"].values())
             emb = "-" if r["embreex"] is None else f"{r['embreex'][c]:,}"
             rows.append([r["mesh"], case, f"{r['rays'][c]:,}", f"{worst:,}", emb])
     total = sum(sum(r["rays"]) for r in results)
-    worst_all = sum(max(sum(v) for v in r["jaxrt"].values()) for r in results)
+    worst_all = sum(max(sum(v["leaks"]) for v in r["jaxrt"].values()) for r in results)
     emb_all = (
         "-"
         if any(r["embreex"] is None for r in results)
@@ -190,14 +205,23 @@ def markdown(results: list[dict]) -> str:
     head = ["mesh", "rays", "count", "jaxrt leaks (worst mode)", "embreex leaks"]
     text = common.md_table(head, rows)
     modes = list(results[0]["jaxrt"])
-    per_mode = [[m, f"{sum(sum(r['jaxrt'][m]) for r in results):,}"] for m in modes]
-    return text + "\n\n" + common.md_table(["jaxrt mode (accel, query, width)", "leaks"], per_mode)
+    per_mode = [
+        [
+            m,
+            f"{sum(r['jaxrt'][m]['rays'] for r in results):,}",
+            f"{sum(sum(r['jaxrt'][m]['leaks']) for r in results):,}",
+        ]
+        for m in modes
+    ]
+    head = ["jaxrt mode (accel, query, width)", "rays", "leaks"]
+    return text + "\n\n" + common.md_table(head, per_mode)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--per-edge", type=int, default=4, help="points per edge")
     ap.add_argument("--quick", action="store_true", help="small meshes, 1 point per edge")
+    ap.add_argument("--meshes", default=None, help="comma-separated mesh names (default all)")
     ap.add_argument("--rays", default=None, help="read the rays from this npz file")
     ap.add_argument("--save-rays", default=None, help="write the rays to this npz file")
     ap.add_argument("--out", default=None, help="write watertight.{md,json} here")
@@ -209,7 +233,7 @@ def main(argv=None) -> int:
             names = [str(n) for n in z["names"]]
             rays = {n: {k: z[f"{i}/{k}"] for k in _FIELDS} for i, n in enumerate(names)}
     else:
-        rays = make_rays(args.quick, args.per_edge)
+        rays = make_rays(args.quick, args.per_edge, args.meshes and args.meshes.split(","))
     if args.save_rays:
         flat = {f"{i}/{k}": v[k] for i, v in enumerate(rays.values()) for k in _FIELDS}
         np.savez_compressed(args.save_rays, names=np.array(list(rays)), **flat)
@@ -217,7 +241,8 @@ def main(argv=None) -> int:
     import jaxrt
 
     text = "\n".join(common.header_lines(common.machine_info()))
-    text += f"\n\njaxrt from `{os.path.relpath(os.path.dirname(jaxrt.__file__))}`\n\n"
+    traced = common.src_commit(os.path.dirname(os.path.dirname(jaxrt.__file__)))
+    text += f"\n\nThe jaxrt traced: commit {traced or 'unknown'}.\n\n"
     text += markdown(results)
     print(text)
     if args.out:

@@ -169,10 +169,21 @@ def test_robustness_quick(tmp_path):
     _quick("benchmarks.robustness", tmp_path)
     data = json.loads((tmp_path / "robustness.json").read_text())
     (ships,) = data["results"]
-    assert ships["scene"] == "ships" and len(ships["copies"]) == 4
+    assert ships["scene"] == "ships" and len(ships["copies"]) == 5
     for copy in ships["copies"].values():
         assert 0.0 <= copy["off_005"] <= copy["off_0001"] <= 1.0
     assert "moved 1000x its extent" in (tmp_path / "robustness.md").read_text()
+
+
+def test_watertight_quick(tmp_path):
+    _quick("benchmarks.watertight", tmp_path, "--meshes", "cube,cone (fan)")
+    data = json.loads((tmp_path / "watertight.json").read_text())
+    assert [r["mesh"] for r in data["results"]] == ["cube", "cone (fan)"]
+    for r in data["results"]:
+        assert min(r["rays"]) > 100
+        assert len(r["jaxrt"]) == 10  # KD and BSP closest / any, one by one / packets; brute force
+        assert all(sum(m["leaks"]) == 0 for m in r["jaxrt"].values()), r
+    assert "embreex leaks" in (tmp_path / "watertight.md").read_text()
 
 
 def test_scaling_big_scene(tmp_path):

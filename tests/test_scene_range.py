@@ -107,13 +107,17 @@ def test_translated_moves_everything_and_build_centres_it():
     )
     np.testing.assert_allclose(moved.camera.eye, scene.camera.eye + v)
     np.testing.assert_allclose(moved.sph_radius, scene.sph_radius)
-    # What build traces: the scene about its centre, the same arrays as translated(-centre).
-    c = moved.centre()
-    about, again = moved._about(c), moved.translated(-c)
+    # What build traces: the scene about its centre, in units of its size (Scene.frame).
+    c, size = moved.frame()
+    np.testing.assert_array_equal(c, moved.centre())
+    assert size == moved.size()
+    local, again = moved._local(c, size), moved.translated(-c)
     for name in ("tri_vertices", "sph_center", "light_position"):
-        np.testing.assert_array_equal(getattr(about, name), getattr(again, name))
-    np.testing.assert_array_equal(about.camera.eye, again.camera.eye)
-    assert np.abs(about.centre()).max() < 1e-12
+        np.testing.assert_array_equal(getattr(local, name), getattr(again, name) / size)
+    np.testing.assert_array_equal(local.camera.eye, again.camera.eye / size)
+    np.testing.assert_array_equal(local.sph_radius, moved.sph_radius / size)
+    assert np.abs(local.centre()).max() < 1e-12
+    assert local.size() == pytest.approx(1.0, rel=1e-12)
 
 
 def test_intersect_of_a_moved_scene_gives_the_same_hits():

@@ -62,8 +62,8 @@ def test_a_ray_testing_a_leaf_walks_ahead_to_the_leaf_it_goes_on_to():
     accel = jaxrt.build(scene, "bsp", min_prims=4)
     a = accel.arrays
     assert a.axis.tolist() == [0, 3, 0, 3, 1, 3, 3]
-    # The tree holds coordinates about the scene's centre (accel.origin).
-    planes = a.split[[0, 2, 4]] + accel.origin[a.axis[[0, 2, 4]]]
+    # The tree holds coordinates in the scene's frame: (x - accel.origin) / accel.scale.
+    planes = a.split[[0, 2, 4]] * accel.scale + accel.origin[a.axis[[0, 2, 4]]]
     assert planes.tolist() == pytest.approx([10.0, 15.5, 3.0], rel=1e-5)
     assert a.count.tolist() == [0, 4, 0, 0, 0, 3, 3]
     hits = jaxrt.intersect(accel, [[-5, 10, 0]], [[25, -10, 0]], packet_width=1)

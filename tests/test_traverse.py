@@ -109,7 +109,8 @@ def make_rays(scene, tree, seed):
             pick = rng.choice(inner, 2 * k)
             axis = tree.arrays.axis[pick]
             rows = np.arange(2 * k, 4 * k)
-            o[rows, axis] = tree.arrays.split[pick] + tree.origin[axis]  # (about the centre)
+            # (in the scene's frame: about its centre, in units of its size)
+            o[rows, axis] = tree.arrays.split[pick] * tree.scale + tree.origin[axis]
             d[rows[k:], axis[k:]] = 0.0
     # Rays starting inside spheres (the far hit, or a nearer primitive, is the answer).
     if scene.num_spheres:
@@ -330,7 +331,8 @@ def test_intersect_refuses_bad_rays_with_a_scene_error():
         jaxrt.intersect(tree, one, up, packet_width=0)
     # A ray without a direction is no ray; integer arrays are rays like any other.
     assert jaxrt.intersect(tree, one, [[0, 0, 0]]).prim[0] == -1
-    assert jaxrt.intersect(tree, np.asarray(one), np.asarray(up)).t[0] == 4.0
+    # (t to float32 rounding: the rays are traced in units of the scene's size, 2 sqrt 3)
+    assert jaxrt.intersect(tree, np.asarray(one), np.asarray(up)).t[0] == pytest.approx(4, 1e-6)
 
 
 def test_renders_with_none_bsp_and_kd_agree():
@@ -365,6 +367,8 @@ def test_run_time_any_hit_and_counters_off_match_the_specialised_loops():
     scene = jaxrt.scenes.get("balls", size_factor=1)
     accel = jaxrt.build(scene, "kd")
     o, d = make_rays(scene, accel, 7)
+    # In the accel's frame, where the traversal works (jaxrt.intersect puts them there).
+    o, d = (o - accel.origin) / accel.scale, d / accel.scale
     col = lambda a: jnp.asarray(np.asarray(a, np.float32)[:, None])  # noqa: E731
     statics = dict(slots=128, stack=accel.config.stack, triangles=False, spheres=True)
     dynamic = jax.jit(lambda tree, rows, rays, flag: trace_rays(tree, rows, rays, flag, **statics))

@@ -149,12 +149,13 @@ def test_rays_starting_on_split_planes_and_parallel_to_them(accel, snap):
     k = 512
     node = rng.choice(inner, k)
     axis = arrays.axis[node].astype(int)
-    # The tree's coordinates are about the scene's centre; the rays are the scene's.
-    boxes = node_boxes(arrays)[node] + np.tile(tree.origin, 2)
+    # The tree's coordinates are in the scene's frame (about its centre, in units of its
+    # size); the rays are the scene's.
+    boxes = node_boxes(arrays)[node] * tree.scale + np.tile(tree.origin, 2)
     # Origins on the node's plane, inside its cell (a few also outside the scene box).
     o = rng.uniform(boxes[:, :3], boxes[:, 3:])
     o[:32] = rng.uniform(-2, 2, (32, 3))
-    o[np.arange(k), axis] = arrays.split[node] + tree.origin[axis]
+    o[np.arange(k), axis] = arrays.split[node] * tree.scale + tree.origin[axis]
     d = rng.normal(size=(k, 3))
     third = k // 3
     d[np.arange(third), axis[:third]] = 0.0  # parallel to the plane

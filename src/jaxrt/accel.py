@@ -97,11 +97,13 @@ class Accel:
         arrays: the unpadded NumPy tree (None for "none").
         stats: the tree's figures (:class:`jaxrt.tree.TreeStats`).
         config: the static traversal settings (:class:`TraceConfig`).
-        origin: the point (3,) float64 subtracted from every coordinate before it becomes
-            float32: the scene box's centre (:meth:`jaxrt.Scene.centre`). The tree, its boxes
-            and the primitive table hold coordinates about it; :func:`intersect` and the
-            renderer move rays, camera and lights there, so that a scene far from the origin
-            keeps its detail and a moved scene renders the same picture.
+        origin, scale: the frame the scene is traced in (:meth:`jaxrt.Scene.frame`): the
+            scene box's centre, (3,) float64, and its size. The tree, its boxes and the
+            primitive table hold coordinates ``(x - origin) / scale``, computed in float64
+            before they become float32; :func:`intersect` and the renderer move and scale rays
+            (their directions too, so that t is the caller's), camera and lights the same way.
+            A scene far from the origin keeps its detail, and a moved or scaled scene renders
+            the same picture.
     """
 
     kind: str
@@ -111,6 +113,7 @@ class Accel:
     stats: TreeStats
     config: TraceConfig
     origin: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    scale: float = 1.0
 
     def __repr__(self):
         s = self.stats
@@ -162,11 +165,10 @@ def build(scene: Scene, accel: str | Callable = "kd", **params) -> Accel:
     elif accel not in ACCELS:
         raise SceneError(f"unknown accel {accel!r}; choose one of {', '.join(ACCELS)}")
     _check_memory(scene, accel or "kd")
-    # Everything about the scene's centre, moved there in float64.
-    origin = scene.centre()
-    return dataclasses.replace(
-        _build_local(scene._about(origin), accel, builder, params), origin=origin
-    )
+    # Everything about the scene's centre and in units of its size, in float64.
+    origin, scale = scene.frame()
+    local = _build_local(scene._local(origin, scale), accel, builder, params)
+    return dataclasses.replace(local, origin=origin, scale=scale)
 
 
 def _build_local(scene: Scene, accel, builder, params) -> Accel:
@@ -492,13 +494,14 @@ class Hits(NamedTuple):
 _T, _PRIM, _U, _V, _STATS = 0, 1, 2, 3, 4
 
 
-def _as_rays(origins, directions, t_min, t_max, width: int, n_dev: int, origin):
+def _as_rays(origins, directions, t_min, t_max, width: int, n_dev: int, origin, scale=1.0):
     """:func:`intersect`'s rays as one float32 block (8, n_dev, k, width): field by field
     (:class:`~jaxrt.traverse.Rays` order), device d's packets, where packet j of device d holds
     rays ``(j * n_dev + d) * width ...`` (neighbouring packets go to different devices, which
     balances their work, as :func:`jaxrt.devices.interleave` deals them). Lanes past the last
-    ray carry none (tmin = +inf). The origins are moved about the accel's ``origin`` in
-    float64 first. Returns (number of rays, the block).
+    ray carry none (tmin = +inf). The rays are put in the accel's frame in float64 first:
+    origins ``(o - origin) / scale``, directions ``d / scale`` (t stays the caller's). Returns
+    (number of rays, the block).
 
     One pass per field from the caller's arrays into place (converting, padding and dealing
     in separate steps took the tree's 4.4 M shadow rays 0.19 s, a fifth of their trace).
@@ -522,7 +525,13 @@ def _as_rays(origins, directions, t_min, t_max, width: int, n_dev: int, origin):
     columns = [
         origins[:, c].astype(np.float64) - about[c] if about[c] else origins[:, c] for c in range(3)
     ]
-    columns += [directions[:, c] for c in range(3)] + bounds
+    columns += [directions[:, c] for c in range(3)]
+    with np.errstate(over="ignore"):  # t is in their units: they must be float32 numbers
+        if scale != 1.0 and not np.isfinite(directions.astype(np.float32)).all():
+            raise SceneError("ray origins and directions must be finite (in float32)")
+    if scale != 1.0:
+        columns = [c.astype(np.float64) / scale for c in columns]
+    columns += bounds
     fills = (0.0,) * 6 + (np.inf, 0.0)
     with np.errstate(over="ignore"):  # float64 beyond float32's range: refused below
         for field, (column, fill) in enumerate(zip(columns, fills, strict=True)):
@@ -603,7 +612,9 @@ def intersect(
     if packet_width < 1:
         raise SceneError("packet_width must be positive")
     n_dev = devices.count()
-    n, block = _as_rays(origins, directions, t_min, t_max, packet_width, n_dev, accel.origin)
+    n, block = _as_rays(
+        origins, directions, t_min, t_max, packet_width, n_dev, accel.origin, accel.scale
+    )
     if slots is None:
         slots = max(1, 4096 // packet_width)
     from .cache import ensure_default

@@ -13,11 +13,12 @@ loaders) refuses values float32 cannot carry through a render, with a :class:`Sc
 names the entity (the NFF reader adds the line):
 
 * geometry: every triangle vertex coordinate and every sphere's ``centre +- radius`` within
-  ``+-MAX_COORDINATE`` (1e9: the squared normal of the largest triangle in that box is
-  48 * 1e36; float32 holds it up to a box of about +-1.6e9, beyond which triangles lose their
-  lighting, and beyond 1e13 vanish); light positions and the camera's ``from``/``at`` within
+  ``+-MAX_COORDINATE`` (1e9), light positions and the camera's ``from``/``at`` within
   ``+-MAX_POSITION`` (1e10; framing cameras and default lights of in-range scenes lie within
-  it); shading normals within ``+-MAX_COORDINATE``; the camera's ``up`` of length within
+  it): the range the tests render at its bounds. Inside it a scene may sit anywhere and have
+  any size: :func:`jaxrt.build` traces it about its centre, in units of its size
+  (:meth:`Scene.frame`, computed in float64), so float32 sees the same numbers wherever it
+  sits. Shading normals within ``+-MAX_COORDINATE``; the camera's ``up`` of length within
   [1e-10, 1e10];
 * material colour, Kd, Ks, light intensities and the background within ``+-MAX_COLOR`` (1e4):
   a pixel sums (depth + 1) levels of up to Ks^level * I * (Kd * colour + Ks), at most about
@@ -25,10 +26,11 @@ names the entity (the NFF reader adds the line):
 * Shine (the Phong exponent) within [0, ``MAX_SHINE``] (1e9: a negative one blows highlights up
   to inf; beyond 1e9 a float32 highlight is one point whatever the exponent); T and ior finite.
 
-Within these bounds a scene renders the same picture at any scale (tests/test_scene_range.py
-checks 1e-1 .. 1e6 and the bound), as long as its details are large against the secondary-ray
-offset (about 3e-5 of the distances from the origin and the camera) and its lights are not so
-far away that the shadow rays' 1e-6 relative stop gap hides occluders:
+Within these bounds a scene renders the same picture at any scale and wherever it sits
+(tests/test_scene_range.py checks scales 1e-3 .. 1e6, the bound, and moves of up to 1e5 times
+its extent), as long as its details are large against the secondary-ray offset (about 3e-5 of
+the distances from its centre and the camera's) and its lights are not so far away that the
+shadow rays' 1e-6 relative stop gap hides occluders:
 :meth:`Scene.check_precision` warns (:class:`SceneRangeWarning`) about scenes outside that
 relative window.
 """
@@ -70,10 +72,19 @@ MAX_COLOR = 1e4
 MAX_SHINE = 1e9
 
 # kind: (lowest, highest, why); see the module docstring.
-_TRACING = "rays are traced in float32, which overflows beyond it: scale the scene down"
 _RANGES = {
-    "coordinate": (-MAX_COORDINATE, MAX_COORDINATE, _TRACING),
-    "position": (-MAX_POSITION, MAX_POSITION, _TRACING),
+    "coordinate": (
+        -MAX_COORDINATE,
+        MAX_COORDINATE,
+        f"a scene may sit anywhere within {MAX_COORDINATE:g} of the origin, at any size: "
+        "move it nearer the origin, or scale it down",
+    ),
+    "position": (
+        -MAX_POSITION,
+        MAX_POSITION,
+        f"lights and the camera may sit anywhere within {MAX_POSITION:g} of the origin: move "
+        "them nearer",
+    ),
     "colour": (
         -MAX_COLOR,
         MAX_COLOR,
@@ -209,6 +220,14 @@ class Camera:
         """The camera moved by ``offset`` (3,), in float64."""
         v = np.asarray(offset, np.float64).reshape(3)
         return dataclasses.replace(self, eye=self.eye + v, at=self.at + v)
+
+    def _local(self, origin, scale: float) -> Camera:
+        """The camera in the frame :func:`jaxrt.build` traces a scene in: positions
+        ``(x - origin) / scale`` in float64 (see :meth:`Scene._local`)."""
+        o = np.asarray(origin, np.float64).reshape(3)
+        return dataclasses.replace(
+            self, eye=(self.eye - o) / scale, at=(self.at - o) / scale, hither=self.hither / scale
+        )
 
     def with_resolution(self, width: int, height: int) -> Camera:
         """Return a copy of this camera with another resolution (same field of view)."""
@@ -419,14 +438,31 @@ class Scene:
         """The scene moved by ``offset`` (3,), in float64: primitives, lights and camera."""
         return dataclasses.replace(self, **self._moved(offset))
 
-    def _about(self, origin) -> Scene:
-        """The scene with ``origin`` (3,) subtracted from every coordinate, as
-        :func:`jaxrt.build` centres it: the arrays moved, not checked again (taking the
-        centre of a checked scene away only shrinks its coordinates)."""
-        moved = copy.copy(self)
-        for name, value in self._moved(-np.asarray(origin, np.float64)).items():
-            object.__setattr__(moved, name, value)
-        return moved
+    def _local(self, origin, scale: float = 1.0) -> Scene:
+        """The scene in the frame :func:`jaxrt.build` traces it in: every position
+        ``(x - origin) / scale`` and every radius over ``scale``, in float64 (the centre and the
+        size of :meth:`frame`). The arrays are moved, not checked again (a checked scene only
+        shrinks towards its centre)."""
+        o = np.asarray(origin, np.float64).reshape(3)
+        local = copy.copy(self)
+        fields = dict(
+            tri_vertices=(self.tri_vertices - o[None, :, None]) / scale,
+            sph_center=(self.sph_center - o[:, None]) / scale,
+            sph_radius=self.sph_radius / scale,
+            light_position=(self.light_position - o[:, None]) / scale,
+            camera=self.camera._local(o, scale),
+        )
+        for name, value in fields.items():
+            object.__setattr__(local, name, value)
+        return local
+
+    def frame(self) -> tuple[Float[np.ndarray, 3], float]:
+        """Where :func:`jaxrt.build` puts the scene before anything becomes float32: (origin,
+        scale), its box's centre and its size (1 for a scene of no size). Traced in
+        coordinates ``(x - origin) / scale``, a scene moved or scaled by any factor gives the
+        same float32 numbers, to the last bit or so, and renders the same picture."""
+        size = self.size()
+        return self.centre(), (size if 0.0 < size < np.inf else 1.0)
 
     def _moved(self, offset) -> dict:
         """The fields that hold positions, moved by ``offset`` (3,) in float64."""

@@ -91,13 +91,14 @@ class LightTable(NamedTuple):
     color: Float[Array, "3 L"]
 
     @classmethod
-    def from_scene(cls, scene, origin=(0.0, 0.0, 0.0)) -> LightTable:
-        """From a :class:`~jaxrt.scene.Scene`'s lights, placed about ``origin`` (3,) (the
-        accel's, :attr:`jaxrt.Accel.origin`), subtracted in float64."""
+    def from_scene(cls, scene, origin=(0.0, 0.0, 0.0), scale: float = 1.0) -> LightTable:
+        """From a :class:`~jaxrt.scene.Scene`'s lights, placed in the frame of ``origin`` (3,)
+        and ``scale`` (the accel's, :attr:`jaxrt.Accel.origin`): ``(x - origin) / scale``, in
+        float64."""
         size = bucket_size(scene.num_lights, LIGHT_BUCKET)
         pos = np.zeros((3, size), np.float32)
         col = np.zeros((3, size), np.float32)
-        pos[:, : scene.num_lights] = scene.light_position - np.reshape(origin, (3, 1))
+        pos[:, : scene.num_lights] = (scene.light_position - np.reshape(origin, (3, 1))) / scale
         col[:, : scene.num_lights] = scene.light_color
         return cls(*jax.device_put((pos, col)))
 

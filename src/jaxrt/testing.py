@@ -133,14 +133,15 @@ def check_accel(accel, scene, rays=None, *, count: int = 4096, seed: int = 0) ->
 
 def _distance(accel, prim, o, d) -> np.ndarray:
     """The distance at which each ray meets primitive ``prim`` (inf: it misses it); the rays
-    moved about the accel's origin first, as :func:`jaxrt.intersect` moves them."""
+    put in the accel's frame first, as :func:`jaxrt.intersect` puts them."""
     import jax.numpy as jnp
 
     from .primitives import ROW
 
     rows = np.asarray(accel.prims.rows)[prim]
     cols = [jnp.asarray(rows[:, k]) for k in range(ROW)]
-    o = (o.astype(np.float64) - accel.origin).astype(np.float32)
+    o = ((o.astype(np.float64) - accel.origin) / accel.scale).astype(np.float32)
+    d = (d.astype(np.float64) / accel.scale).astype(np.float32)
     ray = [jnp.asarray(a[:, k]) for a in (o, d) for k in range(3)]
     return np.asarray(_hit_distance()(cols, ray), np.float64)
 
@@ -172,10 +173,15 @@ CASES = ("inside", "outside", "grazing")
 _INSIDE, _OUTSIDE, _GRAZING = range(3)
 
 #: :func:`edge_rays` keeps a ray only where it crosses every face at its target at a cosine of
-#: at least this much (the ray's rounding to float32 cannot then carry it past the mesh) ...
-CROSS_COS = 1e-3
-#: ... and calls an outside ray grazing below this cosine (about 3 degrees off the surface).
-GRAZING_COS = 0.05
+#: at least this much (about 1.1 degrees). Then the ray's rounding to float32 cannot carry it
+#: past the mesh: on a curved mesh of radius R, a ray that enters at angle a dips only about
+#: R a^2 / 2 below the surface before it leaves again, which at a = 1e-3 is of the order of
+#: float32's rounding (rays aimed at an icosphere's edges at 1e-3 missed it in float64 too) ...
+CROSS_COS = 0.02
+#: ... and calls an outside ray grazing below this cosine (about 5.7 degrees off the surface).
+GRAZING_COS = 0.1
+#: :func:`edge_rays`' random points of an edge lie at least this fraction of it from its ends.
+EDGE_END = 0.02
 #: A ray leaks if it hits nothing by ``1 + LEAK_TOLERANCE`` times its length (its target).
 LEAK_TOLERANCE = 1e-3
 
@@ -227,9 +233,10 @@ def edge_rays(mesh, *, inside=None, per_edge: int = 3, seed: int = 0, tries: int
     # Targets: every vertex, and float32 points of every edge; the faces that meet there.
     edges = np.asarray(mesh.edges_unique)
     at_edge = _edge_faces(mesh)  # (E, 2)
-    fraction = np.concatenate(
-        [np.full((1, len(edges)), 0.5), rng.uniform(0.0, 1.0, (per_edge - 1, len(edges)))]
-    ).reshape(-1, 1)
+    # (Random points stay EDGE_END away from the ends: a point nearer a vertex is crossed
+    # as the vertex is, with every face of its fan at it, not only the edge's two.)
+    random = rng.uniform(EDGE_END, 1.0 - EDGE_END, (per_edge - 1, len(edges)))
+    fraction = np.concatenate([np.full((1, len(edges)), 0.5), random]).reshape(-1, 1)
     a, b = (
         np.tile(vertices[edges[:, 0]], (per_edge, 1)),
         np.tile(vertices[edges[:, 1]], (per_edge, 1)),

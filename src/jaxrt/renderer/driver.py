@@ -282,16 +282,19 @@ class PreparedRender:
 def _frame(scene: Scene, accel: Accel, options: RenderOptions) -> Frame:
     """What every chunk reads, on the host (replicated over the devices by the caller)."""
     width, height = options.width, options.height
+    # The camera and the lights in the accel's frame, as its tree and primitives.
+    camera = scene.camera._local(accel.origin, accel.scale)
     return Frame(
         accel.tree,
         accel.prims,
         View(
-            # The camera and the lights about the accel's origin, as its tree and primitives.
-            np.asarray(camera_basis(scene.camera.translated(-accel.origin), width, height)),
+            np.asarray(camera_basis(camera, width, height)),
             np.asarray([width, height], np.int32),
         ),
-        Surfaces(MaterialTable.from_materials(scene.materials), np.float32(scene.size())),
-        LightTable.from_scene(scene, accel.origin),
+        Surfaces(
+            MaterialTable.from_materials(scene.materials), np.float32(scene.size() / accel.scale)
+        ),
+        LightTable.from_scene(scene, accel.origin, accel.scale),
         Sky(np.float32(options.ambient), scene.background.astype(np.float32)),
     )
 
