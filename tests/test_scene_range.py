@@ -139,12 +139,15 @@ def test_intersect_of_a_moved_scene_gives_the_same_hits():
 
 # Scale invariance -----------------------------------------------------------------------------
 
-# Tolerance: the pictures of a scaled scene differ only by float32 rounding of the scaled inputs
-# (every term of the secondary-ray offset scales with the scene: jaxrt.shade.offset_scale),
-# measured at most ~2e-5 per pixel (with the earlier absolute offset floor 1.8e-4 at 1e-1 and
-# 0.37 at 1e-3), on values in [0, ~1.5]. 1e-3 is below one 8-bit step of mid-grey: a pixel
-# beyond it has a different hit, or a moved shadow or highlight edge.
+# Tolerance of a moved scene's picture: float32 rounding of the centred inputs (the scene's
+# centre is subtracted in float64: jaxrt.Accel.origin). 1e-3 is below one 8-bit step of
+# mid-grey: a pixel beyond it has a different hit, or a moved shadow or highlight edge.
 TOLERANCE = 1e-3
+# A scaled scene is traced in units of its size (jaxrt.Accel.scale), so float32 sees the same
+# numbers as at scale 1 and renders the same picture, to float32 rounding of the divided
+# inputs (measured 0 here; before the division, up to ~2e-5 per pixel, and on the
+# sphereflake 0.3 % of the pixels off by more than 0.05).
+SCALED_TOLERANCE = 1e-5
 BOUND = MAX_COORDINATE / 3  # the floor's corners reach +-MAX_COORDINATE; camera and lights 2.3e9
 
 
@@ -166,7 +169,33 @@ def test_scaled_scene_renders_the_same_picture(reference, s):
     image = picture(scene)
     assert np.isfinite(image).all()
     diff = np.abs(image - reference).max(axis=2)
-    assert diff.max() <= TOLERANCE, f"{(diff > TOLERANCE).sum()} pixels differ, by {diff.max()}"
+    assert diff.max() <= SCALED_TOLERANCE, f"{(diff > 0).sum()} pixels differ, by {diff.max()}"
+
+
+@pytest.mark.parametrize("s", [1e-3, 1e3])
+def test_scaled_sphereflake_renders_the_same_picture(s):
+    """The sphereflake's reflections off its smallest spheres turn one float32 rounding of
+    the scaled inputs into another hit two bounces later (13 of 4096 pixels off by more than
+    1e-5 at size factor 2, before scenes were traced in units of their size): traced in units
+    of its size, a scaled copy gives float32 the same numbers."""
+    import dataclasses
+
+    scene = jaxrt.scenes.get("balls", size_factor=2)
+    cam = scene.camera
+    copy = dataclasses.replace(
+        scene,
+        sph_center=scene.sph_center * s,
+        sph_radius=scene.sph_radius * s,
+        tri_vertices=scene.tri_vertices * s,
+        light_position=scene.light_position * s,
+        camera=dataclasses.replace(cam, eye=cam.eye * s, at=cam.at * s, hither=cam.hither * s),
+    )
+
+    def image(sc):
+        return jaxrt.render(sc, accel="kd", width=64, height=64, progress=False).image
+
+    diff = np.abs(image(copy) - image(scene)).max(axis=2)
+    assert diff.max() <= SCALED_TOLERANCE, f"{(diff > 0).sum()} pixels differ, by {diff.max()}"
 
 
 def test_extreme_values_within_the_range_render_finite():
