@@ -525,22 +525,21 @@ def _as_rays(origins, directions, t_min, t_max, width: int, n_dev: int, origin, 
     columns = [
         origins[:, c].astype(np.float64) - about[c] if about[c] else origins[:, c] for c in range(3)
     ]
-    columns += [directions[:, c] for c in range(3)]
-    with np.errstate(over="ignore"):  # t is in their units: they must be float32 numbers
-        if scale != 1.0 and not np.isfinite(directions.astype(np.float32)).all():
-            raise SceneError("ray origins and directions must be finite (in float32)")
-    if scale != 1.0:
-        columns = [c.astype(np.float64) / scale for c in columns]
-    columns += bounds
+    columns += [directions[:, c] for c in range(3)] + bounds
     fills = (0.0,) * 6 + (np.inf, 0.0)
     with np.errstate(over="ignore"):  # float64 beyond float32's range: refused below
         for field, (column, fill) in enumerate(zip(columns, fills, strict=True)):
-            by_ray[field, :full] = column[: full * group].reshape(full, n_dev, width)
+            # Origins and directions divided by the scale as they are written (one pass).
+            put = _scaled_copy(scale) if field < 6 else np.copyto
+            put(by_ray[field, :full], column[: full * group].reshape(full, n_dev, width))
             tail = np.full((k - full) * group, fill, np.float32)
-            tail[: n - full * group] = column[full * group :]
+            put(tail[: n - full * group], column[full * group :])
             by_ray[field, full:] = tail.reshape(k - full, n_dev, width)
-    # Checked in float32, as the rays are traced (a finite float64 may overflow).
-    if not np.isfinite(block[:6]).all():
+    # Checked in float32, as the rays are traced (a finite float64 may overflow); t is in
+    # the caller's units, so the directions must be float32 numbers before the division too.
+    if not np.isfinite(block[:6]).all() or (
+        scale > 1.0 and np.abs(block[3:6]).max(initial=0.0) > np.finfo(np.float32).max / scale
+    ):
         raise SceneError("ray origins and directions must be finite (in float32)")
     # A ray without a direction carries no ray.
     no_dir = (block[3] == 0) & (block[4] == 0) & (block[5] == 0)
@@ -558,6 +557,13 @@ def _floats(a) -> np.ndarray:
     already is one."""
     a = np.asarray(a)
     return a if a.dtype in (np.float32, np.float64) else a.astype(np.float64)
+
+
+def _scaled_copy(scale: float):
+    """``put(dst, src)``: ``src / scale`` written into ``dst`` (float32), computed in float64."""
+    if scale == 1.0:
+        return lambda dst, src: np.copyto(dst, src, casting="unsafe")
+    return lambda dst, src: np.divide(src, scale, out=dst, dtype=np.float64, casting="unsafe")
 
 
 def _per_ray(t, name: str, n: int, default: float) -> np.ndarray:
