@@ -228,72 +228,92 @@ def edge_rays(mesh, *, inside=None, per_edge: int = 3, seed: int = 0, tries: int
         True
     """
     rng = np.random.default_rng(seed)
-    vertices = np.asarray(mesh.vertices, np.float64)
-    normals = np.asarray(mesh.face_normals, np.float64)
-    # Targets: every vertex, and float32 points of every edge; the faces that meet there.
-    edges = np.asarray(mesh.edges_unique)
-    at_edge = _edge_faces(mesh)  # (E, 2)
-    # (Random points stay EDGE_END away from the ends: a point nearer a vertex is crossed
-    # as the vertex is, with every face of its fan at it, not only the edge's two.)
-    random = rng.uniform(EDGE_END, 1.0 - EDGE_END, (per_edge - 1, len(edges)))
-    fraction = np.concatenate([np.full((1, len(edges)), 0.5), random]).reshape(-1, 1)
-    a, b = (
-        np.tile(vertices[edges[:, 0]], (per_edge, 1)),
-        np.tile(vertices[edges[:, 1]], (per_edge, 1)),
-    )
-    on_edges = (a + fraction * (b - a)).astype(np.float32).astype(np.float64)
-    targets = np.concatenate([vertices.astype(np.float32).astype(np.float64), on_edges])
-    faces = _pad(list(np.asarray(mesh.vertex_faces)), np.tile(at_edge, (per_edge, 1)))
-    at_vertex = np.arange(len(targets)) < len(vertices)
-    n = normals[np.maximum(faces, 0)] * (faces >= 0)[..., None]  # (K, F, 3), zeros for padding
-    mean = n.sum(axis=1)
-    mean /= np.linalg.norm(mean, axis=1, keepdims=True)
-    far = 2.0 * float(np.linalg.norm(np.ptp(vertices, axis=0)))  # outside the mesh from anywhere
-
-    def crossing(u, sign):
-        """The smallest cosine of ``sign * u`` to the faces at each target (inf if none)."""
-        cos = sign * np.einsum("kj,kfj->kf", u, n)
-        return np.min(np.where(faces >= 0, cos, np.inf), axis=1)
-
+    t = _targets(mesh, per_edge, rng)
     rays = []
     # From inside: out through the target.
     start = (
-        np.broadcast_to(np.asarray(mesh.centroid), targets.shape)
+        np.broadcast_to(np.asarray(mesh.centroid), t.points.shape)
         if inside is None
-        else np.asarray(inside(targets), np.float64)
+        else np.asarray(inside(t.points), np.float64)
     )
-    d = targets - start
-    keep = crossing(d / np.linalg.norm(d, axis=1, keepdims=True), 1.0) >= CROSS_COS
-    rays.append((start[keep], d[keep], _INSIDE, at_vertex[keep]))
-    # From outside, steeply and grazing: in through the target.
+    d = t.points - start
+    keep = t.min_cos(d / np.linalg.norm(d, axis=1, keepdims=True)) >= CROSS_COS
+    rays.append((start[keep], _INSIDE, keep))
+    # From outside, steeply and grazing: in through the target, from outside the mesh.
+    far = 2.0 * float(np.linalg.norm(np.ptp(np.asarray(mesh.vertices), axis=0)))
     for case in (_OUTSIDE, _GRAZING):
-        u = np.zeros_like(targets)
-        found = np.zeros(len(targets), bool)
-        for _ in range(tries):
-            if case == _OUTSIDE:
-                cand = -(mean + rng.normal(size=targets.shape) * 0.6)
-            else:
-                tangent = rng.normal(size=targets.shape)
-                tangent -= np.sum(tangent * mean, axis=1, keepdims=True) * mean
-                tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
-                angle = 10.0 ** rng.uniform(
-                    np.log10(CROSS_COS), np.log10(GRAZING_COS), (len(targets), 1)
-                )
-                cand = np.cos(angle) * tangent - np.sin(angle) * mean
-            cand /= np.linalg.norm(cand, axis=1, keepdims=True)
-            c = crossing(cand, -1.0)
-            ok = ~found & (c >= CROSS_COS) & ((c >= GRAZING_COS) == (case == _OUTSIDE))
-            u[ok] = cand[ok]
-            found |= ok
-        o = targets[found] - far * u[found]
-        rays.append((o, targets[found] - o, case, at_vertex[found]))
+        u, found = _entering(t, case == _GRAZING, rng, tries)
+        rays.append((t.points[found] - far * u[found], case, found))
     o = np.concatenate([r[0] for r in rays]).astype(np.float32)
     # Directions from the float32 origins to the targets, rounded once.
-    d = (np.concatenate([r[1] + r[0] for r in rays]) - o).astype(np.float32)
-    case = np.concatenate([np.full(len(r[0]), r[2], np.int8) for r in rays])
-    return EdgeRays(
-        o.astype(np.float64), d.astype(np.float64), case, np.concatenate([r[3] for r in rays])
-    )
+    target = np.concatenate([t.points[r[2]] for r in rays])
+    d = (target - o).astype(np.float32)
+    case = np.concatenate([np.full(len(r[0]), r[1], np.int8) for r in rays])
+    at_vertex = np.concatenate([t.at_vertex[r[2]] for r in rays])
+    return EdgeRays(o.astype(np.float64), d.astype(np.float64), case, at_vertex)
+
+
+class _Targets(NamedTuple):
+    """:func:`edge_rays`' targets: points (K, 3), the faces that meet at each (K, F; -1
+    pads), their outward normals (K, F, 3; zeros for padding), the normals' mean (K, 3), and
+    whether each is a vertex (K,)."""
+
+    points: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray
+    mean: np.ndarray
+    at_vertex: np.ndarray
+
+    def min_cos(self, u, sign: float = 1.0) -> np.ndarray:
+        """The smallest cosine of the unit directions ``sign * u`` (K, 3) to the faces at
+        each target."""
+        cos = sign * np.einsum("kj,kfj->kf", u, self.normals)
+        return np.min(np.where(self.faces >= 0, cos, np.inf), axis=1)
+
+
+def _targets(mesh, per_edge: int, rng) -> _Targets:
+    """Every vertex, and ``per_edge`` float32 points of every edge (its midpoint, and random
+    ones at least :data:`EDGE_END` from its ends: a point nearer a vertex is crossed as the
+    vertex is, with every face of its fan at it, not only the edge's two)."""
+    vertices = np.asarray(mesh.vertices, np.float64)
+    edges = np.asarray(mesh.edges_unique)
+    random = rng.uniform(EDGE_END, 1.0 - EDGE_END, (per_edge - 1, len(edges)))
+    fraction = np.concatenate([np.full((1, len(edges)), 0.5), random]).reshape(-1, 1)
+    a = np.tile(vertices[edges[:, 0]], (per_edge, 1))
+    b = np.tile(vertices[edges[:, 1]], (per_edge, 1))
+    on_edges = (a + fraction * (b - a)).astype(np.float32)
+    points = np.concatenate([vertices.astype(np.float32), on_edges]).astype(np.float64)
+    faces = _pad(np.asarray(mesh.vertex_faces), np.tile(_edge_faces(mesh), (per_edge, 1)))
+    normals = np.asarray(mesh.face_normals, np.float64)[np.maximum(faces, 0)]
+    normals *= (faces >= 0)[..., None]
+    mean = normals.sum(axis=1)
+    mean /= np.linalg.norm(mean, axis=1, keepdims=True)
+    at_vertex = np.arange(len(points)) < len(vertices)
+    return _Targets(points, faces, normals, mean, at_vertex)
+
+
+def _entering(t: _Targets, grazing: bool, rng, tries: int):
+    """Unit directions into the mesh at each target, steep (every face at a cosine of at least
+    :data:`GRAZING_COS`) or grazing (below it, and at least :data:`CROSS_COS`): (u (K, 3),
+    found (K,)), ``tries`` random directions tried per target."""
+    k = len(t.points)
+    u = np.zeros_like(t.points)
+    found = np.zeros(k, bool)
+    for _ in range(tries):
+        if not grazing:
+            cand = -(t.mean + rng.normal(size=t.points.shape) * 0.6)
+        else:
+            tangent = rng.normal(size=t.points.shape)
+            tangent -= np.sum(tangent * t.mean, axis=1, keepdims=True) * t.mean
+            tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+            angle = 10.0 ** rng.uniform(np.log10(CROSS_COS), np.log10(GRAZING_COS), (k, 1))
+            cand = np.cos(angle) * tangent - np.sin(angle) * t.mean
+        cand /= np.linalg.norm(cand, axis=1, keepdims=True)
+        c = t.min_cos(cand, -1.0)
+        ok = ~found & (c >= CROSS_COS) & ((c < GRAZING_COS) == grazing)
+        u[ok] = cand[ok]
+        found |= ok
+    return u, found
 
 
 def _edge_faces(mesh) -> np.ndarray:
