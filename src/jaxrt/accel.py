@@ -527,10 +527,10 @@ def _as_rays(origins, directions, t_min, t_max, width: int, n_dev: int, origin, 
     ]
     columns += [directions[:, c] for c in range(3)] + bounds
     fills = (0.0,) * 6 + (np.inf, 0.0)
+    scaled = _scaled_copy(scale)  # origins and directions, divided as they are written
     with np.errstate(over="ignore"):  # float64 beyond float32's range: refused below
         for field, (column, fill) in enumerate(zip(columns, fills, strict=True)):
-            # Origins and directions divided by the scale as they are written (one pass).
-            put = _scaled_copy(scale) if field < 6 else np.copyto
+            put = scaled if field < 6 else np.copyto
             put(by_ray[field, :full], column[: full * group].reshape(full, n_dev, width))
             tail = np.full((k - full) * group, fill, np.float32)
             put(tail[: n - full * group], column[full * group :])

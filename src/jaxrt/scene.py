@@ -218,8 +218,7 @@ class Camera:
 
     def translated(self, offset) -> Camera:
         """The camera moved by ``offset`` (3,), in float64."""
-        v = np.asarray(offset, np.float64).reshape(3)
-        return dataclasses.replace(self, eye=self.eye + v, at=self.at + v)
+        return self._local(-np.asarray(offset, np.float64), 1.0)
 
     def _local(self, origin, scale: float) -> Camera:
         """The camera in the frame :func:`jaxrt.build` traces a scene in: positions
@@ -443,16 +442,8 @@ class Scene:
         ``(x - origin) / scale`` and every radius over ``scale``, in float64 (the centre and the
         size of :meth:`frame`). The arrays are moved, not checked again (a checked scene only
         shrinks towards its centre)."""
-        o = np.asarray(origin, np.float64).reshape(3)
         local = copy.copy(self)
-        fields = dict(
-            tri_vertices=(self.tri_vertices - o[None, :, None]) / scale,
-            sph_center=(self.sph_center - o[:, None]) / scale,
-            sph_radius=self.sph_radius / scale,
-            light_position=(self.light_position - o[:, None]) / scale,
-            camera=self.camera._local(o, scale),
-        )
-        for name, value in fields.items():
+        for name, value in self._moved(-np.asarray(origin, np.float64), scale).items():
             object.__setattr__(local, name, value)
         return local
 
@@ -464,14 +455,16 @@ class Scene:
         size = self.size()
         return self.centre(), (size if 0.0 < size < np.inf else 1.0)
 
-    def _moved(self, offset) -> dict:
-        """The fields that hold positions, moved by ``offset`` (3,) in float64."""
+    def _moved(self, offset, scale: float = 1.0) -> dict:
+        """The fields that hold positions and lengths, moved by ``offset`` (3,) and then
+        divided by ``scale``, in float64."""
         v = np.asarray(offset, np.float64).reshape(3)
         return dict(
-            tri_vertices=self.tri_vertices + v[None, :, None],
-            sph_center=self.sph_center + v[:, None],
-            light_position=self.light_position + v[:, None],
-            camera=self.camera.translated(v),
+            tri_vertices=(self.tri_vertices + v[None, :, None]) / scale,
+            sph_center=(self.sph_center + v[:, None]) / scale,
+            sph_radius=self.sph_radius / scale,
+            light_position=(self.light_position + v[:, None]) / scale,
+            camera=self.camera._local(-v, scale),
         )
 
     def size(self) -> float:
