@@ -118,6 +118,11 @@ def test_memory_estimate():
     assert per_pixel * px < est < per_pixel * px * 1.05  # chunk buffers and tiles on top
     assert memory.render_memory(16384, 16384, 0, 1) < est  # fewer ray kinds, less memory
     assert memory.render_memory(16384, 16384, 3, 7) > est  # each light's shadow statistics
+    # Glass: the refraction levels' statistics and their shadow rays' per light.
+    glass = memory.render_memory(16384, 16384, 3, 1, refracts=True)
+    kinds = 3 * (2 + 1) + 1  # 3 levels, their shadow rays per light and summed; the light's
+    chunks = 4 * 16384 * 64  # two chunks in flight, on the device and on the host
+    assert glass - est == (16384 * 16384 + chunks) * kinds * 5 * 4
     assert memory.render_memory(64, 64, 3) < 2**24
     have = _memory.machine_memory()
     assert have is None or have > 2**26

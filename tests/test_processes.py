@@ -34,8 +34,20 @@ job = pytest.mark.skipif(
 )
 
 
-def _reference(**kw):
+# The glass variant: the flake's balls (material 1) transmit half their light.
+GLASS = """
+m = scene.materials
+t = np.where(np.arange(m.count) == 1, 0.5, 0.0)
+scene = scene.replace(materials=type(m)(m.color, m.kd, m.ks, m.shine, t, np.full(m.count, 1.5)))
+"""
+
+
+def _reference(glass=False, **kw):
     scene = jaxrt.scenes.get(SCENE[0], size_factor=SCENE[1])
+    if glass:
+        space = {"scene": scene, "np": np}
+        exec(GLASS, space)
+        scene = space["scene"]
     return jaxrt.render(scene, width=SIZE[0], height=SIZE[1], progress=False, **kw)
 
 
@@ -49,7 +61,7 @@ def test_the_shares_of_the_processes_hold_every_item_once_and_are_as_long(n, pro
     assert sorted(rows[:, 0].tolist()) == items[:, 0].tolist()
 
 
-def _job_script(out, chunk_tiles):
+def _job_script(out, chunk_tiles, glass=False):
     """A process of a 2-process job rendering the test scene with statistics; process 0
     saves the image and some statistics."""
     return textwrap.dedent(
@@ -60,13 +72,16 @@ def _job_script(out, chunk_tiles):
         from jaxrt import processes
         processes.initialize(sys.argv[1], 2, int(sys.argv[2]), timeout=60)
         scene = jaxrt.scenes.get({SCENE[0]!r}, size_factor={SCENE[1]})
+        exec({GLASS if glass else ""!r})
         r = jaxrt.render(scene, width={SIZE[0]}, height={SIZE[1]}, stats=True,
                          chunk_tiles={chunk_tiles}, progress=False)
         if processes.index() == 0:
             s = r.stats
+            refr = [k.rays for k in s.refractions] or np.zeros(0)
             np.savez({str(out)!r}, image=r.image, rays=r.rays,
                      tests=s.primary.counters.tests, shadow=s.shadow.counters.interior,
-                     refl=s.reflections[0].rays, packets=np.array(s.shadow.packets))
+                     refl=s.reflections[0].rays, packets=np.array(s.shadow.packets),
+                     refr=np.array(refr))
         """
     )
 
@@ -83,18 +98,24 @@ def _start(args, **kw):
 
 
 @job
-def test_two_processes_render_the_picture_and_statistics_of_one_bit_for_bit(tmp_path):
+@pytest.mark.parametrize("glass", [False, True])
+def test_two_processes_render_the_picture_and_statistics_of_one_bit_for_bit(tmp_path, glass):
+    """Also with glass, where one process's share of a chunk may refract rays and the
+    other's none."""
     out = tmp_path / "job.npz"
     script = tmp_path / "job.py"
-    script.write_text(_job_script(out, chunk_tiles=4))  # 4 tiles a chunk: 6 chunks, 6 gathers
+    script.write_text(_job_script(out, chunk_tiles=4, glass=glass))  # 6 chunks, 6 gathers
     address = f"127.0.0.1:{free_port()}"
     procs = [_start([str(script), address, str(i)]) for i in range(2)]
     for p in procs:
         _, err = p.communicate(timeout=300)
         assert p.returncode == 0, err
     got = np.load(out)
-    ref = _reference(stats=True)
+    ref = _reference(glass, stats=True)
     np.testing.assert_array_equal(got["image"], ref.image)
+    refr = [k.rays for k in ref.stats.refractions] or np.zeros(0)
+    np.testing.assert_array_equal(got["refr"], np.array(refr))
+    assert (got["refr"].sum() > 0) == glass
     assert int(got["rays"]) == ref.rays
     np.testing.assert_array_equal(got["tests"], ref.stats.primary.counters.tests)
     np.testing.assert_array_equal(got["shadow"], ref.stats.shadow.counters.interior)

@@ -114,7 +114,7 @@ def _add_render(sub) -> None:
         "scene",
         nargs="?",
         help="an .nff or mesh file, or a built-in scene name "
-        "(ships, tree, balls, default); default: the small built-in 'default'",
+        "(ships, tree, balls, glass, default); default: the small built-in 'default'",
     )
     r.add_argument(
         "-o",
@@ -129,7 +129,10 @@ def _add_render(sub) -> None:
         help="image size W or WxH; default: the scene's (1024x1024 for the paper's scenes)",
     )
     r.add_argument(
-        "--depth", type=int, default=3, help="reflection levels after the primary hit (default 3)"
+        "--depth",
+        type=int,
+        default=3,
+        help="bounces (reflected or refracted) after the primary hit (default 3)",
     )
     r.add_argument("--no-shadows", action="store_true", help="skip shadow rays")
     r.add_argument("--size-factor", type=int, help="SPD size factor for balls and tree")
@@ -199,7 +202,7 @@ def _add_stats(sub) -> None:
     st.add_argument("--accel", choices=("bsp", "kd", "both"), default="both")
     st.add_argument("--size", type=_size, help="image size W or WxH (default 256)")
     st.add_argument("--size-factor", type=int, help="SPD size factor for balls and tree")
-    st.add_argument("--depth", type=int, default=3, help="reflection levels (default 3)")
+    st.add_argument("--depth", type=int, default=3, help="bounce levels (default 3)")
     st.add_argument(
         "-o",
         "--output",
@@ -328,7 +331,7 @@ def _render_here(args) -> int:
         for kind, st in result.stats.kinds().items():
             totals = st.totals
             per_ray = ", ".join(f"{v:6.1f} {c}" for c, v in totals.per_ray().items())
-            print(f"  {kind:14s} {totals.rays:>10,} rays  per ray: {per_ray}")
+            print(f"  {kind:18s} {totals.rays:>10,} rays  per ray: {per_ray}")
         if stats_exr is not None:
             print(f"{stats_exr}: RGB and {len(result.stats.channels())} statistics channels")
     return 0
@@ -423,7 +426,7 @@ def _print_accel_stats(accel, tree, result, names) -> None:
         f"SAH cost {s.sah_cost:.1f}, built in {s.build_seconds:.3f} s; render {t['execute']:.2f} s"
     )
     print(
-        f"  {'ray kind':14s} {'rays':>10s}  "
+        f"  {'ray kind':18s} {'rays':>10s}  "
         + "  ".join(f"{n + ' mean/med/p99/max':>28s}" for n in names)
     )
     for kind, st in result.stats.kinds(per_light=False).items():
@@ -432,7 +435,7 @@ def _print_accel_stats(accel, tree, result, names) -> None:
             f"{d.mean:7.1f} {d.median:6.1f} {d.p99:6.1f} {d.max:6.0f}".rjust(28)
             for d in (per_ray[n] for n in names)
         )
-        print(f"  {kind:14s} {st.totals.rays:>10,}  {cells}")
+        print(f"  {kind:18s} {st.totals.rays:>10,}  {cells}")
 
 
 def _write_stats_files(folder: Path, results, profiles, report) -> int:

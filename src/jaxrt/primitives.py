@@ -37,6 +37,7 @@ __all__ = [
     "Surface",
     "surface_at",
     "surface_of",
+    "front_side",
     "brute_force",
     "BRUTE_FORCE_BLOCK",
 ]
@@ -378,6 +379,21 @@ def surface_of(hit: HitPrims, ox, oy, oz, dx, dy, dz, t) -> Surface:
         u=u,
         v=v,
     )
+
+
+def front_side(hit: HitPrims, px, py, pz, dx, dy, dz):
+    """Whether rays of direction ``d`` meet their hit primitives (at points ``p``) from the
+    outside: against the outward geometric normal, which for a sphere points away from its
+    centre and for a triangle is ``(v1 - v0) x (v2 - v0)`` (a closed mesh wound
+    counter-clockwise seen from outside). :class:`Surface`'s normals face the ray and so no
+    longer tell; refraction needs the side to choose the ratio of indices."""
+    cols = [hit.rows[k] for k in range(ROW)]
+    is_sph = cols[11] == KIND_SPHERE
+    e1 = [cols[3 + k] - cols[k] for k in range(3)]
+    e2 = [cols[6 + k] - cols[k] for k in range(3)]
+    tn = _cross(*e1, *e2)
+    g = [jnp.where(is_sph, c - cols[k], tn[k]) for k, c in enumerate((px, py, pz))]
+    return g[0] * dx + g[1] * dy + g[2] * dz < 0.0
 
 
 @functools.partial(jax.jit, static_argnames=("any_hit", "block"))

@@ -20,9 +20,11 @@ names the entity (the NFF reader adds the line):
   (:meth:`Scene.frame`, computed in float64), so float32 sees the same numbers wherever it
   sits. Shading normals within ``+-MAX_COORDINATE``; the camera's ``up`` of length within
   [1e-10, 1e10];
-* material colour, Kd, Ks, light intensities and the background within ``+-MAX_COLOR`` (1e4):
-  a pixel sums (depth + 1) levels of up to Ks^level * I * (Kd * colour + Ks), at most about
-  4e24 per light at the default depth 3, far below float32's 3.4e38;
+* material colour, Kd, Ks, T, light intensities and the background within ``+-MAX_COLOR``
+  (1e4): a pixel sums (depth + 1) levels of up to (Ks + T)^level * I * (Kd * colour + Ks)
+  over at most 2^level paths, far below float32's 3.4e38 at the default depth 3;
+* the index of refraction of a material that transmits (T > 0) within [``MIN_IOR``,
+  1 / ``MIN_IOR``] (0.01 .. 100);
 * Shine (the Phong exponent) within [0, ``MAX_SHINE``] (1e9: a negative one blows highlights up
   to inf; beyond 1e9 a float32 highlight is one point whatever the exponent); T and ior finite.
 
@@ -58,6 +60,7 @@ __all__ = [
     "MAX_POSITION",
     "MAX_COLOR",
     "MAX_SHINE",
+    "MIN_IOR",
     "range_message",
     "sphere_range_message",
 ]
@@ -70,6 +73,9 @@ MAX_POSITION = 1e10
 MAX_COLOR = 1e4
 #: Largest Phong exponent (Shine); the smallest is 0.
 MAX_SHINE = 1e9
+#: Smallest index of refraction of a material that transmits (``T > 0``); the largest is its
+#: inverse. NFF files write 0 for materials that do not transmit, which is not checked.
+MIN_IOR = 1e-2
 
 # kind: (lowest, highest, why); see the module docstring.
 _RANGES = {
@@ -91,6 +97,12 @@ _RANGES = {
         "shading multiplies colours, Kd, Ks and intensities in float32",
     ),
     "shine": (0.0, MAX_SHINE, "the Phong exponent: negative ones blow highlights up to inf"),
+    "ior": (
+        MIN_IOR,
+        1.0 / MIN_IOR,
+        "the index of refraction of a material that transmits (T > 0): the ratio of the "
+        "speeds of light outside and inside",
+    ),
 }
 
 # Mirrors of the renderer's constants that the relative window depends on (scene.py is upstream
@@ -242,8 +254,8 @@ class Materials:
         kd: diffuse weight, (M,).
         ks: specular weight; it weights both the Phong highlight and the reflected ray, (M,).
         shine: Phong exponent, (M,).
-        transmittance: NFF ``T``, kept for round trips (refraction is not rendered), (M,).
-        ior: index of refraction, kept for round trips, (M,).
+        transmittance: NFF ``T``, the weight of the refracted ray, (M,).
+        ior: index of refraction (read where ``T > 0``: within [MIN_IOR, 1 / MIN_IOR]), (M,).
     """
 
     color: Float[np.ndarray, "3 M"]
@@ -268,6 +280,9 @@ class Materials:
         )
         _check_range("materials", "colour", "material", colour=self.color, Kd=self.kd, Ks=self.ks)
         _check_range("materials", "shine", "material", shine=self.shine)
+        _check_range("materials", "colour", "material", T=self.transmittance)
+        ior = np.where(self.transmittance > 0.0, self.ior, 1.0)
+        _check_range("materials", "ior", "material", ior=ior)
 
     @property
     def count(self) -> int:

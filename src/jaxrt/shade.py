@@ -1,5 +1,5 @@
-"""Whitted shading at ray hits: Lambert diffuse, Phong highlight, reflection rays, and the
-material and light tables the shading reads.
+"""Whitted shading at ray hits: Lambert diffuse, Phong highlight, reflected and refracted
+rays, and the material, transmission and light tables the shading reads.
 
 All functions work on structure-of-arrays inputs inside jit (any common shape).
 
@@ -24,12 +24,16 @@ from .primitives import Surface
 __all__ = [
     "OFFSET",
     "MaterialTable",
+    "TransmissionTable",
+    "Transmitted",
     "LightTable",
     "ShadingPoint",
     "LightSample",
     "OFFSET_FLOOR",
     "offset_scale",
     "reflect",
+    "refract",
+    "transmit",
     "shading_point",
     "sample_light",
     "direct_light",
@@ -75,6 +79,28 @@ class MaterialTable(NamedTuple):
             ks=self.ks[index],
             shine=self.shine[index],
         )
+
+
+class TransmissionTable(NamedTuple):
+    """The materials' NFF transmittance ``T`` and index of refraction, as device columns
+    padded as :class:`MaterialTable`'s. A render makes one only for a scene in which some
+    material transmits (:meth:`from_materials` gives None otherwise), so that a scene without
+    glass runs exactly the programs it ran before refraction existed."""
+
+    transmittance: Float[Array, " M"]
+    ior: Float[Array, " M"]
+
+    @classmethod
+    def from_materials(cls, materials) -> TransmissionTable | None:
+        """From a :class:`~jaxrt.scene.Materials`; None when no material has ``T > 0``."""
+        if not np.any(materials.transmittance > 0.0):
+            return None
+        size = bucket_size(materials.count, 8)
+        t = np.zeros(size, np.float32)
+        ior = np.ones(size, np.float32)
+        t[: materials.count] = materials.transmittance
+        ior[: materials.count] = materials.ior
+        return cls(*jax.device_put((t, ior)))
 
 
 #: Light tables hold at least this many lights (the SPD scenes have 1 to 7).
@@ -146,6 +172,61 @@ def reflect(dx, dy, dz, nx, ny, nz):
     """Mirror direction d - 2 (d.n) n."""
     k = 2.0 * (dx * nx + dy * ny + dz * nz)
     return dx - k * nx, dy - k * ny, dz - k * nz
+
+
+def refract(dx, dy, dz, nx, ny, nz, eta):
+    """Snell's law: the direction of a ray of unit direction ``d`` transmitted through a
+    surface of unit normal ``n`` facing it (``d . n <= 0``), with ``eta`` the ratio of the
+    indices (the side it comes from over the side it enters); (direction (x, y, z), total
+    internal reflection: where no ray is transmitted and the direction is meaningless).
+
+    With ``c = -d . n``: ``t = eta d + (eta c - sqrt(k)) n``, ``k = 1 - eta^2 (1 - c^2)``,
+    a unit vector; ``k < 0`` is total internal reflection."""
+    c = -(dx * nx + dy * ny + dz * nz)
+    k = 1.0 - eta * eta * (1.0 - c * c)
+    tir = k < 0.0
+    m = eta * c - jnp.sqrt(jnp.maximum(k, 0.0))
+    return (eta * dx + m * nx, eta * dy + m * ny, eta * dz + m * nz), tir
+
+
+class Transmitted(NamedTuple):
+    """What a hit transmits: see :func:`transmit`."""
+
+    origin: tuple  # (x, y, z): the hit point pushed off the surface to the far side
+    direction: tuple  # (x, y, z): the refracted unit direction
+    weight: Array  # the material's T where some light is transmitted, else 0
+    refracts: Array  # bool: a refracted ray leaves the hit
+    total: Array  # bool: T > 0 but the light is totally reflected (it joins the mirror ray)
+
+
+def transmit(point: ShadingPoint, direction, front, table: TransmissionTable, t, size):
+    """The refracted rays at shading points (Whitted's transmitted ray).
+
+    Arguments:
+        point: the hits, from :func:`shading_point`. direction: the incoming unit
+            directions (x, y, z). front: bool, the ray comes from the outside
+            (:func:`~jaxrt.primitives.front_side`): it enters, and the ratio of indices is
+            ``1 / ior``; from inside it leaves, and the ratio is ``ior``.
+        table: the :class:`TransmissionTable`. t: the hits' distances. size: the scene's
+            size (:func:`offset_scale`).
+
+    Returns:
+        A :class:`Transmitted`. Its origin is the hit point moved off the surface by the
+        same distance as ``point.origin``, to the side the ray goes on to.
+    """
+    s = point.surface
+    transmittance = table.transmittance[s.material]
+    ior = table.ior[s.material]
+    glass = point.hit & (transmittance > 0.0)
+    eta = jnp.where(front, 1.0 / jnp.where(ior > 0.0, ior, 1.0), ior)
+    d, tir = refract(*direction, s.nx, s.ny, s.nz, eta)
+    inv = 1.0 / jnp.maximum(jnp.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]), 1e-30)
+    d = tuple(c * inv for c in d)
+    refracts = glass & ~tir
+    eps = offset_scale(s.px, s.py, s.pz, t, size)
+    origin = (s.px - eps * s.gx, s.py - eps * s.gy, s.pz - eps * s.gz)
+    weight = jnp.where(glass, transmittance, 0.0)
+    return Transmitted(origin, d, weight, refracts, glass & tir)
 
 
 def shading_point(

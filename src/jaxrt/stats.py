@@ -5,8 +5,12 @@ Per ray kind (:class:`KindStats`): the (H, W) arrays of the traversal counters
 ``tests``, loop ``iterations``) summed over the rays of that kind cast at each pixel, the
 (H, W) ``rays`` count, and beside them, not mixed in, the packet-level counters
 (:class:`PacketCounts`). The kinds (:class:`RenderStats`): ``primary``, ``reflections[k - 1]``
-for reflection level k, ``shadow`` (summed over lights and levels) and ``shadow_per_light[i]``
-(light i's shadow rays, all levels).
+for reflection level k, ``refractions[k - 1]`` for refraction level k (only in scenes where
+some material transmits), ``shadow`` (summed over lights and levels), ``shadow_per_light[i]``
+(light i's shadow rays, all levels) and ``refraction_shadow[k - 1]`` (the shadow rays at the
+hits of refraction level k, all lights). A level's rays are of the kind of the bounce that
+made them: where glass splits paths, reflection level 2 holds the reflections of both the
+reflected and the refracted rays of level 1, so a pixel may have several rays of a kind.
 
 Example:
     >>> import jaxrt
@@ -96,9 +100,10 @@ class KindStats:
         """The distribution over the rays of nodes visited, leaves, tests and iterations per ray.
 
         Pixels are the samples: at each pixel with rays of this kind, its counts divided by its
-        rays (exact per ray for primary and reflected rays, one per pixel; for shadow rays the
-        pixel's mean over its lights), weighted by the pixel's rays for the mean. Zeros when
-        no ray of the kind was cast.
+        rays (exact per ray where a pixel has one ray of the kind, as primary rays and, in
+        scenes without glass, reflected rays; otherwise the pixel's mean, as over a pixel's
+        shadow rays to its lights), weighted by the pixel's rays for the mean. Zeros when no
+        ray of the kind was cast.
         """
         cast = self.rays > 0
         n = self.rays[cast].astype(np.float64)
@@ -136,27 +141,37 @@ class RenderStats:
         reflections: one :class:`KindStats` per reflection level (``reflections[0]`` is level 1).
         shadow: shadow rays of every light and level.
         shadow_per_light: one :class:`KindStats` per light of the scene, in the scene's order.
+        refractions: one :class:`KindStats` per refraction level (``refractions[0]`` is
+            level 1); empty where no material of the scene transmits.
+        refraction_shadow: per refraction level, the shadow rays of every light at its hits
+            (part of ``shadow``); empty where no material transmits.
     """
 
     primary: KindStats
     reflections: tuple[KindStats, ...]
     shadow: KindStats
     shadow_per_light: tuple[KindStats, ...]
+    refractions: tuple[KindStats, ...] = ()
+    refraction_shadow: tuple[KindStats, ...] = ()
 
     def kinds(self, *, per_light: bool = True) -> dict[str, KindStats]:
-        """The kinds by name: ``primary``, ``reflection1``.., ``shadow``, and (``per_light``)
-        ``shadow.light0``.."""
+        """The kinds by name: ``primary``, ``reflection1``.., ``refraction1``.., ``shadow``,
+        ``shadow.refraction1``.. (the part of ``shadow`` cast at each refraction level's
+        hits), and with ``per_light`` ``shadow.light0``.."""
         out = {"primary": self.primary}
         out.update({f"reflection{k + 1}": s for k, s in enumerate(self.reflections)})
+        out.update({f"refraction{k + 1}": s for k, s in enumerate(self.refractions)})
         out["shadow"] = self.shadow
+        out.update({f"shadow.refraction{k + 1}": s for k, s in enumerate(self.refraction_shadow)})
         if per_light:
             out.update({f"shadow.light{i}": s for i, s in enumerate(self.shadow_per_light)})
         return out
 
     @property
     def rays(self) -> int:
-        """All rays cast: primary, reflected and shadow."""
-        return sum(s.totals.rays for s in self.kinds(per_light=False).values())
+        """All rays cast: primary, reflected, refracted and shadow."""
+        kinds = (self.primary, *self.reflections, *self.refractions, self.shadow)
+        return sum(s.totals.rays for s in kinds)
 
     def channels(self) -> dict[str, np.ndarray]:
         """Every (H, W) array by an EXR channel name ``KIND.NAME`` (``primary.tests``,

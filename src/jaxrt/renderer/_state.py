@@ -18,7 +18,7 @@ from jax.sharding import PartitionSpec as P
 from .. import devices
 from ..camera import TILE
 from ..primitives import HitPrims, PrimTable, Surface
-from ..shade import LightTable, MaterialTable, ShadingPoint
+from ..shade import LightTable, MaterialTable, ShadingPoint, TransmissionTable
 from ..traverse import COUNTERS, Counters, Rays
 from ..tree import FrozenTree
 
@@ -60,6 +60,7 @@ class Frame(NamedTuple):
     surfaces: Surfaces
     lights: LightTable
     sky: Sky
+    transmission: TransmissionTable | None  # None: no material transmits
 
 
 class Pass(NamedTuple):
@@ -78,24 +79,26 @@ class Bounce(NamedTuple):
     o: tuple  # (x, y, z) origins, (P, 64)
     d: tuple  # (x, y, z) unit directions, (P, 64)
     active: jax.Array  # the level's ray was cast
-    weight: jax.Array  # product of the Ks of the reflections that led here
+    weight: jax.Array  # product of the Ks (reflected) and T (refracted) of the bounces to here
 
 
 class Next(NamedTuple):
-    """The next level's rays as the shading program gives them: their origins are the
-    level's points (``ShadingPoint.origin``) and their far ends +inf (``Zeros.far``), which
-    :func:`next_level` adds on the host, so that no program writes an array twice."""
+    """The next level's rays as the shading program gives them: their origins (the level's
+    points pushed off the surface, ``ShadingPoint.origin`` for reflected rays,
+    ``Transmitted.origin`` for refracted ones) and their far ends +inf (``Zeros.far``) are
+    added by :func:`next_level` on the host, so that no program writes an array twice."""
 
     d: tuple  # (x, y, z) unit directions, (P, 64)
     active: jax.Array  # the ray is cast
-    weight: jax.Array  # product of the Ks of the reflections that lead to it
+    weight: jax.Array  # product of the Ks and T of the bounces that lead to it
     tmin: jax.Array  # 0 where cast, +inf where not
 
 
-def next_level(point: ShadingPoint, nxt: Next, far) -> tuple[Bounce, Rays]:
-    """The next level's :class:`Bounce` and rays (arrays, or their shapes)."""
-    bounce = Bounce(point.origin, nxt.d, nxt.active, nxt.weight)
-    return bounce, Rays(*point.origin, *nxt.d, nxt.tmin, far)
+def next_level(origin: tuple, nxt: Next, far) -> tuple[Bounce, Rays]:
+    """The next level's :class:`Bounce` and rays (arrays, or their shapes) from ``origin``
+    (x, y, z)."""
+    bounce = Bounce(origin, nxt.d, nxt.active, nxt.weight)
+    return bounce, Rays(*origin, *nxt.d, nxt.tmin, far)
 
 
 class KindOut(NamedTuple):
@@ -108,11 +111,15 @@ class KindOut(NamedTuple):
 
 
 class ChunkOut(NamedTuple):
-    """What a chunk's passes leave: the colour, (3, P, 64), and the statistics."""
+    """What a chunk's passes leave: the colour, (3, P, 64), and the statistics. A level's
+    rays are of the kind of their last bounce: reflection level k holds every path of k
+    bounces that ends with a reflection (several rays a pixel where glass splits paths)."""
 
     color: jax.Array
     traced: tuple  # KindOut of the primary rays, then each reflection level
-    shadow: tuple  # KindOut per light, summed over the levels (empty without shadows)
+    shadow: tuple  # KindOut per light, at the hits of primary and reflected rays
+    refracted: tuple = ()  # KindOut per refraction level (empty: no material transmits)
+    refracted_shadow: tuple = ()  # per refraction level, KindOut per light at its hits
 
 
 class Zeros(NamedTuple):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -18,7 +19,7 @@ from ..camera import camera_basis
 from ..errors import SceneError
 from ..processes import ProcessError, gather
 from ..scene import Scene
-from ..shade import LightTable, MaterialTable
+from ..shade import LightTable, MaterialTable, TransmissionTable
 from ._state import PACKET, Frame, Sky, Surfaces, View, Zeros
 from .chunks import local_chunk, merge_shares, pixel_rows, plan_chunks
 from .levels import Chunks, render_chunk
@@ -168,7 +169,7 @@ class PreparedRender:
         """Refuse (SceneError) a whole frame that would not fit in memory (run() keeps one)."""
         o = self.options
         size = (self.width, self.height, o.max_depth, self._num_lights, o.chunk_tiles)
-        check_memory(*size, stats=o.stats)
+        check_memory(*size, stats=o.stats, refracts=self._frame.transmission is not None)
 
     def _chunks_context(self) -> Chunks:
         s = self._setup
@@ -192,12 +193,18 @@ class PreparedRender:
         rows = sum(c.shape[0] for c in self._plan) if counted else 0
         # Statistics are kept in the chunks' own layout (rows of 64 lanes, chunk after chunk:
         # plain copies) and put in image order once at the end.
-        traced = [HostKind.zeros((rows, PACKET), counted) for _ in range(1 + depth)]
+        kinds = lambda n: [HostKind.zeros((rows, PACKET), counted) for _ in range(n)]  # noqa: E731
+        traced = kinds(1 + depth)
         lights = self._num_lights if self.options.shadows else 0
-        shadow = [HostKind.zeros((rows, PACKET), counted) for _ in range(lights)]
+        shadow = kinds(lights)
+        # Paths through glass: the refracted rays per level, and per level their hits' shadow
+        # rays per light.
+        levels = depth if self._frame.transmission is not None else 0
+        refracted = _Refracted(kinds(levels), [kinds(lights) for _ in range(levels)])
         layout = []  # the tiles of each chunk, in the rows' order (every process's share)
         context = self._chunks_context()
         choices = []  # the scheduler's choices, per chunk
+        hosts = (traced, shadow, refracted)
         start = time.perf_counter()
         with self._progress_bar() as bar:
             # Chunk c + 1 is queued before chunk c's results are waited for and copied out.
@@ -206,34 +213,42 @@ class PreparedRender:
                 out, passes, chosen = render_chunk(context, chunk)
                 choices.append(chosen)
                 if pending is not None:
-                    row = self._collect(pending, pixels, traced, shadow, row, layout, bar)
+                    row = self._collect(pending, pixels, hosts, row, layout, bar)
                 pending = (c, out, passes)
-            self._collect(pending, pixels, traced, shadow, row, layout, bar)
+            self._collect(pending, pixels, hosts, row, layout, bar)
         image = pixels.finish()
-        rays = int(sum(int(k.rays.sum()) for k in (*traced, *shadow)))
+        every = (*traced, *shadow, *refracted.traced, *sum(refracted.shadow, []))
+        rays = int(sum(int(k.rays.sum()) for k in every))
         timings = dict(self.timings, execute=time.perf_counter() - start)
         timings["total"] = timings["build"] + timings["compile"] + timings["execute"]
-        stats = self._stats(traced, shadow, layout) if counted else None
+        stats = self._stats(traced, shadow, refracted, layout) if counted else None
         schedule = summarize(self.schedule, choices)
         return RenderResult(image, timings, stats, self.accel.stats, rays, schedule)
 
-    def _stats(self, traced, shadow, layout):
+    def _stats(self, traced, shadow, refracted: _Refracted, layout):
         """The :class:`~jaxrt.stats.RenderStats` of the host arrays, in image layout."""
         from ..stats import RenderStats
 
         width, height = self.width, self.height
         where = pixel_rows(layout, width, height)
-        per_light = tuple(k.kind(where) for k in shadow)
+        # Each light's shadow rays: at the hits of every kind of ray.
+        lights = [[k, *(level[i] for level in refracted.shadow)] for i, k in enumerate(shadow)]
+        per_light = tuple(HostKind.total(k, where) for k in lights)
         if not shadow:  # no shadow rays: every light's statistics are zero
             per_light = (no_rays(height, width),) * self._num_lights
+        every = sum(lights, [])
         return RenderStats(
             primary=traced[0].kind(where),
             reflections=tuple(k.kind(where) for k in traced[1:]),
-            shadow=HostKind.total(shadow, where) if shadow else no_rays(height, width),
+            shadow=HostKind.total(every, where) if every else no_rays(height, width),
             shadow_per_light=per_light,
+            refractions=tuple(k.kind(where) for k in refracted.traced),
+            refraction_shadow=tuple(
+                HostKind.total(k, where) if k else no_rays(height, width) for k in refracted.shadow
+            ),
         )
 
-    def _collect(self, pending, pixels, traced, shadow, row: int, layout: list, bar) -> int:
+    def _collect(self, pending, pixels, hosts, row: int, layout: list, bar) -> int:
         """Wait for chunk ``c``'s passes (the progress bar advancing by the chunk's tiles as
         each pass finishes), gather every process's share of it, put its colours into
         ``pixels`` and its statistics into the host arrays from ``row`` on; the next row."""
@@ -257,10 +272,12 @@ class PreparedRender:
         color = np.asarray(out.color)
         pixels.add(chunk, color)
         layout.append(chunk)
-        for host, got in zip(traced, out.traced, strict=True):
-            host.store(row, got)
-        for host, got in zip(shadow, out.shadow, strict=True):
-            host.store(row, got)
+        traced, shadow, refracted = hosts
+        stored = [(traced, out.traced), (shadow, out.shadow), (refracted.traced, out.refracted)]
+        stored += list(zip(refracted.shadow, out.refracted_shadow, strict=True))
+        for hosts_, got_ in stored:
+            for host, got in zip(hosts_, got_, strict=True):
+                host.store(row, got)
         return row + color.shape[1]
 
     def _progress_bar(self):
@@ -277,6 +294,14 @@ class PreparedRender:
             desc=f"render {self.accel.kind} {self.width}x{self.height}",
             bar_format="{l_bar}{bar}| {n:.0f}/{total} tiles [{elapsed}<{remaining}]",
         )
+
+
+class _Refracted(NamedTuple):
+    """The host arrays of a render's refracted rays: per refraction level (none where no
+    material transmits) the rays', and per level per light their hits' shadow rays'."""
+
+    traced: list
+    shadow: list
 
 
 def _frame(scene: Scene, accel: Accel, options: RenderOptions) -> Frame:
@@ -296,6 +321,7 @@ def _frame(scene: Scene, accel: Accel, options: RenderOptions) -> Frame:
         ),
         LightTable.from_scene(scene, accel.origin, accel.scale),
         Sky(np.float32(options.ambient), scene.background.astype(np.float32)),
+        TransmissionTable.from_materials(scene.materials),
     )
 
 
@@ -348,7 +374,8 @@ def prepare_render(
     o = RenderOptions.make(options, **changes).checked(scene)
     # What any render holds (a whole frame is checked by run(), unless written as it goes).
     size = (o.width, o.height, o.max_depth, scene.num_lights, o.chunk_tiles)
-    check_memory(*size, stats=o.stats, frame=False)
+    refracts = bool((scene.materials.transmittance > 0).any())
+    check_memory(*size, stats=o.stats, frame=False, refracts=refracts)
     acc = _resolve_accel(scene, o.accel)
     build_seconds = acc.stats.build_seconds if isinstance(o.accel, str) else 0.0
     schedule: Schedule = plan(o, scene)

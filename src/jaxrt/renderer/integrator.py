@@ -1,7 +1,8 @@
 """Whitted's model as device programs: what a level's hits spawn (a reflected ray where the
-surface is specular, one shadow ray per light that faces the point) and how the level's
-colour is made from them (Lambert + Phong from each light that reaches the point, ambient,
-the background on a miss, weighted by the product of the reflections' Ks).
+surface is specular, a refracted ray where it transmits, one shadow ray per light that faces
+the point) and how the level's colour is made from them (Lambert + Phong from each light that
+reaches the point, ambient, the background on a miss, weighted by the product of the Ks and
+T of the bounces that led to it).
 
 The driver (:mod:`jaxrt.renderer.driver`) runs these per level of the recursion, between the
 traversal passes (:mod:`jaxrt.renderer.programs`).
@@ -14,14 +15,16 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from ..primitives import HitPrims, surface_of
+from ..primitives import HitPrims, front_side, surface_of
 from ..shade import (
     LightTable,
     ShadingPoint,
+    TransmissionTable,
     direct_light,
     reflect,
     sample_light,
     shading_point,
+    transmit,
 )
 from ..traverse import Counters, Rays
 from ._state import (
@@ -68,6 +71,38 @@ def shade_program(n_devices: int):
 
     outs = (POINT_SPEC, NEXT_SPEC, KIND_SPEC, SPLIT)
     return program(body, (REP, BOUNCE_SPEC, PASS_SPEC, HIT_SPEC), outs)
+
+
+@functools.cache
+def refract_program(n_devices: int):
+    """The refracted rays of a level's hits, for a scene in which some material transmits
+    (scenes without never run it): (transmission table, surfaces, bounce, pass, its
+    :class:`HitPrims`, point, reflected :class:`Next`) -> (the reflected rays again, now with
+    the weight of total internal reflection added, the refracted rays' origins and their
+    :class:`Next`, how many reflected and refracted rays are cast (2,) per device).
+
+    Where the light is totally reflected, the transmitted weight goes down the mirror ray
+    (made a ray where the surface had no Ks)."""
+
+    def body(table: TransmissionTable, surfaces: Surfaces, b: Bounce, r: Pass, at, point, nxt):
+        shape = r.t.shape
+        flat = lambda a: a.reshape(-1)  # noqa: E731
+        s = point.surface
+        front = front_side(at, *map(flat, (s.px, s.py, s.pz)), *map(flat, b.d)).reshape(shape)
+        out = transmit(point, b.d, front, table, r.t, surfaces.scene_size)
+        # Total internal reflection: the transmitted weight joins the reflected ray.
+        tir = b.active & out.total
+        active = nxt.active | tir
+        weight = nxt.weight + jnp.where(tir, b.weight * out.weight, 0.0)
+        mirror = Next(nxt.d, active, weight, jnp.where(active, 0.0, jnp.inf))
+        cast_t = b.active & out.refracts
+        weight_t = jnp.where(cast_t, b.weight * out.weight, 0.0)
+        refracted = Next(out.direction, cast_t, weight_t, jnp.where(cast_t, 0.0, jnp.inf))
+        count = lambda a: jnp.sum(a.astype(jnp.int32))  # noqa: E731
+        return mirror, out.origin, refracted, jnp.stack([count(active), count(cast_t)])
+
+    ins = (REP, REP, BOUNCE_SPEC, PASS_SPEC, HIT_SPEC, POINT_SPEC, NEXT_SPEC)
+    return program(body, ins, (NEXT_SPEC, (SPLIT,) * 3, NEXT_SPEC, SPLIT))
 
 
 @functools.cache

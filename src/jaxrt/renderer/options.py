@@ -24,8 +24,9 @@ class RenderOptions:
         accel: "kd", "bsp", "none" (brute force), or a prebuilt :class:`~jaxrt.accel.Accel`.
         width, height: image size; default the scene camera's resolution. Giving only one
             keeps the camera's aspect ratio.
-        max_depth: reflected rays after the primary hit (0: no reflections; 3, the paper's
-            "third level": the primary ray and up to three bounces, each with its shadow rays).
+        max_depth: bounces after the primary hit on any path, reflected or refracted (0: no
+            reflections; 3, the paper's "third level": the primary ray and up to three
+            bounces, each hit with its shadow rays).
         shadows: trace shadow rays (False: every light facing a surface reaches it).
         ambient: an ambient term ``ambient * Kd * colour`` (NFF has none; default 0).
         chunk_tiles: 8x8 tiles per chunk (bounds memory; larger is faster).

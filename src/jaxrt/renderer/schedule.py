@@ -248,7 +248,9 @@ def summarize(schedule: Schedule, chunks: list[list[Choice]]) -> tuple[Choice, .
         else:
             why = f"packets in {packets} of {len(per)} chunks; the first chunk: {per[0].why}"
             out.append(Choice(name, 2 * packets >= len(per), why))
-    moved = [ch for chunk in chunks for ch in chunk if ch.name == "compaction"]
+    # A chunk's first move (paths through glass may move several subtrees of one chunk).
+    moves = ([ch for ch in chunk if ch.name == "compaction"] for chunk in chunks)
+    moved = [m[0] for m in moves if m]
     why = schedule.compact_why
     if schedule.compact:
         why += f"; moved in {len(moved)} of {len(chunks)} chunks"

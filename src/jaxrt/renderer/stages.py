@@ -20,7 +20,13 @@ from ..accel import TraceConfig
 from ..traverse import Rays
 from ._state import KIND_SPEC, PACKET, SPLIT3, Frame, Zeros, next_level
 from .compile import finish, prior_like, program_for
-from .integrator import composite_program, light_program, shade_program, shadow_program
+from .integrator import (
+    composite_program,
+    light_program,
+    refract_program,
+    shade_program,
+    shadow_program,
+)
 from .probes import HITS_EVERY, PROBE_EVERY, coherence_program, sample_program, select_program
 from .programs import (
     compact_program,
@@ -57,12 +63,14 @@ class TracePass(NamedTuple):
 
 class Stage(NamedTuple):
     """The programs that run one level of the recursion over chunks of one shape: the hits'
-    primitive entries, shading (and the reflected rays), the points' leaves (None: no tree,
-    or no rays from the points one by one), per packet width the shadow rays' program and the
-    shadow and reflected passes, each light's direct light, and compositing."""
+    primitive entries, shading (and the reflected rays), the refracted rays (None: no
+    material transmits), the points' leaves (None: no tree, or no rays from the points one by
+    one), per packet width the shadow rays' program and the shadow and reflected passes (the
+    reflected passes trace refracted rays too), each light's direct light, and compositing."""
 
     hit: Compiled
     shade: Compiled
+    refract: Compiled | None
     locate: Compiled | None
     shadow_rays: dict[int, Compiled]
     shadow: dict[int, TracePass]
@@ -98,13 +106,15 @@ class Probes(NamedTuple):
 
 class Programs(NamedTuple):
     """Every compiled program of a render: per packet width the camera rays and their pass,
-    the scheduler's probes, and the stages."""
+    the scheduler's probes, the stages, and (None: no material transmits) the sum of two of
+    the full chunk's ray-kind statistics, for levels that paths through glass reach twice."""
 
     primary: dict[int, Compiled]
     camera: dict[int, TracePass]
     probes: Probes
     full: Stage
     compact: CompactStage | None
+    add_kind: Compiled | None
 
 
 class Setup(NamedTuple):
@@ -160,7 +170,7 @@ def _level_stage(q: _Queue, shaded, widths, zeros: Zeros, lanes=None) -> Stage:
     four as shapes); ``widths``, the (reflected, shadow) packet widths the level's passes use;
     ``lanes``: rays in flight one by one (None: the full chunk's)."""
     s, n = q.setup, q.setup.n_dev
-    hit, shade, point, bounce, reflected_rays = shaded
+    hit, shade, refract, point, bounce, reflected_rays = shaded
     reflected_widths, shadow_widths = widths
     locate = None
     if 1 in (*reflected_widths, *shadow_widths) and s.frame.tree is not None:
@@ -182,17 +192,23 @@ def _level_stage(q: _Queue, shaded, widths, zeros: Zeros, lanes=None) -> Stage:
     composite, _ = program_for(
         composite_program(n), s.frame.sky, point, bounce, zeros.color, zeros.color
     )
-    return Stage(hit, shade, locate, shadow_rays, shadow, reflected, light, composite)
+    return Stage(hit, shade, refract, locate, shadow_rays, shadow, reflected, light, composite)
 
 
 def _shaded(q: _Queue, bounce, hits, zeros: Zeros):
-    """Queue the hits' gather and shading of a level whose rays are ``bounce`` and hits
-    ``hits`` (shapes); the ``shaded`` of :func:`_level_stage`, and the level's statistics."""
+    """Queue the hits' gather, shading and (where some material transmits) refraction of a
+    level whose rays are ``bounce`` and hits ``hits`` (shapes); the ``shaded`` of
+    :func:`_level_stage`, and the level's statistics."""
     s, n = q.setup, q.setup.n_dev
-    hit, at = program_for(hit_program(n), s.frame.prims, hits.prim)
-    shade, (point, nxt, kind, _) = program_for(shade_program(n), s.frame.surfaces, bounce, hits, at)
-    next_bounce, reflected_rays = next_level(point, nxt, zeros.far)
-    return (hit, shade, point, bounce, reflected_rays), next_bounce, kind
+    f = s.frame
+    hit, at = program_for(hit_program(n), f.prims, hits.prim)
+    shade, (point, nxt, kind, _) = program_for(shade_program(n), f.surfaces, bounce, hits, at)
+    refract = None
+    if f.transmission is not None:
+        args = (f.transmission, f.surfaces, bounce, hits, at, point, nxt)
+        refract, _ = program_for(refract_program(n), *args)
+    next_bounce, reflected_rays = next_level(point.origin, nxt, zeros.far)
+    return (hit, shade, refract, point, bounce, reflected_rays), next_bounce, kind
 
 
 def _level_widths(schedule: Schedule, setup: Setup, compacts: bool) -> tuple[tuple, tuple]:
@@ -250,7 +266,11 @@ def compile_programs(setup: Setup, schedule: Schedule) -> Programs:
     shaded, next_bounce, _ = _shaded(q, bounce, hits, s.zeros)
     full = _level_stage(q, shaded, widths, s.zeros)
     compact = _compact_stage(q, next_bounce) if compacts else None
-    pending = Programs(primary, camera, probes, full, compact)
+    add_kind = None
+    if s.frame.transmission is not None:
+        z = s.zeros
+        add_kind, _ = program_for(merge_program(KIND_SPEC, n), z.kind, z.kind, z.root)
+    pending = Programs(primary, camera, probes, full, compact, add_kind)
     return _resolve(pending)
 
 
