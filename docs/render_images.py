@@ -1,4 +1,4 @@
-"""Render the paper's three scenes with the KD tree at 1024x1024 for the README.
+"""Render the paper's three scenes and the glass scene (KD, 1024x1024) for the README.
 
     python docs/render_images.py [--size 1024] [--out docs/images]
 
@@ -23,7 +23,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--size", type=int, default=1024)
     p.add_argument("--out", default="docs/images")
-    p.add_argument("--scenes", nargs="+", default=["ships", "tree", "balls"])
+    p.add_argument("--scenes", nargs="+", default=["ships", "tree", "balls", "glass"])
     p.add_argument("--exr", action="store_true", help="also write the full-size EXR")
     args = p.parse_args(argv)
     out = Path(args.out)

@@ -268,3 +268,17 @@ def test_defaults_total_quick(tmp_path, cache_dir):
     assert r["total"] and r["scene"] == "sparse"
     assert all(_positive(t) for times in r["times"] for t in times)
     assert "compile from the warm persistent cache" in (tmp_path / "defaults.md").read_text()
+
+
+def test_glass_quick(tmp_path):
+    _quick("benchmarks.glass", tmp_path)
+    data = json.loads((tmp_path / "glass.json").read_text())
+    rows = {r["scene"]: r for r in data["results"]}
+    assert set(rows) == {"glass", "glass, T = 0", "ships"}
+    for r in rows.values():
+        assert len(r["executes"]) == 2 and all(_positive(t) for t in r["executes"])
+    # Only the glass ball refracts: refraction levels exist there and nowhere else.
+    assert rows["glass"]["per_kind"]["refraction1"] > 0
+    assert "refraction1" not in rows["glass, T = 0"]["per_kind"]
+    assert rows["glass, T = 0"]["per_kind"]["primary"] == rows["glass"]["per_kind"]["primary"]
+    assert "| glass, T = 0 |" in (tmp_path / "glass.md").read_text()

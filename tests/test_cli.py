@@ -88,7 +88,7 @@ def test_bad_file_gives_one_line_and_no_output(tmp_path, capsys, case):
     "argv, needle",
     [
         (["render", "no/such/file.nff"], "no such file"),
-        (["render", "nosuchscene"], "known scenes: ships, tree, balls, default"),
+        (["render", "nosuchscene"], "known scenes: ships, tree, balls, glass, default"),
         (["render", "--size", "-5"], "must be positive"),
         (["render", "--size", "0x10"], "must be positive"),
         (["render", "-o", "x.jpg"], ".png or .exr"),

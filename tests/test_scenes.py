@@ -233,10 +233,13 @@ def test_ships_in_view():
 
 
 def test_registry_names_and_get():
-    assert set(scenes.names()) == {"ships", "tree", "balls", "default"}
+    assert set(scenes.names()) == {"ships", "tree", "balls", "glass", "default"}
     assert scenes.get("balls", size_factor=1).num_spheres == 10
     assert scenes.get("tree", size_factor=1).num_triangles == 3 * 44 + 2
     assert scenes.get("ships").num_spheres == 13
+    glass = scenes.get("glass")
+    assert glass.num_spheres == 14 and glass.num_triangles == 1004
+    assert glass.materials.transmittance[glass.sph_material[-1]] == 0.9
     d = scenes.get("default")
     assert d.name == "default" and d.num_spheres == 91 and d.num_triangles == 2
     assert (d.camera.width, d.camera.height) == (256, 256)

@@ -5,6 +5,7 @@
   = the paper's 180 182 triangles);
 * ``ships``: our own substitute with the paper's counts (1004 triangles, 13 spheres, 2 lights);
   it has no size factor;
+* ``glass``: the ships scene with a glass ball in front of the fleet (refraction; our own);
 * ``default``: the scene ``jaxrt render`` uses with no arguments, a small sphereflake (size
   factor 2: 91 spheres and the floor) at 256 x 256, so that it renders quickly.
 
@@ -27,6 +28,7 @@ from ..errors import SceneError
 from ..scene import Scene
 from . import _balls, _tree
 from ._balls import balls, sphereflake_spheres
+from ._glass import glass
 from ._ships import ships
 from ._size import check_size_factor
 from ._table import PAPER_TABLE1, format_table1, table1
@@ -41,6 +43,7 @@ __all__ = [
     "balls",
     "tree",
     "ships",
+    "glass",
     "default",
     "table1",
     "format_table1",
@@ -69,12 +72,14 @@ _REGISTRY: dict[str, tuple[Callable[..., Scene], int | None]] = {
     "ships": (ships, None),
     "tree": (tree, _tree.MAX_SIZE_FACTOR),
     "balls": (balls, _balls.MAX_SIZE_FACTOR),
+    "glass": (glass, None),
     "default": (default, None),
 }
 
 
 def names() -> list[str]:
-    """The names :func:`get` knows: the paper's scenes in Table 1's order, then "default"."""
+    """The names :func:`get` knows: the paper's scenes in Table 1's order, then "glass" and
+    "default"."""
     return list(_REGISTRY)
 
 

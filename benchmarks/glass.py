@@ -1,0 +1,130 @@
+"""What glass costs: ``python -m benchmarks.glass``.
+
+Renders the ``glass`` scene (the ships with a glass ball, T 0.9, ior 1.5) with the KD tree at
+1024x1024, depth 3, shadows, beside two references: the same scene with the ball's T set to 0
+(the same geometry, an opaque mirror ball of Ks 0.1: no refraction program is compiled) and
+the ships scene without the ball. The three are timed in interleaved rounds (glass, T = 0,
+ships, glass, ...) in one process; compile time is the first render's, kept apart from the
+medians of the execute times. One more render of each counts the statistics: the rays per ray
+kind and level.
+
+``--size`` sets the image side (1024), ``--rounds`` the rounds (5), ``--quick`` renders
+64x64 in 2 rounds, ``--out DIR`` writes ``glass.{md,json}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from . import common
+
+
+def variants() -> dict:
+    """The three scenes: glass, the same with T = 0 (and no ior), and the ships without the
+    ball."""
+    import jaxrt
+    from jaxrt.scene import Materials
+
+    glass = jaxrt.scenes.get("glass")
+    m = glass.materials
+    opaque = Materials(m.color, m.kd, m.ks, m.shine, np.zeros_like(m.transmittance), m.ior)
+    return {
+        "glass": glass,
+        "glass, T = 0": glass.replace(materials=opaque),
+        "ships": jaxrt.scenes.get("ships"),
+    }
+
+
+def measure(size: int, rounds: int) -> list[dict]:
+    import jaxrt
+
+    scenes = variants()
+    kw = dict(accel="kd", width=size, height=size, progress=False)
+    jobs, out = {}, {}
+    for name, scene in scenes.items():
+        start = time.perf_counter()
+        jobs[name] = jaxrt.prepare_render(scene, **kw)
+        prepare = time.perf_counter() - start
+        compile_s = jobs[name].compile()
+        out[name] = dict(
+            scene=name,
+            build=jobs[name].timings["build"],
+            prepare=prepare,
+            compile=compile_s,
+            executes=[],
+        )
+    for _ in range(rounds):  # interleaved: every variant sees the same machine drift
+        for name, job in jobs.items():
+            result = job.run()
+            out[name]["executes"].append(result.timings["execute"])
+            out[name]["rays"] = result.rays
+    for name, scene in scenes.items():
+        counted = jaxrt.render(scene, stats=True, **kw)
+        out[name]["per_kind"] = {
+            kind: st.totals.rays for kind, st in counted.stats.kinds(per_light=False).items()
+        }
+        out[name]["shadow_at_refractions"] = [
+            s.totals.rays for s in counted.stats.refraction_shadow
+        ]
+        out[name]["execute"] = common.median(out[name]["executes"])
+        out[name]["total"] = out[name]["build"] + out[name]["execute"]
+    base = out["glass, T = 0"]["execute"]
+    for row in out.values():
+        row["over_t0"] = row["execute"] / base if base else None
+    return list(out.values())
+
+
+def markdown(rows: list[dict], size: int, rounds: int) -> str:
+    head = ["scene", "build s", "compile s", "execute s (median)", "x T = 0", "rays"]
+    table = [
+        [
+            r["scene"],
+            common.fmt_s(r["build"], 3),
+            common.fmt_s(r["compile"]),
+            common.fmt_s(r["execute"], 3),
+            f"{r['over_t0']:.2f}x",
+            f"{r['rays']:,}",
+        ]
+        for r in rows
+    ]
+    kinds = list(dict.fromkeys(k for r in rows for k in r["per_kind"]))
+    per_kind = [[k, *(f"{r['per_kind'].get(k, 0):,}" for r in rows)] for k in kinds]
+    per_kind.append(
+        ["shadow at refraction hits", *(f"{sum(r['shadow_at_refractions']):,}" for r in rows)]
+    )
+    return "\n\n".join(
+        [
+            f"{size}x{size}, KD, depth 3, shadows; {rounds} interleaved rounds, medians",
+            common.md_table(head, table),
+            "Rays per kind (one counting render each):",
+            common.md_table(["ray kind", *(r["scene"] for r in rows)], per_kind),
+        ]
+    )
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=1024)
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--quick", action="store_true", help="64x64, 2 rounds")
+    ap.add_argument("--out", default=None, help="write glass.{md,json} here")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.size, args.rounds = 64, 2
+    rows = measure(args.size, args.rounds)
+    info = common.machine_info()
+    text = "\n".join(common.header_lines(info)) + "\n\n" + markdown(rows, args.size, args.rounds)
+    print(text)
+    if args.out:
+        data = dict(machine=info, size=args.size, rounds=args.rounds, results=rows)
+        common.write_outputs(args.out, "glass", text, data)
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
