@@ -37,7 +37,7 @@ def main(argv=None):
         Image.fromarray(rgb).resize((512, 512), Image.LANCZOS).save(out / f"{name}.jpg", quality=88)
         print(
             name,
-            json.dumps({"size": args.size, "timings": result.timings, "rays": result.stats.rays}),
+            json.dumps({"size": args.size, "timings": result.timings, "rays": result.rays}),
         )
 
 
