@@ -3,10 +3,13 @@
 Renders the ``glass`` scene (the ships with a glass ball, T 0.9, ior 1.5) with the KD tree at
 1024x1024, depth 3, shadows, beside two references: the same scene with the ball's T set to 0
 (the same geometry, an opaque mirror ball of Ks 0.1: no refraction program is compiled) and
-the ships scene without the ball. The three are timed in interleaved rounds (glass, T = 0,
-ships, glass, ...) in one process; compile time is the first render's, kept apart from the
-medians of the execute times. One more render of each counts the statistics: the rays per ray
-kind and level.
+the ships scene without the ball. The three are timed in interleaved rounds (ships, T = 0,
+glass, ships, ...) in one process, after each is compiled in that order: the ships compile
+every program a frame without glass runs, so the T = 0 scene's compile shows what it adds
+(nothing but lookups: the same programs) and the glass scene's what refraction adds. Compile
+time stays apart from the medians of the execute times. One more render of each counts the
+statistics: the rays per ray kind and level. A fourth row renders the glass scene with
+``transmissive_shadows=2`` (shadow rays through the ball, attenuated by T at each surface).
 
 ``--size`` sets the image side (1024), ``--rounds`` the rounds (5), ``--quick`` renders
 64x64 in 2 rounds, ``--out DIR`` writes ``glass.{md,json}``.
@@ -23,8 +26,8 @@ from . import common
 
 
 def variants() -> dict:
-    """The three scenes: glass, the same with T = 0 (and no ior), and the ships without the
-    ball."""
+    """The scenes and their render options: the ships without the ball, the glass scene
+    with T = 0, the glass scene, and the glass scene with shadows through glass."""
     import jaxrt
     from jaxrt.scene import Materials
 
@@ -32,9 +35,10 @@ def variants() -> dict:
     m = glass.materials
     opaque = Materials(m.color, m.kd, m.ks, m.shine, np.zeros_like(m.transmittance), m.ior)
     return {
-        "glass": glass,
-        "glass, T = 0": glass.replace(materials=opaque),
-        "ships": jaxrt.scenes.get("ships"),
+        "ships": (jaxrt.scenes.get("ships"), {}),
+        "glass, T = 0": (glass.replace(materials=opaque), {}),
+        "glass": (glass, {}),
+        "glass, transmissive shadows 2": (glass, {"transmissive_shadows": 2}),
     }
 
 
@@ -44,9 +48,9 @@ def measure(size: int, rounds: int) -> list[dict]:
     scenes = variants()
     kw = dict(accel="kd", width=size, height=size, progress=False)
     jobs, out = {}, {}
-    for name, scene in scenes.items():
+    for name, (scene, options) in scenes.items():
         start = time.perf_counter()
-        jobs[name] = jaxrt.prepare_render(scene, **kw)
+        jobs[name] = jaxrt.prepare_render(scene, **kw, **options)
         prepare = time.perf_counter() - start
         compile_s = jobs[name].compile()
         out[name] = dict(
@@ -61,8 +65,8 @@ def measure(size: int, rounds: int) -> list[dict]:
             result = job.run()
             out[name]["executes"].append(result.timings["execute"])
             out[name]["rays"] = result.rays
-    for name, scene in scenes.items():
-        counted = jaxrt.render(scene, stats=True, **kw)
+    for name, (scene, options) in scenes.items():
+        counted = jaxrt.render(scene, stats=True, **kw, **options)
         out[name]["per_kind"] = {
             kind: st.totals.rays for kind, st in counted.stats.kinds(per_light=False).items()
         }
@@ -78,7 +82,7 @@ def measure(size: int, rounds: int) -> list[dict]:
 
 
 def markdown(rows: list[dict], size: int, rounds: int) -> str:
-    head = ["scene", "build s", "compile s", "execute s (median)", "x T = 0", "rays"]
+    head = ["scene", "build s", "compile s (in order)", "execute s (median)", "x T = 0", "rays"]
     table = [
         [
             r["scene"],

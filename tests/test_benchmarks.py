@@ -274,7 +274,7 @@ def test_glass_quick(tmp_path):
     _quick("benchmarks.glass", tmp_path)
     data = json.loads((tmp_path / "glass.json").read_text())
     rows = {r["scene"]: r for r in data["results"]}
-    assert set(rows) == {"glass", "glass, T = 0", "ships"}
+    assert set(rows) == {"glass", "glass, T = 0", "ships", "glass, transmissive shadows 2"}
     for r in rows.values():
         assert len(r["executes"]) == 2 and all(_positive(t) for t in r["executes"])
     # Only the glass ball refracts: refraction levels exist there and nowhere else.

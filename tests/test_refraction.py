@@ -463,3 +463,51 @@ def test_glass_pictures_agree_over_trees_compaction_and_packet_widths(accel):
         assert got.rays == want.rays
         for name, kind in want.stats.kinds().items():
             np.testing.assert_array_equal(got.stats.kinds()[name].rays, kind.rays)
+
+
+# --- shadows through glass (an option) -----------------------------------------------------
+
+
+def _shaded_by_glass(t=0.5):
+    """A ball of transmittance ``t`` between the light and the wall, and the wall alone."""
+    glass = {**GLASS, "transmittance": t}
+    return _scene(spheres=[([1.0, 1.5, 2.5, 1.0], 1)], materials=[glass]), _scene()
+
+
+@pytest.mark.parametrize("packets", [False, True])
+def test_transmissive_shadows_let_t_of_the_light_through_each_surface(packets):
+    """Where the wall's shadow rays cross the ball (two surfaces of T 0.5), the wall gets
+    0.25 of its light with transmissive_shadows >= 2, none with fewer (too many surfaces)
+    and none by default; everywhere else the light is whole."""
+    scene, plain = _shaded_by_glass(0.5)
+    want = _render(plain, shadow_packets=packets).image[..., 0]
+    seen = {}
+    for through in (0, 1, 2, 5):
+        r = _render(scene, transmissive_shadows=through, stats=True, shadow_packets=packets)
+        wall = r.stats.refractions[0].rays == 0  # pixels that do not see the ball itself
+        ratio = r.image[..., 0][wall] / np.maximum(want[wall], 1e-9)
+        shaded = ratio < 0.99
+        assert shaded.sum() > 50 and np.abs(ratio[~shaded] - 1.0).max() < 1e-5
+        seen[through] = ratio[shaded]
+    np.testing.assert_allclose(seen[0], 0.0, atol=1e-6)
+    np.testing.assert_allclose(seen[1], 0.0, atol=1e-6)
+    np.testing.assert_allclose(seen[2], 0.25, atol=1e-5)
+    np.testing.assert_array_equal(seen[5], seen[2])
+
+
+@pytest.mark.parametrize("accel", ["bsp", "none"])
+def test_transmissive_shadows_agree_over_trees(accel):
+    scene = _glass_ball()
+    want = _render(scene, transmissive_shadows=3, accel="kd").image
+    got = _render(scene, transmissive_shadows=3, accel=accel, compaction=True).image
+    np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_transmissive_shadows_change_nothing_without_glass():
+    plain = _scene(spheres=[([1.0, 1.5, 2.5, 1.0], 0)])
+    job = jaxrt.prepare_render(plain, width=SIZE, height=SIZE, transmissive_shadows=4)
+    job.compile()
+    assert job._programs.full.glass_shadow == {}
+    np.testing.assert_array_equal(job.run().image, _render(plain).image)
+    with pytest.raises(jaxrt.SceneError, match="transmissive_shadows"):
+        _render(plain, transmissive_shadows=-1)

@@ -135,6 +135,14 @@ def _add_render(sub) -> None:
         help="bounces (reflected or refracted) after the primary hit (default 3)",
     )
     r.add_argument("--no-shadows", action="store_true", help="skip shadow rays")
+    r.add_argument(
+        "--transmissive-shadows",
+        type=int,
+        default=0,
+        metavar="N",
+        help="shadow rays pass up to N glass surfaces, each letting T of the light through "
+        "(default 0: glass casts an opaque shadow)",
+    )
     r.add_argument("--size-factor", type=int, help="SPD size factor for balls and tree")
     r.add_argument("--ambient", type=float, default=0.0, help="ambient term weight (default 0)")
     r.add_argument(
@@ -300,6 +308,7 @@ def _render_here(args) -> int:
         height=height,
         max_depth=args.depth,
         shadows=not args.no_shadows,
+        transmissive_shadows=args.transmissive_shadows,
         ambient=args.ambient,
         stats=bool(args.stats),
         progress=args.progress,

@@ -131,6 +131,7 @@ class Zeros(NamedTuple):
     kind: KindOut
     root: jax.Array  # (P, 64) int32, -1: rays traced one by one start at the root
     far: jax.Array  # (P, 64) float32 +inf: the reflected rays' far ends
+    one: jax.Array  # (P, 64) float32 1: the light a shadow ray carries before any glass
 
     @classmethod
     def make(cls, packets: int, n_dev: int, counted: bool) -> Zeros:
@@ -151,7 +152,13 @@ class Zeros(NamedTuple):
             ),
             devices.split(np.full((packets, PACKET), -1, np.int32)),
             devices.split(np.full((packets, PACKET), np.inf, np.float32)),
+            devices.split(np.ones((packets, PACKET), np.float32)),
         )
+
+    def no_pass(self) -> Pass:
+        """A :class:`Pass` that found nothing and counted nothing (sums of passes start
+        here)."""
+        return Pass(self.far, self.root, self.kind.stats, self.kind.packets)
 
 
 REP, SPLIT, SPLIT3 = P(), P(devices.AXIS), P(None, devices.AXIS)

@@ -66,6 +66,8 @@ class PreparedRender:
         # program for every new shape).
         self._chunks = [devices.split(c) for c in self._host_chunks]
         self._frame = devices.replicate(_frame(scene, accel, options))
+        refracts = self._frame.transmission is not None
+        self._through_glass = options.transmissive_shadows if refracts and options.shadows else 0
         self._programs = None
         # The run-time arguments of the programs: closest or any hit, and each light's index.
         self._flags = tuple(devices.replicate([np.bool_(False), np.bool_(True)]))
@@ -85,6 +87,7 @@ class PreparedRender:
             config=self.accel.config,
             depth=o.max_depth,
             shadows=o.shadows,
+            through_glass=self._through_glass,
             stats=o.stats,
             num_lights=self._num_lights,
             n_dev=n_dev,
@@ -182,6 +185,7 @@ class PreparedRender:
             capacity=s.capacity,
             depth=s.depth,
             shadows=s.shadows,
+            through_glass=s.through_glass,
             flags=self._flags,
             light_ids=self._light_ids,
         )

@@ -21,6 +21,7 @@ from ..shade import (
     ShadingPoint,
     TransmissionTable,
     direct_light,
+    offset_scale,
     reflect,
     sample_light,
     shading_point,
@@ -130,18 +131,78 @@ def shadow_program(per_ray: bool, n_devices: int):
 
 
 @functools.cache
-def light_program(shadows: bool, n_devices: int):
+def glass_shadow_program(n_devices: int):
+    """Shadow rays that met a transmissive surface, sent on past it
+    (``RenderOptions.transmissive_shadows``): (transmission table, surfaces, rays, their
+    pass, the hit materials, the light they carry, the passes' sum so far, last) -> (the
+    rays' new near ends, the light they carry now, the passes' sum, how many rays go on (1,)
+    per device).
+
+    A ray that met a surface with ``T > 0`` carries ``T`` times its light on from just past
+    the hit (the secondary-ray offset, :func:`~jaxrt.shade.offset_scale`); one that met an
+    opaque surface carries none; one that met nothing is done. On the ``last`` pass a
+    transmissive surface blocks too (more than the option allows)."""
+
+    def body(
+        table: TransmissionTable,
+        surfaces: Surfaces,
+        rays: Rays,
+        r: Pass,
+        material,
+        light,
+        acc: Pass,
+        last,
+    ):
+        shape = r.t.shape
+        t_mat = table.transmittance[material].reshape(shape)
+        hit = r.prim >= 0
+        glass = hit & (t_mat > 0.0) & ~last
+        light = jnp.where(hit, jnp.where(glass, light * t_mat, 0.0), light)
+        # Just past the hit: the offset of secondary rays there, in units of the ray's length.
+        d = [jnp.broadcast_to(c, shape) for c in (rays.dx, rays.dy, rays.dz)]
+        length = jnp.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        t = jnp.where(hit, r.t, 0.0)
+        p = [
+            jnp.broadcast_to(o, shape) + t * c
+            for o, c in zip((rays.ox, rays.oy, rays.oz), d, strict=True)
+        ]
+        eps = offset_scale(*p, t * length, surfaces.scene_size) / jnp.maximum(length, 1e-30)
+        tmin = jnp.where(glass, t + eps, jnp.inf)
+        summed = Pass(
+            r.t,
+            r.prim,
+            None
+            if r.stats is None
+            else Counters(*(a + b for a, b in zip(acc.stats, r.stats, strict=True))),
+            acc.packets + r.packets,
+        )
+        return tmin, light, summed, jnp.sum(glass.astype(jnp.int32))[None]
+
+    ins = (REP, REP, RAYS_SPEC, PASS_SPEC, SPLIT, SPLIT, PASS_SPEC, REP)
+    return program(body, ins, (SPLIT, SPLIT, PASS_SPEC, SPLIT))
+
+
+@functools.cache
+def light_program(shadows: bool, n_devices: int, through_glass: bool = False):
     """Light ``i``'s direct light added at the points, and its shadow rays' statistics added
-    to the light's: (lights, point, i, direct, [shadow pass, statistics]) -> direct[, stats]."""
+    to the light's: (lights, point, i, direct, [shadow pass, statistics[, the light the
+    shadow rays carry]]) -> direct[, stats]. ``through_glass``: the shadow rays carry the
+    light left after transmissive surfaces (:func:`glass_shadow_program`), and the pass
+    holds the sum of their passes."""
 
     def body(lights: LightTable, point: ShadingPoint, i, direct, *shadow):
         lp, lc = lights.position[:, i], lights.color[:, i]
         light = sample_light(point, lp, lc)
         visible = light.facing
-        if shadows:
+        carried = None
+        if shadows and through_glass:
+            r, acc, carried = shadow
+        elif shadows:
             r, acc = shadow
             visible = light.facing & (r.prim < 0)
         contrib = direct_light(point, light, lc, visible)
+        if carried is not None:
+            contrib = tuple(c * carried for c in contrib)
         direct = jnp.stack([a + b for a, b in zip(direct, contrib, strict=True)])
         if not shadows:
             return direct
@@ -154,6 +215,7 @@ def light_program(shadows: bool, n_devices: int):
         return direct, acc
 
     ins = (REP, POINT_SPEC, REP, SPLIT3) + ((PASS_SPEC, KIND_SPEC) if shadows else ())
+    ins += (SPLIT,) if shadows and through_glass else ()
     outs = (SPLIT3, KIND_SPEC) if shadows else SPLIT3
     return program(body, ins, outs)
 

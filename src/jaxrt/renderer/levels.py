@@ -41,6 +41,7 @@ class Chunks(NamedTuple):
     capacity: int  # the compact chunk's lanes per device
     depth: int
     shadows: bool
+    through_glass: int  # transmissive surfaces a shadow ray may pass (0: glass is opaque)
     flags: tuple  # replicated bools: closest hit, any hit
     light_ids: tuple  # replicated int32 per light
 
@@ -256,7 +257,31 @@ def _lights(c: Chunks, at: _Level, point, start, width: int, lights: list, passe
             direct = stage.light(f.lights, point, light_id, direct)
             continue
         shadow_rays = stage.shadow_rays[width](f.lights, point, light_id)
+        if c.through_glass:
+            hits, carried = _through_glass(c, at, shadow_rays, width, start, passes)
+            args = (f.lights, point, light_id, direct, hits, lights[i], carried)
+            direct, lights[i] = stage.light(*args)
+            continue
         hits = stage.shadow[width](f.tree, f.prims.rows, shadow_rays, c.flags[1], start)
         passes.append(hits.packets)
         direct, lights[i] = stage.light(f.lights, point, light_id, direct, hits, lights[i])
     return direct
+
+
+def _through_glass(c: Chunks, at: _Level, rays, width: int, start, passes: list):
+    """One light's shadow rays traced to their nearest hit again and again, each time on
+    past a transmissive surface, at most ``c.through_glass`` times; (the sum of their passes,
+    the light each ray carries to its point)."""
+    f, stage = c.frame, at.stage
+    carried, summed = at.zeros.one, at.zeros.no_pass()
+    for crossing in range(c.through_glass + 1):
+        hits = stage.shadow[width](f.tree, f.prims.rows, rays, c.flags[0], start)
+        passes.append(hits.packets)
+        material = stage.hit(f.prims, hits.prim).material
+        last = c.flags[crossing == c.through_glass]  # True: no more crossings allowed
+        args = (f.transmission, f.surfaces, rays, hits, material, carried, summed, last)
+        tmin, carried, summed, going = stage.glass_shadow[width](*args)
+        if not np.asarray(going).any():
+            break
+        rays = rays._replace(tmin=tmin)
+    return summed, carried

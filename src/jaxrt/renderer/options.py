@@ -28,6 +28,11 @@ class RenderOptions:
             reflections; 3, the paper's "third level": the primary ray and up to three
             bounces, each hit with its shadow rays).
         shadows: trace shadow rays (False: every light facing a surface reaches it).
+        transmissive_shadows: how many transmissive surfaces (``T > 0``) a shadow ray may
+            pass, each multiplying the light by its ``T``: the light goes straight through,
+            unbent and uncoloured (no caustics), and more surfaces than this block it. 0, the
+            default: glass casts an opaque shadow, as in Whitted's renderer. A scene where no
+            material transmits ignores it.
         ambient: an ambient term ``ambient * Kd * colour`` (NFF has none; default 0).
         chunk_tiles: 8x8 tiles per chunk (bounds memory; larger is faster).
         camera_packets: trace camera rays as 8x8 packets (True) or one by one (False).
@@ -65,6 +70,7 @@ class RenderOptions:
     height: int | None = None
     max_depth: int = 3
     shadows: bool = True
+    transmissive_shadows: int = 0
     ambient: float = 0.0
     chunk_tiles: int = 16384
     camera_packets: bool | None = None
@@ -113,6 +119,11 @@ class RenderOptions:
             raise SceneError(f"max_depth must be a non-negative integer, got {depth!r}")
         if not np.isfinite(self.ambient):
             raise SceneError("ambient must be finite")
+        through = self.transmissive_shadows
+        if isinstance(through, bool) or not isinstance(through, (int, np.integer)) or through < 0:
+            raise SceneError(
+                f"transmissive_shadows must be a non-negative integer, got {through!r}"
+            )
         for name in ("chunk_tiles", "slots"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
@@ -128,6 +139,7 @@ class RenderOptions:
             height=height,
             max_depth=int(depth),
             shadows=bool(self.shadows),
+            transmissive_shadows=int(through),
             chunk_tiles=int(self.chunk_tiles),
             slots=int(self.slots),
             stats=bool(self.stats),

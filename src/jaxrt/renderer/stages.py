@@ -22,6 +22,7 @@ from ._state import KIND_SPEC, PACKET, SPLIT3, Frame, Zeros, next_level
 from .compile import finish, prior_like, program_for
 from .integrator import (
     composite_program,
+    glass_shadow_program,
     light_program,
     refract_program,
     shade_program,
@@ -66,7 +67,9 @@ class Stage(NamedTuple):
     primitive entries, shading (and the reflected rays), the refracted rays (None: no
     material transmits), the points' leaves (None: no tree, or no rays from the points one by
     one), per packet width the shadow rays' program and the shadow and reflected passes (the
-    reflected passes trace refracted rays too), each light's direct light, and compositing."""
+    reflected passes trace refracted rays too), each light's direct light, compositing, and
+    per packet width the shadow rays sent on past glass (empty unless the render's
+    ``transmissive_shadows`` and a transmissive material ask for it)."""
 
     hit: Compiled
     shade: Compiled
@@ -77,6 +80,7 @@ class Stage(NamedTuple):
     reflected: dict[int, TracePass]
     light: Compiled | None
     composite: Compiled
+    glass_shadow: dict[int, Compiled]
 
 
 class CompactStage(NamedTuple):
@@ -124,6 +128,7 @@ class Setup(NamedTuple):
     config: TraceConfig
     depth: int
     shadows: bool
+    through_glass: int  # transmissive_shadows where some material transmits, else 0
     stats: bool
     num_lights: int
     n_dev: int
@@ -178,21 +183,30 @@ def _level_stage(q: _Queue, shaded, widths, zeros: Zeros, lanes=None) -> Stage:
     reflected = {}
     for w in reflected_widths:
         reflected[w], _ = q.tracer(w, reflected_rays, zeros, lanes)
-    shadow_rays, shadow, light_args = {}, {}, ()
+    shadow_rays, shadow, light_args, glass = {}, {}, (), {}
     for w in shadow_widths:
         shadow_rays[w], rays = program_for(
             shadow_program(w == 1, n), s.frame.lights, point, s.light_id
         )
         shadow[w], shits = q.tracer(w, rays, zeros, lanes)
         light_args = light_args or (shits, zeros.kind)
+        if s.through_glass:  # the hits' materials (the level's gather), then past the glass
+            f, start = s.frame, zeros.no_pass()
+            _, at = program_for(hit_program(n), f.prims, shits.prim)
+            args = (f.transmission, f.surfaces, rays, shits, at.material, zeros.one, start)
+            glass[w], _ = program_for(glass_shadow_program(n), *args, s.flag)
+    through = bool(s.through_glass and light_args)
     light = None
     if s.num_lights:
         args = (s.frame.lights, point, s.light_id, zeros.color, *light_args)
-        light, _ = program_for(light_program(s.shadows, n), *args)
+        args += (zeros.one,) if through else ()
+        light, _ = program_for(light_program(s.shadows, n, through), *args)
     composite, _ = program_for(
         composite_program(n), s.frame.sky, point, bounce, zeros.color, zeros.color
     )
-    return Stage(hit, shade, refract, locate, shadow_rays, shadow, reflected, light, composite)
+    return Stage(
+        hit, shade, refract, locate, shadow_rays, shadow, reflected, light, composite, glass
+    )
 
 
 def _shaded(q: _Queue, bounce, hits, zeros: Zeros):
