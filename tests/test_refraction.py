@@ -511,3 +511,20 @@ def test_transmissive_shadows_change_nothing_without_glass():
     np.testing.assert_array_equal(job.run().image, _render(plain).image)
     with pytest.raises(jaxrt.SceneError, match="transmissive_shadows"):
         _render(plain, transmissive_shadows=-1)
+
+
+def test_an_nff_scene_with_glass_renders_its_refraction():
+    """NFF's ``f`` line carries T and the index of refraction: a scene read from NFF with
+    T > 0 refracts (and as an opaque mirror with T = 0 it does not)."""
+    from jaxrt.io.nff import parse_nff
+
+    text = (
+        "v\nfrom 0 0 -10\nat 0 0 0\nup 0 1 0\nangle 40\nhither 1\nresolution 33 33\n"
+        "b 0.2 0.3 0.4\nl 2 3 -1\n"
+        "f 1 1 1 0 0.1 10 {t} 1.5\ns 0 0 0 2\n"
+        "f 0.9 0.6 0.3 1 0 0 0 0\np 4\n-20 -20 6\n20 -20 6\n20 20 6\n-20 20 6\n"
+    )
+    glass = _render(parse_nff(text.format(t=0.9), path="glass.nff"), stats=True)
+    mirror = _render(parse_nff(text.format(t=0.0), path="mirror.nff"), stats=True)
+    assert glass.stats.refractions[0].totals.rays > 100 and mirror.stats.refractions == ()
+    assert np.abs(glass.image - mirror.image).max() > 0.1

@@ -328,6 +328,9 @@ VIEW = "v\nfrom 0 -5 2\nat 0 0 0\nup 0 0 1\nangle 40\nhither 0.01\nresolution 16
         ("f 1 -1e5 1 1 0 1 0 1\ns 0 0 0 1\n", 1, "material colour (green) -100000"),
         ("f 1 1 1 1 0.5 -3 0 1\ns 0 0 0 1\n", 1, "material Shine -3"),
         ("f 1 1 1 1 0.5 1e10 0 1\ns 0 0 0 1\n", 1, "material Shine 1e+10"),
+        ("f 1 1 1 0 0.1 10 1e5 1.5\ns 0 0 0 1\n", 1, "material T 100000"),
+        ("f 1 1 1 0 0.1 10\n0.9 0\ns 0 0 0 1\n", 2, "material index of refraction 0"),
+        ("f 1 1 1 0 0.1 10 0.9 1e3\ns 0 0 0 1\n", 1, "material index of refraction 1000"),
     ],
 )
 def test_nff_values_outside_the_range_name_entity_and_line(text, line, words):

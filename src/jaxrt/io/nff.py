@@ -302,6 +302,9 @@ class _Parser:
         for k, what in enumerate(("colour (red)", "colour (green)", "colour (blue)", "Kd", "Ks")):
             self.check_range(i + 1 + k, vals[k : k + 1], "colour", f"material {what}")
         self.check_range(i + 6, vals[5:6], "shine", "material Shine")
+        self.check_range(i + 7, vals[6:7], "colour", "material T")
+        if vals[6] > 0.0:  # the index of refraction matters only where the material transmits
+            self.check_range(i + 8, vals[7:8], "ior", "material index of refraction")
         self.materials.append(tuple(vals))
         self.current = len(self.materials) - 1
         return i + 9

@@ -162,25 +162,28 @@ def _path(run: _Run, at: _Level, sink: _Sink) -> None:
         return
     cast_ = np.asarray(cast_).reshape(-1, 2 if stage.refract is not None else 1)
     if cast_[:, 0].any():  # else no reflected ray: this branch's deeper levels are dark
-        _branch(run, at, sink, next_level(point.origin, nxt, at.zeros.far), cast_[:, 0], start)
+        reflected = next_level(point.origin, nxt, at.zeros.far)
+        _branch(run, at, sink, reflected, cast_[:, 0], start, reflect_w)
     if stage.refract is not None and cast_[:, 1].any():
         start_t = at.zeros.root
         if stage.locate is not None and reflect_w == 1:
             start_t = stage.locate(f.tree, origin_t)
         refracted = next_level(origin_t, nxt_t, at.zeros.far)
-        _branch(run, at, sink, refracted, cast_[:, 1], start_t, True)
+        _branch(run, at, sink, refracted, cast_[:, 1], start_t, reflect_w, True)
 
 
-def _branch(run: _Run, at: _Level, sink: _Sink, rays, cast_, start, refracted=False) -> None:
+def _branch(
+    run: _Run, at: _Level, sink: _Sink, rays, cast_, start, width: int, refracted=False
+) -> None:
     """Trace the next level's rays of a branch, ``rays`` (their :class:`Bounce` and
-    :class:`Rays`) of which each device casts ``cast_``, and follow them; in the compact chunk
-    (one by one) from the first level of the branch whose rays all fit in it."""
+    :class:`Rays`) of which each device casts ``cast_``, in packets of ``width``, and follow
+    them; in the compact chunk (one by one) from the first level of the branch whose rays all
+    fit in it."""
     c = run.c
     pr, f = c.programs, c.frame
     bounce, traced = rays
     stage, zeros, lanes, into = at.stage, at.zeros, at.lanes, sink
-    width = c.schedule.width_at(at.level, c.compact_zeros is not None, run.chosen[0])
-    trace = stage.reflected.get(width if lanes is None else 1)
+    trace = stage.reflected.get(width)
     if lanes is None and pr.compact is not None and cast_.max() <= c.capacity:
         kind = "refracted" if refracted else "reflected"
         why = f"level {at.level + 1} ({kind}): at most {cast_.max()} rays per device, "
