@@ -28,11 +28,13 @@ class RenderResult:
         timings: seconds: ``build`` (tree), ``compile`` (jit lowering and compilation, 0 when the
             compiled function was cached), ``execute`` (tracing and shading), ``total``.
         stats: with ``render(..., stats=True)``, the traversal statistics per ray kind
-            (:class:`~jaxrt.stats.RenderStats`: ``primary``, ``reflections[k]``, ``shadow``,
+            (:class:`~jaxrt.stats.RenderStats`: ``primary``, ``reflections[k]``, with glass
+            ``refractions[k]`` and ``refraction_shadow[k]``, ``shadow``,
             ``shadow_per_light[i]``, each with (H, W) counter arrays, rays per pixel, totals
             and packet counters); None otherwise.
         tree_stats: the acceleration structure's :class:`~jaxrt.tree.TreeStats`.
-        rays: the rays cast (camera, reflected and shadow rays), with or without statistics.
+        rays: the rays cast (camera, reflected, refracted and shadow rays), with or without
+            statistics.
         schedule: how the passes were traced: per kind of pass (camera_packets,
             reflection_packets, shadow_packets, compaction) a
             :class:`~jaxrt.renderer.schedule.Choice` with the value taken and why
