@@ -282,3 +282,12 @@ def test_glass_quick(tmp_path):
     assert "refraction1" not in rows["glass, T = 0"]["per_kind"]
     assert rows["glass, T = 0"]["per_kind"]["primary"] == rows["glass"]["per_kind"]["primary"]
     assert "| glass, T = 0 |" in (tmp_path / "glass.md").read_text()
+
+
+def test_glass_programs_quick(tmp_path):
+    _quick("benchmarks.glass", tmp_path, "--programs")
+    data = json.loads((tmp_path / "glass-programs.json").read_text())
+    glass, opaque = data["glass"], data["glass, T = 0"]
+    assert "full.refract" in glass["seconds"] and "full.refract" not in opaque["seconds"]
+    assert glass["calls"]["full.shade"] > opaque["calls"]["full.shade"]  # more branches
+    assert all(_positive(t) for t in glass["seconds"].values())
