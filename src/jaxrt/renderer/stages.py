@@ -171,9 +171,10 @@ class _Queue:
 
 def _level_stage(q: _Queue, shaded, widths, zeros: Zeros, lanes=None) -> Stage:
     """Queue the programs of a level after its shading: ``shaded`` is (the hits' gather,
-    shading, the point, the level's rays and its reflected rays, the level's hits: the last
-    four as shapes); ``widths``, the (reflected, shadow) packet widths the level's passes use;
-    ``lanes``: rays in flight one by one (None: the full chunk's)."""
+    shading, refraction (None: no material transmits), the point, the level's rays and its
+    reflected rays: the last three as shapes); ``widths``, the (reflected, shadow) packet
+    widths the level's passes use; ``lanes``: rays in flight one by one (None: the full
+    chunk's)."""
     s, n = q.setup, q.setup.n_dev
     hit, shade, refract, point, bounce, reflected_rays = shaded
     reflected_widths, shadow_widths = widths
