@@ -331,14 +331,7 @@ def surface_of(hit: HitPrims, ox, oy, oz, dx, dy, dz, t) -> Surface:
     _, u, v = hit_row(cols, ox, oy, oz, dx, dy, dz, -jnp.inf, jnp.inf)
     tt = jnp.where(jnp.isfinite(t), t, 0.0)
     hx, hy, hz = ox + tt * dx, oy + tt * dy, oz + tt * dz
-    # Geometric normal: (v1 - v0) x (v2 - v0) for triangles.
-    e1 = [cols[3 + k] - cols[k] for k in range(3)]
-    e2 = [cols[6 + k] - cols[k] for k in range(3)]
-    tgx, tgy, tgz = _cross(*e1, *e2)
-    cx, cy, cz = hx - cols[0], hy - cols[1], hz - cols[2]
-    gx = jnp.where(is_sph, cx, tgx)
-    gy = jnp.where(is_sph, cy, tgy)
-    gz = jnp.where(is_sph, cz, tgz)
+    gx, gy, gz = _outward(cols, is_sph, hx, hy, hz)
     gl = jnp.sqrt(gx * gx + gy * gy + gz * gz)
     gl = jnp.where(gl > 0, gl, 1.0)
     gx, gy, gz = gx / gl, gy / gl, gz / gl
@@ -381,6 +374,16 @@ def surface_of(hit: HitPrims, ox, oy, oz, dx, dy, dz, t) -> Surface:
     )
 
 
+def _outward(cols, is_sph, px, py, pz):
+    """The outward geometric normal at points ``p`` of the primitives whose row columns are
+    ``cols``, not normalised: ``(v1 - v0) x (v2 - v0)`` for triangles, ``p - centre`` for
+    spheres."""
+    e1 = [cols[3 + k] - cols[k] for k in range(3)]
+    e2 = [cols[6 + k] - cols[k] for k in range(3)]
+    tri = _cross(*e1, *e2)
+    return tuple(jnp.where(is_sph, c - cols[k], tri[k]) for k, c in enumerate((px, py, pz)))
+
+
 def front_side(hit: HitPrims, px, py, pz, dx, dy, dz):
     """Whether rays of direction ``d`` meet their hit primitives (at points ``p``) from the
     outside: against the outward geometric normal, which for a sphere points away from its
@@ -388,12 +391,8 @@ def front_side(hit: HitPrims, px, py, pz, dx, dy, dz):
     counter-clockwise seen from outside). :class:`Surface`'s normals face the ray and so no
     longer tell; refraction needs the side to choose the ratio of indices."""
     cols = [hit.rows[k] for k in range(ROW)]
-    is_sph = cols[11] == KIND_SPHERE
-    e1 = [cols[3 + k] - cols[k] for k in range(3)]
-    e2 = [cols[6 + k] - cols[k] for k in range(3)]
-    tn = _cross(*e1, *e2)
-    g = [jnp.where(is_sph, c - cols[k], tn[k]) for k, c in enumerate((px, py, pz))]
-    return g[0] * dx + g[1] * dy + g[2] * dz < 0.0
+    gx, gy, gz = _outward(cols, cols[11] == KIND_SPHERE, px, py, pz)
+    return gx * dx + gy * dy + gz * dz < 0.0
 
 
 @functools.partial(jax.jit, static_argnames=("any_hit", "block"))
