@@ -131,12 +131,13 @@ class Zeros(NamedTuple):
     kind: KindOut
     root: jax.Array  # (P, 64) int32, -1: rays traced one by one start at the root
     far: jax.Array  # (P, 64) float32 +inf: the reflected rays' far ends
-    one: jax.Array  # (P, 64) float32 1: the light a shadow ray carries before any glass
+    one: jax.Array | None = None  # (P, 64) float32 1: a shadow ray's light before any glass
 
     @classmethod
-    def make(cls, packets: int, n_dev: int, counted: bool) -> Zeros:
+    def make(cls, packets: int, n_dev: int, counted: bool, ones: bool = False) -> Zeros:
         """The zeros of a chunk of ``packets`` rows of 64 lanes, split over ``n_dev``
-        devices; ``counted``: with the per-ray counters."""
+        devices; ``counted``: with the per-ray counters; ``ones``: with ``one`` (shadow rays
+        through glass, ``RenderOptions.transmissive_shadows``)."""
         zero = np.zeros((packets, PACKET), np.int32)
         return cls(
             jax.device_put(
@@ -152,7 +153,7 @@ class Zeros(NamedTuple):
             ),
             devices.split(np.full((packets, PACKET), -1, np.int32)),
             devices.split(np.full((packets, PACKET), np.inf, np.float32)),
-            devices.split(np.ones((packets, PACKET), np.float32)),
+            devices.split(np.ones((packets, PACKET), np.float32)) if ones else None,
         )
 
     def no_pass(self) -> Pass:

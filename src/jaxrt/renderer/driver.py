@@ -80,9 +80,10 @@ class PreparedRender:
         packets = self._host_chunks[0].shape[0]
         per_device = packets * PACKET // n_dev
         capacity = packets // n_dev // COMPACT_FRACTION * PACKET
+        ones = bool(self._through_glass)  # the light shadow rays carry through glass
         compact_zeros = None
         if self.schedule.compact and capacity:
-            compact_zeros = Zeros.make(capacity // PACKET * n_dev, n_dev, o.stats)
+            compact_zeros = Zeros.make(capacity // PACKET * n_dev, n_dev, o.stats, ones)
         return Setup(
             config=self.accel.config,
             depth=o.max_depth,
@@ -95,7 +96,7 @@ class PreparedRender:
             chunk=self._chunks[0],
             flag=self._flags[0],
             light_id=self._light_ids[0] if self._light_ids else None,
-            zeros=Zeros.make(packets, n_dev, o.stats),
+            zeros=Zeros.make(packets, n_dev, o.stats, ones),
             compact_zeros=compact_zeros,
             capacity=capacity,
             lanes={w: lanes(w, per_device, o.slots) for w in (1, PACKET)},

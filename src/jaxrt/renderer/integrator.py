@@ -133,8 +133,8 @@ def shadow_program(per_ray: bool, n_devices: int):
 @functools.cache
 def glass_shadow_program(n_devices: int):
     """Shadow rays that met a transmissive surface, sent on past it
-    (``RenderOptions.transmissive_shadows``): (transmission table, surfaces, rays, their
-    pass, the hit materials, the light they carry, the passes' sum so far, last) -> (the
+    (``RenderOptions.transmissive_shadows``): (transmission table, surfaces, the primitives'
+    materials, rays, their pass, the light they carry, the passes' sum so far, last) -> (the
     rays' new near ends, the light they carry now, the passes' sum, how many rays go on (1,)
     per device).
 
@@ -146,16 +146,18 @@ def glass_shadow_program(n_devices: int):
     def body(
         table: TransmissionTable,
         surfaces: Surfaces,
+        materials,
         rays: Rays,
         r: Pass,
-        material,
         light,
         acc: Pass,
         last,
     ):
         shape = r.t.shape
-        t_mat = table.transmittance[material].reshape(shape)
         hit = r.prim >= 0
+        # Only the hit primitives' materials (not the whole entries that shading gathers).
+        material = materials[jnp.clip(r.prim, 0, materials.shape[0] - 1)]
+        t_mat = table.transmittance[material]
         glass = hit & (t_mat > 0.0) & ~last
         light = jnp.where(hit, jnp.where(glass, light * t_mat, 0.0), light)
         # Just past the hit: the offset of secondary rays there, in units of the ray's length.
@@ -178,7 +180,7 @@ def glass_shadow_program(n_devices: int):
         )
         return tmin, light, summed, jnp.sum(glass.astype(jnp.int32))[None]
 
-    ins = (REP, REP, RAYS_SPEC, PASS_SPEC, SPLIT, SPLIT, PASS_SPEC, REP)
+    ins = (REP, REP, REP, RAYS_SPEC, PASS_SPEC, SPLIT, PASS_SPEC, REP)
     return program(body, ins, (SPLIT, SPLIT, PASS_SPEC, SPLIT))
 
 

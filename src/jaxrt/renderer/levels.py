@@ -280,9 +280,8 @@ def _through_glass(c: Chunks, at: _Level, rays, width: int, start, passes: list)
     for crossing in range(c.through_glass + 1):
         hits = stage.shadow[width](f.tree, f.prims.rows, rays, c.flags[0], start)
         passes.append(hits.packets)
-        material = stage.hit(f.prims, hits.prim).material
         last = c.flags[crossing == c.through_glass]  # True: no more crossings allowed
-        args = (f.transmission, f.surfaces, rays, hits, material, carried, summed, last)
+        args = (f.transmission, f.surfaces, f.prims.material, rays, hits, carried, summed, last)
         tmin, carried, summed, going = stage.glass_shadow[width](*args)
         if not np.asarray(going).any():
             break

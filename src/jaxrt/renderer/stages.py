@@ -191,11 +191,10 @@ def _level_stage(q: _Queue, shaded, widths, zeros: Zeros, lanes=None) -> Stage:
         )
         shadow[w], shits = q.tracer(w, rays, zeros, lanes)
         light_args = light_args or (shits, zeros.kind)
-        if s.through_glass:  # the hits' materials (the level's gather), then past the glass
-            f, start = s.frame, zeros.no_pass()
-            _, at = program_for(hit_program(n), f.prims, shits.prim)
-            args = (f.transmission, f.surfaces, rays, shits, at.material, zeros.one, start)
-            glass[w], _ = program_for(glass_shadow_program(n), *args, s.flag)
+        if s.through_glass:
+            f = s.frame
+            args = (f.transmission, f.surfaces, f.prims.material, rays, shits, zeros.one)
+            glass[w], _ = program_for(glass_shadow_program(n), *args, zeros.no_pass(), s.flag)
     through = bool(s.through_glass and light_args)
     light = None
     if s.num_lights:
