@@ -39,7 +39,7 @@ def _scene():
     return jaxrt.Scene.build(triangles=tris, spheres=np.c_[c, np.full(30, 0.2)], lights=[[0, 0, 9]])
 
 
-@pytest.mark.parametrize("accel", ["kd", "bsp", "none"])
+@pytest.mark.parametrize("accel", ["kd", "bsp", "bvh", "none"])
 def test_check_accel_passes_every_built_in_builder(accel):
     for scene in (_scene(), jaxrt.scenes.get("balls", size_factor=1)):
         report = check_accel(jaxrt.build(scene, accel), scene, count=2048)

@@ -3,5 +3,6 @@ command line can offer them without importing JAX)."""
 
 __all__ = ["ACCELS"]
 
-#: ``"kd"`` (SAH kd-tree), ``"bsp"`` (midpoint BSP tree), ``"none"`` (brute force).
-ACCELS = ("kd", "bsp", "none")
+#: ``"kd"`` (SAH kd-tree), ``"bsp"`` (midpoint BSP tree), ``"bvh"`` (binned SAH bounding
+#: volume hierarchy), ``"none"`` (brute force).
+ACCELS = ("kd", "bsp", "bvh", "none")

@@ -61,7 +61,7 @@ ROW_BYTES = 224
 #: primitive) and 3.38 GiB with BSP (2.1 M nodes, 1.75), from which the bare process
 #: (0.04 GiB), the RSS left by the scene's generation (0.31 GiB above it; its arrays hold
 #: 0.18 GiB) and 8 388 608 padded rows are taken. Brute force builds nothing.
-TREE_BYTES = {"kd": 680, "bsp": 260, "none": 0}
+TREE_BYTES = {"kd": 680, "bsp": 260, "bvh": 400, "none": 0}
 
 #: On the device, per padded node of a frozen tree (axis, split, child, count, a float32 box
 #: and the packed node row of 16 words), per padded leaf reference, and per padded primitive

@@ -35,7 +35,7 @@ from .primitives import (
 )
 from .scene import Scene
 from .traverse import Counters, Rays, TraceResult, locate, trace_rays
-from .tree import FrozenTree, TreeArrays, TreeStats, freeze, stack_depth
+from .tree import FrozenTree, TreeArrays, TreeStats, freeze, freeze_bvh, stack_depth
 
 __all__ = [
     "ACCELS",
@@ -77,6 +77,8 @@ class TraceConfig(NamedTuple):
             of that kind: the traversal leaves out the test of an absent kind.
         outside: the tree leaves out a few primitives of the scene's rarer kind
             (:data:`OUTSIDE_MAX`), which every ray tests first (``FrozenTree.outside``).
+        bvh: the tree is a bounding volume hierarchy (:func:`jaxrt.tree.freeze_bvh`),
+            walked by its own loop; rays start at its root (no :func:`locate`).
     """
 
     brute_force: bool
@@ -84,6 +86,7 @@ class TraceConfig(NamedTuple):
     triangles: bool
     spheres: bool
     outside: bool = False
+    bvh: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -191,9 +194,9 @@ def _build_local(scene: Scene, accel, builder, params) -> Accel:
         )
         return Accel("none", prims, None, None, stats, TraceConfig(True, 0, tri > 0, n > tri))
     if accel is not None:
-        from .builders import build_bsp, build_kd
+        from .builders import build_bsp, build_bvh, build_kd
 
-        builder = build_kd if accel == "kd" else build_bsp
+        builder = {"kd": build_kd, "bsp": build_bsp, "bvh": build_bvh}[accel]
     sph = n - tri
     rare = min(tri, sph)
     outside = 0 < rare <= OUTSIDE_MAX and max(tri, sph) >= OUTSIDE_FROM
@@ -208,13 +211,17 @@ def _build_local(scene: Scene, accel, builder, params) -> Accel:
 
 
 def _checked(builder: Callable) -> Callable:
-    """A builder of one's own whose result is checked (:func:`~jaxrt.builders.check_split_tree`)
-    before it is frozen."""
-    from .builders import check_split_tree
+    """A builder of one's own whose result is checked before it is frozen
+    (:func:`~jaxrt.builders.check_split_tree`, or :func:`~jaxrt.builders.check_bvh` for a
+    bounding volume hierarchy)."""
+    from .builders import check_bvh, check_split_tree
 
     def build_checked(scene: Scene, **params) -> TreeArrays:
         arrays = builder(scene, **params)
-        check_split_tree(arrays, scene.num_primitives)
+        if isinstance(arrays, TreeArrays) and arrays.bvh:
+            check_bvh(arrays, scene.num_primitives)
+        else:
+            check_split_tree(arrays, scene.num_primitives)
         return arrays
 
     return build_checked
@@ -250,14 +257,15 @@ def _build_tree(scene: Scene, accel, builder, params, outside, kinds, tables) ->
             ids = np.arange(tri, n)
             part = scene.replace(sph_center=np.zeros((3, 0)), sph_radius=[], sph_material=[])
             arrays = builder(part, **params)
-        config = TraceConfig(False, stack_depth(arrays), *kinds, outside=True)
+        config = TraceConfig(False, stack_depth(arrays), *kinds, True, arrays.bvh)
         # Padded to a power of two with the last id again (testing it twice changes nothing),
         # so that such scenes share compiles.
         ids = np.resize(ids, bucket_size(rare, 1))
         ids[rare:] = ids[rare - 1]
         return _frozen_accel(accel, arrays, tables, config, ids)
     arrays = builder(scene, **params)
-    return _frozen_accel(accel, arrays, tables, TraceConfig(False, stack_depth(arrays), *kinds))
+    config = TraceConfig(False, stack_depth(arrays), *kinds, False, arrays.bvh)
+    return _frozen_accel(accel, arrays, tables, config)
 
 
 def _frozen_accel(accel, arrays: TreeArrays, tables, config: TraceConfig, outside=()):
@@ -268,7 +276,7 @@ def _frozen_accel(accel, arrays: TreeArrays, tables, config: TraceConfig, outsid
     leaf_rows = _keeps_leaf_rows((config.triangles, config.spheres))
     _check_device_memory(arrays, prims, narrow, leaf_rows)
     start = time.perf_counter()
-    tree = freeze(arrays, SMALL_SCENE, outside, narrow, leaf_rows)
+    tree = (freeze_bvh if arrays.bvh else freeze)(arrays, SMALL_SCENE, outside, narrow, leaf_rows)
     kind = arrays.stats.kind if accel is None else accel
     return Accel(kind, prims, tree, arrays, _frozen_in(arrays.stats, start), config)
 
@@ -379,7 +387,7 @@ def cast(
         rays, prior = outside_pass(tree, rows, rays, config)
     if width != shape[1]:
         rays = Rays(*(c.reshape(-1, width) for c in rays))
-    if width == 1:
+    if width == 1 and not config.bvh:
         # One by one, rays start in their origin's leaf (given, or found here).
         o = (rays.ox, rays.oy, rays.oz)
         start = locate(tree, *o) if start is None else start.reshape(-1, 1)
@@ -393,7 +401,8 @@ def cast(
         triangles=config.triangles,
         spheres=config.spheres,
         counters=counters,
-        start=start if width == 1 else None,
+        start=start if width == 1 and not config.bvh else None,
+        bvh=config.bvh,
     )
     t, prim = r.t.reshape(shape), r.prim.reshape(shape)
     stats = Counters(*(c.reshape(shape) for c in r.stats)) if counters else None

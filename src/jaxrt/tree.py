@@ -40,6 +40,7 @@ __all__ = [
     "TreeStats",
     "FrozenTree",
     "freeze",
+    "freeze_bvh",
     "NODE_WORDS",
     "TREELET_LEVELS",
     "pack_nodes",
@@ -100,6 +101,11 @@ class TreeArrays:
     #: Every node's box (N, 6) float32, as the builder cut it; None: :func:`node_boxes` walks
     #: the splits down from the root box to find them.
     boxes: Float[np.ndarray, "N 6"] | None = None
+    #: A bounding volume hierarchy, not a split tree: every node's box is its primitives'
+    #: bounds (``boxes``, required), children's boxes may overlap, ``axis`` is the axis an
+    #: interior node was divided on, ``split`` is unused and each primitive is in one leaf
+    #: (:func:`freeze_bvh`).
+    bvh: bool = False
 
     @property
     def num_nodes(self) -> int:
@@ -264,6 +270,78 @@ def freeze(
             np.zeros((0, 0), np.float32) if prim_rows is None else np.asarray(prim_rows, np.float32)
         ),
         leaf_rows=np.zeros((0, 0), np.float32) if rows is None else rows.result(),
+    )
+    return jax.device_put(host)
+
+
+#: A BVH child's count word in its parent's packed row (:func:`freeze_bvh`) where the child
+#: is an empty leaf: never entered.
+BVH_EMPTY = -1
+
+
+def freeze_bvh(
+    tree: TreeArrays, minimum: int = 1024, outside=(), prim_rows=None, leaf_rows: bool = False
+) -> FrozenTree:
+    """:func:`freeze` for a bounding volume hierarchy (``tree.bvh``). Its ``nodes`` rows hold,
+    for an interior node, what a ray needs to choose among its two children with one gather:
+    words 0-5 the left child's box (float32 bits), 6-11 the right child's, 12 and 13 each
+    child's node id (an interior child) or first entry in ``leaf_prims`` (a leaf), 14 and 15
+    each child's count: 0 for an interior child, the number of primitives for a leaf,
+    :data:`BVH_EMPTY` for an empty leaf. A leaf's row is never read. A hierarchy whose root
+    is a leaf is frozen as a root over that leaf and an empty one, so that every walk starts
+    at row 0. Boxes are grown by the same slack as a split tree's; ``box`` holds each node's
+    (``box[0]``: the root's, where rays are clipped)."""
+    if not tree.bvh or tree.boxes is None:
+        raise ValueError("freeze_bvh needs a bounding volume hierarchy with its boxes")
+    axis, child, count = (np.asarray(a) for a in (tree.axis, tree.child, tree.count))
+    boxes = np.asarray(tree.boxes, np.float64)
+    if axis[0] == LEAF:  # a root over the only leaf and an empty one
+        axis = np.array([0, LEAF, LEAF], np.int32)
+        child = np.array([1, child[0], 0], np.int32)
+        count = np.array([0, count[0], 0], np.int32)
+        boxes = np.stack([boxes[0], boxes[0], boxes[0]])
+    n, r = axis.shape[0], tree.leaf_prims.shape[0]
+    nb, rb = bucket_size(n, minimum), bucket_size(r, minimum)
+    leaf = axis == LEAF
+    extent = float(np.max(boxes[0, 3:] - boxes[0, :3])) if n else 1.0
+    largest = float(np.abs(boxes).max(initial=0.0))
+    slack = 1e-6 * max(extent, 1e-30) + 1e-6 * largest
+    grown = boxes + np.array([-slack] * 3 + [slack] * 3)
+    box = host_full((nb, 6), 0.0, np.float32)
+    box[:n] = grown
+    # Each child's words as its parent's row has them.
+    ref = np.where(leaf, child, np.arange(n)).astype(np.int32)
+    word = np.where(leaf, np.where(count > 0, count, BVH_EMPTY), 0).astype(np.int32)
+    inner = np.flatnonzero(~leaf)
+    left = np.asarray(child, np.int64)[inner]
+    rows = host_full((nb, NODE_WORDS), 0, np.int32)
+    bits = box.view(np.int32)
+    rows[inner, 0:6] = bits[left]
+    rows[inner, 6:12] = bits[left + 1]
+    rows[inner, 12], rows[inner, 13] = ref[left], ref[left + 1]
+    rows[inner, 14], rows[inner, 15] = word[left], word[left + 1]
+
+    def pad(a, size, value, dtype):
+        out = host_full(size, value, dtype)
+        out[: a.shape[0]] = a
+        return out
+
+    rows_in_order = _leaf_rows(tree.leaf_prims, rb, prim_rows) if leaf_rows else None
+    host = FrozenTree(
+        axis=pad(axis, nb, LEAF, np.int32),
+        split=host_full(nb, 0.0, np.float32),
+        child=pad(child, nb, 0, np.int32),
+        count=pad(count, nb, 0, np.int32),
+        leaf_prims=pad(tree.leaf_prims, rb, 0, np.int32),
+        lo=np.asarray(box[0, :3]),
+        hi=np.asarray(box[0, 3:]),
+        box=box,
+        nodes=rows,
+        outside=np.asarray(outside, np.int32).reshape(-1),
+        prim_rows=(
+            np.zeros((0, 0), np.float32) if prim_rows is None else np.asarray(prim_rows, np.float32)
+        ),
+        leaf_rows=np.zeros((0, 0), np.float32) if rows_in_order is None else rows_in_order,
     )
     return jax.device_put(host)
 

@@ -22,6 +22,13 @@ plus ``leaf_prims`` (the leaves' primitive ids, triangles first then spheres, as
 primitive). Every primitive must be listed in every leaf whose cell it touches: a ray only
 tests the primitives of the leaves it visits (:func:`jaxrt.testing.check_accel` checks this
 against brute force).
+
+A bounding volume hierarchy (:func:`bvh_tree`, ``TreeArrays.bvh``) has the same ``axis``
+(an interior node's 0-2: the axis it was divided on, which the traversal does not read),
+``child`` and ``count`` arrays, no planes (``split`` is zeros), and every node's box
+(``boxes``, (N, 6) float32: lo x, y, z, hi x, y, z). Its rules: each leaf's box holds its
+primitives, each interior node's box holds its children's, and every primitive is in some
+leaf (a primitive may be in several; children's boxes may overlap).
 """
 
 from __future__ import annotations
@@ -34,7 +41,7 @@ from ..errors import SceneError
 from ..tree import LEAF, TreeArrays, TreeStats, _interior_levels, node_boxes
 from ._level import SahCost, surface_area
 
-__all__ = ["split_tree", "check_split_tree"]
+__all__ = ["split_tree", "check_split_tree", "bvh_tree", "check_bvh"]
 
 
 def split_tree(
@@ -189,3 +196,140 @@ def _check_structure(arrays: TreeArrays, primitives: int) -> int:
     if reached != n:
         raise SceneError("tree arrays: some nodes are not reached from the root")
     return depth
+
+
+def bvh_tree(
+    axis,
+    child,
+    count,
+    leaf_prims,
+    boxes,
+    *,
+    kind: str,
+    primitives: int,
+    params: dict | None = None,
+    build_seconds: float = 0.0,
+    traversal_cost: float = 15.0,
+    intersection_cost: float = 20.0,
+) -> TreeArrays:
+    """A bounding volume hierarchy from its arrays, with its figures counted.
+
+    Arguments:
+        axis: (N,) per node: 0-2 for an interior node (the axis it was divided on, kept for
+            the statistics), ``LEAF`` for a leaf.
+        child, count: (N,) as for a split tree: an interior node's left child (its right
+            one is ``child + 1``), a leaf's first entry in ``leaf_prims`` and its count.
+        leaf_prims: (R,) primitive ids of the leaves.
+        boxes: (N, 6) every node's box (lo x, y, z, hi x, y, z); ``boxes[0]`` is the root's.
+        kind, primitives, params, build_seconds, traversal_cost, intersection_cost: as for
+            :func:`split_tree`; the SAH cost is ``(C_T sum_interior SA + C_I sum_leaves N SA)
+            / SA(root)`` over the nodes' boxes.
+
+    Returns:
+        The :class:`~jaxrt.tree.TreeArrays` (``bvh=True``), its structure checked (the boxes
+        against the primitives: :func:`check_bvh` with the scene's bounds).
+
+    Raises:
+        SceneError: arrays that do not make a hierarchy.
+
+    Example:
+        >>> from jaxrt.tree import LEAF
+        >>> two = bvh_tree([0, LEAF, LEAF], [1, 0, 1], [0, 1, 1], [0, 1],
+        ...                [[0, 0, 0, 3, 1, 1], [0, 0, 0, 1, 1, 1], [2, 0, 0, 3, 1, 1]],
+        ...                kind="two leaves", primitives=2)
+        >>> two.stats.leaves, two.stats.depth
+        (2, 1)
+    """
+    axis = np.asarray(axis, np.int32)
+    boxes = np.asarray(boxes, np.float32).reshape(-1, 6)
+    if boxes.shape[0] != axis.shape[0] or axis.ndim != 1 or axis.size < 1:
+        raise SceneError("bvh arrays: boxes must be one (6,) row per node (N >= 1)")
+    arrays = TreeArrays(
+        axis=axis,
+        split=np.zeros(axis.shape[0], np.float32),
+        child=np.asarray(child, np.int32),
+        count=np.asarray(count, np.int32),
+        leaf_prims=np.asarray(leaf_prims, np.int32),
+        lo=boxes[0, :3].copy(),
+        hi=boxes[0, 3:].copy(),
+        stats=TreeStats(kind, 0, 0, 0, 0, 0, primitives, 0.0),
+        boxes=boxes,
+        bvh=True,
+    )
+    depth = _check_structure(arrays, primitives)
+    leaf = arrays.axis == LEAF
+    b = boxes.astype(np.float64)
+    area = surface_area(b[:, :3].T, b[:, 3:].T)
+    cost = SahCost(traversal_cost, intersection_cost)
+    sah = cost.tree(area[~leaf].sum(), (arrays.count * area)[leaf].sum(), area[0])
+    stats = TreeStats(
+        kind=str(kind),
+        nodes=int(axis.size),
+        leaves=int(leaf.sum()),
+        empty_leaves=int((leaf & (arrays.count == 0)).sum()),
+        depth=depth,
+        references=int(arrays.leaf_prims.size),
+        primitives=int(primitives),
+        sah_cost=float(sah),
+        build_seconds=float(build_seconds),
+        params=dict(
+            params or {}, traversal_cost=traversal_cost, intersection_cost=intersection_cost
+        ),
+    )
+    return dataclasses.replace(arrays, stats=stats)
+
+
+def check_bvh(arrays, primitives: int, bounds=None) -> None:
+    """Refuse (:class:`~jaxrt.SceneError`, saying what is wrong) what a builder returned where
+    it is not a bounding volume hierarchy over ``primitives`` primitives: what
+    :func:`check_split_tree` refuses, boxes that are not one finite box per node, a child's
+    box outside its parent's, a primitive in no leaf, and, given the primitives' ``bounds``
+    ((lo, hi), each (3, N), as :meth:`jaxrt.Scene.primitive_bounds` gives them), a leaf's box
+    that does not hold its primitives."""
+    if not isinstance(arrays, TreeArrays) or not arrays.bvh:
+        raise SceneError("a BVH builder must return a jaxrt.tree.TreeArrays with bvh=True "
+                         "(see jaxrt.builders.bvh_tree)")  # fmt: skip
+    boxes = None if arrays.boxes is None else np.asarray(arrays.boxes, np.float64)
+    if boxes is None or boxes.shape != (np.size(arrays.axis), 6):
+        raise SceneError("bvh arrays: boxes must be one (6,) row per node")
+    check_split_tree(arrays, primitives)
+    leaf = np.asarray(arrays.axis) == LEAF
+    count = np.asarray(arrays.count)
+    real = ~leaf | (count > 0)
+    if not np.isfinite(boxes[real]).all() or (boxes[real, :3] > boxes[real, 3:]).any():
+        raise SceneError("bvh arrays: every node's box must be finite with lo <= hi")
+    # A little slack: boxes are float32 and may round inwards by an ulp or so.
+    extent = float(np.max(boxes[0, 3:] - boxes[0, :3], initial=0.0))
+    slack = 1e-6 * max(extent, 1e-30) + 1e-6 * float(np.abs(boxes[real]).max(initial=0.0))
+    inner = np.flatnonzero(~leaf)
+    for side in (0, 1):
+        kid = np.asarray(arrays.child, np.int64)[inner] + side
+        ok = ~real[kid] | (
+            (boxes[kid, :3] >= boxes[inner, :3] - slack).all(axis=1)
+            & (boxes[kid, 3:] <= boxes[inner, 3:] + slack).all(axis=1)
+        )
+        if not ok.all():
+            bad = int(kid[np.argmin(ok)])
+            raise SceneError(f"bvh arrays: node {bad}'s box is not inside its parent's")
+    listed = np.zeros(primitives, bool)
+    listed[np.asarray(arrays.leaf_prims, np.int64)] = True
+    if not listed.all():
+        raise SceneError(f"bvh arrays: primitive {int(np.argmin(listed))} is in no leaf")
+    if bounds is not None:
+        lo, hi = (np.asarray(a, np.float64) for a in bounds)
+        leaves = np.flatnonzero(leaf)
+        sizes = count[leaves].astype(np.int64)
+        owner = np.repeat(leaves, sizes)
+        # Each leaf's entries of leaf_prims, leaf after leaf.
+        before = np.repeat(np.cumsum(sizes) - sizes, sizes)
+        first = np.repeat(np.asarray(arrays.child, np.int64)[leaves], sizes)
+        at = first + np.arange(owner.size) - before
+        ids = np.asarray(arrays.leaf_prims, np.int64)[at]
+        ok = (lo[:, ids].T >= boxes[owner, :3] - slack).all(axis=1) & (
+            hi[:, ids].T <= boxes[owner, 3:] + slack
+        ).all(axis=1)
+        if not ok.all():
+            j = int(np.argmin(ok))
+            raise SceneError(
+                f"bvh arrays: leaf {int(owner[j])}'s box does not hold primitive {int(ids[j])}"
+            )

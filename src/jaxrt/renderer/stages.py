@@ -179,7 +179,7 @@ def _level_stage(q: _Queue, shaded, widths, zeros: Zeros, lanes=None) -> Stage:
     hit, shade, refract, point, bounce, reflected_rays = shaded
     reflected_widths, shadow_widths = widths
     locate = None
-    if 1 in (*reflected_widths, *shadow_widths) and s.frame.tree is not None:
+    if 1 in (*reflected_widths, *shadow_widths) and s.frame.tree is not None and not s.config.bvh:
         locate, _ = program_for(locate_program(n), s.frame.tree, point.origin)
     reflected = {}
     for w in reflected_widths:

@@ -10,6 +10,7 @@ import functools
 import jax
 
 from ..tree import FrozenTree
+from ._bvh import _trace_bvh
 from ._common import Rays, TraceResult
 from ._packets import _trace_packets
 from ._single import _trace_single
@@ -17,7 +18,16 @@ from ._single import _trace_single
 
 @functools.partial(
     jax.jit,
-    static_argnames=("any_hit", "slots", "stack", "refill", "triangles", "spheres", "counters"),
+    static_argnames=(
+        "any_hit",
+        "slots",
+        "stack",
+        "refill",
+        "triangles",
+        "spheres",
+        "counters",
+        "bvh",
+    ),
 )
 def trace(
     tree: FrozenTree,
@@ -32,6 +42,7 @@ def trace(
     spheres: bool = True,
     counters: bool = True,
     start=None,
+    bvh: bool = False,
 ) -> TraceResult:
     """Trace packets of rays through a frozen tree.
 
@@ -52,6 +63,8 @@ def trace(
             result's ``stats`` is None, and ``steps`` and ``idle`` are zeros).
         start: rays one by one (W = 1): None, or each ray's first leaf, (P, 1) int32, as
             :func:`locate` gives it for the rays' origins (-1: start at the root).
+        bvh: the tree is a bounding volume hierarchy (:func:`jaxrt.tree.freeze_bvh`): its
+            loop (:mod:`._bvh`) serves every packet width; ``start`` is ignored.
 
     Returns:
         A :class:`TraceResult`: ``t`` (+inf on a miss) and ``prim`` (-1 on a miss) per ray,
@@ -69,6 +82,7 @@ def trace(
         spheres=spheres,
         counters=counters,
         start=start,
+        bvh=bvh,
     )
 
 
@@ -85,10 +99,24 @@ def trace_rays(
     spheres: bool = True,
     counters: bool = True,
     start=None,
+    bvh: bool = False,
 ) -> TraceResult:
     """:func:`trace` inside a jitted function, with ``any_hit`` either a Python bool (the loop
     is specialised for it) or a boolean scalar array (one compiled loop serves closest-hit
     and shadow rays, chosen at run time)."""
+    if bvh:
+        return _trace_bvh(
+            tree,
+            rows,
+            rays,
+            any_hit,
+            slots=slots,
+            stack=stack,
+            refill=refill,
+            triangles=triangles,
+            spheres=spheres,
+            counters=counters,
+        )
     if rays.dx.shape[1] == 1:
         return _trace_single(
             tree,
