@@ -125,15 +125,16 @@ def test_two_processes_render_the_picture_and_statistics_of_one_bit_for_bit(tmp_
 
 @job
 def test_render_processes_2_writes_the_image_one_process_renders(tmp_path):
+    """Through the BVH, whose loop the job's processes run as one process would."""
     out = tmp_path / "job.exr"
     w, h = SIZE
-    cmd = ["-m", "jaxrt", "render", SCENE[0], "--size-factor", str(SCENE[1])]
+    cmd = ["-m", "jaxrt", "render", SCENE[0], "--size-factor", str(SCENE[1]), "--accel", "bvh"]
     cmd += ["--size", f"{w}x{h}", "-o", str(out), "--processes", "2", "--no-progress"]
     p = _start(cmd)
     stdout, err = p.communicate(timeout=300)
     assert p.returncode == 0, err
     assert "2 processes" in stdout and "[Gloo]" not in stdout
-    np.testing.assert_array_equal(jaxrt.read_image(out), _reference().image)
+    np.testing.assert_array_equal(jaxrt.read_image(out), _reference(accel="bvh").image)
 
 
 @job

@@ -448,7 +448,7 @@ def test_refraction_statistics_per_level_and_their_shadow_rays():
     assert "refraction2.tests" in st.channels() and "shadow.refraction2.rays" in st.channels()
 
 
-@pytest.mark.parametrize("accel", ["kd", "bsp", "none"])
+@pytest.mark.parametrize("accel", ["kd", "bsp", "bvh", "none"])
 def test_glass_pictures_agree_over_trees_compaction_and_packet_widths(accel):
     """The same picture and statistics whether a branch of refracted rays moves to the
     compact chunk or not, with reflected and refracted rays in packets or one by one, and
@@ -495,7 +495,7 @@ def test_transmissive_shadows_let_t_of_the_light_through_each_surface(packets):
     np.testing.assert_array_equal(seen[5], seen[2])
 
 
-@pytest.mark.parametrize("accel", ["bsp", "none"])
+@pytest.mark.parametrize("accel", ["bsp", "bvh", "none"])
 def test_transmissive_shadows_agree_over_trees(accel):
     scene = _glass_ball()
     want = _render(scene, transmissive_shadows=3, accel="kd").image

@@ -45,7 +45,7 @@ def lambert_scene():
     )
 
 
-@pytest.mark.parametrize("accel", ["none", "kd", "bsp"])
+@pytest.mark.parametrize("accel", ["none", "kd", "bsp", "bvh"])
 def test_lit_sphere_pixels_equal_lambert(lambert_scene, accel):
     scene = lambert_scene
     img = jaxrt.render(scene, accel=accel).image
@@ -107,7 +107,7 @@ def test_shadowed_pixel_has_no_diffuse_from_the_blocked_light(shadow_scene):
     l2 /= np.linalg.norm(l2)
     only_second = 0.2 * l2[2]  # light 0, straight above, is blocked by the sphere
     both = 0.7 * 1.0 + only_second
-    for accel in ("none", "kd", "bsp"):
+    for accel in ("none", "kd", "bsp", "bvh"):
         img = jaxrt.render(scene, accel=accel).image
         np.testing.assert_allclose(img[c, c], [only_second] * 3, rtol=2e-4)
     unshadowed = jaxrt.render(scene, accel="kd", shadows=False).image
@@ -123,7 +123,7 @@ def test_an_occluder_next_to_the_light_shadows_the_point(packets):
     c = SIZE // 2
     l2 = scene.light_position[:, 1] / np.linalg.norm(scene.light_position[:, 1])
     only_second = 0.2 * l2[2]
-    for accel in ("none", "kd", "bsp"):
+    for accel in ("none", "kd", "bsp", "bvh"):
         img = jaxrt.render(scene, accel=accel, shadow_packets=packets).image
         np.testing.assert_allclose(img[c, c], [only_second] * 3, rtol=2e-4)
 

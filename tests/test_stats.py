@@ -97,12 +97,13 @@ def test_stats_command_writes_heatmaps_profiles_and_json(tmp_path, capsys):
     args = ["stats", "balls", "--size-factor", "1", "--size", "16", "--depth", "1"]
     assert main([*args, "-o", str(out), "--no-progress"]) == 0
     text = capsys.readouterr().out
-    assert "BSP:" in text and "KD:" in text and "Tree profile by depth" in text
+    assert "BSP:" in text and "KD:" in text and "BVH:" in text and "Tree profile by depth" in text
     names = {p.name for p in out.iterdir()}
-    assert {"bsp.png", "kd.png", "depth_profile.png", "stats.json"} <= names
+    assert {"bsp.png", "kd.png", "bvh.png", "depth_profile.png", "stats.json"} <= names
     assert {"kd.primary.tests.png", "bsp.shadow.leaves.png", "compare.primary.tests.png"} <= names
+    assert "bvh.primary.interior.png" in names
     report = json.loads((out / "stats.json").read_text())
-    for accel in ("bsp", "kd"):
+    for accel in ("bsp", "kd", "bvh"):
         r = report[accel]
         assert r["tree"]["kind"] == accel and r["rays"]["primary"]["rays"] == 16 * 16
         assert set(r["per_ray"]["primary"]) == {"nodes", *jaxrt.COUNTERS}
@@ -111,6 +112,11 @@ def test_stats_command_writes_heatmaps_profiles_and_json(tmp_path, capsys):
     assert main([*args, "--accel", "kd", "--json", "--no-progress"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["kd"]["rays"] == report["kd"]["rays"]
+    # Trees named one by one, "both" among them: each once, in the order given.
+    assert main([*args, "--accel", "bvh", "both", "--json", "--no-progress"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert [k for k in printed if k in ("bsp", "kd", "bvh")] == ["bvh", "bsp", "kd"]
+    assert printed["bvh"]["rays"] == report["bvh"]["rays"]
 
 
 def test_render_stats_exr_channels_round_trip(tmp_path):

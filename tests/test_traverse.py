@@ -124,7 +124,8 @@ def make_rays(scene, tree, seed):
 
 
 @pytest.mark.parametrize(
-    ("accel", "width"), [("kd", 1), ("kd", 64), ("bsp", 1), ("bsp", 64), ("none", 1)]
+    ("accel", "width"),
+    [("kd", 1), ("kd", 64), ("bsp", 1), ("bsp", 64), ("bvh", 1), ("bvh", 64), ("none", 1)],
 )
 @SETTINGS
 @given(scene=scenes(), seed=st.integers(0, 2**31))
@@ -149,7 +150,9 @@ def test_closest_hit_matches_float64_oracle(accel, width, scene, seed):
         assert np.all(close), np.flatnonzero(~close)[:5]
 
 
-@pytest.mark.parametrize(("accel", "width"), [("kd", 1), ("kd", 64), ("bsp", 1), ("bsp", 64)])
+@pytest.mark.parametrize(
+    ("accel", "width"), [("kd", 1), ("kd", 64), ("bsp", 1), ("bsp", 64), ("bvh", 1), ("bvh", 64)]
+)
 @SETTINGS
 @given(scene=scenes(), seed=st.integers(0, 2**31), frac=st.floats(0.05, 1.5))
 def test_shadow_answers_match_float64_oracle(accel, width, scene, seed, frac):
@@ -179,10 +182,10 @@ def rare_kind_scenes(draw):
     return jaxrt.Scene.build(triangles=tris, spheres=sph, lights=[[0, 0, 5]])
 
 
-@pytest.mark.parametrize("width", [1, 64])
+@pytest.mark.parametrize(("accel", "width"), [("kd", 1), ("kd", 64), ("bvh", 1)])
 @SETTINGS
 @given(scene=rare_kind_scenes(), seed=st.integers(0, 2**31), frac=st.floats(0.05, 1.5))
-def test_primitives_outside_the_tree_match_float64_oracle(width, scene, seed, frac):
+def test_primitives_outside_the_tree_match_float64_oracle(accel, width, scene, seed, frac):
     """The rarer kind's few primitives left out of the tree (tested by every ray first):
     closest and any hits still match the oracle."""
     from jaxrt import accel as accel_module
@@ -190,7 +193,7 @@ def test_primitives_outside_the_tree_match_float64_oracle(width, scene, seed, fr
     saved = accel_module.OUTSIDE_FROM
     accel_module.OUTSIDE_FROM = 16
     try:
-        tree = jaxrt.build(scene, "kd")
+        tree = jaxrt.build(scene, accel)
     finally:
         accel_module.OUTSIDE_FROM = saved
     rare = min(scene.num_triangles, scene.num_spheres)

@@ -219,7 +219,7 @@ def _checked(builder: Callable) -> Callable:
     def build_checked(scene: Scene, **params) -> TreeArrays:
         arrays = builder(scene, **params)
         if isinstance(arrays, TreeArrays) and arrays.bvh:
-            check_bvh(arrays, scene.num_primitives)
+            check_bvh(arrays, scene.num_primitives, scene.primitive_bounds())
         else:
             check_split_tree(arrays, scene.num_primitives)
         return arrays

@@ -200,14 +200,21 @@ def _add_processes(r: argparse.ArgumentParser) -> None:
 
 
 def _add_stats(sub) -> None:
-    """The ``stats`` subcommand: BSP against KD on one scene."""
+    """The ``stats`` subcommand: BSP, KD and BVH side by side on one scene."""
     st = sub.add_parser(
         "stats",
-        help="render with BSP and/or KD and show why one tree beats the other: per-ray "
+        help="render with BSP, KD and/or BVH and show why one tree beats another: per-ray "
         "statistics, tree figures, a per-depth profile, heatmaps",
     )
     st.add_argument("scene", help="an .nff or mesh file, or a built-in scene name")
-    st.add_argument("--accel", choices=("bsp", "kd", "both"), default="both")
+    st.add_argument(
+        "--accel",
+        nargs="+",
+        choices=("bsp", "kd", "bvh", "both", "all"),
+        default=["all"],
+        help="the trees to compare, in order: any of bsp, kd, bvh; both = bsp kd; "
+        "all = bsp kd bvh (the default)",
+    )
     st.add_argument("--size", type=_size, help="image size W or WxH (default 256)")
     st.add_argument("--size-factor", type=int, help="SPD size factor for balls and tree")
     st.add_argument("--depth", type=int, default=3, help="bounce levels (default 3)")
@@ -361,7 +368,8 @@ def _stats(args) -> int:
     folder = Path(args.output) if args.output else None
     if folder is not None and folder.exists() and not folder.is_dir():
         raise SceneError(f"-o must name a folder, got the file {str(folder)!r}")
-    accels = ("bsp", "kd") if args.accel == "both" else (args.accel,)
+    named = {"both": ("bsp", "kd"), "all": ("bsp", "kd", "bvh")}
+    accels = tuple(dict.fromkeys(a for name in args.accel for a in named.get(name, (name,))))
     scene, _ = _load_scene(args.scene, args.size_factor)
     width, height = args.size if args.size is not None else (256, None)
     height = width if height is None else height

@@ -1,4 +1,5 @@
-"""A tree profiled by depth: what each level of a BSP or KD tree holds and what it costs.
+"""A tree profiled by depth: what each level of a BSP tree, KD tree or BVH holds and what it
+costs.
 
 Per depth level (the root is depth 0): the nodes, interior nodes, leaves and empty leaves; the
 primitive references per leaf (mean over all leaves, mean over non-empty leaves, max); and the
@@ -106,7 +107,7 @@ def _walk(tree: TreeArrays, boxes: bool = True):
     """Yield the tree's levels from the root down, one vectorised step each: a level's interior
     nodes hand on their two children (left ``child``, right ``child + 1``) and, with
     ``boxes``, the children's boxes (the parent's box cut at the split plane, as in
-    :func:`~jaxrt.tree.node_boxes`).
+    :func:`~jaxrt.tree.node_boxes`; a bounding volume hierarchy's own ``boxes``).
 
     Raises SceneError (a ValueError) when the arrays are not a tree: a child index outside the
     arrays, or a node reached twice (a cycle or a shared child; checked when the walk ends, or
@@ -133,7 +134,11 @@ def _walk(tree: TreeArrays, boxes: bool = True):
         left = child[ids[inner]]
         if left.size and (left.min() < 0 or left.max() + 1 >= n):
             raise SceneError(f"not a tree: a child index at depth {depth} is outside 0..{n - 1}")
-        if boxes:
+        if boxes and tree.bvh:  # a hierarchy's boxes are its own, not cut by planes
+            nxt = np.concatenate([left, left + 1])
+            own = np.asarray(tree.boxes, np.float64)[nxt]
+            lo, hi = own[:, :3].T, own[:, 3:].T
+        elif boxes:
             ax = axis[ids[inner]].astype(np.int64)
             s = split[ids[inner]]
             cols = np.arange(left.size)

@@ -51,6 +51,10 @@ from ._common import (
 #: rows in leaf order (as :data:`jaxrt.traverse.LEAF_ROW_TESTS` for the split trees).
 BVH_LEAF_TESTS = 2
 
+#: Interior nodes a slot visits per iteration at most: after a visit whose nearer child is an
+#: interior node, the slot visits that child in the same iteration (one more row gathered).
+BVH_VISITS = 2
+
 #: Words of a stack entry: the child's id or first entry, its count word, the entry t's bits.
 _ENTRY = 3
 
@@ -203,7 +207,7 @@ def _test_leaf(k: _Walk, s: _Slots, active, v: _View):
             prow = k.rows[pid]
         cols = row_columns(prow, triangles=tri, spheres=sph, keep=True)
         th, _, _ = hit_row(cols, *v.o, *v.d, s.ray.tmin, best, triangles=tri, spheres=sph)
-        th = k.once(th)
+        th = k.once(jnp.broadcast_to(jnp.asarray(th, jnp.float32), best.shape))  # (no kind: inf)
         now = (in_leaf & (cur + j < end))[:, None] & v.live
         better = _bit(k.bits(now & (th < best)), 0)
         best = jnp.where(better, th, best)
@@ -245,13 +249,17 @@ def _step(k: _Walk, loop: _Loop) -> _Loop:
     active = ~s.done
     v = _view(k, s, active)
     moved, visited, entered = _visit(k, s, active, v)
+    visits = visited.astype(jnp.int32)
+    for _ in range(BVH_VISITS - 1):  # on down while the child gone to is interior
+        moved, again, enters = _visit(k, moved, active, v)
+        visits, entered = visits + again.astype(jnp.int32), entered | enters
     moved, tested = _test_leaf(k, moved, active, v)
     moved, finished, popped_leaf = _pop(k, moved, active, v)
     i = lambda x: x.astype(jnp.int32)  # noqa: E731
     c = s.stats
     if k.counters:
         c = Counters(
-            interior=c.interior + i(visited[:, None] & v.live),
+            interior=c.interior + jnp.where(v.live, visits[:, None], 0),
             leaves=c.leaves + i((entered | popped_leaf)[:, None] & v.live),
             tests=c.tests + tested,
             iterations=c.iterations + i(v.live),
@@ -291,7 +299,7 @@ def _load(k: _Walk, loop: _Loop) -> _Loop:
     ray = ray._replace(tmin=jnp.where(g | ~free[:, None], ray.tmin, jnp.inf))
     inv, lo0, hi0 = _enter_root(ray, k.root_box)
     # A ray that misses the root box carries no ray (its best stays tmax: a miss).
-    ray = ray._replace(tmin=jnp.where(g & (lo0 > hi0), jnp.inf, ray.tmin))
+    ray = ray._replace(tmin=jnp.where(g & ~(lo0 <= hi0), jnp.inf, ray.tmin))  # (NaN: a miss)
     zero = jnp.zeros(s.best.shape, jnp.int32)
     slots_ = _Slots(
         pkt=pkt,
@@ -352,8 +360,10 @@ def _trace_bvh(
     """:func:`~jaxrt.traverse.trace_rays` through a bounding volume hierarchy (see the
     module), for packets of any width."""
     S, P = slots, rays.dx.shape[0]
-    # The queue lists only packets with at least one ray: empty packets cost nothing.
-    queue, queued = _queue(jnp.any(rays.tmin < rays.tmax, axis=1))
+    # The queue lists only packets with a ray that enters the root box: the others cost
+    # nothing.
+    _, lo0, hi0 = _enter_root(rays, tree.box[0])
+    queue, queued = _queue(jnp.any((rays.tmin < rays.tmax) & (lo0 <= hi0), axis=1))
     once, bits = _once(queued)
     k = _Walk(
         tree, rows, rays, any_hit, triangles, spheres, counters, stack, jnp.arange(S), queue,
