@@ -1,5 +1,5 @@
 """Builders as plug-ins: the protocol's checks, jaxrt.testing.check_accel against brute force on
-every built-in builder and on docs/builders.md's example, and a broken builder caught."""
+every built-in builder and on docs/builders.md's examples, and a broken builder caught."""
 
 from __future__ import annotations
 
@@ -19,17 +19,21 @@ from jaxrt.tree import LEAF
 DOC = pathlib.Path(__file__).resolve().parents[1] / "docs" / "builders.md"
 
 
-def _doc_example() -> dict:
-    """The namespace after running the example of docs/builders.md."""
-    code = re.search(r"```python\nimport numpy.*?```", DOC.read_text(), re.S).group(0)
-    namespace: dict = {}
-    exec(compile(code.strip("`").removeprefix("python\n"), str(DOC), "exec"), namespace)
-    return namespace
+def _doc_examples() -> list[dict]:
+    """The namespaces after running each example of docs/builders.md (the blocks that start
+    with ``import numpy``), in the page's order."""
+    blocks = re.findall(r"```python\nimport numpy.*?```", DOC.read_text(), re.S)
+    spaces = []
+    for code in blocks:
+        namespace: dict = {}
+        exec(compile(code.strip("`").removeprefix("python\n"), str(DOC), "exec"), namespace)
+        spaces.append(namespace)
+    return spaces
 
 
 @pytest.fixture(scope="module")
-def example():
-    return _doc_example()
+def examples():
+    return _doc_examples()
 
 
 def _scene():
@@ -46,16 +50,25 @@ def test_check_accel_passes_every_built_in_builder(accel):
         assert report.rays == 2048 and report.hits > 200 and report.occluders > 200
 
 
-def test_the_documented_median_builder_renders_and_checks(example):
-    tree, scene = example["tree"], example["scene"]
-    assert tree.kind == "median" and tree.stats.nodes > 50
-    assert tree.stats.params["leaf_size"] == 4
-    assert example["image"].shape == (64, 64, 3) and example["image"].max() > 0
-    # The same picture as the KD tree's, up to float32 ties.
+def test_the_documented_median_builders_render_and_check(examples):
+    """The page's two examples: a median-split BVH and a median-split kd-tree, each checked
+    against brute force by its own code, rendering the KD tree's picture."""
+    bvh_space, kd_space = examples
+    bvh, tree, scene = bvh_space["bvh"], kd_space["tree"], kd_space["scene"]
+    assert bvh.kind == "median bvh" and bvh.config.bvh and bvh.stats.leaves > 10
+    assert bvh.stats.references == bvh.stats.primitives  # each primitive in one leaf
+    assert tree.kind == "median" and tree.stats.nodes > 50 and not tree.config.bvh
+    assert tree.stats.params["leaf_size"] == 4 and bvh.stats.params["leaf_size"] == 4
     kd = jaxrt.render(scene, accel="kd", width=64, height=64, progress=False).image
-    np.testing.assert_allclose(example["image"], kd, atol=1e-5)
-    with_stats = jaxrt.render(scene, accel=tree, width=16, height=16, stats=True, progress=False)
-    assert with_stats.stats.primary.counters[2].sum() > 0  # its rays ran primitive tests
+    for space in examples:
+        assert space["image"].shape == (64, 64, 3) and space["image"].max() > 0
+        # The same picture as the KD tree's, up to float32 ties.
+        np.testing.assert_allclose(space["image"], kd, atol=1e-5)
+    for accel in (tree, bvh):
+        with_stats = jaxrt.render(
+            scene, accel=accel, width=16, height=16, stats=True, progress=False
+        )
+        assert with_stats.stats.primary.counters[2].sum() > 0  # its rays ran primitive tests
 
 
 def _dropping(builder, which: int):
