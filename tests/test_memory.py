@@ -30,7 +30,8 @@ def test_machine_memory_is_plausible():
 
 def test_estimates_grow_with_size_and_kind():
     n = 1_000_000
-    assert _memory.build_bytes("kd", n, 0) > _memory.build_bytes("bsp", n, 0)
+    assert _memory.build_bytes("kd", n, 0) > _memory.build_bytes("bvh", n, 0)
+    assert _memory.build_bytes("bvh", n, 0) > _memory.build_bytes("bsp", n, 0)
     assert _memory.build_bytes("bsp", n, 0) > _memory.build_bytes("none", n, 0)
     assert _memory.build_bytes("kd", 2 * n, 0) > _memory.build_bytes("kd", n, 0)
     assert _memory.build_bytes("kd", n, 10**9) == _memory.build_bytes("kd", n, 0) + 10**9
@@ -46,7 +47,8 @@ def test_build_over_memory_is_refused_before_building(monkeypatch):
 
     monkeypatch.setattr(builders, "build_kd", _no_call("build_kd"))
     monkeypatch.setattr(builders, "build_bsp", _no_call("build_bsp"))
-    for kind in ("kd", "bsp", "none"):
+    monkeypatch.setattr(builders, "build_bvh", _no_call("build_bvh"))
+    for kind in ("kd", "bsp", "bvh", "none"):
         with pytest.raises(SceneError) as err:
             jaxrt.build(scene, kind)
         msg = str(err.value)

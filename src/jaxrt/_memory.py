@@ -60,8 +60,10 @@ ROW_BYTES = 224
 #: and the base: balls SF7 peaked at 5.47 GiB with KD (9.0 M nodes, 2.70 references per
 #: primitive) and 3.38 GiB with BSP (2.1 M nodes, 1.75), from which the bare process
 #: (0.04 GiB), the RSS left by the scene's generation (0.31 GiB above it; its arrays hold
-#: 0.18 GiB) and 8 388 608 padded rows are taken. Brute force builds nothing.
-TREE_BYTES = {"kd": 680, "bsp": 260, "bvh": 400, "none": 0}
+#: 0.18 GiB) and 8 388 608 padded rows are taken. Brute force builds nothing. The BVH's
+#: build peaked at 0.89 of the KD build's on balls SF6 (980 against 1,095 bytes per primitive
+#: above the scene, rows included): its figure is KD's scaled so.
+TREE_BYTES = {"kd": 680, "bsp": 260, "bvh": 610, "none": 0}
 
 #: On the device, per padded node of a frozen tree (axis, split, child, count, a float32 box
 #: and the packed node row of 16 words), per padded leaf reference, and per padded primitive

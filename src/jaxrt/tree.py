@@ -282,44 +282,54 @@ BVH_EMPTY = -1
 def freeze_bvh(
     tree: TreeArrays, minimum: int = 1024, outside=(), prim_rows=None, leaf_rows: bool = False
 ) -> FrozenTree:
-    """:func:`freeze` for a bounding volume hierarchy (``tree.bvh``). Its ``nodes`` rows hold,
-    for an interior node, what a ray needs to choose among its two children with one gather:
-    words 0-5 the left child's box (float32 bits), 6-11 the right child's, 12 and 13 each
-    child's node id (an interior child) or first entry in ``leaf_prims`` (a leaf), 14 and 15
-    each child's count: 0 for an interior child, the number of primitives for a leaf,
-    :data:`BVH_EMPTY` for an empty leaf. A leaf's row is never read. A hierarchy whose root
-    is a leaf is frozen as a root over that leaf and an empty one, so that every walk starts
-    at row 0. Boxes are grown by the same slack as a split tree's; ``box`` holds each node's
-    (``box[0]``: the root's, where rays are clipped)."""
+    """:func:`freeze` for a bounding volume hierarchy (``tree.bvh``). ``nodes`` has one row
+    per interior node (row 0 the root, then the others in node order), holding what a ray
+    needs to choose among its two children with one gather: words 0-5 the left child's box
+    (float32 bits), 6-11 the right child's, 12 and 13 each child's row (an interior child) or
+    first entry in ``leaf_prims`` (a leaf), 14 and 15 each child's count: 0 for an interior
+    child, the number of primitives for a leaf, :data:`BVH_EMPTY` for an empty leaf. Leaves
+    have no row (half of a hierarchy's nodes). A hierarchy whose root is a leaf is frozen as
+    a root over that leaf and an empty one, so that every walk starts at row 0. Boxes are
+    grown by the same slack as a split tree's; ``box`` holds each row's node's box
+    (``box[0]``: the root's, where rays are clipped); ``axis``, ``child`` and ``count`` are
+    the node arrays, padded."""
     if not tree.bvh or tree.boxes is None:
         raise ValueError("freeze_bvh needs a bounding volume hierarchy with its boxes")
     axis, child, count = (np.asarray(a) for a in (tree.axis, tree.child, tree.count))
-    boxes = np.asarray(tree.boxes, np.float64)
+    boxes = np.asarray(tree.boxes, np.float32)
     if axis[0] == LEAF:  # a root over the only leaf and an empty one
         axis = np.array([0, LEAF, LEAF], np.int32)
         child = np.array([1, child[0], 0], np.int32)
         count = np.array([0, count[0], 0], np.int32)
         boxes = np.stack([boxes[0], boxes[0], boxes[0]])
     n, r = axis.shape[0], tree.leaf_prims.shape[0]
-    nb, rb = bucket_size(n, minimum), bucket_size(r, minimum)
     leaf = axis == LEAF
-    extent = float(np.max(boxes[0, 3:] - boxes[0, :3])) if n else 1.0
-    largest = float(np.abs(boxes).max(initial=0.0))
-    slack = 1e-6 * max(extent, 1e-30) + 1e-6 * largest
-    grown = boxes + np.array([-slack] * 3 + [slack] * 3)
-    box = host_full((nb, 6), 0.0, np.float32)
-    box[:n] = grown
-    # Each child's words as its parent's row has them.
-    ref = np.where(leaf, child, np.arange(n)).astype(np.int32)
-    word = np.where(leaf, np.where(count > 0, count, BVH_EMPTY), 0).astype(np.int32)
     inner = np.flatnonzero(~leaf)
-    left = np.asarray(child, np.int64)[inner]
-    rows = host_full((nb, NODE_WORDS), 0, np.int32)
-    bits = box.view(np.int32)
-    rows[inner, 0:6] = bits[left]
-    rows[inner, 6:12] = bits[left + 1]
-    rows[inner, 12], rows[inner, 13] = ref[left], ref[left + 1]
-    rows[inner, 14], rows[inner, 15] = word[left], word[left + 1]
+    m = inner.size
+    nb, mb, rb = (bucket_size(k, minimum) for k in (n, m, r))
+    extent = float(np.max(boxes[0, 3:] - boxes[0, :3])) if n else 1.0
+    largest = float(max(-boxes.min(initial=0.0), boxes.max(initial=0.0)))
+    slack = 1e-6 * max(extent, 1e-30) + 1e-6 * largest
+    grown = np.empty((n, 6), np.float32)
+    # (each bound computed in float64 and rounded once to float32)
+    grow = np.array([-slack] * 3 + [slack] * 3)
+    np.add(boxes, grow, out=grown, dtype=np.float64, casting="same_kind")
+    # Each child's words as its parent's row has them: its box, its row or first entry, its
+    # count word.
+    row_of = np.cumsum(~leaf, dtype=np.int64) - 1  # an interior node's row
+    words = np.empty((n, 8), np.int32)
+    words[:, :6] = grown.view(np.int32)
+    words[:, 6] = np.where(leaf, child, row_of)
+    words[:, 7] = np.where(leaf, np.where(count > 0, count, BVH_EMPTY), 0)
+    pair = np.asarray(child, np.int64)[inner]
+    left, right = words[pair], words[pair + 1]
+    rows = host_empty((mb, NODE_WORDS), np.int32)
+    rows[m:] = 0
+    rows[:m, 0:6], rows[:m, 6:12] = left[:, :6], right[:, :6]
+    rows[:m, 12], rows[:m, 13] = left[:, 6], right[:, 6]
+    rows[:m, 14], rows[:m, 15] = left[:, 7], right[:, 7]
+    box = host_full((mb, 6), 0.0, np.float32)
+    box[:m] = grown[inner]
 
     def pad(a, size, value, dtype):
         out = host_full(size, value, dtype)

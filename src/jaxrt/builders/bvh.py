@@ -17,6 +17,7 @@ interior node was split on (``LEAF`` for leaves), ``split`` is unused (0), ``chi
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -89,7 +90,8 @@ def build_bvh(scene, **kwargs) -> TreeArrays:
     # Boxes in float32, rounded outwards so that each holds its primitive.
     lo = np.nextafter(lo.astype(np.float32), np.float32(-np.inf))
     hi = np.nextafter(hi.astype(np.float32), np.float32(np.inf))
-    tree = _Build(lo, hi, params, cost).run()
+    with ThreadPoolExecutor(2, thread_name_prefix="jaxrt-bvh") as pool:
+        tree = _Build(lo, hi, params, cost, pool).run()
     return _finish(tree, params, cost, scene.num_primitives, time.perf_counter() - t0)
 
 
@@ -99,8 +101,9 @@ class _Build:
     each level partitions into the children's order and rids of those that reached a leaf;
     a leaf's primitives are written to ``order`` at its range, its entries of ``leaf_prims``."""
 
-    def __init__(self, lo, hi, params, cost: SahCost):
+    def __init__(self, lo, hi, params, cost: SahCost, pool):
         n = lo.shape[1]
+        self.pool = pool
         self.bins = params["bins"]
         self.max_leaf = params["max_leaf"]
         self.max_depth = params["max_depth"]
@@ -168,27 +171,36 @@ class _Build:
         width = np.where(may_split, width, 0)
         sampled = size > SAMPLE
         every = size >= EVERY_AXIS_FROM
+        groups = []
         for b in np.unique(width[width > 0]):
             for few, all_axes in ((False, False), (False, True), (True, True)):
                 nodes = np.flatnonzero((width == b) & (sampled == few) & (every == all_axes))
-                if not nodes.size:
-                    continue
-                if few:
-                    local = np.repeat(np.arange(nodes.size), SAMPLE)
-                    step = np.tile(np.arange(SAMPLE), nodes.size)
-                    where = offsets[nodes][local] + step * size[nodes][local] // SAMPLE
-                    weight = (size[nodes] / SAMPLE).astype(np.float32)
-                else:
-                    member = np.zeros(k_nodes, bool)
-                    member[nodes] = True
-                    where = np.flatnonzero(member[seg])
-                    local = np.searchsorted(nodes, seg[where])  # the group's nodes, 0..len - 1
-                    weight = None
-                got = self._best_splits(
-                    int(b), local, where, weight, c_lo[:, nodes], c_hi[:, nodes], box[nodes],
-                    every_axis=all_axes,
-                )  # fmt: skip
-                plan.set(nodes, b, *got)
+                # A large group in two halves, one per worker thread.
+                cut = np.searchsorted(np.cumsum(size[nodes]), size[nodes].sum() / 2)
+                halves = (nodes[:cut], nodes[cut:]) if size[nodes].sum() > 4096 else (nodes,)
+                groups += [(int(b), few, all_axes, h) for h in halves if h.size]
+
+        def best(group):
+            b, few, all_axes, nodes = group
+            if few:
+                local = np.repeat(np.arange(nodes.size), SAMPLE)
+                step = np.tile(np.arange(SAMPLE), nodes.size)
+                where = offsets[nodes][local] + step * size[nodes][local] // SAMPLE
+                weight = (size[nodes] / SAMPLE).astype(np.float32)
+            else:
+                member = np.zeros(k_nodes, bool)
+                member[nodes] = True
+                where = np.flatnonzero(member[seg])
+                local = np.searchsorted(nodes, seg[where])  # the group's nodes, 0..len - 1
+                weight = None
+            return self._best_splits(
+                b, local, where, weight, c_lo[:, nodes], c_hi[:, nodes], box[nodes],
+                every_axis=all_axes,
+            )  # fmt: skip
+
+        # (NumPy leaves the GIL in most of the sweeps: the groups run on two threads.)
+        for (b, _, _, nodes), got in zip(groups, self.pool.map(best, groups), strict=True):
+            plan.set(nodes, b, *got)
         goes_left = plan.goes_left(self.centre, seg)
         cost = plan.cost
         leaf_cost = self.cost.leaf(size)

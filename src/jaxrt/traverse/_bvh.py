@@ -65,7 +65,7 @@ class _Slots(NamedTuple):
     pkt: jax.Array  # (S,) packet index, P when the slot holds none
     ray: Rays  # (S, W) (origins (S, 1) when shared)
     inv: tuple  # (S, W) x 3: reciprocal directions
-    node: jax.Array  # (S,) interior node whose row to visit next, -1 when none
+    node: jax.Array  # (S,) the row (interior node) to visit next, -1 when none
     cur: jax.Array  # (S,) next primitive of the current leaf in leaf_prims
     end: jax.Array  # (S,) end of the current leaf
     sp: jax.Array  # (S,) stack depth
