@@ -33,7 +33,7 @@ EVERY_AXIS_FROM = 16
 
 #: A node of more primitives than this bins an even sample of this many of them (the split
 #: is then costed from the sample; its primitives are all sent to their side).
-SAMPLE = 4096
+SAMPLE = 256
 
 #: Defaults of :func:`build_bvh`.
 #:
@@ -320,10 +320,14 @@ class _Plan:
         self.width[nodes], self.low[nodes], self.scale[nodes] = b, low, scale
 
     def goes_left(self, centre, seg):
-        """Whether each working primitive (``seg``: its node) lies on its node's left side."""
-        c = centre[self.axis[seg], np.arange(seg.size)]
-        bins = _bins(c, self.low[seg], self.scale[seg], self.width[seg])
-        return bins <= self.cut[seg]
+        """Whether each working primitive (``seg``: its node) lies on its node's left side:
+        its bin at most the cut, i.e. its centre below the plane where the next bin starts
+        (the same decision up to a rounding; a node that one side of it would leave empty is
+        halved instead, see :meth:`_Build._level`)."""
+        n = seg.size
+        plane = self.low + (self.cut + 1) / np.where(self.scale > 0, self.scale, np.inf)
+        flat = np.take(centre.reshape(-1), self.axis[seg] * n + np.arange(n))
+        return flat < np.take(plane.astype(np.float32), seg)
 
 
 def _area(lo, hi):
