@@ -79,20 +79,15 @@ def embree_scene(scene):
 
 def primary_rays(scene, width, height):
     """Camera rays in 8x8 tile order: origins (N, 3), unit directions (N, 3), pixel ids (N,)."""
-    from jaxrt.camera import TILE, camera_basis, tile_order
+    from jaxrt.camera import TILE, pixel_rays, tile_order
 
-    eye, fwd, right, down = camera_basis(scene.camera, width, height).astype(np.float64)
     tiles = tile_order(width, height)
     lane = np.arange(TILE * TILE)
     px = (tiles[:, :1] * TILE + lane[None] % TILE).ravel()
     py = (tiles[:, 1:2] * TILE + lane[None] // TILE).ravel()
     ok = (px < width) & (py < height)
     px, py = px[ok], py[ok]
-    fx = px - (width - 1) / 2.0
-    fy = py - (height - 1) / 2.0
-    d = fwd[None] + fx[:, None] * right[None] + fy[:, None] * down[None]
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    o = np.broadcast_to(eye, d.shape)
+    o, d = pixel_rays(scene.camera, width, height, px, py)
     return (
         np.ascontiguousarray(o, np.float32),
         np.ascontiguousarray(d, np.float32),

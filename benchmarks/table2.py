@@ -1,5 +1,5 @@
-"""The paper's Table 2 on this machine: build, compile, render and total times of BSP, KD and
-brute force on ships, tree and balls, with ray counts, traversal statistics, tree statistics and
+"""The paper's Table 2 on this machine: build, compile, render and total times of BSP, KD, BVH
+and brute force on ships, tree and balls, with ray counts, traversal statistics, tree statistics and
 an Embree yardstick.
 
 Usage::
@@ -26,9 +26,9 @@ What is measured (see ``benchmarks/common.py`` for the timing rules):
 
 Outputs: DIR/table2.md, DIR/table2.json, DIR/render_times.png. Default DIR: bench_out.
 
-``--builds-only`` times the builders alone instead (``jaxrt.builders.build_bsp`` and
-``build_kd`` on the whole scene, no freeze, median of ``--repeats``) beside the paper's build
-times, with each tree's statistics: DIR/builds.md and DIR/builds.json.
+``--builds-only`` times the builders alone instead (``jaxrt.builders.build_bsp``,
+``build_kd`` and ``build_bvh`` on the whole scene, no freeze, median of ``--repeats``) beside
+the paper's build times, with each tree's statistics: DIR/builds.md and DIR/builds.json.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ from jaxrt import COUNTERS
 from . import common
 from .common import PAPER_NONE_TEXT, PAPER_TABLE2, fmt_ratio, fmt_s, md_table
 
-ACCELS = ("bsp", "kd")
+ACCELS = ("bsp", "kd", "bvh")
 #: Column headings of the traversal counters (jaxrt.COUNTERS) where the name alone is terse.
 COUNTER_LABELS = {"interior": "interior nodes", "tests": "primitive tests"}
 
@@ -92,7 +92,7 @@ def parse(argv):
         "are then warm when the cache already holds them)",
     )
     ap.add_argument("--max-depth", type=int, default=3)
-    ap.add_argument("--builds-only", action="store_true", help="time the BSP and KD builders alone")
+    ap.add_argument("--builds-only", action="store_true", help="time the builders alone")
     args = ap.parse_args(argv)
     q = args.quick
     args.scenes = args.scenes or (["balls"] if q else ["ships", "tree", "balls"])
@@ -197,64 +197,43 @@ def markdown(data) -> str:
         A = s["accels"]
         p = s.get("paper") or {}
         label = s["scene"] + (f" (SF {s['size_factor']})" if s["size_factor"] else "")
-        ours = [
-            A["bsp"]["build"],
-            A["kd"]["build"],
-            A["bsp"]["execute"],
-            A["kd"]["execute"],
-            A["bsp"]["total"],
-            A["kd"]["total"],
-            A["none"]["execute"],
-        ]
+        ours = [A[acc][what] for what in ("build", "execute", "total") for acc in ACCELS]
+        ours.append(A["none"]["execute"])
+        # The paper has BSP and KD only.
         paper = [
-            p.get(k)
-            for k in (
-                "build_bsp",
-                "build_kd",
-                "render_bsp",
-                "render_kd",
-                "total_bsp",
-                "total_kd",
-                "none",
-            )
+            p.get(f"{what}_{acc}") if acc != "bvh" else None
+            for what in ("build", "render", "total")
+            for acc in ACCELS
         ]
+        paper.append(p.get("none"))
+        n = 3 * len(ACCELS)
         rows.append(
-            [f"{label}: ours", *(fmt_s(x) for x in ours[:6]), fmt_s(ours[6]) + " (extrap.)"]
+            [f"{label}: ours", *(fmt_s(x) for x in ours[:n]), fmt_s(ours[n]) + " (extrap.)"]
         )
         if p:
             rows.append(
                 [
                     f"{label}: paper",
-                    *(fmt_s(x) for x in paper[:6]),
-                    PAPER_NONE_TEXT.get(s["scene"], fmt_s(paper[6])),
+                    *(fmt_s(x) if x is not None else "-" for x in paper[:n]),
+                    PAPER_NONE_TEXT.get(s["scene"], fmt_s(paper[n])),
                 ]
             )
             rows.append(
                 [
                     f"{label}: ours/paper",
-                    *(fmt_ratio(x, y) for x, y in zip(ours, paper, strict=True)),
+                    *(
+                        fmt_ratio(x, y) if y is not None else "-"
+                        for x, y in zip(ours, paper, strict=True)
+                    ),
                 ]
             )
-    out.append(
-        md_table(
-            [
-                "scene",
-                "build BSP",
-                "build KD",
-                "render BSP",
-                "render KD",
-                "total BSP",
-                "total KD",
-                "no tree",
-            ],
-            rows,
-        )
-    )
+    heads = [f"{what} {acc.upper()}" for what in ("build", "render", "total") for acc in ACCELS]
+    out.append(md_table(["scene", *heads, "no tree"], rows))
     out += ["", "## Compile and execute (seconds)", ""]
     rows = []
     for s in data["scenes"]:
         probe = s.get("compile_probe") or {}
-        for acc in ("bsp", "kd", "none"):
+        for acc in (*ACCELS, "none"):
             r = s["accels"][acc]
             pr = probe.get(acc, {})
             size = f"{r.get('sub_width', r['width'])}x{r.get('sub_height', r['height'])}"
@@ -302,7 +281,7 @@ def markdown(data) -> str:
     kinds = ["primary"] + [f"reflection{k}" for k in range(1, a["max_depth"] + 1)] + ["shadow"]
     rows = []
     for s in data["scenes"]:
-        for acc in ("bsp", "kd", "none"):
+        for acc in (*ACCELS, "none"):
             r = s["accels"][acc]
             pk = r["per_kind"]
             note = f" (of {r['sub_width']}x{r['sub_height']})" if acc == "none" else ""
@@ -325,7 +304,7 @@ def markdown(data) -> str:
     out += ["", "## Traversal statistics: mean per ray of each kind", ""]
     rows = []
     for s in data["scenes"]:
-        for acc in ("bsp", "kd", "none"):
+        for acc in (*ACCELS, "none"):
             for k in kinds:
                 d = s["accels"][acc]["per_kind"].get(k)
                 if not d or not d["rays"]:
@@ -435,16 +414,17 @@ def plot(data, path):
     names = [s["scene"] for s in data["scenes"]]
     x = np.arange(len(names))
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    w = 0.27
-    for i, (acc, label) in enumerate(
-        [("bsp", "BSP"), ("kd", "KD"), ("none", "no tree (extrapolated)")]
-    ):
+    w = 0.2
+    bars = [(acc, acc.upper()) for acc in ACCELS] + [("none", "no tree (extrapolated)")]
+    for i, (acc, label) in enumerate(bars):
         vals = [s["accels"][acc]["execute"] for s in data["scenes"]]
-        ax.bar(x + (i - 1) * w, vals, w, label=label, hatch="//" if acc == "none" else None)
-    for i, key in enumerate(["render_bsp", "render_kd", "none"]):
+        ax.bar(x + (i - 1.5) * w, vals, w, label=label, hatch="//" if acc == "none" else None)
+    for i, key in enumerate(["render_bsp", "render_kd", None, "none"]):
+        if key is None:  # (the paper has no BVH)
+            continue
         pv = [(s.get("paper") or {}).get(key) for s in data["scenes"]]
         ax.scatter(
-            x + (i - 1) * w,
+            x + (i - 1.5) * w,
             [v if v else np.nan for v in pv],
             marker="_",
             s=300,
@@ -465,9 +445,9 @@ def plot(data, path):
 
 def builds(args) -> dict:
     """``--builds-only``: each builder on each scene, median of ``args.repeats`` builds."""
-    from jaxrt.builders import build_bsp, build_kd
+    from jaxrt.builders import build_bsp, build_bvh, build_kd
 
-    builders = {"bsp": build_bsp, "kd": build_kd}
+    builders = {"bsp": build_bsp, "kd": build_kd, "bvh": build_bvh}
     rows, recs = [], []
     for name in args.scenes:
         sf = args.size_factor if name != "ships" else None

@@ -236,3 +236,53 @@ def test_the_bvh_renders_the_kd_trees_picture_bit_for_bit(name):
     for kind, stats in kd.stats.kinds().items():
         np.testing.assert_array_equal(bvh.stats.kinds()[kind].rays, stats.rays, err_msg=kind)
     assert bvh.stats.primary.counters.interior.sum() != kd.stats.primary.counters.interior.sum()
+
+
+# --- the work by depth: the reference walk (jaxrt.depth_visits) ----------------------------
+
+
+def test_the_walk_by_depth_counts_each_level_of_a_hand_made_hierarchy():
+    """Two leaves side by side under the root: a ray through the second leaf's sphere only
+    visits the root (depth 0), enters one leaf and tests one sphere (depth 1)."""
+    from jaxrt.depth_visits import visits_by_depth
+
+    spheres = [[0.5, 0.5, 0.5, 0.4], [2.5, 0.5, 0.5, 0.4]]
+    scene = jaxrt.Scene.build(spheres=spheres, lights=[[0, 0, 9]])
+
+    def two(scene):
+        lo, hi = scene.primitive_bounds()
+        boxes = [np.r_[lo.min(1), hi.max(1)], np.r_[lo[:, 0], hi[:, 0]], np.r_[lo[:, 1], hi[:, 1]]]
+        axis, child, count = [0, LEAF, LEAF], [1, 0, 1], [0, 1, 1]
+        return bvh_tree(axis, child, count, [0, 1], boxes, kind="two", primitives=2)
+
+    accel = jaxrt.build(scene, two)
+    v = visits_by_depth(accel, [[2.5, 0.5, -5]], [[0, 0, 1]])
+    assert v.prim.tolist() == [1] and v.t[0] == pytest.approx(5.1, rel=1e-5)
+    np.testing.assert_array_equal(v.interior, [1, 0])
+    np.testing.assert_array_equal(v.leaves, [0, 1])
+    np.testing.assert_array_equal(v.tests, [0, 1])
+
+
+@pytest.mark.parametrize("accel", ["kd", "bsp", "bvh"])
+def test_the_walk_by_depth_finds_the_traversals_hits(accel):
+    """On random rays the walk's closest hits are the traversal's; its leaves and tests add
+    up to about the traversal's counters (for the BVH, whose loop walks the same way)."""
+    from jaxrt.depth_visits import visits_by_depth
+    from jaxrt.testing import probe_rays
+
+    scene = _mixed(np.random.default_rng(11), 60, 60)
+    tree = jaxrt.build(scene, accel)
+    o, d = probe_rays(scene, 2048, 4)
+    v = visits_by_depth(tree, o, d)
+    hits = jaxrt.intersect(tree, o, d)
+    np.testing.assert_array_equal(v.prim >= 0, hits.prim >= 0)
+    hit = hits.prim >= 0
+    np.testing.assert_allclose(v.t[hit], hits.t[hit], rtol=1e-5)
+    assert v.interior.shape == (tree.stats.depth + 1,) and v.interior[0] > 0
+    assert v.tests.sum() > 0 and v.rays == 2048
+    if accel == "bvh":
+        # (the loop culls a stacked child against the best hit as the step began: a few more)
+        assert v.tests.sum() == pytest.approx(hits.stats.tests.mean(), rel=0.15)
+        assert v.interior.sum() == pytest.approx(hits.stats.interior.mean(), rel=0.15)
+    shadow = visits_by_depth(tree, o, d, any_hit=True, t_max=np.where(hit, hits.t * 0.5, 1e30))
+    assert not (shadow.prim >= 0)[hit].any()  # nothing before half way to the closest hit

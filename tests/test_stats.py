@@ -102,12 +102,18 @@ def test_stats_command_writes_heatmaps_profiles_and_json(tmp_path, capsys):
     assert {"bsp.png", "kd.png", "bvh.png", "depth_profile.png", "stats.json"} <= names
     assert {"kd.primary.tests.png", "bsp.shadow.leaves.png", "compare.primary.tests.png"} <= names
     assert "bvh.primary.interior.png" in names
+    assert "SAH cost per depth against the work of 256 camera rays" in text and "r = " in text
     report = json.loads((out / "stats.json").read_text())
     for accel in ("bsp", "kd", "bvh"):
         r = report[accel]
         assert r["tree"]["kind"] == accel and r["rays"]["primary"]["rays"] == 16 * 16
         assert set(r["per_ray"]["primary"]) == {"nodes", *jaxrt.COUNTERS}
         assert sum(lv["nodes"] for lv in r["depth_profile"]) == r["tree"]["nodes"]
+        sah = r["sah_against_measured"]
+        assert len(sah) == r["tree"]["depth"] + 1 and "sah_correlation" in r
+        # Each level's SAH term is the depth profile's; every camera ray enters the root.
+        assert [x["predicted"] for x in sah] == [lv["sah_cost"] for lv in r["depth_profile"]]
+        assert sah[0]["interior"] + (r["tree"]["nodes"] == 1) == 1.0
     # --json prints the same report.
     assert main([*args, "--accel", "kd", "--json", "--no-progress"]) == 0
     printed = json.loads(capsys.readouterr().out)

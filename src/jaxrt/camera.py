@@ -14,7 +14,7 @@ import numpy as np
 
 from .scene import Camera
 
-__all__ = ["TILE", "camera_basis", "tile_order", "primary_rays"]
+__all__ = ["TILE", "camera_basis", "tile_order", "primary_rays", "pixel_rays"]
 
 TILE = 8
 
@@ -34,6 +34,20 @@ def camera_basis(camera: Camera, width: int, height: int) -> np.ndarray:
     n = max(width, height)
     step = 2.0 * math.tan(math.radians(camera.fov) / 2.0) / max(n - 1, 1)
     return np.stack([camera.eye, forward, right * step, -up * step]).astype(np.float32)
+
+
+def pixel_rays(camera: Camera, width: int, height: int, px=None, py=None):
+    """The camera rays of pixels on the host, as :func:`camera_basis` defines them: origins
+    and unit directions, (N, 3) float64 each, for pixels (``px``, ``py``) (default: every
+    pixel, row after row)."""
+    eye, fwd, right, down = camera_basis(camera, width, height).astype(np.float64)
+    if px is None:
+        py, px = np.divmod(np.arange(width * height), width)
+    fx = np.asarray(px) - (width - 1) / 2.0
+    fy = np.asarray(py) - (height - 1) / 2.0
+    d = fwd[None] + fx[:, None] * right[None] + fy[:, None] * down[None]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.broadcast_to(eye, d.shape), d
 
 
 def _morton(x: np.ndarray, y: np.ndarray) -> np.ndarray:

@@ -357,11 +357,18 @@ def _stats(args) -> int:
     """``jaxrt stats``: render with each tree, then print (or write) what the statistics say."""
     import json
 
+    from .depth_visits import visits_by_depth
     from .errors import SceneError
     from .renderer import render
     from .renderer.schedule import fixed_options
     from .stats import PER_RAY
-    from .tree_profile import depth_profile, format_depth_profiles
+    from .tree_profile import (
+        depth_profile,
+        format_depth_profiles,
+        format_sah_against_measured,
+        pearson,
+        sah_against_measured,
+    )
 
     if args.depth < 0:
         raise SceneError(f"--depth must be non-negative, got {args.depth}")
@@ -402,6 +409,15 @@ def _stats(args) -> int:
             "depth_profile": [lv._asdict() for lv in depth_profile(tree.arrays)],
         }
     profiles = {a: depth_profile(trees[a].arrays) for a in accels}
+    # The SAH's prediction against the camera rays' work, per depth (a sample of pixels).
+    o, d, sample = _sample_camera_rays(scene, width, height)
+    sah = {}
+    for accel in accels:
+        sah[accel] = sah_against_measured(trees[accel], visits_by_depth(trees[accel], o, d))
+        report[accel]["sah_against_measured"] = [r._asdict() for r in sah[accel]]
+        report[accel]["sah_correlation"] = pearson(
+            [r.predicted for r in sah[accel]], [r.measured for r in sah[accel]]
+        )
     if args.json:
         print(json.dumps(report, indent=1, default=_json_number))
     else:
@@ -409,11 +425,30 @@ def _stats(args) -> int:
             _print_accel_stats(accel, trees[accel], results[accel], PER_RAY)
         print("\nTree profile by depth:")
         print(format_depth_profiles(profiles))
+        print(f"\nSAH cost per depth against the work of {sample} camera rays:")
+        print(format_sah_against_measured(sah))
     if folder is not None:
         written = _write_stats_files(folder, results, profiles, report)
         if not args.json:
             print(f"\n{folder}: {written} files (images, heatmaps, depth profile, stats.json)")
     return 0
+
+
+#: Camera rays at most that ``jaxrt stats`` walks for the SAH's prediction per depth.
+SAH_SAMPLE = 128 * 128
+
+
+def _sample_camera_rays(scene, width: int, height: int):
+    """Camera rays of a grid of the image's pixels, at most :data:`SAH_SAMPLE`: (origins,
+    directions, a description)."""
+    import numpy as np
+
+    from .camera import pixel_rays
+
+    step = max(1, int(np.ceil(np.sqrt(width * height / SAH_SAMPLE))))
+    py, px = np.mgrid[0:height:step, 0:width:step].reshape(2, -1)
+    o, d = pixel_rays(scene.camera, width, height, px, py)
+    return o, d, f"{px.size:,} (every {step}th pixel)" if step > 1 else f"{px.size:,}"
 
 
 def _leave_job_now(status: int) -> None:

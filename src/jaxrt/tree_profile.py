@@ -44,6 +44,10 @@ __all__ = [
     "node_depths",
     "format_depth_profiles",
     "plot_depth_profiles",
+    "SahDepth",
+    "sah_against_measured",
+    "format_sah_against_measured",
+    "pearson",
 ]
 
 
@@ -394,6 +398,133 @@ def format_depth_profiles(profiles: Mapping[str, Sequence[DepthLevel]]) -> str:
 
     rule = "|" + "|".join("-" * (w + 1) + ":" for w in widths) + "|"
     return "\n".join([line(header), rule, *(line(r) for r in rows)])
+
+
+# ----------------------------------------------------------------------------------------------
+# The SAH's prediction against the work measured
+# ----------------------------------------------------------------------------------------------
+class SahDepth(NamedTuple):
+    """One depth level: what the SAH predicts for a ray through the root box, and what the
+    rays did (:func:`jaxrt.depth_visits.visits_by_depth`, per ray that entered the root box).
+
+    Attributes:
+        depth: the level (root = 0).
+        predicted_interior: expected interior nodes visited at this level, ``sum SA(n) /
+            SA(root)`` over its interior nodes (the SAH's chance that a ray crosses each).
+        predicted_tests: expected tests, ``sum |l| SA(l) / SA(root)`` over its leaves.
+        predicted: the level's SAH term, ``C_T * predicted_interior + C_I * predicted_tests``
+            (:attr:`DepthLevel.sah_cost`).
+        interior, tests: the measured means per ray.
+        measured: ``C_T * interior + C_I * tests``, the level's work in the SAH's units.
+    """
+
+    depth: int
+    predicted_interior: float
+    predicted_tests: float
+    predicted: float
+    interior: float
+    tests: float
+    measured: float
+
+
+def sah_against_measured(
+    tree, visits, *, traversal_cost: float | None = None, intersection_cost: float | None = None
+) -> list[SahDepth]:
+    """A tree's SAH cost per depth as built, next to the work its rays did per depth.
+
+    The SAH assumes rays that cross the root box and go on through everything (no hit
+    stops them); the measured figures are per ray that entered the root box (the walk's
+    visits at depth 0), so where hits end rays early, or rays are not spread evenly, the two
+    part.
+
+    Arguments:
+        tree: a :class:`~jaxrt.tree.TreeArrays` or an :class:`~jaxrt.Accel`.
+        visits: a :class:`~jaxrt.depth_visits.DepthVisits` of rays through this tree.
+        traversal_cost, intersection_cost: C_T and C_I (default: the builder's).
+
+    Returns:
+        One :class:`SahDepth` per level.
+    """
+    tree = _tree_arrays(tree)
+    c_t, c_i = _sah_constants(tree, traversal_cost, intersection_cost)
+    levels = depth_profile(tree, traversal_cost=c_t, intersection_cost=c_i)
+    entered = float(visits.interior[0] + visits.leaves[0]) if len(visits.interior) else 0.0
+    per = 1.0 / entered if entered > 0 else 0.0
+    out = []
+    for lv in levels:
+        k = lv.depth
+        interior = float(visits.interior[k]) * per if k < len(visits.interior) else 0.0
+        tests = float(visits.tests[k]) * per if k < len(visits.tests) else 0.0
+        out.append(
+            SahDepth(
+                depth=k,
+                predicted_interior=lv.interior_area,
+                predicted_tests=lv.leaf_ref_area,
+                predicted=lv.sah_cost,
+                interior=interior,
+                tests=tests,
+                measured=c_t * interior + c_i * tests,
+            )
+        )
+    return out
+
+
+def pearson(x, y) -> float:
+    """Pearson's correlation of two sequences (NaN for fewer than two points or no spread)."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if x.size < 2 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return math.nan
+    return float(np.corrcoef(x, y)[0, 1])
+
+
+def format_sah_against_measured(rows: Mapping[str, Sequence[SahDepth]]) -> str:
+    """Several trees' :func:`sah_against_measured` as tables, one per tree: per depth the
+    predicted and measured cost, interior visits and tests; then the totals, and the
+    correlation (Pearson's r) of predicted and measured cost over the tree's levels.
+    The columns are padded, so the tables also read as plain text."""
+    header = ["depth", "SAH cost", "measured", "SAH interior", "interior", "SAH tests", "tests"]
+    blocks = []
+    for name, rs in rows.items():
+        body = [
+            [str(r.depth)]
+            + [
+                f"{v:.2f}"
+                for v in (
+                    r.predicted,
+                    r.measured,
+                    r.predicted_interior,
+                    r.interior,
+                    r.predicted_tests,
+                    r.tests,
+                )
+            ]
+            for r in rs
+        ]
+        sums = {f: sum(getattr(r, f) for r in rs) for f in SahDepth._fields[1:]}
+        body.append(
+            ["all"]
+            + [
+                f"{sums[f]:.2f}"
+                for f in (
+                    "predicted",
+                    "measured",
+                    "predicted_interior",
+                    "interior",
+                    "predicted_tests",
+                    "tests",
+                )
+            ]
+        )
+        r = pearson([x.predicted for x in rs], [x.measured for x in rs])
+        widths = [max(len(c[j]) for c in [header, *body]) for j in range(len(header))]
+
+        def line(cs, widths=widths):
+            return "| " + " | ".join(c.rjust(w) for c, w in zip(cs, widths, strict=True)) + " |"
+
+        rule = "|" + "|".join("-" * (w + 1) + ":" for w in widths) + "|"
+        title = f"{name}: r = {_num(r)} over its levels"
+        blocks.append("\n".join([title, line(header), rule, *(line(c) for c in body)]))
+    return "\n\n".join(blocks)
 
 
 # ----------------------------------------------------------------------------------------------
