@@ -310,7 +310,7 @@ def main(argv=None) -> dict:
     p.add_argument("--runs", type=int, default=2, help="--fresh: renders per process")
     p.add_argument("--size-factor", type=int, default=None, help="SPD size factor (balls, tree)")
     p.add_argument("--quick", action="store_true", help="smoke run: ships, 32x32, 2 rounds")
-    p.add_argument("--accel", default="kd", choices=("kd", "bsp"))
+    p.add_argument("--accel", default="kd", choices=("kd", "bsp", "bvh"))
     p.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results"))
     args = p.parse_args(argv)
     if args.quick:

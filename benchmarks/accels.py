@@ -201,7 +201,7 @@ def recalibrated(name: str, args, traversal_cost: float) -> dict:
         jobs = {}
         for label, t in trees.items():
             jobs[("frame", label)] = lambda t=t: _frame(scene, t, args.size).timings["execute"]
-            jobs[("camera", label)] = lambda t=t: _timed(
+            jobs[("camera", label)] = lambda t=t, cam=cam: _timed(
                 lambda: jaxrt.intersect(t, cam[0], cam[1], stats=False)
             )
         for job in jobs.values():
@@ -273,8 +273,8 @@ def markdown(data) -> str:
     rows = []
     for rec in data["scenes"]:
         t = rec["trees"]
-        kd, bvh = t["kd"], t["bvh"]
-        winner = "BVH" if bvh["frame"] < kd["frame"] else "KD"
+        paired = rec["bvh_over_kd_frame_paired"]
+        winner = "BVH" if paired < 0.97 else "KD" if paired > 1.03 else "even (within 3 %)"
         rows.append(
             [
                 rec["scene"],

@@ -42,8 +42,8 @@ def test_table2_quick(tmp_path, cache_dir):
     assert data["machine"]["cores"] >= 1 and data["machine"]["jax"]
     assert data["scenes"], "no scene measured"
     for s in data["scenes"]:
-        assert set(s["accels"]) == {"bsp", "kd", "none"}
-        for acc in ("bsp", "kd"):
+        assert set(s["accels"]) == {"bsp", "kd", "bvh", "none"}
+        for acc in ("bsp", "kd", "bvh"):
             r = s["accels"][acc]
             assert r["build"] >= 0 and _positive(r["execute"]) and r["compile"] >= 0
             assert r["total"] >= r["execute"]
@@ -57,7 +57,7 @@ def test_table2_quick(tmp_path, cache_dir):
         assert _positive(none["execute"]) and 0 < none["fraction"] <= 1
         assert none["execute"] >= none["sub_execute"]
         assert s["paper"]["render_kd"] == 12.13 or s["scene"] != "balls"
-    assert "| scene | build BSP" in p.stdout
+    assert "| scene | build BSP | build KD | build BVH |" in p.stdout
     if "quick_embree" in data and "error" not in data["quick_embree"]:
         prim = data["quick_embree"]["rays"]["primary"]
         assert _positive(prim["embree_1t_mrays"]) and _positive(prim["jaxrt_mrays"])
@@ -145,10 +145,30 @@ def _quick(module, out, *extra, timeout=600):
 def test_table2_builds_only(tmp_path):
     _quick("benchmarks.table2", tmp_path, "--builds-only")
     data = json.loads((tmp_path / "builds.json").read_text())
-    assert [(b["scene"], b["accel"]) for b in data["builds"]] == [("balls", "bsp"), ("balls", "kd")]
+    got = [(b["scene"], b["accel"]) for b in data["builds"]]
+    assert got == [("balls", "bsp"), ("balls", "kd"), ("balls", "bvh")]
     for b in data["builds"]:
         assert all(_positive(t) for t in b["times"]) and b["tree"]["nodes"] >= 1
     assert "| balls |" in (tmp_path / "builds.md").read_text()
+
+
+def test_accels_quick(tmp_path):
+    _quick("benchmarks.accels", tmp_path)
+    for name in ("accels.md", "accels.json", "accels.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    data = json.loads((tmp_path / "accels.json").read_text())
+    assert [s["scene"] for s in data["scenes"]] == ["ships", "few_spheres"]
+    for s in data["scenes"]:
+        assert set(s["trees"]) == {"bsp", "kd", "bvh"} and s["depth_complexity"] > 0
+        for kind in ("kd", "bvh"):
+            t = s["trees"][kind]
+            assert _positive(t["frame"]) and _positive(t["per_ray"]["camera"])
+            assert len(t["sah_by_depth"]) == t["depth"] + 1 and t["measured_cost"] > 0
+            assert t["counters"]["camera"]["rays"] == 64 * 64
+    cal = data["calibration"]
+    assert cal["points"] == 12 and set(data["recalibrated"]["few_spheres"]) == {"kd", "bvh"}
+    assert -1 <= data["correlations"]["levels"] <= 1
+    assert "SAH cost against the camera rays' work" in (tmp_path / "accels.md").read_text()
 
 
 def test_embree_quick(tmp_path):

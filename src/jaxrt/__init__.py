@@ -1,4 +1,4 @@
-"""jaxrt: a Whitted ray tracer written as JAX array programs, for studying BSP and KD trees.
+"""jaxrt: a Whitted ray tracer written as JAX array programs, for studying BSP, KD and BVH trees.
 
 This file only re-exports the public API; each module behind it owns one concept (see
 ``docs/design.md``): ``scene`` (data), ``io`` (NFF, meshes, images), ``builders`` (NumPy tree

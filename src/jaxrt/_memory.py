@@ -129,7 +129,7 @@ def build_bytes(kind: str, primitives: int, scene_bytes: int) -> int:
     """Estimated peak bytes of building a tree of ``kind`` and rendering through it.
 
     Arguments:
-        kind: "kd", "bsp" or "none".
+        kind: "kd", "bsp", "bvh" or "none".
         primitives: the scene's primitive count.
         scene_bytes: what the scene's own arrays hold (already allocated, counted once).
 

@@ -2,8 +2,9 @@
 :func:`cast`, the one function that traces rays through an :class:`Accel` (a tree or brute
 force), used by ``intersect`` and by the renderer alike.
 
-``accel`` names: ``"kd"`` (SAH kd-tree), ``"bsp"`` (midpoint BSP tree) and ``"none"`` (brute
-force: every ray against every primitive, the oracle the trees are tested against).
+``accel`` names: ``"kd"`` (SAH kd-tree), ``"bsp"`` (midpoint BSP tree), ``"bvh"`` (binned-SAH
+bounding volume hierarchy) and ``"none"`` (brute force: every ray against every primitive, the
+oracle the trees are tested against).
 """
 
 from __future__ import annotations
@@ -94,7 +95,7 @@ class Accel:
     """A scene ready for ray queries: its packed primitives and, unless brute force, a tree.
 
     Attributes:
-        kind: "kd", "bsp" or "none", or the name a builder of one's own gave its tree.
+        kind: "kd", "bsp", "bvh" or "none", or the name a builder of one's own gave its tree.
         prims: the primitive table on the device.
         tree: the frozen tree (None for "none").
         arrays: the unpadded NumPy tree (None for "none").
@@ -132,12 +133,14 @@ def build(scene: Scene, accel: str | Callable = "kd", **params) -> Accel:
 
     Arguments:
         scene: the scene.
-        accel: "kd", "bsp" or "none"; or a builder of one's own, any callable
-            ``builder(scene, **params)`` that returns a split tree as a
-            :class:`~jaxrt.tree.TreeArrays` (the protocol: :mod:`jaxrt.builders.protocol`
-            and docs/builders.md), traced like the built-in trees.
-        **params: builder parameters (see :func:`jaxrt.builders.build_kd` and
-            :func:`jaxrt.builders.build_bsp`); unknown names raise TypeError.
+        accel: "kd", "bsp", "bvh" or "none"; or a builder of one's own, any callable
+            ``builder(scene, **params)`` that returns a split tree or a bounding volume
+            hierarchy as a :class:`~jaxrt.tree.TreeArrays` (the protocol:
+            :mod:`jaxrt.builders.protocol` and docs/builders.md), traced like the built-in
+            trees.
+        **params: builder parameters (see :func:`jaxrt.builders.build_kd`,
+            :func:`jaxrt.builders.build_bsp` and :func:`jaxrt.builders.build_bvh`); unknown
+            names raise TypeError.
 
     Returns:
         An :class:`Accel`; ``.stats`` holds node and leaf counts, depth, references per
@@ -148,11 +151,13 @@ def build(scene: Scene, accel: str | Callable = "kd", **params) -> Accel:
 
     Raises:
         SceneError: an unknown ``accel``, or a builder's result that is no split tree
-            (:func:`jaxrt.builders.check_split_tree`); or, before anything is allocated, a
+            (:func:`jaxrt.builders.check_split_tree`) or hierarchy
+            (:func:`jaxrt.builders.check_bvh`); or, before anything is allocated, a
             scene whose build and render would not fit the machine's memory
             (:func:`jaxrt._memory.build_bytes`: the scene's arrays plus, per primitive, about
-            1.0 KB for KD or 0.4 KB for BSP, 0.3 KB per padded row of the primitive table and
-            0.75 GiB for the runtime, margin included); or, before the tree is moved to an
+            1.0 KB for KD, 0.9 KB for BVH or 0.4 KB for BSP, 0.3 KB per padded row of the
+            primitive table and 0.75 GiB for the runtime, margin included); or, before the
+            tree is moved to an
             accelerator, a tree and primitive table larger than its memory.
 
     Example:

@@ -88,7 +88,7 @@ def _load_scene(spec: str | None, size_factor: int | None):
 
 
 def _build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="jaxrt", description="A Whitted ray tracer in JAX, with BSP and KD trees.")
+    p = _Parser(prog="jaxrt", description="A Whitted ray tracer in JAX: BSP, KD and BVH trees.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     _add_render(sub)
     _add_stats(sub)
@@ -383,7 +383,7 @@ def _stats(args) -> int:
     from .accel import build
 
     results, trees, report = {}, {}, {"scene": scene.name, "size": [width, height]}
-    chosen = {}  # the first tree's schedule, kept for the next: both trees traced alike
+    chosen = {}  # the first tree's schedule, kept for the next: every tree traced alike
     for accel in accels:
         tree = build(scene, accel)
         r = render(

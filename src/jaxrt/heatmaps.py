@@ -4,7 +4,7 @@ Each traversal counter (:data:`~jaxrt.traverse.COUNTERS`: ``interior`` nodes vis
 ``leaves`` entered, primitive ``tests``, loop ``iterations``) and the ``rays`` count is an
 (H, W) array per ray kind of :class:`~jaxrt.stats.RenderStats` (``primary``, ``reflection1``..,
 ``shadow``, ``shadow.light0``..). :func:`heatmap` draws one as a figure with a labelled colour
-bar, :func:`compare_heatmaps` puts several accelerators (BSP and KD) side by side on one shared
+bar, :func:`compare_heatmaps` puts several accelerators (BSP, KD, BVH) side by side on one shared
 colour scale beside the rendered image, and :func:`save_heatmaps` writes a PNG per counter per
 kind.
 
@@ -267,7 +267,7 @@ def compare_heatmaps(
     title: str | None = None,
 ) -> Figure:
     """Several accelerators' heatmaps of one counter side by side, on ONE shared colour scale,
-    beside the rendered image: where BSP and KD differ shows at a glance.
+    beside the rendered image: where the trees differ shows at a glance.
 
     The shared scale's top is, by default, the exact max over all the panels' pixels, so no
     pixel is clipped and equal colours mean equal counts; ``percentile`` (e.g. 99.5) takes that

@@ -394,7 +394,7 @@ def render(scene: Scene, options: RenderOptions | None = None, /, **changes) -> 
         scene: the :class:`~jaxrt.scene.Scene`.
         options: a :class:`RenderOptions` (default: every option at its default).
         **changes: options by name, applied over ``options`` (:class:`RenderOptions` says
-            what each does): ``accel`` ("kd", "bsp", "none" or an Accel), ``width``,
+            what each does): ``accel`` ("kd", "bsp", "bvh", "none" or an Accel), ``width``,
             ``height``, ``max_depth`` (3), ``shadows``, ``transmissive_shadows``, ``ambient``,
             ``chunk_tiles``, ``camera_packets``, ``reflection_packets``, ``shadow_packets``,
             ``compaction`` (None: the scheduler's choice), ``slots``, ``stats``, ``progress``.

@@ -21,7 +21,7 @@ class RenderOptions:
     """What a render is asked to do; every field has a default.
 
     Attributes:
-        accel: "kd", "bsp", "none" (brute force), or a prebuilt :class:`~jaxrt.accel.Accel`.
+        accel: "kd", "bsp", "bvh", "none" (brute force), or a prebuilt :class:`~jaxrt.accel.Accel`.
         width, height: image size; default the scene camera's resolution. Giving only one
             keeps the camera's aspect ratio.
         max_depth: bounces after the primary hit on any path, reflected or refracted (0: no
