@@ -277,11 +277,11 @@ class _Build:
                 np.maximum.at(hi[d], key[a], hi_d)
         lo, hi = lo.reshape(3, n_axes, b, k_nodes), hi.reshape(3, n_axes, b, k_nodes)
         # Sweeps: the left side holds bins 0..i, the right side bins i + 1.. (i < b - 1).
-        n_l = np.cumsum(counts, axis=1)[:, :-1]
+        n_l = _running(np.add, counts, 1)[:, :-1]
         n_r = n_l[:, -1:] + counts[:, -1:] - n_l
-        a_l = _area(np.minimum.accumulate(lo, axis=2), np.maximum.accumulate(hi, axis=2))
+        a_l = _area(_running(np.minimum, lo, 2), _running(np.maximum, hi, 2))
         rev_lo, rev_hi = lo[:, :, ::-1], hi[:, :, ::-1]
-        a_r = _area(np.minimum.accumulate(rev_lo, axis=2), np.maximum.accumulate(rev_hi, axis=2))
+        a_r = _area(_running(np.minimum, rev_lo, 2), _running(np.maximum, rev_hi, 2))
         area = _area(box[:, :3].T.astype(np.float64), box[:, 3:].T.astype(np.float64))
         inv = np.where(area > 0, 1.0 / np.where(area > 0, area, 1.0), 0.0).astype(np.float32)
         ci, ct = self.cost.intersection_cost, self.cost.traversal_cost
@@ -291,6 +291,18 @@ class _Build:
         best = np.argmin(cost, axis=0)
         pick, cut = best // (b - 1), best % (b - 1)
         return cost[best, nodes], axes[pick, nodes], cut, low[pick, nodes], scale[pick, nodes]
+
+
+def _running(op, a, axis: int):
+    """``op.accumulate(a, axis)`` as one ``op`` per step along ``axis``, each over a whole
+    slice: the bins' axis is short (<= 16) and not the last, where ``accumulate`` runs one
+    element at a time (15x slower on a level's (3, 3, 16, 15,000) bounds)."""
+    out = np.empty_like(a)
+    first = (slice(None),) * axis
+    out[(*first, 0)] = a[(*first, 0)]
+    for i in range(1, a.shape[axis]):
+        op(out[(*first, i - 1)], a[(*first, i)], out=out[(*first, i)])
+    return out
 
 
 def _bins(c, low, scale, b):
