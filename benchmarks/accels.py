@@ -40,7 +40,7 @@ import time
 import numpy as np
 
 from benchmarks.common import header_lines, machine_info, md_table, median, write_outputs
-from benchmarks.defaults import SCENES, make_scene
+from benchmarks.defaults import SCENES, _timed_rounds, make_scene
 
 TREES = ("bsp", "kd", "bvh")
 #: Camera rays walked per scene for the depth complexity and the SAH comparison.
@@ -124,15 +124,11 @@ def measure(name: str, args) -> dict:
             )
     for job in jobs.values():  # compile
         job()
-    times = {key: [] for key in jobs}
-    keys = list(jobs)
-    for r in range(args.rounds):
-        shift = r % len(keys)
-        for key in keys[shift:] + keys[:shift]:
-            if key[0] == "frame":
-                times[key].append(jobs[key]().timings["execute"])
-            else:
-                times[key].append(_timed(jobs[key]))
+
+    def run(jobs, key):
+        return jobs[key]().timings["execute"] if key[0] == "frame" else _timed(jobs[key])
+
+    times = _timed_rounds(jobs, list(jobs), args.rounds, run)
     for k in TREES:
         t = trees[k]
         counters = {}
@@ -206,12 +202,7 @@ def recalibrated(name: str, args, traversal_cost: float) -> dict:
             )
         for job in jobs.values():
             job()
-        times = {key: [] for key in jobs}
-        keys = list(jobs)
-        for r in range(args.rounds):
-            shift = r % len(keys)
-            for key in keys[shift:] + keys[:shift]:
-                times[key].append(jobs[key]())
+        times = _timed_rounds(jobs, list(jobs), args.rounds, lambda jobs, key: jobs[key]())
         out[kind] = {
             label: dict(
                 sah_cost=t.stats.sah_cost,

@@ -98,12 +98,18 @@ def split_tree(
         hi=np.asarray(hi, np.float32),
         stats=TreeStats(kind, 0, 0, 0, 0, 0, primitives, 0.0),
     )
+    costs = (traversal_cost, intersection_cost)
+    return _counted(arrays, kind, primitives, params, build_seconds, costs)
+
+
+def _counted(arrays: TreeArrays, kind, primitives, params, build_seconds, costs) -> TreeArrays:
+    """``arrays`` checked (:func:`_check_structure`) with their figures: nodes, leaves, depth,
+    references and the SAH cost with ``costs`` = (C_T, C_I) over the nodes' boxes."""
     depth = _check_structure(arrays, primitives)
     leaf = arrays.axis == LEAF
     boxes = node_boxes(arrays).astype(np.float64)
     area = surface_area(boxes[:, :3].T, boxes[:, 3:].T)
-    cost = SahCost(traversal_cost, intersection_cost)
-    sah = cost.tree(area[~leaf].sum(), (arrays.count * area)[leaf].sum(), area[0])
+    sah = SahCost(*costs).tree(area[~leaf].sum(), (arrays.count * area)[leaf].sum(), area[0])
     stats = TreeStats(
         kind=str(kind),
         nodes=int(arrays.axis.size),
@@ -114,9 +120,7 @@ def split_tree(
         primitives=int(primitives),
         sah_cost=float(sah),
         build_seconds=float(build_seconds),
-        params=dict(
-            params or {}, traversal_cost=traversal_cost, intersection_cost=intersection_cost
-        ),
+        params=dict(params or {}, traversal_cost=costs[0], intersection_cost=costs[1]),
     )
     return dataclasses.replace(arrays, stats=stats)
 
@@ -256,27 +260,8 @@ def bvh_tree(
         boxes=boxes,
         bvh=True,
     )
-    depth = _check_structure(arrays, primitives)
-    leaf = arrays.axis == LEAF
-    b = boxes.astype(np.float64)
-    area = surface_area(b[:, :3].T, b[:, 3:].T)
-    cost = SahCost(traversal_cost, intersection_cost)
-    sah = cost.tree(area[~leaf].sum(), (arrays.count * area)[leaf].sum(), area[0])
-    stats = TreeStats(
-        kind=str(kind),
-        nodes=int(axis.size),
-        leaves=int(leaf.sum()),
-        empty_leaves=int((leaf & (arrays.count == 0)).sum()),
-        depth=depth,
-        references=int(arrays.leaf_prims.size),
-        primitives=int(primitives),
-        sah_cost=float(sah),
-        build_seconds=float(build_seconds),
-        params=dict(
-            params or {}, traversal_cost=traversal_cost, intersection_cost=intersection_cost
-        ),
-    )
-    return dataclasses.replace(arrays, stats=stats)
+    costs = (traversal_cost, intersection_cost)
+    return _counted(arrays, kind, primitives, params, build_seconds, costs)
 
 
 def check_bvh(arrays, primitives: int, bounds=None) -> None:

@@ -46,6 +46,7 @@ from ._common import (
     _refill_every,
     _reset_counters,
 )
+from ._packets import _no_outputs, _Outputs, _write
 
 #: Primitives of a leaf tested per iteration by a slot of one ray where the tree keeps its
 #: rows in leaf order (as :data:`jaxrt.traverse.LEAF_ROW_TESTS` for the split trees).
@@ -75,15 +76,6 @@ class _Slots(NamedTuple):
     done: jax.Array  # (S,) the slot's packet is finished (or the slot is empty)
     steps: jax.Array | None  # (S,) loop iterations since the packet was loaded (counted)
     stats: Counters | None  # (S, W); None without counters
-
-
-class _Outputs(NamedTuple):
-    """Results of finished packets, (P, W) per ray and (P,) per packet."""
-
-    t: jax.Array
-    prim: jax.Array
-    stats: Counters | None
-    steps: jax.Array | None
 
 
 class _Loop(NamedTuple):
@@ -272,27 +264,17 @@ def _step(k: _Walk, loop: _Loop) -> _Loop:
     return loop._replace(slots=slots_, idle=_idle(loop.idle, s, k.counters))
 
 
-def _write(k: _Walk, loop: _Loop) -> _Outputs:
-    """The outputs with the finished slots' results written (empty slots' are dropped)."""
-    s, out = loop.slots, loop.out
-    at = jnp.where(s.done, s.pkt, out.t.shape[0])
-
-    def put(dst, value):
-        return dst.at[at].set(value, mode="drop")
-
-    return _Outputs(
-        t=put(out.t, jnp.where(s.prim >= 0, s.best, jnp.inf)),
-        prim=put(out.prim, s.prim),
-        stats=None if s.stats is None else Counters(*map(put, out.stats, s.stats)),
-        steps=None if s.steps is None else put(out.steps, s.steps),
-    )
+def _write_slots(loop: _Loop) -> _Outputs:
+    """The outputs with the finished slots' results written (as the packet loop writes them)."""
+    s = loop.slots
+    return _write(loop.out, s.done, s.pkt, s.best, s.prim, s.stats, s.steps)
 
 
 def _load(k: _Walk, loop: _Loop) -> _Loop:
     """Write finished slots' results, then give free slots the next packets, at the root."""
     s = loop.slots
     free = s.done
-    out = _write(k, loop)
+    out = _write_slots(loop)
     pkt, gets, nxt, src = _assign(free, loop.next, k.queue, k.queued, s.pkt)
     g = gets[:, None]
     ray = _fetch(k.rays, src, g, s.ray)
@@ -325,8 +307,6 @@ def _start(k: _Walk, slots: int, width: int) -> _Loop:
     zf = jnp.zeros((S, width), f32)
     zi = jnp.zeros((S, width), i32)
     zs = jnp.zeros((S,), i32)
-    shape = (P, width)
-    zeros = jnp.zeros(shape, i32)
     return _Loop(
         slots=_Slots(
             pkt=jnp.full((S,), P, i32),
@@ -345,12 +325,7 @@ def _start(k: _Walk, slots: int, width: int) -> _Loop:
         ),
         next=jnp.asarray(0, i32),
         idle=jnp.asarray(0, i32),
-        out=_Outputs(
-            t=jnp.full(shape, jnp.inf, f32),
-            prim=jnp.full(shape, -1, i32),
-            stats=Counters(*(zeros for _ in COUNTERS)) if k.counters else None,
-            steps=jnp.zeros((P,), i32) if k.counters else None,
-        ),
+        out=_no_outputs((P, width), k.counters),
     )
 
 
@@ -375,6 +350,6 @@ def _trace_bvh(
 
     body = _refill_every(refill, lambda loop: _load(k, loop), lambda loop: _step(k, loop))
     state = lax.while_loop(cond, body, _start(k, S, rays.dx.shape[1]))
-    o = _write(k, state)
+    o = _write_slots(state)
     steps = o.steps if counters else jnp.zeros((P,), jnp.int32)
     return TraceResult(o.t, o.prim, o.stats, steps, state.idle)

@@ -104,41 +104,9 @@ def trace_rays(
     """:func:`trace` inside a jitted function, with ``any_hit`` either a Python bool (the loop
     is specialised for it) or a boolean scalar array (one compiled loop serves closest-hit
     and shadow rays, chosen at run time)."""
-    if bvh:
-        return _trace_bvh(
-            tree,
-            rows,
-            rays,
-            any_hit,
-            slots=slots,
-            stack=stack,
-            refill=refill,
-            triangles=triangles,
-            spheres=spheres,
-            counters=counters,
-        )
-    if rays.dx.shape[1] == 1:
-        return _trace_single(
-            tree,
-            rows,
-            rays,
-            any_hit,
-            slots=slots,
-            refill=refill,
-            triangles=triangles,
-            spheres=spheres,
-            counters=counters,
-            start=start,
-        )
-    return _trace_packets(
-        tree,
-        rows,
-        rays,
-        any_hit,
-        slots=slots,
-        stack=stack,
-        refill=refill,
-        triangles=triangles,
-        spheres=spheres,
-        counters=counters,
-    )
+    common = dict(slots=slots, refill=refill, triangles=triangles, spheres=spheres)
+    common["counters"] = counters
+    if rays.dx.shape[1] == 1 and not bvh:  # (rays one by one need no stack)
+        return _trace_single(tree, rows, rays, any_hit, start=start, **common)
+    loop = _trace_bvh if bvh else _trace_packets
+    return loop(tree, rows, rays, any_hit, stack=stack, **common)
