@@ -196,19 +196,27 @@ class _State(NamedTuple):
     done: jax.Array
 
 
+class _Ray(NamedTuple):
+    """One ray of the walk: origin and direction as x, y, z scalars, and its tmin."""
+
+    o: tuple
+    d: tuple
+    tmin: jax.Array
+
+
 def _walk_ray(tree: _Tree, o, d, tmin, tmax, *, bvh, any_hit, levels, size):
-    """One ray's walk (vmapped by the caller)."""
-    o, d = tuple(o[k] for k in range(3)), tuple(d[k] for k in range(3))
+    """One ray's walk (vmapped by the caller): the state's loop over :func:`_step`."""
+    ray = _Ray(tuple(o[k] for k in range(3)), tuple(d[k] for k in range(3)), tmin)
     f32, i32 = jnp.float32, jnp.int32
     # The primitives outside the tree first: the tree looks for a nearer hit.
     best, prim = tmax, jnp.asarray(-1, i32)
     for k in range(tree.outside.shape[0]):
-        t = _test(tree, tree.outside[k], o, d, tmin, best)
+        t = _test(tree, tree.outside[k], ray.o, ray.d, tmin, best)
         prim = jnp.where(t < best, tree.outside[k], prim)
         best = jnp.minimum(best, t)
     live = tmin < tmax
     out_tests = jnp.where(live, tree.outside.shape[0], 0)
-    t0, t1 = _clip(tree.box[0], o, d, tmin, best)
+    t0, t1 = _clip(tree.box[0], ray.o, ray.d, tmin, best)
     start = live & (t0 <= t1) & ~(any_hit & (prim >= 0))
     s = _State(
         node=jnp.where(start, 0, -1).astype(i32),
@@ -221,95 +229,105 @@ def _walk_ray(tree: _Tree, o, d, tmin, tmax, *, bvh, any_hit, levels, size):
         hist=jnp.zeros((3, levels), i32),
         done=~start,
     )
-
-    def cond(s: _State):
-        return ~s.done
-
-    def leaf(s: _State, node):
-        """Test every primitive of the leaf; returns the state and whether the ray ends."""
-        first, count = tree.child[node], tree.count[node]
-
-        def test(i, c):
-            best, prim = c
-            pid = tree.leaf_prims[first + i]
-            t = _test(tree, pid, o, d, tmin, best)
-            return jnp.minimum(best, t), jnp.where(t < best, pid, prim)
-
-        best, prim = lax.fori_loop(0, count, test, (s.best, s.prim))
-        hist = s.hist.at[1, tree.depth[node]].add(1).at[2, tree.depth[node]].add(count)
-        if any_hit:
-            ends = prim >= 0
-        elif bvh:
-            ends = jnp.asarray(False)
-        else:  # the best hit lies in this cell: nothing beyond can be nearer
-            ends = best <= s.t1 + _REL * jnp.abs(s.t1)
-        return s._replace(best=best, prim=prim, hist=hist, node=jnp.asarray(-1, i32)), ends
-
-    def push(s: _State, node, t0, t1, when):
-        row = jnp.stack([node.astype(f32), t0, t1])
-        stk = jnp.where(when, s.stk.at[s.sp].set(row), s.stk)
-        return s._replace(stk=stk, sp=jnp.where(when, s.sp + 1, s.sp))
-
-    def interior(s: _State, node):
-        hist = s.hist.at[0, tree.depth[node]].add(1)
-        left = tree.child[node]
-        if bvh:
-            entry, reach = [], []
-            for c in (left, left + 1):
-                a, b = _clip(tree.box[c], o, d, tmin, s.best)
-                entry.append(a)
-                reach.append(a <= b)
-            near_left = entry[0] <= entry[1]
-            near = jnp.where(near_left, left, left + 1)
-            far = jnp.where(near_left, left + 1, left)
-            r_near = jnp.where(near_left, reach[0], reach[1])
-            r_far = jnp.where(near_left, reach[1], reach[0])
-            t_near = jnp.where(near_left, entry[0], entry[1])
-            t_far = jnp.where(near_left, entry[1], entry[0])
-            s = push(s._replace(hist=hist), far, t_far, jnp.inf, r_near & r_far)
-            go = jnp.where(r_near, near, jnp.where(r_far, far, -1))
-            t_go = jnp.where(r_near, t_near, t_far)
-            return s._replace(node=go.astype(i32), t0=t_go)
-        a = tree.axis[node]
-        oa = jnp.where(a == 0, o[0], jnp.where(a == 1, o[1], o[2]))
-        da = jnp.where(a == 0, d[0], jnp.where(a == 1, d[1], d[2]))
-        split = tree.split[node]
-        ts = jnp.where(da == 0, jnp.inf, (split - oa) / jnp.where(da == 0, 1.0, da))
-        slack = _REL * (jnp.abs(ts) + 1.0)
-        below = (oa < split) | ((oa == split) & (da <= 0))
-        near = jnp.where(below, left, left + 1)
-        far = jnp.where(below, left + 1, left)
-        # Conservative: a ray within the slack of the plane goes to both sides.
-        only_near = (ts > s.t1 + slack) | (ts < -slack) | (da == 0)
-        only_far = ~only_near & (ts < s.t0 - slack)
-        both = ~only_near & ~only_far
-        s = push(s._replace(hist=hist), far, jnp.maximum(ts - slack, s.t0), s.t1, both)
-        return s._replace(
-            node=jnp.where(only_far, far, near).astype(i32),
-            t1=jnp.where(both, jnp.minimum(ts + slack, s.t1), s.t1),
-        )
-
-    def pop(s: _State):
-        top = s.stk[jnp.maximum(s.sp - 1, 0)]
-        beyond = top[1] > s.best + _REL * jnp.abs(s.best)
-        node = jnp.where(beyond, -1, top[0].astype(i32))
-        return s._replace(node=node, t0=top[1], t1=top[2], sp=s.sp - 1)
-
-    def body(s: _State):
-        node = jnp.maximum(s.node, 0)
-        is_leaf = tree.axis[node] == LEAF
-        visiting = s.node >= 0
-        a = interior(s, node)
-        b, ends = leaf(s, node)
-        c = pop(s)
-        pick = lambda x, y, z: jnp.where(  # noqa: E731
-            visiting, jnp.where(is_leaf, y, x), z
-        )
-        s = jax.tree.map(pick, a, b, c)
-        ended = visiting & is_leaf & ends
-        empty = (s.node < 0) & (s.sp == 0)
-        return s._replace(done=ended | empty)
-
-    s = lax.while_loop(cond, body, s)
+    step = functools.partial(_step, tree, ray, bvh=bvh, any_hit=any_hit)
+    s = lax.while_loop(lambda s: ~s.done, step, s)
     t = jnp.where(s.prim >= 0, s.best, jnp.inf)
     return t, s.prim, s.hist, out_tests
+
+
+def _step(tree: _Tree, ray: _Ray, s: _State, *, bvh, any_hit) -> _State:
+    """Visit the current node (an interior one, or a leaf), or pop the next from the stack."""
+    node = jnp.maximum(s.node, 0)
+    is_leaf = tree.axis[node] == LEAF
+    visiting = s.node >= 0
+    inner = (_bvh_interior if bvh else _split_interior)(tree, ray, s, node)
+    leaf, ends = _leaf(tree, ray, s, node, bvh=bvh, any_hit=any_hit)
+    popped = _pop(s)
+    pick = lambda x, y, z: jnp.where(visiting, jnp.where(is_leaf, y, x), z)  # noqa: E731
+    s = jax.tree.map(pick, inner, leaf, popped)
+    ended = visiting & is_leaf & ends
+    empty = (s.node < 0) & (s.sp == 0)
+    return s._replace(done=ended | empty)
+
+
+def _leaf(tree: _Tree, ray: _Ray, s: _State, node, *, bvh, any_hit):
+    """Test every primitive of the leaf; returns the state and whether the ray ends."""
+    first, count = tree.child[node], tree.count[node]
+
+    def test(i, c):
+        best, prim = c
+        pid = tree.leaf_prims[first + i]
+        t = _test(tree, pid, ray.o, ray.d, ray.tmin, best)
+        return jnp.minimum(best, t), jnp.where(t < best, pid, prim)
+
+    best, prim = lax.fori_loop(0, count, test, (s.best, s.prim))
+    hist = s.hist.at[1, tree.depth[node]].add(1).at[2, tree.depth[node]].add(count)
+    if any_hit:
+        ends = prim >= 0
+    elif bvh:
+        ends = jnp.asarray(False)
+    else:  # the best hit lies in this cell: nothing beyond can be nearer
+        ends = best <= s.t1 + _REL * jnp.abs(s.t1)
+    done = s._replace(best=best, prim=prim, hist=hist, node=jnp.asarray(-1, jnp.int32))
+    return done, ends
+
+
+def _push(s: _State, node, t0, t1, when) -> _State:
+    row = jnp.stack([node.astype(jnp.float32), t0, t1])
+    stk = jnp.where(when, s.stk.at[s.sp].set(row), s.stk)
+    return s._replace(stk=stk, sp=jnp.where(when, s.sp + 1, s.sp))
+
+
+def _bvh_interior(tree: _Tree, ray: _Ray, s: _State, node) -> _State:
+    """Clip the ray to both children's boxes: go to the nearer one it enters, stack the
+    other where it enters both."""
+    hist = s.hist.at[0, tree.depth[node]].add(1)
+    left = tree.child[node]
+    entry, reach = [], []
+    for c in (left, left + 1):
+        a, b = _clip(tree.box[c], ray.o, ray.d, ray.tmin, s.best)
+        entry.append(a)
+        reach.append(a <= b)
+    near_left = entry[0] <= entry[1]
+    near = jnp.where(near_left, left, left + 1)
+    far = jnp.where(near_left, left + 1, left)
+    r_near = jnp.where(near_left, reach[0], reach[1])
+    r_far = jnp.where(near_left, reach[1], reach[0])
+    t_near = jnp.where(near_left, entry[0], entry[1])
+    t_far = jnp.where(near_left, entry[1], entry[0])
+    s = _push(s._replace(hist=hist), far, t_far, jnp.inf, r_near & r_far)
+    go = jnp.where(r_near, near, jnp.where(r_far, far, -1))
+    return s._replace(node=go.astype(jnp.int32), t0=jnp.where(r_near, t_near, t_far))
+
+
+def _split_interior(tree: _Tree, ray: _Ray, s: _State, node) -> _State:
+    """Cut the ray's interval at the plane: go to the near side, stack the far one where
+    the ray reaches it (conservatively: a ray within the slack of the plane goes to both)."""
+    hist = s.hist.at[0, tree.depth[node]].add(1)
+    left = tree.child[node]
+    a = tree.axis[node]
+    o, d = ray.o, ray.d
+    oa = jnp.where(a == 0, o[0], jnp.where(a == 1, o[1], o[2]))
+    da = jnp.where(a == 0, d[0], jnp.where(a == 1, d[1], d[2]))
+    split = tree.split[node]
+    ts = jnp.where(da == 0, jnp.inf, (split - oa) / jnp.where(da == 0, 1.0, da))
+    slack = _REL * (jnp.abs(ts) + 1.0)
+    below = (oa < split) | ((oa == split) & (da <= 0))
+    near = jnp.where(below, left, left + 1)
+    far = jnp.where(below, left + 1, left)
+    only_near = (ts > s.t1 + slack) | (ts < -slack) | (da == 0)
+    only_far = ~only_near & (ts < s.t0 - slack)
+    both = ~only_near & ~only_far
+    s = _push(s._replace(hist=hist), far, jnp.maximum(ts - slack, s.t0), s.t1, both)
+    return s._replace(
+        node=jnp.where(only_far, far, near).astype(jnp.int32),
+        t1=jnp.where(both, jnp.minimum(ts + slack, s.t1), s.t1),
+    )
+
+
+def _pop(s: _State) -> _State:
+    """The top of the stack (dropped where it starts beyond the best hit)."""
+    top = s.stk[jnp.maximum(s.sp - 1, 0)]
+    beyond = top[1] > s.best + _REL * jnp.abs(s.best)
+    node = jnp.where(beyond, -1, top[0].astype(jnp.int32))
+    return s._replace(node=node, t0=top[1], t1=top[2], sp=s.sp - 1)

@@ -163,6 +163,60 @@ class _Build:
             c_hi[:, nonempty] = np.maximum.reduceat(self.centre, at, axis=1)
         may_split = (size > 1) & (depth < self.max_depth)
         left_size = np.full(k_nodes, -1, np.int64)
+        plan = self._plan(may_split, size, offsets, seg, box, c_lo, c_hi)
+        goes_left = plan.goes_left(self.centre, seg)
+        cost = plan.cost
+        leaf_cost = self.cost.leaf(size)
+        split = may_split & np.isfinite(cost) & ((cost < leaf_cost) | (size > self.max_leaf))
+        split_axis = plan.axis
+        # (A sampled node's split divides its sample, and so all of its primitives.)
+        n_left = np.bincount(seg, weights=goes_left & split[seg], minlength=k_nodes)
+        split &= (n_left > 0) & (n_left < size)
+        # Nodes too big for a leaf that no bin boundary divides: halved in their order.
+        halve = may_split & ~split & (size > self.max_leaf)
+        rank = np.arange(seg.size) - offsets[seg]
+        h = halve[seg]
+        goes_left[h] = rank[h] < size[seg[h]] // 2
+        divided = split | halve
+        moving = divided[seg]
+        goes_left &= moving
+        n_left = self._move_on(start, size, seg, rank, divided, goes_left)
+        left_size[divided] = n_left[divided]
+        split_axis[halve] = np.argmax(box[halve, 3:] - box[halve, :3], axis=1)
+        return box, split_axis, left_size
+
+    def _move_on(self, start, size, seg, rank, divided, goes_left):
+        """Write the primitives of the level's leaves to ``order`` and keep the others as the
+        next level's working set, each divided node's left ones first (``goes_left``), each
+        side in its order; returns each node's left count."""
+        k_nodes = size.size
+        moving = divided[seg]
+        # The leaves' primitives are done: into their ranges of ``order``.
+        done = ~moving
+        self.order[start[seg[done]] + rank[done]] = self.ids[done]
+        # The others, each node's left ones first, each side in its order.
+        n_left = np.bincount(seg, weights=goes_left, minlength=k_nodes).astype(np.int64)
+        moved = np.flatnonzero(moving)
+        m_seg, m_left = seg[moved], goes_left[moved]
+        kept = np.where(divided, size, 0)
+        new_off = np.cumsum(kept) - kept
+        before_l = np.cumsum(m_left) - m_left  # left ones before this one, any node
+        before_r = np.cumsum(~m_left) - ~m_left
+        first = np.searchsorted(m_seg, np.arange(k_nodes))[m_seg]  # its node's first entry
+        dest = new_off[m_seg] + np.where(
+            m_left, before_l - before_l[first], n_left[m_seg] + before_r - before_r[first]
+        )
+        where = np.empty(moved.size, np.int64)
+        where[dest] = moved
+        self.ids = self.ids[where]
+        self.lo, self.hi, self.centre = (
+            np.take(a, where, axis=1) for a in (self.lo, self.hi, self.centre)
+        )
+        return n_left
+
+    def _plan(self, may_split, size, offsets, seg, box, c_lo, c_hi) -> _Plan:
+        """Each node's cheapest split (:class:`_Plan`), its groups binned on two threads."""
+        k_nodes = size.size
         plan = _Plan.none(k_nodes)
         # Nodes are binned in groups of alike size, each with at most as many bins as its
         # smallest node has primitives (a level of many small nodes sweeps few bins); a node
@@ -201,46 +255,7 @@ class _Build:
         # (NumPy leaves the GIL in most of the sweeps: the groups run on two threads.)
         for (b, _, _, nodes), got in zip(groups, self.pool.map(best, groups), strict=True):
             plan.set(nodes, b, *got)
-        goes_left = plan.goes_left(self.centre, seg)
-        cost = plan.cost
-        leaf_cost = self.cost.leaf(size)
-        split = may_split & np.isfinite(cost) & ((cost < leaf_cost) | (size > self.max_leaf))
-        split_axis = plan.axis
-        # (A sampled node's split divides its sample, and so all of its primitives.)
-        n_left = np.bincount(seg, weights=goes_left & split[seg], minlength=k_nodes)
-        split &= (n_left > 0) & (n_left < size)
-        # Nodes too big for a leaf that no bin boundary divides: halved in their order.
-        halve = may_split & ~split & (size > self.max_leaf)
-        rank = np.arange(seg.size) - offsets[seg]
-        h = halve[seg]
-        goes_left[h] = rank[h] < size[seg[h]] // 2
-        divided = split | halve
-        moving = divided[seg]
-        goes_left &= moving
-        # The leaves' primitives are done: into their ranges of ``order``.
-        done = ~moving
-        self.order[start[seg[done]] + rank[done]] = self.ids[done]
-        # The others, each node's left ones first, each side in its order.
-        n_left = np.bincount(seg, weights=goes_left, minlength=k_nodes).astype(np.int64)
-        left_size[divided] = n_left[divided]
-        moved = np.flatnonzero(moving)
-        m_seg, m_left = seg[moved], goes_left[moved]
-        kept = np.where(divided, size, 0)
-        new_off = np.cumsum(kept) - kept
-        before_l = np.cumsum(m_left) - m_left  # left ones before this one, any node
-        before_r = np.cumsum(~m_left) - ~m_left
-        first = np.searchsorted(m_seg, np.arange(k_nodes))[m_seg]  # its node's first entry
-        dest = new_off[m_seg] + np.where(
-            m_left, before_l - before_l[first], n_left[m_seg] + before_r - before_r[first]
-        )
-        where = np.empty(moved.size, np.int64)
-        where[dest] = moved
-        self.ids = self.ids[where]
-        self.lo, self.hi, self.centre = (
-            np.take(a, where, axis=1) for a in (self.lo, self.hi, self.centre)
-        )
-        split_axis[halve] = np.argmax(box[halve, 3:] - box[halve, :3], axis=1)
-        return box, split_axis, left_size
+        return plan
 
     def _best_splits(self, b, seg, where, weight, c_lo, c_hi, box, every_axis=True):
         """The cheapest split of each of K nodes between two of ``b`` bins on one of the
