@@ -35,18 +35,16 @@ from ._common import (
     Counters,
     Rays,
     TraceResult,
-    _assign,
     _bit,
     _clip_box,
     _enter_root,
-    _fetch,
     _idle,
     _once,
     _queue,
     _refill_every,
     _reset_counters,
 )
-from ._packets import _no_outputs, _Outputs, _write
+from ._packets import _next_packets, _no_outputs, _Outputs, _write_slots
 
 #: Primitives of a leaf tested per iteration by a slot of one ray where the tree keeps its
 #: rows in leaf order (as :data:`jaxrt.traverse.LEAF_ROW_TESTS` for the split trees).
@@ -264,21 +262,12 @@ def _step(k: _Walk, loop: _Loop) -> _Loop:
     return loop._replace(slots=slots_, idle=_idle(loop.idle, s, k.counters))
 
 
-def _write_slots(loop: _Loop) -> _Outputs:
-    """The outputs with the finished slots' results written (as the packet loop writes them)."""
-    s = loop.slots
-    return _write(loop.out, s.done, s.pkt, s.best, s.prim, s.stats, s.steps)
-
-
 def _load(k: _Walk, loop: _Loop) -> _Loop:
     """Write finished slots' results, then give free slots the next packets, at the root."""
     s = loop.slots
     free = s.done
-    out = _write_slots(loop)
-    pkt, gets, nxt, src = _assign(free, loop.next, k.queue, k.queued, s.pkt)
+    out, pkt, gets, nxt, ray = _next_packets(k, loop)
     g = gets[:, None]
-    ray = _fetch(k.rays, src, g, s.ray)
-    ray = ray._replace(tmin=jnp.where(g | ~free[:, None], ray.tmin, jnp.inf))
     inv, lo0, hi0 = _enter_root(ray, k.root_box)
     # A ray that misses the root box carries no ray (its best stays tmax: a miss).
     ray = ray._replace(tmin=jnp.where(g & ~(lo0 <= hi0), jnp.inf, ray.tmin))  # (NaN: a miss)

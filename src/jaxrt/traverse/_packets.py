@@ -140,8 +140,11 @@ def _write_slots(loop: _Loop) -> _Outputs:
     return _write(loop.out, s.done, s.pkt, s.best, s.prim, s.stats, s.steps)
 
 
-def _load(k: _Packets, loop: _Loop) -> _Loop:
-    """Write finished slots' results, then give free slots the next packets."""
+def _next_packets(k, loop):
+    """A refill's first half, for any loop whose slots hold packets (this one's and the BVH's):
+    the outputs with the finished slots' results written, the free slots' next packets
+    (``pkt``, which slots ``gets`` one, the queue's next position) and the slots' rays, those
+    of a free slot left without a packet carrying none (tmin = +inf)."""
     s = loop.slots
     free = s.done
     out = _write_slots(loop)
@@ -149,6 +152,15 @@ def _load(k: _Packets, loop: _Loop) -> _Loop:
     g = gets[:, None]
     ray = _fetch(k.rays, src, g, s.ray)
     ray = ray._replace(tmin=jnp.where(g | ~free[:, None], ray.tmin, jnp.inf))
+    return out, pkt, gets, nxt, ray
+
+
+def _load(k: _Packets, loop: _Loop) -> _Loop:
+    """Write finished slots' results, then give free slots the next packets."""
+    s = loop.slots
+    free = s.done
+    out, pkt, gets, nxt, ray = _next_packets(k, loop)
+    g = gets[:, None]
     # Clip the new rays to the root box.
     inv, lo0, hi0 = _enter_root(ray, k.root_box)
     zero = jnp.zeros(s.lo.shape, jnp.int32)
