@@ -109,10 +109,19 @@ class _Build:
         self.max_depth = params["max_depth"]
         self.cost = cost
         self.order = np.zeros(n, np.int64)
-        # The working set: (3, n) float32 bounds and centres, and the primitives' ids.
-        self.lo, self.hi = lo, hi
-        self.centre = lo / 2 + hi / 2
+        # The working set: the primitives' ids and their (3, n) float32 bounds and centres,
+        # rows of one (9, n) array (moved on with one gather), in one of two buffers.
+        self.buffer, self.spare = np.empty(9 * n, np.float32), np.empty(9 * n, np.float32)
+        self.work = np.concatenate([lo, hi, lo / 2 + hi / 2], out=self._view(self.buffer, n))
         self.ids = np.arange(n, dtype=np.int64)
+
+    @staticmethod
+    def _view(buffer, n: int):
+        return buffer[: 9 * n].reshape(9, n)
+
+    @property
+    def centre(self):
+        return self.work[6:9]
 
     def run(self):
         n = self.ids.size
@@ -139,7 +148,7 @@ class _Build:
             np.concatenate(axis).astype(np.int32),
             np.concatenate(child).astype(np.int32),
             np.concatenate(count).astype(np.int32),
-            np.concatenate(boxes).astype(np.float32),
+            np.concatenate(boxes).astype(np.float32, copy=False),
             self.order.astype(np.int32),
         )
 
@@ -151,16 +160,7 @@ class _Build:
         size = end - start
         offsets = np.cumsum(size) - size
         seg = np.repeat(np.arange(k_nodes), size)  # each working primitive's node
-        box = np.zeros((k_nodes, 6), np.float32)
-        c_lo = np.zeros((3, k_nodes), np.float32)
-        c_hi = np.zeros((3, k_nodes), np.float32)
-        nonempty = size > 0
-        if seg.size:
-            at = offsets[nonempty]
-            box[nonempty, :3] = np.minimum.reduceat(self.lo, at, axis=1).T
-            box[nonempty, 3:] = np.maximum.reduceat(self.hi, at, axis=1).T
-            c_lo[:, nonempty] = np.minimum.reduceat(self.centre, at, axis=1)
-            c_hi[:, nonempty] = np.maximum.reduceat(self.centre, at, axis=1)
+        box, c_lo, c_hi = _bounds(self.work, seg, offsets, size)
         may_split = (size > 1) & (depth < self.max_depth)
         left_size = np.full(k_nodes, -1, np.int64)
         plan = self._plan(may_split, size, offsets, seg, box, c_lo, c_hi)
@@ -170,7 +170,7 @@ class _Build:
         split = may_split & np.isfinite(cost) & ((cost < leaf_cost) | (size > self.max_leaf))
         split_axis = plan.axis
         # (A sampled node's split divides its sample, and so all of its primitives.)
-        n_left = np.bincount(seg, weights=goes_left & split[seg], minlength=k_nodes)
+        n_left = _per_node(goes_left & split[seg], offsets, size)
         split &= (n_left > 0) & (n_left < size)
         # Nodes too big for a leaf that no bin boundary divides: halved in their order.
         halve = may_split & ~split & (size > self.max_leaf)
@@ -189,35 +189,42 @@ class _Build:
         """Write the primitives of the level's leaves to ``order`` and keep the others as the
         next level's working set, each divided node's left ones first (``goes_left``), each
         side in its order; returns each node's left count."""
-        k_nodes = size.size
         moving = divided[seg]
         # The leaves' primitives are done: into their ranges of ``order``.
         done = ~moving
         self.order[start[seg[done]] + rank[done]] = self.ids[done]
-        # The others, each node's left ones first, each side in its order.
-        n_left = np.bincount(seg, weights=goes_left, minlength=k_nodes).astype(np.int64)
-        moved = np.flatnonzero(moving)
-        m_seg, m_left = seg[moved], goes_left[moved]
-        kept = np.where(divided, size, 0)
-        new_off = np.cumsum(kept) - kept
-        before_l = np.cumsum(m_left) - m_left  # left ones before this one, any node
-        before_r = np.cumsum(~m_left) - ~m_left
-        first = np.searchsorted(m_seg, np.arange(k_nodes))[m_seg]  # its node's first entry
-        dest = new_off[m_seg] + np.where(
-            m_left, before_l - before_l[first], n_left[m_seg] + before_r - before_r[first]
-        )
-        where = np.empty(moved.size, np.int64)
-        where[dest] = moved
+        # The others keep their nodes' order, so a divided node's entries start in ``moved``
+        # where its kept size sums up to: its left ones go there in their order, its right
+        # ones after all of its left ones.
+        # (32-bit indices: the working set holds fewer than 2^31 primitives.)
+        moved = np.flatnonzero(moving).astype(np.int32)
+        m_left = goes_left[moved]
+        kept = size[divided]
+        first = np.cumsum(kept) - kept
+        before = np.cumsum(m_left, dtype=np.int32)  # left ones up to this entry, any node
+        n_left = np.zeros(size.size, np.int64)
+        n_left[divided] = before[first + kept - 1]
+        before -= m_left
+        at_first = before[first]
+        n_left[divided] -= at_first
+        left = before + np.repeat((first - at_first).astype(np.int32), kept)
+        right = np.arange(moved.size, dtype=np.int32) - before
+        right += np.repeat((n_left[divided] + at_first).astype(np.int32), kept)
+        where = np.empty(moved.size, np.int32)
+        where[np.where(m_left, left, right)] = moved
         self.ids = self.ids[where]
-        self.lo, self.hi, self.centre = (
-            np.take(a, where, axis=1) for a in (self.lo, self.hi, self.centre)
-        )
+        # (Into the other of two buffers: a fresh array each level costs its page faults.)
+        self.spare, buffer = self.buffer, self.spare
+        # (``mode="clip"``: with the default, ``take`` fills a temporary and copies it to out.)
+        out = self._view(buffer, where.size)
+        self.work = np.take(self.work, where, axis=1, out=out, mode="clip")
+        self.buffer = buffer
         return n_left
 
     def _plan(self, may_split, size, offsets, seg, box, c_lo, c_hi) -> _Plan:
-        """Each node's cheapest split (:class:`_Plan`), its groups binned on two threads."""
+        """Each node's cheapest split (:class:`_Plan`), its groups costed on two threads."""
         k_nodes = size.size
-        plan = _Plan.none(k_nodes)
+        plan = _Plan(k_nodes)
         # Nodes are binned in groups of alike size, each with at most as many bins as its
         # smallest node has primitives (a level of many small nodes sweeps few bins); a node
         # of more than SAMPLE primitives bins an even sample of SAMPLE of them.
@@ -233,35 +240,49 @@ class _Build:
                 cut = np.searchsorted(np.cumsum(size[nodes]), size[nodes].sum() / 2)
                 halves = (nodes[:cut], nodes[cut:]) if size[nodes].sum() > 4096 else (nodes,)
                 groups += [(int(b), few, all_axes, h) for h in halves if h.size]
+        # The unsampled groups' primitives, group after group (each in the level's order).
+        group_of = np.full(k_nodes, len(groups), np.int16)
+        for g, (_, few, _, nodes) in enumerate(groups):
+            if not few:
+                group_of[nodes] = g
+        member = group_of[seg]
+        in_group = np.argsort(member, kind="stable")  # (16 bits: a radix sort)
+        group_size = np.bincount(member, minlength=len(groups) + 1)
+        group_end = np.cumsum(group_size)
 
-        def best(group):
-            b, few, all_axes, nodes = group
+        def best(g):
+            b, few, all_axes, nodes = groups[g]
             if few:
                 local = np.repeat(np.arange(nodes.size), SAMPLE)
                 step = np.tile(np.arange(SAMPLE), nodes.size)
                 where = offsets[nodes][local] + step * size[nodes][local] // SAMPLE
                 weight = (size[nodes] / SAMPLE).astype(np.float32)
             else:
-                member = np.zeros(k_nodes, bool)
-                member[nodes] = True
-                where = np.flatnonzero(member[seg])
-                local = np.searchsorted(nodes, seg[where])  # the group's nodes, 0..len - 1
+                where = in_group[group_end[g] - group_size[g] : group_end[g]]
+                position = np.zeros(k_nodes, np.int64)
+                position[nodes] = np.arange(nodes.size)  # the group's nodes, 0..len - 1
+                local = position[seg[where]]
                 weight = None
-            return self._best_splits(
-                b, local, where, weight, c_lo[:, nodes], c_hi[:, nodes], box[nodes],
-                every_axis=all_axes,
-            )  # fmt: skip
+            rows = np.take(self.work, where, axis=1, mode="clip")
+            cost, axis, cut, low, scale = self._best_splits(
+                b, local, rows, weight, c_lo[:, nodes], c_hi[:, nodes], box[nodes], all_axes
+            )
+            # The plane where the bin after the cut starts.
+            return cost, axis, low + (cut + 1) / np.where(scale > 0, scale, np.inf)
 
         # (NumPy leaves the GIL in most of the sweeps: the groups run on two threads.)
-        for (b, _, _, nodes), got in zip(groups, self.pool.map(best, groups), strict=True):
-            plan.set(nodes, b, *got)
+        for (_, _, _, nodes), got in zip(
+            groups, self.pool.map(best, range(len(groups))), strict=True
+        ):
+            plan.set(nodes, *got)
         return plan
 
-    def _best_splits(self, b, seg, where, weight, c_lo, c_hi, box, every_axis=True):
+    def _best_splits(self, b, seg, rows, weight, c_lo, c_hi, box, every_axis):
         """The cheapest split of each of K nodes between two of ``b`` bins on one of the
         three axes (``every_axis``; else on the axis of its largest centre extent), from the
-        primitives ``where`` in the working set (``seg``: their nodes, 0..K - 1; ``weight``:
-        None, or per node the primitives each of them stands for): per node its cost (+inf
+        primitives whose rows of the working set are ``rows`` (``seg``: their nodes, 0..K -
+        1; ``weight``: None, or per node the primitives each of them stands for): per node its
+        cost (+inf
         where no boundary divides them), axis, last bin on the left, and the bins' origin and
         scale on the axis."""
         k_nodes = c_lo.shape[1]
@@ -269,10 +290,10 @@ class _Build:
         ext = c_hi - c_lo
         if every_axis:
             axes = np.broadcast_to(np.arange(3)[:, None], (3, k_nodes))
-            c = self.centre[:, where]
+            c = rows[6:9]
         else:
             axes = np.argmax(ext, axis=0)[None]
-            c = self.centre[axes[0, seg], where][None]
+            c = rows[6 + axes[0, seg], np.arange(seg.size)][None]
         n_axes = axes.shape[0]
         ext, low = np.take_along_axis(ext, axes, 0), np.take_along_axis(c_lo, axes, 0)
         scale = np.where(ext > 0, b / np.where(ext > 0, ext, 1), 0).astype(np.float32)
@@ -286,7 +307,7 @@ class _Build:
         lo = np.full((3, cells), np.inf, np.float32)
         hi = np.full((3, cells), -np.inf, np.float32)
         for d in range(3):
-            lo_d, hi_d = self.lo[d, where], self.hi[d, where]
+            lo_d, hi_d = rows[d], rows[3 + d]
             for a in range(n_axes):
                 np.minimum.at(lo[d], key[a], lo_d)
                 np.maximum.at(hi[d], key[a], hi_d)
@@ -306,6 +327,38 @@ class _Build:
         best = np.argmin(cost, axis=0)
         pick, cut = best // (b - 1), best % (b - 1)
         return cost[best, nodes], axes[pick, nodes], cut, low[pick, nodes], scale[pick, nodes]
+
+
+def _bounds(work, seg, offsets, size):
+    """Each node's box (K, 6) and the bounds of its primitives' centres (3, K) each, from
+    the rows ``work`` of its primitives (node after node; ``seg``: their nodes); zeros for an
+    empty node."""
+    k_nodes = size.size
+    nonempty = size > 0
+    if seg.size < 8 * k_nodes:
+        # Many small nodes: one ``ufunc.at`` a row (reduceat pays per node, 4x slower
+        # where nodes hold two or three primitives).
+        low = np.full((6, k_nodes), np.inf, np.float32)  # lower bounds, centres' minima
+        high = np.full((6, k_nodes), -np.inf, np.float32)  # upper bounds, centres' maxima
+        for row, (a, b) in enumerate(zip((0, 1, 2, 6, 7, 8), (3, 4, 5, 6, 7, 8), strict=True)):
+            np.minimum.at(low[row], seg, work[a])
+            np.maximum.at(high[row], seg, work[b])
+        low[:, ~nonempty] = high[:, ~nonempty] = 0
+    else:
+        low, high = np.zeros((6, k_nodes), np.float32), np.zeros((6, k_nodes), np.float32)
+        at = offsets[nonempty]
+        low[:3, nonempty] = np.minimum.reduceat(work[0:3], at, axis=1)
+        low[3:, nonempty] = np.minimum.reduceat(work[6:9], at, axis=1)
+        high[:3, nonempty] = np.maximum.reduceat(work[3:6], at, axis=1)
+        high[3:, nonempty] = np.maximum.reduceat(work[6:9], at, axis=1)
+    box = np.concatenate([low[:3], high[:3]]).T
+    return box, low[3:], high[3:]
+
+
+def _per_node(flags, offsets, size):
+    """How many of each node's primitives (node after node) have ``flags`` set."""
+    total = np.concatenate([[0], np.cumsum(flags)])
+    return total[offsets + size] - total[offsets]
 
 
 def _running(op, a, axis: int):
@@ -329,32 +382,24 @@ def _bins(c, low, scale, b):
 
 
 class _Plan:
-    """Each node's chosen split on a level: cost, axis, the last bin on the left, and the
-    bins' count, origin and scale on the axis."""
+    """Each node's chosen split on a level: its cost, axis and plane (a primitive whose
+    centre lies below the plane goes to the left child)."""
 
-    def __init__(self, cost, axis, cut, width, low, scale):
-        self.cost, self.axis, self.cut = cost, axis, cut
-        self.width, self.low, self.scale = width, low, scale
+    def __init__(self, k_nodes: int):
+        self.cost = np.full(k_nodes, np.inf)
+        self.axis = np.zeros(k_nodes, np.int64)
+        self.plane = np.zeros(k_nodes, np.float32)
 
-    @classmethod
-    def none(cls, k_nodes: int) -> _Plan:
-        zero = np.zeros(k_nodes, np.int64)
-        flat = np.zeros(k_nodes, np.float32)
-        return cls(np.full(k_nodes, np.inf), zero, zero.copy(), zero + 2, flat, flat.copy())
-
-    def set(self, nodes, b, cost, axis, cut, low, scale):
-        self.cost[nodes], self.axis[nodes], self.cut[nodes] = cost, axis, cut
-        self.width[nodes], self.low[nodes], self.scale[nodes] = b, low, scale
+    def set(self, nodes, cost, axis, plane):
+        self.cost[nodes], self.axis[nodes], self.plane[nodes] = cost, axis, plane
 
     def goes_left(self, centre, seg):
-        """Whether each working primitive (``seg``: its node) lies on its node's left side:
-        its bin at most the cut, i.e. its centre below the plane where the next bin starts
-        (the same decision up to a rounding; a node that one side of it would leave empty is
-        halved instead, see :meth:`_Build._level`)."""
+        """Whether each working primitive (``seg``: its node) lies on its node's left side.
+        (For a binned node: its bin at most the cut, up to a rounding; a node that one side
+        would leave empty is halved instead, see :meth:`_Build._level`.)"""
         n = seg.size
-        plane = self.low + (self.cut + 1) / np.where(self.scale > 0, self.scale, np.inf)
         flat = np.take(centre.reshape(-1), self.axis[seg] * n + np.arange(n))
-        return flat < np.take(plane.astype(np.float32), seg)
+        return flat < np.take(self.plane, seg)
 
 
 def _area(lo, hi):
