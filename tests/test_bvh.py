@@ -71,6 +71,68 @@ def test_the_builder_keeps_the_hierarchy_rules(seed, n_tri, n_sph, bins, max_lea
     assert arrays.stats.params["bins"] == bins
 
 
+@pytest.fixture
+def small_top(monkeypatch):
+    """The hierarchy's sampled top (``builders.bvh.TOP_UNTIL``) on scenes of a few hundred
+    primitives: planned down to nodes of about 8, from 16 sampled primitives a node. Returns
+    the top of each build, as the builder made it."""
+    from jaxrt.builders import bvh
+
+    monkeypatch.setattr(bvh, "TOP_UNTIL", 8)
+    monkeypatch.setattr(bvh, "SAMPLE", 16)
+    tops = []
+    made = bvh._Build._top
+
+    def top(self):
+        tops.append(made(self))
+        return tops[-1]
+
+    monkeypatch.setattr(bvh._Build, "_top", top)
+    return tops
+
+
+@settings(SETTINGS, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**31), n_tri=st.integers(0, 150), n_sph=st.integers(0, 150))
+def test_the_sampled_top_keeps_the_hierarchy_rules(small_top, seed, n_tri, n_sph):
+    rng = np.random.default_rng(seed)
+    scene = _mixed(rng, n_tri, n_sph)
+    small_top.clear()
+    arrays = build_bvh(scene)
+    check_structure(scene, arrays)
+    top = small_top[-1]
+    if scene.num_primitives >= 64:  # a top of several levels
+        assert top.depth.max() >= 2 and top.frontier.size >= 4
+    assert top.size.sum() == scene.num_primitives and (top.axis[top.frontier] == LEAF).all()
+    # Each top node's children are the next ones of its level, as the arrays have them.
+    inner = np.flatnonzero(top.axis != LEAF)
+    assert np.array_equal(arrays.child[inner], top.child[inner])
+    assert np.array_equal(arrays.axis[inner], top.axis[inner])
+
+
+def test_the_sampled_top_stops_where_a_node_is_small_and_finds_every_hit(small_top):
+    """A ground of two large triangles under 300 small spheres: the root cuts the ground
+    off, which stays a frontier node one level down while the spheres' nodes go on; the
+    hierarchy finds the hits brute force finds, and costs by the SAH within 5 % of the one
+    built without a sampled top (its primitives in the nodes their splits sent them to)."""
+    rng = np.random.default_rng(3)
+    ground = [[[-9, -9, 0], [9, -9, 0], [9, 9, 0]], [[-9, -9, 0], [9, 9, 0], [-9, 9, 0]]]
+    balls = np.c_[rng.uniform(-1, 1, (300, 2)), rng.uniform(0.5, 2, 300), np.full(300, 0.05)]
+    scene = jaxrt.Scene.build(triangles=ground, spheres=balls, lights=[[0, 0, 9]])
+    from jaxrt.builders import bvh
+
+    arrays = build_bvh(scene)
+    check_structure(scene, arrays)
+    top = small_top[-1]
+    depths = top.depth[top.frontier]
+    assert depths.min() == 1 and depths.max() >= 4
+    assert check_accel(jaxrt.build(scene, "bvh"), scene, count=2048).hits > 0
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(bvh, "TOP_UNTIL", 1 << 30)
+        whole = build_bvh(scene)
+    assert small_top[-1].frontier.size == 1
+    assert arrays.stats.sah_cost == pytest.approx(whole.stats.sah_cost, rel=0.05)
+
+
 def test_a_split_node_is_cheaper_by_the_sah_than_its_leaf():
     """Two far-apart clusters: the root divides them, and each cluster's leaf is kept
     where splitting it would cost more than testing it (max_leaf large)."""

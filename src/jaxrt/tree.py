@@ -278,21 +278,25 @@ def freeze(
 #: is an empty leaf: never entered.
 BVH_EMPTY = -1
 
+#: Words of one child in its BVH parent's packed row (:func:`freeze_bvh`): its box (6),
+#: its row or first entry, its count. A row holds two, :data:`NODE_WORDS` in all.
+BVH_CHILD_WORDS = 8
+
 
 def freeze_bvh(
     tree: TreeArrays, minimum: int = 1024, outside=(), prim_rows=None, leaf_rows: bool = False
 ) -> FrozenTree:
     """:func:`freeze` for a bounding volume hierarchy (``tree.bvh``). ``nodes`` has one row
     per interior node (row 0 the root, then the others in node order), holding what a ray
-    needs to choose among its two children with one gather: words 0-5 the left child's box
-    (float32 bits), 6-11 the right child's, 12 and 13 each child's row (an interior child) or
-    first entry in ``leaf_prims`` (a leaf), 14 and 15 each child's count: 0 for an interior
-    child, the number of primitives for a leaf, :data:`BVH_EMPTY` for an empty leaf. Leaves
-    have no row (half of a hierarchy's nodes). A hierarchy whose root is a leaf is frozen as
-    a root over that leaf and an empty one, so that every walk starts at row 0. Boxes are
-    grown by the same slack as a split tree's; ``box`` holds each row's node's box
-    (``box[0]``: the root's, where rays are clipped); ``axis``, ``child`` and ``count`` are
-    the node arrays, padded."""
+    needs to choose among its two children with one gather: words 0-7 the left child, 8-15
+    the right one (:data:`BVH_CHILD_WORDS` each), a child's words being its box (6, float32
+    bits), its row (an interior child) or first entry in ``leaf_prims`` (a leaf), and its
+    count: 0 for an interior child, the number of primitives for a leaf, :data:`BVH_EMPTY`
+    for an empty leaf. Leaves have no row (half of a hierarchy's nodes). A hierarchy whose
+    root is a leaf is frozen as a root over that leaf and an empty one, so that every walk
+    starts at row 0. Boxes are grown by the same slack as a split tree's; ``box`` holds each
+    row's node's box (``box[0]``: the root's, where rays are clipped); ``axis``, ``child``
+    and ``count`` are the node arrays, padded."""
     if not tree.bvh or tree.boxes is None:
         raise ValueError("freeze_bvh needs a bounding volume hierarchy with its boxes")
     axis, child, count = (np.asarray(a) for a in (tree.axis, tree.child, tree.count))
@@ -317,19 +321,18 @@ def freeze_bvh(
     # Each child's words as its parent's row has them: its box, its row or first entry, its
     # count word.
     row_of = np.cumsum(~leaf, dtype=np.int64) - 1  # an interior node's row
-    words = np.empty((n, 8), np.int32)
+    words = np.empty((n, BVH_CHILD_WORDS), np.int32)
     words[:, :6] = grown.view(np.int32)
     words[:, 6] = np.where(leaf, child, row_of)
     words[:, 7] = np.where(leaf, np.where(count > 0, count, BVH_EMPTY), 0)
+    # Each row: its two children's words, gathered into place (the padding rows stay zero
+    # pages, untouched).
     pair = np.asarray(child, np.int64)[inner]
-    left, right = words[pair], words[pair + 1]
-    rows = host_empty((mb, NODE_WORDS), np.int32)
-    rows[m:] = 0
-    rows[:m, 0:6], rows[:m, 6:12] = left[:, :6], right[:, :6]
-    rows[:m, 12], rows[:m, 13] = left[:, 6], right[:, 6]
-    rows[:m, 14], rows[:m, 15] = left[:, 7], right[:, 7]
+    rows = host_empty((mb, 2 * BVH_CHILD_WORDS), np.int32, zeros=True)
+    children = np.stack([pair, pair + 1], axis=1).reshape(-1)
+    np.take(words, children, axis=0, out=rows[:m].reshape(2 * m, BVH_CHILD_WORDS), mode="clip")
     box = host_full((mb, 6), 0.0, np.float32)
-    box[:m] = grown[inner]
+    np.take(grown, inner, axis=0, out=box[:m], mode="clip")
 
     def pad(a, size, value, dtype):
         out = host_full(size, value, dtype)

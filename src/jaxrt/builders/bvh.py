@@ -8,6 +8,11 @@ bins, and each node takes its cheapest one, or becomes a leaf where splitting co
 than testing its primitives. Each primitive is listed in exactly one leaf; a node's box is
 the bounds of its own primitives, so the children's boxes may overlap.
 
+The top of a large hierarchy is planned on one even sample of the primitives instead: a
+top level bins each node's part of the sample and only sends every primitive to its side;
+the primitives are sorted into the nodes below the top once, and the top's boxes are made
+from their children's at the end.
+
 The result is a :class:`~jaxrt.tree.TreeArrays` with ``bvh=True``: ``axis`` is the axis an
 interior node was split on (``LEAF`` for leaves), ``split`` is unused (0), ``child`` and
 ``count`` are as for split trees (children next to each other, a leaf's first entry in
@@ -18,6 +23,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple
 
 import numpy as np
 
@@ -34,6 +40,12 @@ EVERY_AXIS_FROM = 16
 #: A node of more primitives than this bins an even sample of this many of them (the split
 #: is then costed from the sample; its primitives are all sent to their side).
 SAMPLE = 256
+
+#: The top of the hierarchy, down to nodes of about this many primitives, is planned on one
+#: even sample of the primitives (:data:`SAMPLE` for each node it plans): a top level only
+#: sends each primitive to its side, and the working set is sorted into the nodes below the
+#: top once, instead of being moved on, and its nodes' bounds found, level by level.
+TOP_UNTIL = 512
 
 #: Defaults of :func:`build_bvh`.
 #:
@@ -124,33 +136,134 @@ class _Build:
         return self.work[6:9]
 
     def run(self):
-        n = self.ids.size
+        top = self._top()
+        n_top, n_front = top.axis.size, top.frontier.size
         axis, child, count, boxes = [], [], [], []
-        # The level's nodes: ranges [start, end) of ``order``; the working set holds their
-        # primitives in the same order.
-        start, end = np.array([0], np.int64), np.array([n], np.int64)
-        base, depth = 0, 0
+        # Below the top, level by level from its frontier nodes (numbered 0.. here, their
+        # children after them): ranges [start, end) of ``order``; the working set holds
+        # their primitives in the same order.
+        end = np.cumsum(top.size)
+        start = end - top.size
+        depth = top.depth[top.frontier]
+        base = 0
         while start.size:
             node_box, split_axis, left_size = self._level(start, end, depth)
             inner = left_size >= 0
             # Number the children of the interior nodes after this level, in pairs.
             first_child = base + start.size + 2 * (np.cumsum(inner) - inner)
             axis.append(np.where(inner, split_axis, LEAF))
-            child.append(np.where(inner, first_child, start))
+            child.append(np.where(inner, first_child - n_front + n_top, start))
             count.append(np.where(inner, 0, end - start))
             boxes.append(node_box)
             base += start.size
             s, m, e = start[inner], start[inner] + left_size[inner], end[inner]
             start = np.stack([s, m], axis=1).reshape(-1)
             end = np.stack([m, e], axis=1).reshape(-1)
-            depth += 1
+            depth = np.repeat(depth[inner] + 1, 2)
+        # The top's nodes first, then those below it; a frontier node's entries are those of
+        # its node on the first level below the top.
+        below = [np.concatenate(a) for a in (axis, child, count, boxes)]
+        top_rows = (
+            top.axis,
+            top.child,
+            np.zeros(n_top, np.int64),
+            np.zeros((n_top, 6), np.float32),
+        )
+        axis, child, count, boxes = (
+            np.concatenate([t, b[n_front:]]) for t, b in zip(top_rows, below, strict=True)
+        )
+        for a, b in zip((axis, child, count, boxes), below, strict=True):
+            a[top.frontier] = b[:n_front]
+        # A top node's box: its children's (the deepest top nodes first).
+        for d in range(int(top.depth.max()), -1, -1):
+            nodes = np.flatnonzero((top.depth == d) & (top.axis != LEAF))
+            pair = boxes[top.child[nodes, None] + np.arange(2)]
+            boxes[nodes] = np.concatenate([pair[:, :, :3].min(1), pair[:, :, 3:].max(1)], 1)
         return (
-            np.concatenate(axis).astype(np.int32),
-            np.concatenate(child).astype(np.int32),
-            np.concatenate(count).astype(np.int32),
-            np.concatenate(boxes).astype(np.float32, copy=False),
+            axis.astype(np.int32),
+            child.astype(np.int32),
+            count.astype(np.int32),
+            boxes.astype(np.float32, copy=False),
             self.order.astype(np.int32),
         )
+
+    def _top(self) -> _Top:
+        """Split the top of the hierarchy (:data:`TOP_UNTIL`) from an even sample of the
+        primitives, each node from an even :data:`SAMPLE` of its part of it; sort the working
+        set into the frontier nodes. A node is split at the top where it holds more than
+        ``max_leaf`` primitives and :data:`SAMPLE` of the sample, and its split divides both
+        the sample and its primitives; otherwise it is a frontier node (as are the nodes of
+        the top's last level), split further below the top."""
+        n = self.ids.size
+        levels = int(min(np.log2(max(n / TOP_UNTIL, 1)), self.max_depth, 13))
+        m = min(SAMPLE << levels, n)
+        sample = np.take(self.work, np.arange(m) * n // m, axis=1)
+        s_node = np.zeros(m, np.int64)  # each sampled primitive's top node
+        node = np.zeros(n, np.int64)  # each primitive's top node
+        # Per top node: axis (LEAF for a frontier node), first child, depth.
+        axis, child, depth = np.array([LEAF]), np.array([-1]), np.array([0])
+        active, size = np.array([0]), np.array([n])  # the last level's nodes, their sizes
+        for d in range(levels):
+            k = active.size
+            # The active nodes' samples, node after node (k: a sample of no active node);
+            # each node's even SAMPLE of them.
+            local_of = np.full(axis.size, k, np.int64)
+            local_of[active] = np.arange(k)
+            s_local = local_of[s_node]
+            order = np.argsort(s_local.astype(np.int16), kind="stable")  # (a radix sort)
+            sample, s_node, s_local = sample[:, order], s_node[order], s_local[order]
+            s_count = np.bincount(s_local, minlength=k + 1)[:k]
+            planned = np.flatnonzero((size > self.max_leaf) & (s_count >= SAMPLE))
+            if not planned.size:
+                break
+            loc = np.repeat(np.arange(planned.size), SAMPLE)
+            s_first = np.cumsum(s_count) - s_count
+            step = np.tile(np.arange(SAMPLE), planned.size)
+            rows = sample[:, s_first[planned][loc] + step * s_count[planned][loc] // SAMPLE]
+            sizes = np.full(planned.size, SAMPLE)
+            box, c_lo, c_hi = _bounds(rows, loc, SAMPLE * np.arange(planned.size), sizes)
+            got = self._best_splits(self.bins, loc, rows, None, c_lo, c_hi, box, True)
+            cost, split_axis, cut, low, scale = got
+            plan = _Plan(k + 1)
+            plan.set(
+                planned, cost, split_axis, low + (cut + 1) / np.where(scale > 0, scale, np.inf)
+            )
+            # Each primitive's side where its node is split; split where both sides hold some.
+            p_local = local_of[node]
+            right = ~plan.goes_left(self.centre, p_local)
+            sides = np.bincount(2 * p_local + right, minlength=2 * k + 2)[: 2 * k].reshape(k, 2)
+            inner = np.isfinite(plan.cost[:k]) & (sides > 0).all(1)
+            if not inner.any():
+                break
+            # Number the children in pairs after the top's nodes so far.
+            first = axis.size + 2 * (np.cumsum(inner) - inner)
+            axis[active[inner]], child[active[inner]] = plan.axis[:k][inner], first[inner]
+            children = 2 * int(inner.sum())
+            axis = np.append(axis, np.full(children, LEAF))
+            child = np.append(child, np.full(children, -1))
+            depth = np.append(depth, np.full(children, d + 1))
+            # Each primitive (and sampled one) of a split node to its child.
+            to, go = np.append(first, -1), np.append(inner, False)
+            node = np.where(go[p_local], to[p_local] + right, node)
+            s_right = ~plan.goes_left(sample[6:9], s_local)
+            s_node = np.where(go[s_local], to[s_local] + s_right, s_node)
+            active = np.stack([first[inner], first[inner] + 1], 1).reshape(-1)
+            size = sides[inner].reshape(-1)
+        frontier = np.flatnonzero(axis == LEAF)
+        if frontier.size > 1:
+            # The working set, frontier node after frontier node.
+            rank = np.zeros(axis.size, np.int16)
+            rank[frontier] = np.arange(frontier.size)
+            order = np.argsort(rank[node], kind="stable")
+            self.ids = self.ids[order]
+            self.spare, buffer = self.buffer, self.spare
+            out = self._view(buffer, n)
+            self.work = np.take(self.work, order, axis=1, out=out, mode="clip")
+            self.buffer = buffer
+            size = np.bincount(rank[node], minlength=frontier.size)
+        else:
+            size = np.array([n])
+        return _Top(axis, child, depth, frontier, size)
 
     def _level(self, start, end, depth):
         """Split a level's nodes (their primitives: the working set, node after node):
@@ -379,6 +492,19 @@ def _bins(c, low, scale, b):
     primitives are then sent to a side."""
     bins = ((c - low) * scale).astype(np.int64)
     return np.minimum(bins, b - 1, out=bins)
+
+
+class _Top(NamedTuple):
+    """The top of a hierarchy, its nodes in levels (the root first, children in pairs): per
+    node its split axis (``LEAF`` for a frontier node, split below the top), first child
+    (-1 for a frontier node) and depth; the frontier nodes in order, and their sizes (the
+    working set holds their primitives, node after node)."""
+
+    axis: np.ndarray
+    child: np.ndarray
+    depth: np.ndarray
+    frontier: np.ndarray
+    size: np.ndarray
 
 
 class _Plan:

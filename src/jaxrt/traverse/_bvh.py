@@ -28,7 +28,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from ..primitives import hit_row, row_columns
-from ..tree import BVH_EMPTY, FrozenTree
+from ..tree import BVH_CHILD_WORDS, BVH_EMPTY, FrozenTree
 from ._common import (
     _REL,
     COUNTERS,
@@ -139,10 +139,11 @@ def _visit(k: _Walk, s: _Slots, active, v: _View):
     tmin = s.ray.tmin
     enter, reach = [], []
     for c in range(2):
-        box = _f32(row[:, 6 * c : 6 * c + 6])
+        w = BVH_CHILD_WORDS * c  # the child's words: box, row or first entry, count
+        box = _f32(row[:, w : w + 6])
         lo, hi = _clip_box(box, v.o, v.d, s.inv, tmin, v.cap)
         lo = once(lo)
-        ok = v.live & (lo <= hi) & (row[:, 14 + c : 15 + c] != BVH_EMPTY)
+        ok = v.live & (lo <= hi) & (row[:, w + 7 : w + 8] != BVH_EMPTY)
         enter.append(lo)
         reach.append(ok)
     go_l, go_r = (jnp.any(r, axis=1) for r in reach)
@@ -156,11 +157,13 @@ def _visit(k: _Walk, s: _Slots, active, v: _View):
     take_left = jnp.where(both, near_left, go_l)
     word = bits(at_node & (go_l | go_r), take_left, at_node & both)
     going, take_left, push = _bit(word, 0), _bit(word, 1), _bit(word, 2)
-    ref = jnp.where(take_left, row[:, 12], row[:, 13])
-    cnt = jnp.where(take_left, row[:, 14], row[:, 15])
+    left_ref, right_ref = row[:, 6], row[:, BVH_CHILD_WORDS + 6]
+    left_cnt, right_cnt = row[:, 7], row[:, BVH_CHILD_WORDS + 7]
+    ref = jnp.where(take_left, left_ref, right_ref)
+    cnt = jnp.where(take_left, left_cnt, right_cnt)
     # The other child, with the nearest entry of the rays that reach it.
-    far_ref = jnp.where(take_left, row[:, 13], row[:, 12])
-    far_cnt = jnp.where(take_left, row[:, 15], row[:, 14])
+    far_ref = jnp.where(take_left, right_ref, left_ref)
+    far_cnt = jnp.where(take_left, right_cnt, left_cnt)
     far_lo = jnp.where(take_left[:, None], enter[1], enter[0])
     far_reach = jnp.where(take_left[:, None], reach[1], reach[0])
     far_t = jnp.min(jnp.where(far_reach, far_lo, jnp.inf), axis=1)
