@@ -26,15 +26,18 @@ What is measured (see ``benchmarks/common.py`` for the timing rules):
 
 Outputs: DIR/table2.md, DIR/table2.json, DIR/render_times.png. Default DIR: bench_out.
 
-``--builds-only`` times the builders alone instead (``jaxrt.builders.build_bsp``,
-``build_kd`` and ``build_bvh`` on the whole scene, no freeze, median of ``--repeats``) beside
-the paper's build times, with each tree's statistics: DIR/builds.md and DIR/builds.json.
+``--builds-only`` times the builds instead: ``jaxrt.builders.build_bsp``, ``build_kd`` and
+``build_bvh`` on the whole scene alone, and ``jaxrt.build`` (builder and freeze, the build
+column above), each build in a fresh process, medians of ``--repeats`` rounds in which the
+builders take turns; beside the paper's build times, with each tree's statistics:
+DIR/builds.md and DIR/builds.json.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import subprocess
 import sys
 import time
 
@@ -42,6 +45,8 @@ from jaxrt import COUNTERS
 
 from . import common
 from .common import PAPER_NONE_TEXT, PAPER_TABLE2, fmt_ratio, fmt_s, md_table
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 ACCELS = ("bsp", "kd", "bvh")
 #: Column headings of the traversal counters (jaxrt.COUNTERS) where the name alone is terse.
@@ -443,40 +448,88 @@ def plot(data, path):
     plt.close(fig)
 
 
+#: The builders of ``--builds-only``, by accelerator.
+BUILDERS = ("bsp", "kd", "bvh")
+
+
+def build_worker(name: str, size_factor, kind: str, freeze: bool) -> float:
+    """One build in this process, as ``--builds-only`` times it: the builder alone
+    (``jaxrt.builders``), or ``jaxrt.build``'s ``build_seconds`` (builder and freeze)."""
+    import jaxrt
+    from jaxrt import builders
+
+    scene = common.get_scene(name, size_factor)
+    if freeze:
+        return jaxrt.build(scene, kind).stats.build_seconds
+    build = getattr(builders, f"build_{kind}")
+    t0 = time.perf_counter()
+    build(scene)
+    return time.perf_counter() - t0
+
+
+def _fresh_build(name: str, size_factor, kind: str, freeze: bool) -> float:
+    """:func:`build_worker` in a fresh Python process: the build's first touch of its memory
+    counted, as in a render's own process (a second build in one process reuses the pages
+    the first one freed, up to 1.4x faster here)."""
+    code = (
+        "import sys; from benchmarks.table2 import build_worker; "
+        f"print(build_worker({name!r}, {size_factor!r}, {kind!r}, {freeze!r}))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT
+    )
+    return float(out.stdout.split()[-1])
+
+
 def builds(args) -> dict:
-    """``--builds-only``: each builder on each scene, median of ``args.repeats`` builds."""
+    """``--builds-only``: each builder on each scene, each build in a fresh process, the
+    builders taking turns in each of ``args.repeats`` rounds; timed alone and with the freeze
+    (``jaxrt.build``), medians."""
     from jaxrt.builders import build_bsp, build_bvh, build_kd
 
-    builders = {"bsp": build_bsp, "kd": build_kd, "bvh": build_bvh}
+    made = {"bsp": build_bsp, "kd": build_kd, "bvh": build_bvh}
     rows, recs = [], []
     for name in args.scenes:
         sf = args.size_factor if name != "ships" else None
+        times = {(k, f): [] for k in BUILDERS for f in (False, True)}
+        for _ in range(args.repeats):
+            for kind in BUILDERS:
+                for freeze in (False, True):
+                    times[kind, freeze].append(_fresh_build(name, sf, kind, freeze))
         scene = common.get_scene(name, sf)
-        for kind, build in builders.items():
-            times, tree = [], None
-            for _ in range(args.repeats):
-                t0 = time.perf_counter()
-                tree = build(scene)
-                times.append(time.perf_counter() - t0)
+        for kind in BUILDERS:
+            tree = made[kind](scene)
             st = common.tree_summary(tree.stats)
+            alone, frozen = times[kind, False], times[kind, True]
             paper = PAPER_TABLE2.get(name, {}).get(f"build_{kind}") if sf is None else None
-            recs.append(dict(scene=name, size_factor=sf, accel=kind, times=times, tree=st))
-            rows.append(
-                [name, tree.stats.primitives, kind.upper(), fmt_s(common.median(times))]
-                + [fmt_s(paper) if paper else "", st["nodes"], st["leaves"], st["empty_leaves"]]
-                + [st["depth"], f"{st['references_per_primitive']:.2f}", f"{st['sah_cost']:.1f}"]
+            recs.append(
+                dict(
+                    scene=name, size_factor=sf, accel=kind, times=alone, with_freeze=frozen, tree=st
+                )
             )
-            print(f"  {name} {kind}: build {common.median(times):.3f} s", file=sys.stderr)
-    head = ["scene", "prims", "tree", "build s (median)", "paper s", "nodes", "leaves", "empty"]
-    head += ["depth", "refs/prim", "SAH cost"]
+            rows.append(
+                [name, tree.stats.primitives, kind.upper(), fmt_s(common.median(alone))]
+                + [fmt_s(common.median(frozen)), fmt_s(paper) if paper else "", st["nodes"]]
+                + [st["leaves"], st["empty_leaves"], st["depth"]]
+                + [f"{st['references_per_primitive']:.2f}", f"{st['sah_cost']:.1f}"]
+            )
+            print(
+                f"  {name} {kind}: builder {common.median(alone):.3f} s, "
+                f"with freeze {common.median(frozen):.3f} s",
+                file=sys.stderr,
+            )
+    head = ["scene", "prims", "tree", "builder s", "with freeze s", "paper s", "nodes", "leaves"]
+    head += ["empty", "depth", "refs/prim", "SAH cost"]
     info = common.machine_info()
     md = "\n".join(
         [
-            "# Builds alone (`jaxrt.builders`, no freeze)",
+            "# Builds (`jaxrt.builders` alone, and `jaxrt.build` with the freeze)",
             "",
             *common.header_lines(info),
             "",
-            f"Median of {args.repeats} builds.",
+            f"Medians of {args.repeats} rounds; in each round every builder once alone and once "
+            "through `jaxrt.build` (its `build_seconds`: builder and freeze), each build in a "
+            "fresh process.",
             "",
             md_table(head, rows),
             "",

@@ -148,7 +148,7 @@ def test_table2_builds_only(tmp_path):
     got = [(b["scene"], b["accel"]) for b in data["builds"]]
     assert got == [("balls", "bsp"), ("balls", "kd"), ("balls", "bvh")]
     for b in data["builds"]:
-        assert all(_positive(t) for t in b["times"]) and b["tree"]["nodes"] >= 1
+        assert all(_positive(t) for t in b["times"] + b["with_freeze"]) and b["tree"]["nodes"] >= 1
     assert "| balls |" in (tmp_path / "builds.md").read_text()
 
 
