@@ -216,18 +216,7 @@ class _Build:
             planned = np.flatnonzero((size > self.max_leaf) & (s_count >= SAMPLE))
             if not planned.size:
                 break
-            loc = np.repeat(np.arange(planned.size), SAMPLE)
-            s_first = np.cumsum(s_count) - s_count
-            step = np.tile(np.arange(SAMPLE), planned.size)
-            rows = sample[:, s_first[planned][loc] + step * s_count[planned][loc] // SAMPLE]
-            sizes = np.full(planned.size, SAMPLE)
-            box, c_lo, c_hi = _bounds(rows, loc, SAMPLE * np.arange(planned.size), sizes)
-            got = self._best_splits(self.bins, loc, rows, None, c_lo, c_hi, box, True)
-            cost, split_axis, cut, low, scale = got
-            plan = _Plan(k + 1)
-            plan.set(
-                planned, cost, split_axis, low + (cut + 1) / np.where(scale > 0, scale, np.inf)
-            )
+            plan = self._plan_top(sample, planned, np.cumsum(s_count) - s_count, s_count, k)
             # Each primitive's side where its node is split; split where both sides hold some.
             p_local = local_of[node]
             right = ~plan.goes_left(self.centre, p_local)
@@ -254,16 +243,25 @@ class _Build:
             # The working set, frontier node after frontier node.
             rank = np.zeros(axis.size, np.int16)
             rank[frontier] = np.arange(frontier.size)
-            order = np.argsort(rank[node], kind="stable")
-            self.ids = self.ids[order]
-            self.spare, buffer = self.buffer, self.spare
-            out = self._view(buffer, n)
-            self.work = np.take(self.work, order, axis=1, out=out, mode="clip")
-            self.buffer = buffer
+            self._keep(np.argsort(rank[node], kind="stable"))
             size = np.bincount(rank[node], minlength=frontier.size)
         else:
             size = np.array([n])
         return _Top(axis, child, depth, frontier, size)
+
+    def _plan_top(self, sample, planned, first, count, k_nodes: int) -> _Plan:
+        """The splits of a top level's ``planned`` nodes (of ``k_nodes``, and one more for the
+        primitives of none), each binned from an even :data:`SAMPLE` of its ``count`` sampled
+        primitives from ``first`` on in ``sample``."""
+        local, where = _even_sample(first[planned], count[planned])
+        rows = sample[:, where]
+        sizes = np.full(planned.size, SAMPLE)
+        box, c_lo, c_hi = _bounds(rows, local, SAMPLE * np.arange(planned.size), sizes)
+        got = self._best_splits(self.bins, local, rows, None, c_lo, c_hi, box, True)
+        cost, split_axis, cut, low, scale = got
+        plan = _Plan(k_nodes + 1)
+        plan.set(planned, cost, split_axis, _plane(low, cut, scale))
+        return plan
 
     def _level(self, start, end, depth):
         """Split a level's nodes (their primitives: the working set, node after node):
@@ -325,6 +323,11 @@ class _Build:
         right += np.repeat((n_left[divided] + at_first).astype(np.int32), kept)
         where = np.empty(moved.size, np.int32)
         where[np.where(m_left, left, right)] = moved
+        self._keep(where)
+        return n_left
+
+    def _keep(self, where):
+        """The working set's primitives ``where`` (int indices), in that order."""
         self.ids = self.ids[where]
         # (Into the other of two buffers: a fresh array each level costs its page faults.)
         self.spare, buffer = self.buffer, self.spare
@@ -332,7 +335,6 @@ class _Build:
         out = self._view(buffer, where.size)
         self.work = np.take(self.work, where, axis=1, out=out, mode="clip")
         self.buffer = buffer
-        return n_left
 
     def _plan(self, may_split, size, offsets, seg, box, c_lo, c_hi) -> _Plan:
         """Each node's cheapest split (:class:`_Plan`), its groups costed on two threads."""
@@ -366,9 +368,7 @@ class _Build:
         def best(g):
             b, few, all_axes, nodes = groups[g]
             if few:
-                local = np.repeat(np.arange(nodes.size), SAMPLE)
-                step = np.tile(np.arange(SAMPLE), nodes.size)
-                where = offsets[nodes][local] + step * size[nodes][local] // SAMPLE
+                local, where = _even_sample(offsets[nodes], size[nodes])
                 weight = (size[nodes] / SAMPLE).astype(np.float32)
             else:
                 where = in_group[group_end[g] - group_size[g] : group_end[g]]
@@ -380,8 +380,7 @@ class _Build:
             cost, axis, cut, low, scale = self._best_splits(
                 b, local, rows, weight, c_lo[:, nodes], c_hi[:, nodes], box[nodes], all_axes
             )
-            # The plane where the bin after the cut starts.
-            return cost, axis, low + (cut + 1) / np.where(scale > 0, scale, np.inf)
+            return cost, axis, _plane(low, cut, scale)
 
         # (NumPy leaves the GIL in most of the sweeps: the groups run on two threads.)
         for (_, _, _, nodes), got in zip(
@@ -466,6 +465,19 @@ def _bounds(work, seg, offsets, size):
         high[3:, nonempty] = np.maximum.reduceat(work[6:9], at, axis=1)
     box = np.concatenate([low[:3], high[:3]]).T
     return box, low[3:], high[3:]
+
+
+def _even_sample(first, count):
+    """:data:`SAMPLE` evenly spaced entries of each range [first, first + count): the
+    ranges' numbers (0..K - 1, each SAMPLE times) and the entries."""
+    local = np.repeat(np.arange(first.size), SAMPLE)
+    step = np.tile(np.arange(SAMPLE), first.size)
+    return local, first[local] + step * count[local] // SAMPLE
+
+
+def _plane(low, cut, scale):
+    """The plane where the bin after ``cut`` starts (bins from ``low``, ``scale`` a unit)."""
+    return low + (cut + 1) / np.where(scale > 0, scale, np.inf)
 
 
 def _per_node(flags, offsets, size):
