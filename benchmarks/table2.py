@@ -456,15 +456,21 @@ def build_worker(name: str, size_factor, kind: str, freeze: bool) -> float:
     """One build in this process, as ``--builds-only`` times it: the builder alone
     (``jaxrt.builders``), or ``jaxrt.build``'s ``build_seconds`` (builder and freeze)."""
     import jaxrt
-    from jaxrt import builders
 
     scene = common.get_scene(name, size_factor)
     if freeze:
         return jaxrt.build(scene, kind).stats.build_seconds
-    build = getattr(builders, f"build_{kind}")
+    build = _builder(kind)
     t0 = time.perf_counter()
     build(scene)
     return time.perf_counter() - t0
+
+
+def _builder(kind: str):
+    """``jaxrt.builders.build_<kind>``."""
+    from jaxrt import builders
+
+    return getattr(builders, f"build_{kind}")
 
 
 def _fresh_build(name: str, size_factor, kind: str, freeze: bool) -> float:
@@ -485,9 +491,6 @@ def builds(args) -> dict:
     """``--builds-only``: each builder on each scene, each build in a fresh process, the
     builders taking turns in each of ``args.repeats`` rounds; timed alone and with the freeze
     (``jaxrt.build``), medians."""
-    from jaxrt.builders import build_bsp, build_bvh, build_kd
-
-    made = {"bsp": build_bsp, "kd": build_kd, "bvh": build_bvh}
     rows, recs = [], []
     for name in args.scenes:
         sf = args.size_factor if name != "ships" else None
@@ -498,7 +501,7 @@ def builds(args) -> dict:
                     times[kind, freeze].append(_fresh_build(name, sf, kind, freeze))
         scene = common.get_scene(name, sf)
         for kind in BUILDERS:
-            tree = made[kind](scene)
+            tree = _builder(kind)(scene)
             st = common.tree_summary(tree.stats)
             alone, frozen = times[kind, False], times[kind, True]
             paper = PAPER_TABLE2.get(name, {}).get(f"build_{kind}") if sf is None else None
