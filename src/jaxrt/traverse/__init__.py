@@ -28,9 +28,10 @@ from where the walk got to.
 
 Every ``refill`` iterations, slots whose packet is finished write their results and load the
 next packets from the queue (persistent slots), so the long tail of a few slow packets does not
-keep the whole batch waiting. Rays one by one refill sooner: with a static closest hit every
-:data:`CLOSEST_REFILL` iterations, with any hit (shadow rays) as soon as one lane in
-:data:`REFILL_FREE` is free (and at least :data:`REFILL_MIN` iterations apart).
+keep the whole batch waiting. Rays one by one (through any tree, the BVH too) refill sooner:
+with a static closest hit every :data:`CLOSEST_REFILL` iterations, with any hit (shadow rays)
+as soon as one lane in :data:`REFILL_FREE` is free (and at least :data:`REFILL_MIN`
+iterations apart).
 
 Hits are accepted anywhere in the ray's global range ``(tmin, best)``, not only inside the
 current cell, and all cell decisions are conservative (intervals and boxes are grown by a

@@ -10,7 +10,8 @@ steps: :func:`_visit` (an interior node's row), :func:`_test_leaf` (the current 
 primitives against the packet's rays) and :func:`_pop` (the next stacked child that some
 ray still reaches before its best hit, or the packet's end). Every ``refill`` iterations
 finished slots write their results and load the next packets (persistent slots, as in the
-split trees' loops).
+split trees' loops); slots of one ray refill as the split trees' lanes do (closest hit every
+few steps, any hit as soon as enough slots are free: :func:`._single._refill_body`).
 
 Counters, per ray, as for the split trees: ``interior`` rows visited while the ray was live,
 ``leaves`` entered, primitive ``tests`` and ``iterations``. A packet's leaf is tested against
@@ -45,6 +46,7 @@ from ._common import (
     _reset_counters,
 )
 from ._packets import _next_packets, _no_outputs, _Outputs, _write_slots
+from ._single import _refill_body
 
 #: Primitives of a leaf tested per iteration by a slot of one ray where the tree keeps its
 #: rows in leaf order (as :data:`jaxrt.traverse.LEAF_ROW_TESTS` for the split trees).
@@ -340,7 +342,13 @@ def _trace_bvh(
     def cond(loop: _Loop):
         return (jnp.min(loop.slots.done.astype(jnp.int32)) == 0) | (loop.next < queued)
 
-    body = _refill_every(refill, lambda loop: _load(k, loop), lambda loop: _step(k, loop))
+    load = lambda loop: _load(k, loop)  # noqa: E731
+    step = lambda loop: _step(k, loop)  # noqa: E731
+    if rays.dx.shape[1] == 1:  # rays one by one refill as the split trees' lanes do
+        free = lambda loop: jnp.sum(loop.slots.done.astype(jnp.int32))  # noqa: E731
+        body = _refill_body(any_hit, S, refill, queued, free, load, step)
+    else:
+        body = _refill_every(refill, load, step)
     state = lax.while_loop(cond, body, _start(k, S, rays.dx.shape[1]))
     o = _write_slots(state)
     steps = o.steps if counters else jnp.zeros((P,), jnp.int32)

@@ -125,24 +125,34 @@ def _start(k: _Single, slots: int) -> _SingleLoop:
 
 def _body(k: _Single, slots: int, refill: int):
     """The outer loop's body: refill the free lanes, then step until the next refill."""
+    free = lambda loop: jnp.sum((loop.lanes.node == _DONE).astype(jnp.int32))  # noqa: E731
     load = lambda loop: _load(k, loop)  # noqa: E731
     step = lambda loop: _step(k, loop)  # noqa: E731
-    if k.any_hit is False:
+    return _refill_body(k.any_hit, slots, refill, k.queued, free, load, step)
+
+
+def _refill_body(any_hit, slots: int, refill: int, queued, free, load, step):
+    """The outer loop's body for rays one by one (this loop's and the BVH loop's): ``load``
+    (write the finished lanes' results, give the free ones rays), then ``step`` until the
+    next refill. With a closest hit known when compiling, every :data:`CLOSEST_REFILL` steps
+    (``refill`` if fewer); otherwise as soon as one lane in :data:`REFILL_FREE` is free, at
+    least :data:`REFILL_MIN` and at most ``refill`` steps apart (a closest-hit call of an
+    executable that takes any hit at run time keeps the fixed period). ``free(loop)``: how
+    many of the ``slots`` lanes are free; ``loop.next``: the next ray of the ``queued``."""
+    if any_hit is False:
         return _refill_every(min(refill, CLOSEST_REFILL), load, step)
-    # Refill when enough lanes are free (see REFILL_FREE); a closest-hit call of an
-    # executable that takes any-hit at run time keeps the fixed period (see CLOSEST_REFILL).
     S, i32 = slots, jnp.int32
     free_enough = S // REFILL_FREE
-    if k.any_hit is not True:
-        free_enough = jnp.where(k.any_hit, free_enough, S + 1)
+    if any_hit is not True:
+        free_enough = jnp.where(any_hit, free_enough, S + 1)
 
     def stepping(c):
         i, loop = c
-        free = jnp.sum((loop.lanes.node == _DONE).astype(i32))
-        wait = (free < free_enough) | (loop.next >= k.queued)
-        return (i < REFILL_MIN) | ((i < refill) & wait & (free < S))
+        n_free = free(loop)
+        wait = (n_free < free_enough) | (loop.next >= queued)
+        return (i < REFILL_MIN) | ((i < refill) & wait & (n_free < S))
 
-    def body(loop: _SingleLoop) -> _SingleLoop:
+    def body(loop):
         c = (jnp.asarray(0, i32), load(loop))
         return lax.while_loop(stepping, lambda c: (c[0] + 1, step(c[1])), c)[1]
 
