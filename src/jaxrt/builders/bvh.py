@@ -191,9 +191,9 @@ class _Build:
         """Split the top of the hierarchy (:data:`TOP_UNTIL`) from an even sample of the
         primitives, each node from an even :data:`SAMPLE` of its part of it; sort the working
         set into the frontier nodes. A node is split at the top where it holds more than
-        ``max_leaf`` primitives and :data:`SAMPLE` of the sample, and its split divides both
-        the sample and its primitives; otherwise it is a frontier node (as are the nodes of
-        the top's last level), split further below the top."""
+        ``max_leaf`` primitives and :data:`SAMPLE` of the sample, and the split its sample
+        finds leaves primitives on both sides; otherwise it is a frontier node (as are the
+        nodes of the top's last level), split further below the top."""
         n = self.ids.size
         levels = int(min(np.log2(max(n / TOP_UNTIL, 1)), self.max_depth, 13))
         m = min(SAMPLE << levels, n)
@@ -243,8 +243,9 @@ class _Build:
             # The working set, frontier node after frontier node.
             rank = np.zeros(axis.size, np.int16)
             rank[frontier] = np.arange(frontier.size)
-            self._keep(np.argsort(rank[node], kind="stable"))
-            size = np.bincount(rank[node], minlength=frontier.size)
+            of = rank[node]  # each primitive's frontier node
+            self._keep(np.argsort(of, kind="stable"))
+            size = np.bincount(of, minlength=frontier.size)
         else:
             size = np.array([n])
         return _Top(axis, child, depth, frontier, size)
@@ -394,9 +395,8 @@ class _Build:
         three axes (``every_axis``; else on the axis of its largest centre extent), from the
         primitives whose rows of the working set are ``rows`` (``seg``: their nodes, 0..K -
         1; ``weight``: None, or per node the primitives each of them stands for): per node its
-        cost (+inf
-        where no boundary divides them), axis, last bin on the left, and the bins' origin and
-        scale on the axis."""
+        cost (+inf where no boundary divides them), axis, last bin on the left, and the bins'
+        origin and scale on the axis."""
         k_nodes = c_lo.shape[1]
         nodes = np.arange(k_nodes)
         ext = c_hi - c_lo
